@@ -1,0 +1,2 @@
+//! strider runtime (placeholder root; filled by the runtime issue).
+#![no_std]

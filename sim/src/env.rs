@@ -1,0 +1,322 @@
+//! Episodes with Gymnasium Hopper-v5 semantics: reset noise, observation, reward,
+//! termination and truncation.
+//!
+//! Owns the rules of an episode on top of a [`World`]; owns no physics. Everything follows
+//! `gymnasium/envs/mujoco/hopper_v5.py` (v5 defaults), generalised from three joints to any
+//! number: the observation is `qpos[1..]` followed by `qvel` clipped to ±10.
+
+use crate::ground::GroundDesc;
+use crate::robot::RobotDesc;
+use crate::world::{State, World};
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+
+/// The Hopper-v5 episode parameters (Gymnasium's defaults).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EnvConfig {
+    /// Physics steps per control step (`frame_skip`).
+    pub frame_skip: usize,
+    /// Weight of the forward-velocity reward.
+    pub forward_reward_weight: f64,
+    /// Reward per step while healthy.
+    pub healthy_reward: f64,
+    /// Weight of the control cost `Σ a²`.
+    pub ctrl_cost_weight: f64,
+    /// Healthy while the torso height is strictly inside this range.
+    pub healthy_z_range: (f64, f64),
+    /// Healthy while the pitch is strictly inside this range.
+    pub healthy_angle_range: (f64, f64),
+    /// Healthy while every `qpos[2..]` and `qvel` entry is strictly inside this range.
+    pub healthy_state_range: (f64, f64),
+    /// Half-width of the uniform reset noise on every `qpos` and `qvel`.
+    pub reset_noise_scale: f64,
+    /// Observation clip of the velocities.
+    pub velocity_clip: f64,
+    /// Episode length limit in control steps (truncation, not termination).
+    pub max_episode_steps: usize,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            frame_skip: 4,
+            forward_reward_weight: 1.0,
+            healthy_reward: 1.0,
+            ctrl_cost_weight: 1e-3,
+            healthy_z_range: (0.7, f64::INFINITY),
+            healthy_angle_range: (-0.2, 0.2),
+            healthy_state_range: (-100.0, 100.0),
+            reset_noise_scale: 5e-3,
+            velocity_clip: 10.0,
+            max_episode_steps: 1000,
+        }
+    }
+}
+
+/// How an action was treated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum ActionCheck {
+    /// Every component was finite and inside its ctrl range.
+    #[default]
+    Ok,
+    /// Some component was outside its ctrl range and was clamped (as MuJoCo does).
+    Clamped,
+}
+
+/// Why an episode ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EndReason {
+    /// Terminated: the robot became unhealthy (fell, tipped, or its state left the range).
+    Unhealthy,
+    /// Terminated: the physics produced a non-finite state.
+    PhysicsBlowUp,
+    /// Truncated: the step limit was reached.
+    TimeLimit,
+}
+
+impl EndReason {
+    /// A short lowercase name (`unhealthy`, `physics_blow_up`, `time_limit`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EndReason::Unhealthy => "unhealthy",
+            EndReason::PhysicsBlowUp => "physics_blow_up",
+            EndReason::TimeLimit => "time_limit",
+        }
+    }
+}
+
+/// What one control step produced, with the reward terms (Gymnasium's `info`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepInfo {
+    /// Total reward.
+    pub reward: f64,
+    /// `forward_reward_weight × x_velocity`.
+    pub reward_forward: f64,
+    /// `−ctrl_cost_weight × Σ a²`.
+    pub reward_ctrl: f64,
+    /// `healthy_reward` if healthy after the step, else 0.
+    pub reward_survive: f64,
+    /// Torso x velocity over the step, `(x_after − x_before) / dt`.
+    pub x_velocity: f64,
+    /// Torso x position after the step.
+    pub x_position: f64,
+    /// The episode terminated (unhealthy or blow-up).
+    pub terminated: bool,
+    /// The episode was truncated by the time limit.
+    pub truncated: bool,
+    /// Why it ended, if it did.
+    pub end: Option<EndReason>,
+    /// How the action was treated.
+    pub action: ActionCheck,
+}
+
+/// A rejected action.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ActionError {
+    /// Wrong number of components.
+    #[error("action has {got} components, the robot has {want} joints")]
+    WrongLength {
+        /// Given.
+        got: usize,
+        /// Expected.
+        want: usize,
+    },
+    /// A component is NaN or infinite.
+    #[error("action component {index} is not finite ({value})")]
+    NonFinite {
+        /// Component index.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
+}
+
+/// One episode runner: a world plus the Hopper-v5 rules and an RNG for reset noise.
+pub struct Env {
+    world: World,
+    config: EnvConfig,
+    init_qpos: Vec<f64>,
+    rng: SmallRng,
+    state: State,
+    steps: usize,
+    clamped: Vec<f64>,
+}
+
+impl Env {
+    /// A new environment; call [`Env::reset`] before stepping.
+    pub fn new(robot: &RobotDesc, ground: &GroundDesc, config: EnvConfig, seed: u64) -> Self {
+        let world = World::new(robot, ground);
+        let nq = world.nq();
+        let mut init_qpos = vec![0.0; nq];
+        init_qpos[0] = robot.root_ref[0];
+        init_qpos[1] = robot.root_ref[1];
+        let state = State {
+            qpos: init_qpos.clone(),
+            qvel: vec![0.0; nq],
+        };
+        Env {
+            world,
+            config,
+            init_qpos,
+            rng: SmallRng::seed_from_u64(seed),
+            state,
+            steps: 0,
+            clamped: vec![0.0; nq - 3],
+        }
+    }
+
+    /// Re-seeds the reset-noise generator (Gymnasium's `reset(seed=…)`).
+    pub fn seed(&mut self, seed: u64) {
+        self.rng = SmallRng::seed_from_u64(seed);
+    }
+
+    /// Number of actuated joints.
+    pub fn action_dim(&self) -> usize {
+        self.world.nq() - 3
+    }
+
+    /// Length of the flat observation.
+    pub fn obs_dim(&self) -> usize {
+        2 * self.world.nq() - 1
+    }
+
+    /// The episode parameters.
+    pub fn config(&self) -> &EnvConfig {
+        &self.config
+    }
+
+    /// Control steps taken in this episode.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// Current generalized state.
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+
+    /// The underlying world (for rendering and contact counts).
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// Resets with uniform noise of `reset_noise_scale` on every coordinate; returns the
+    /// observation.
+    pub fn reset(&mut self) -> Vec<f64> {
+        let s = self.config.reset_noise_scale;
+        let mut qpos = self.init_qpos.clone();
+        let mut qvel = vec![0.0; qpos.len()];
+        if s > 0.0 {
+            for q in qpos.iter_mut() {
+                *q += self.rng.random_range(-s..=s);
+            }
+            for v in qvel.iter_mut() {
+                *v += self.rng.random_range(-s..=s);
+            }
+        }
+        self.reset_to(&qpos, &qvel)
+    }
+
+    /// Resets to an exact state (no noise); returns the observation.
+    pub fn reset_to(&mut self, qpos: &[f64], qvel: &[f64]) -> Vec<f64> {
+        self.world.reset_to(qpos, qvel);
+        self.state = self.world.state();
+        self.steps = 0;
+        self.observation()
+    }
+
+    /// The Hopper-v5 observation: `qpos[1..]` then `qvel` clipped to ±`velocity_clip`.
+    pub fn observation(&self) -> Vec<f64> {
+        let c = self.config.velocity_clip;
+        let mut o = Vec::with_capacity(self.obs_dim());
+        o.extend_from_slice(&self.state.qpos[1..]);
+        o.extend(self.state.qvel.iter().map(|v| v.clamp(-c, c)));
+        o
+    }
+
+    /// Whether the current state is healthy (Hopper-v5's `is_healthy`).
+    pub fn is_healthy(&self) -> bool {
+        let c = &self.config;
+        let q = &self.state.qpos;
+        let inside = |v: f64, r: (f64, f64)| r.0 < v && v < r.1;
+        let state_ok = q[2..]
+            .iter()
+            .chain(&self.state.qvel)
+            .all(|&v| inside(v, c.healthy_state_range));
+        state_ok && inside(q[1], c.healthy_z_range) && inside(q[2], c.healthy_angle_range)
+    }
+
+    /// Applies `action` for `frame_skip` physics steps and scores the step.
+    ///
+    /// Out-of-range components are clamped to the ctrl range (flagged in
+    /// [`StepInfo::action`]); non-finite components or a wrong length are rejected and the
+    /// world is left untouched.
+    pub fn step(&mut self, action: &[f64]) -> Result<StepInfo, ActionError> {
+        let n = self.action_dim();
+        if action.len() != n {
+            return Err(ActionError::WrongLength {
+                got: action.len(),
+                want: n,
+            });
+        }
+        if let Some((index, &value)) = action.iter().enumerate().find(|(_, a)| !a.is_finite()) {
+            return Err(ActionError::NonFinite { index, value });
+        }
+        let mut check = ActionCheck::Ok;
+        for (k, (&a, r)) in action.iter().zip(self.world.ctrl_ranges()).enumerate() {
+            let c = a.clamp(r[0], r[1]);
+            if c != a {
+                check = ActionCheck::Clamped;
+            }
+            self.clamped[k] = c;
+        }
+        let x_before = self.state.qpos[0];
+        for _ in 0..self.config.frame_skip {
+            self.world.step(&self.clamped);
+        }
+        self.state = self.world.state();
+        self.steps += 1;
+        let dt = self.config.frame_skip as f64 * crate::world::PHYSICS_DT;
+        let x_after = self.state.qpos[0];
+        let x_velocity = (x_after - x_before) / dt;
+        let finite = self
+            .state
+            .qpos
+            .iter()
+            .chain(&self.state.qvel)
+            .all(|v| v.is_finite());
+        let healthy = finite && self.is_healthy();
+        let reward_forward = if finite {
+            self.config.forward_reward_weight * x_velocity
+        } else {
+            0.0
+        };
+        // As Gymnasium: the control cost is scored on the action as given; MuJoCo clamps it
+        // only inside the simulation.
+        let reward_ctrl = -self.config.ctrl_cost_weight * action.iter().map(|a| a * a).sum::<f64>();
+        let reward_survive = if healthy { self.config.healthy_reward } else { 0.0 };
+        let terminated = !healthy;
+        let truncated = !terminated && self.steps >= self.config.max_episode_steps;
+        let end = if !finite {
+            Some(EndReason::PhysicsBlowUp)
+        } else if terminated {
+            Some(EndReason::Unhealthy)
+        } else if truncated {
+            Some(EndReason::TimeLimit)
+        } else {
+            None
+        };
+        Ok(StepInfo {
+            reward: reward_forward + reward_ctrl + reward_survive,
+            reward_forward,
+            reward_ctrl,
+            reward_survive,
+            x_velocity: if finite { x_velocity } else { 0.0 },
+            x_position: x_after,
+            terminated,
+            truncated,
+            end,
+            action: check,
+        })
+    }
+}

@@ -1,0 +1,16 @@
+//! strider's planar simulator: Hopper-family robots on a family of grounds, on rapier2d,
+//! with Gymnasium Hopper-v5 episode semantics.
+//!
+//! - [`robot`]: what a robot is (plain data) and what follows from it (masses, graph);
+//! - [`ground`]: what a ground is (friction and its combine rule, softness, slope, terrain);
+//! - [`mjcf`]: importing planar MuJoCo models into a robot description;
+//! - [`soft`]: MuJoCo's soft-constraint model (joint limits and ground contacts);
+//! - [`world`]: the physics of one robot on one ground (rapier multibody + soft constraints);
+//! - [`env`]: Hopper-v5 episodes — reset noise, observation, reward, termination.
+pub mod env;
+pub mod ground;
+pub mod mjcf;
+pub mod robot;
+pub mod soft;
+pub mod world;
+pub mod rollout;

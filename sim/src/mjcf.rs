@@ -1,0 +1,629 @@
+//! Import of planar MuJoCo (MJCF) models into a [`RobotDesc`].
+//!
+//! Owns the translation from MJCF's tree of bodies, joints, geoms and motors to strider's
+//! plain description. It accepts the subset that planar locomotion models use (Gymnasium's
+//! Hopper, Walker2d, HalfCheetah) and refuses everything else with an error that lists the
+//! unsupported features and where they are: nothing that changes the physics is skipped
+//! silently. Settings it reads but models only approximately (solver parameters, contact
+//! softness, the time step) are returned as notes.
+//!
+//! Rules: the root body carries the planar root (slide x, slide z, hinge y, any order); every
+//! other body carries exactly one hinge about ±y; all geoms are capsules; rotations are about y.
+
+use crate::robot::{BodyDesc, CapsuleDesc, JointDesc, RobotDesc};
+use crate::soft::SoftConstraint;
+use roxmltree::{Document, Node};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// An MJCF import failure, with the file and line where it applies.
+#[derive(Debug, thiserror::Error)]
+pub enum MjcfError {
+    /// The file could not be read.
+    #[error("{file}: cannot read: {source}")]
+    Io {
+        /// File path.
+        file: String,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+    /// The XML is malformed.
+    #[error("{file}: malformed XML: {message}")]
+    Xml {
+        /// File path.
+        file: String,
+        /// Parser message (includes line and column).
+        message: String,
+    },
+    /// A value is missing or wrong.
+    #[error("{file}:{line}: <{element}> {field}: {message}")]
+    Field {
+        /// File path.
+        file: String,
+        /// 1-based line.
+        line: u32,
+        /// Element name.
+        element: String,
+        /// Attribute or child.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// The model uses features strider does not simulate.
+    #[error("{file}: unsupported MJCF features (strider will not skip them silently):\n{}", list.join("\n"))]
+    Unsupported {
+        /// File path.
+        file: String,
+        /// One line per feature: `line N: what`.
+        list: Vec<String>,
+    },
+}
+
+/// A successful import: the robot plus what was approximated.
+#[derive(Debug, Clone)]
+pub struct Imported {
+    /// The robot.
+    pub robot: RobotDesc,
+    /// Settings read but modelled approximately (one sentence each).
+    pub notes: Vec<String>,
+    /// MuJoCo's `opt.timestep` in the file (strider steps at 0.002 s).
+    pub timestep: f64,
+}
+
+/// Imports an MJCF file.
+pub fn import_file(path: &Path) -> Result<Imported, MjcfError> {
+    let file = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|source| MjcfError::Io {
+        file: file.clone(),
+        source,
+    })?;
+    let name = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "robot".into());
+    import_str(&text, &file, &name)
+}
+
+/// Planar rigid transform: rotation about y (MuJoCo sense) then translation.
+#[derive(Clone, Copy, Debug)]
+struct Frame {
+    pos: [f64; 2],
+    angle: f64,
+}
+
+impl Frame {
+    fn apply(&self, p: [f64; 2]) -> [f64; 2] {
+        let (s, c) = self.angle.sin_cos();
+        // Rotation about +y by θ: x' = c·x + s·z, z' = −s·x + c·z.
+        [
+            self.pos[0] + c * p[0] + s * p[1],
+            self.pos[1] - s * p[0] + c * p[1],
+        ]
+    }
+    fn compose(&self, child: Frame) -> Frame {
+        Frame {
+            pos: self.apply(child.pos),
+            angle: self.angle + child.angle,
+        }
+    }
+}
+
+struct Ctx<'a> {
+    file: &'a str,
+    text: &'a str,
+    degrees: bool,
+    defaults: BTreeMap<&'static str, BTreeMap<String, String>>,
+    unsupported: Vec<String>,
+    notes: Vec<String>,
+}
+
+const GEOM_ATTRS: &[&str] = &[
+    "name", "type", "size", "fromto", "pos", "quat", "axisangle", "euler", "friction",
+    "density", "mass", "contype", "conaffinity", "condim", "margin", "solimp", "solref",
+    "rgba", "material", "group",
+];
+const JOINT_ATTRS: &[&str] = &[
+    "name", "type", "axis", "pos", "range", "limited", "damping", "armature", "stiffness",
+    "ref", "solimplimit", "solreflimit", "group",
+];
+const BODY_ATTRS: &[&str] = &["name", "pos", "quat", "axisangle", "euler"];
+const MOTOR_ATTRS: &[&str] = &["name", "joint", "gear", "ctrlrange", "ctrllimited"];
+/// Elements that only affect visuals, sizes of buffers or the viewer.
+const IGNORED: &[&str] = &[
+    "asset", "visual", "size", "statistic", "camera", "light", "site", "sensor", "extension",
+];
+
+impl<'a> Ctx<'a> {
+    fn line(&self, n: Node) -> u32 {
+        let pos = self.text[..n.range().start].matches('\n').count();
+        pos as u32 + 1
+    }
+
+    fn field_err(&self, n: Node, field: &str, message: impl Into<String>) -> MjcfError {
+        MjcfError::Field {
+            file: self.file.into(),
+            line: self.line(n),
+            element: n.tag_name().name().into(),
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+
+    fn unsupported(&mut self, n: Node, what: impl Into<String>) {
+        let line = self.line(n);
+        self.unsupported.push(format!("  line {line}: {}", what.into()));
+    }
+
+    /// Attribute with the top-level `<default>` as fallback.
+    fn attr(&self, n: Node<'a, 'a>, kind: &'static str, name: &str) -> Option<String> {
+        n.attribute(name).map(str::to_owned).or_else(|| {
+            self.defaults
+                .get(kind)
+                .and_then(|d| d.get(name))
+                .cloned()
+        })
+    }
+
+    fn nums(&self, n: Node<'a, 'a>, kind: &'static str, name: &str) -> Result<Option<Vec<f64>>, MjcfError> {
+        let Some(v) = self.attr(n, kind, name) else {
+            return Ok(None);
+        };
+        v.split_whitespace()
+            .map(|t| {
+                t.parse::<f64>()
+                    .ok()
+                    .filter(|x| x.is_finite())
+                    .ok_or_else(|| self.field_err(n, name, format!("`{t}` is not a finite number")))
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .map(Some)
+    }
+
+    fn num(&self, n: Node<'a, 'a>, kind: &'static str, name: &str, default: f64) -> Result<f64, MjcfError> {
+        Ok(match self.nums(n, kind, name)? {
+            Some(v) if v.len() == 1 => v[0],
+            Some(v) if !v.is_empty() && name == "friction" => v[0],
+            Some(v) => {
+                return Err(self.field_err(n, name, format!("expected 1 number, found {}", v.len())))
+            }
+            None => default,
+        })
+    }
+
+    fn vec_n(&self, n: Node<'a, 'a>, kind: &'static str, name: &str, len: usize) -> Result<Option<Vec<f64>>, MjcfError> {
+        match self.nums(n, kind, name)? {
+            Some(v) if v.len() >= len => Ok(Some(v)),
+            Some(v) => Err(self.field_err(n, name, format!("expected {len} numbers, found {}", v.len()))),
+            None => Ok(None),
+        }
+    }
+
+    fn angle(&self, a: f64) -> f64 {
+        if self.degrees {
+            a.to_radians()
+        } else {
+            a
+        }
+    }
+
+    fn check_attrs(&mut self, n: Node, allowed: &[&str]) {
+        for a in n.attributes() {
+            if !allowed.contains(&a.name()) {
+                let msg = format!("<{}> attribute `{}`", n.tag_name().name(), a.name());
+                self.unsupported(n, msg);
+            }
+        }
+    }
+
+    /// Planar orientation of a body or geom: the rotation about y, from quat/axisangle/euler.
+    fn orientation(&mut self, n: Node<'a, 'a>, kind: &'static str) -> Result<f64, MjcfError> {
+        if let Some(q) = self.vec_n(n, kind, "quat", 4)? {
+            let (w, x, y, z) = (q[0], q[1], q[2], q[3]);
+            if x.abs() > 1e-9 || z.abs() > 1e-9 {
+                self.unsupported(n, "rotation not about the y axis (quat)");
+            }
+            return Ok(2.0 * y.atan2(w));
+        }
+        if let Some(a) = self.vec_n(n, kind, "axisangle", 4)? {
+            if a[0].abs() > 1e-9 || a[2].abs() > 1e-9 {
+                self.unsupported(n, "rotation not about the y axis (axisangle)");
+            }
+            return Ok(self.angle(a[3]) * a[1].signum());
+        }
+        if let Some(e) = self.vec_n(n, kind, "euler", 3)? {
+            if e[0].abs() > 1e-9 || e[2].abs() > 1e-9 {
+                self.unsupported(n, "rotation not about the y axis (euler)");
+            }
+            return Ok(self.angle(e[1]));
+        }
+        Ok(0.0)
+    }
+
+    fn pos(&self, n: Node<'a, 'a>, kind: &'static str) -> Result<[f64; 2], MjcfError> {
+        Ok(match self.vec_n(n, kind, "pos", 3)? {
+            Some(p) => {
+                if p[1].abs() > 1e-9 {
+                    return Err(self.field_err(n, "pos", "y must be 0 in a planar model"));
+                }
+                [p[0], p[2]]
+            }
+            None => [0.0, 0.0],
+        })
+    }
+}
+
+/// Imports MJCF text; `file` names it in errors, `name` becomes the robot's name.
+pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfError> {
+    let doc = Document::parse(text).map_err(|e| MjcfError::Xml {
+        file: file.into(),
+        message: e.to_string(),
+    })?;
+    let root = doc.root_element();
+    let mut ctx = Ctx {
+        file,
+        text,
+        degrees: true,
+        defaults: BTreeMap::new(),
+        unsupported: Vec::new(),
+        notes: Vec::new(),
+    };
+    if root.tag_name().name() != "mujoco" {
+        return Err(ctx.field_err(root, "root", "the root element must be <mujoco>"));
+    }
+    let mut total_mass = None;
+    let mut timestep = 0.002;
+    let mut worldbody = None;
+    let mut actuator = None;
+    for child in root.children().filter(Node::is_element) {
+        match child.tag_name().name() {
+            "compiler" => {
+                for a in child.attributes() {
+                    match (a.name(), a.value()) {
+                        ("angle", "degree") => ctx.degrees = true,
+                        ("angle", "radian") => ctx.degrees = false,
+                        ("inertiafromgeom", "true") | ("coordinate", "local") => {}
+                        ("settotalmass", v) => {
+                            total_mass = Some(v.parse::<f64>().map_err(|_| {
+                                ctx.field_err(child, "settotalmass", "not a number")
+                            })?)
+                        }
+                        (k, v) => {
+                            let m = format!("<compiler {k}=\"{v}\">");
+                            ctx.unsupported(child, m)
+                        }
+                    }
+                }
+            }
+            "default" => {
+                for d in child.children().filter(Node::is_element) {
+                    let kind: &'static str = match d.tag_name().name() {
+                        "joint" => "joint",
+                        "geom" => "geom",
+                        "motor" => "motor",
+                        other => {
+                            let m = format!("<default> child <{other}> (nested classes)");
+                            ctx.unsupported(d, m);
+                            continue;
+                        }
+                    };
+                    let map = ctx.defaults.entry(kind).or_default();
+                    for a in d.attributes() {
+                        map.insert(a.name().to_owned(), a.value().to_owned());
+                    }
+                }
+                if child.attribute("class").is_some() {
+                    ctx.unsupported(child, "<default class=…>");
+                }
+            }
+            "option" => {
+                for a in child.attributes() {
+                    match a.name() {
+                        "timestep" => {
+                            timestep = a.value().parse::<f64>().map_err(|_| {
+                                ctx.field_err(child, "timestep", "not a number")
+                            })?
+                        }
+                        "gravity" if a.value().split_whitespace().collect::<Vec<_>>() == ["0", "0", "-9.81"] => {}
+                        "integrator" => ctx.notes.push(format!(
+                            "integrator {}: rapier integrates semi-implicitly instead",
+                            a.value()
+                        )),
+                        k => {
+                            let m = format!("<option {k}=…>");
+                            ctx.unsupported(child, m)
+                        }
+                    }
+                }
+            }
+            "worldbody" => worldbody = Some(child),
+            "actuator" => actuator = Some(child),
+            t if IGNORED.contains(&t) => {}
+            t => {
+                let m = format!("<{t}>");
+                ctx.unsupported(child, m)
+            }
+        }
+    }
+    if (timestep - 0.002).abs() > 1e-12 {
+        ctx.notes.push(format!(
+            "timestep {timestep} s in the file; strider steps every 0.002 s"
+        ));
+    }
+    let worldbody = worldbody.ok_or_else(|| ctx.field_err(root, "worldbody", "missing"))?;
+
+    // The world body may hold the floor (a plane) and exactly one robot body.
+    let mut robot_roots = Vec::new();
+    for c in worldbody.children().filter(Node::is_element) {
+        match c.tag_name().name() {
+            "geom" if ctx.attr(c, "geom", "type").as_deref() == Some("plane") => {}
+            "body" => robot_roots.push(c),
+            t if IGNORED.contains(&t) => {}
+            t => {
+                let m = format!("<worldbody> child <{t}> (only a floor plane and one body)");
+                ctx.unsupported(c, m)
+            }
+        }
+    }
+    if robot_roots.len() != 1 {
+        return Err(ctx.field_err(worldbody, "body", format!("expected exactly one robot body, found {}", robot_roots.len())));
+    }
+
+    let mut bodies: Vec<BodyDesc> = Vec::new();
+    let mut origin = [0.0; 2];
+    let mut root_ref = [0.0; 2];
+    let mut stack = vec![(robot_roots[0], None::<usize>, Frame { pos: [0.0, 0.0], angle: 0.0 })];
+    let mut notes_solver = false;
+    while let Some((bnode, parent, parent_frame)) = stack.pop() {
+        ctx.check_attrs(bnode, BODY_ATTRS);
+        let local = Frame {
+            pos: ctx.pos(bnode, "body")?,
+            angle: ctx.orientation(bnode, "body")?,
+        };
+        let frame = parent_frame.compose(local);
+        let bname = bnode.attribute("name").unwrap_or("body").to_owned();
+        let mut geoms = Vec::new();
+        let mut hinges = Vec::new();
+        let mut root_dofs = Vec::new();
+        let mut children = Vec::new();
+        for c in bnode.children().filter(Node::is_element) {
+            match c.tag_name().name() {
+                "geom" => {
+                    ctx.check_attrs(c, GEOM_ATTRS);
+                    let ty = ctx.attr(c, "geom", "type").unwrap_or_else(|| "sphere".into());
+                    if ty != "capsule" {
+                        let m = format!("geom type `{ty}` (only capsules)");
+                        ctx.unsupported(c, m);
+                        continue;
+                    }
+                    let size = ctx
+                        .vec_n(c, "geom", "size", 1)?
+                        .ok_or_else(|| ctx.field_err(c, "size", "missing"))?;
+                    let radius = size[0];
+                    let (from, to) = if let Some(ft) = ctx.vec_n(c, "geom", "fromto", 6)? {
+                        if ft[1].abs() > 1e-9 || ft[4].abs() > 1e-9 {
+                            return Err(ctx.field_err(c, "fromto", "y must be 0 in a planar model"));
+                        }
+                        (frame.apply([ft[0], ft[2]]), frame.apply([ft[3], ft[5]]))
+                    } else {
+                        let half = *size.get(1).ok_or_else(|| {
+                            ctx.field_err(c, "size", "a capsule without fromto needs `radius half-length`")
+                        })?;
+                        let g = frame.compose(Frame {
+                            pos: ctx.pos(c, "geom")?,
+                            angle: ctx.orientation(c, "geom")?,
+                        });
+                        (g.apply([0.0, -half]), g.apply([0.0, half]))
+                    };
+                    let friction = ctx.num(c, "geom", "friction", 1.0)?;
+                    let mut density = ctx.num(c, "geom", "density", 1000.0)?;
+                    let capsule = CapsuleDesc {
+                        from,
+                        to,
+                        radius,
+                        friction,
+                        density,
+                        contype: ctx.num(c, "geom", "contype", 1.0)? as u32,
+                        conaffinity: ctx.num(c, "geom", "conaffinity", 1.0)? as u32,
+                    };
+                    if let Some(m) = c.attribute("mass") {
+                        let m: f64 = m.parse().map_err(|_| ctx.field_err(c, "mass", "not a number"))?;
+                        let (m1, _) = capsule.mass_inertia(1.0);
+                        density = m / m1;
+                    }
+                    if c.attribute("solref").is_some()
+                        || c.attribute("solimp").is_some()
+                        || ctx.defaults.get("geom").is_some_and(|d| d.contains_key("solref"))
+                    {
+                        notes_solver = true;
+                    }
+                    geoms.push(CapsuleDesc { density, ..capsule });
+                }
+                "joint" => {
+                    ctx.check_attrs(c, JOINT_ATTRS);
+                    let ty = ctx.attr(c, "joint", "type").unwrap_or_else(|| "hinge".into());
+                    let axis = ctx
+                        .vec_n(c, "joint", "axis", 3)?
+                        .unwrap_or_else(|| vec![0.0, 0.0, 1.0]);
+                    match ty.as_str() {
+                        "slide" | "hinge" => {}
+                        other => {
+                            let m = format!("joint type `{other}`");
+                            ctx.unsupported(c, m);
+                            continue;
+                        }
+                    }
+                    let is_y = axis[0].abs() < 1e-9 && axis[2].abs() < 1e-9 && axis[1] != 0.0;
+                    if ty == "hinge" && !is_y {
+                        ctx.unsupported(c, "hinge axis not along ±y (not planar)");
+                        continue;
+                    }
+                    if ty == "slide" {
+                        let dir = if axis[1].abs() < 1e-9 && axis[2].abs() < 1e-9 {
+                            0
+                        } else if axis[0].abs() < 1e-9 && axis[1].abs() < 1e-9 {
+                            1
+                        } else {
+                            ctx.unsupported(c, "slide axis not along x or z");
+                            continue;
+                        };
+                        let r = ctx.num(c, "joint", "ref", 0.0)?;
+                        root_dofs.push((c, dir, r));
+                    } else {
+                        hinges.push(c);
+                    }
+                }
+                "body" => children.push(c),
+                "inertial" => ctx.unsupported(c, "<inertial> (masses come from geoms)"),
+                "freejoint" => ctx.unsupported(c, "<freejoint> (planar models only)"),
+                t if IGNORED.contains(&t) => {}
+                t => {
+                    let m = format!("<body> child <{t}>");
+                    ctx.unsupported(c, m)
+                }
+            }
+        }
+        if geoms.is_empty() {
+            return Err(ctx.field_err(bnode, "geom", format!("body `{bname}` has no capsule geom")));
+        }
+        let mut joint = None;
+        if parent.is_none() {
+            // The root: slide x, slide z and a hinge about y.
+            let dirs: Vec<usize> = root_dofs.iter().map(|d| d.1).collect();
+            if hinges.len() != 1 || !(dirs.contains(&0) && dirs.contains(&1)) || root_dofs.len() != 2 {
+                return Err(ctx.field_err(bnode, "joint", "the root body needs slide x, slide z and one hinge about y (planar root)"));
+            }
+            origin = frame.pos;
+            for (_, dir, r) in &root_dofs {
+                root_ref[*dir] = *r;
+            }
+        } else {
+            if !root_dofs.is_empty() {
+                ctx.unsupported(bnode, format!("slide joint on non-root body `{bname}`"));
+            }
+            if hinges.len() != 1 {
+                return Err(ctx.field_err(bnode, "joint", format!("body `{bname}` needs exactly one hinge, found {}", hinges.len())));
+            }
+            let h = hinges[0];
+            let axis = ctx.vec_n(h, "joint", "axis", 3)?.unwrap_or_default();
+            let limited = ctx.attr(h, "joint", "limited").unwrap_or_else(|| "auto".into());
+            let range = ctx.vec_n(h, "joint", "range", 2)?;
+            let range = match (limited.as_str(), range) {
+                ("false", _) => None,
+                (_, Some(r)) => Some([ctx.angle(r[0]), ctx.angle(r[1])]),
+                ("true", None) => return Err(ctx.field_err(h, "range", "limited joint without range")),
+                (_, None) => None,
+            };
+            if ctx.attr(h, "joint", "ref").is_some_and(|r| r.trim() != "0") {
+                ctx.unsupported(h, "hinge `ref` other than 0");
+            }
+            joint = Some(JointDesc {
+                name: h.attribute("name").unwrap_or("joint").to_owned(),
+                anchor: frame.apply(ctx.pos(h, "joint")?),
+                axis_y: axis[1].signum(),
+                range,
+                damping: ctx.num(h, "joint", "damping", 0.0)?,
+                armature: ctx.num(h, "joint", "armature", 0.0)?,
+                stiffness: ctx.num(h, "joint", "stiffness", 0.0)?,
+                gear: 0.0,
+                ctrl_range: [-1.0, 1.0],
+                limit_softness: {
+                    let d = SoftConstraint::LIMIT_DEFAULT;
+                    let solref = ctx.vec_n(h, "joint", "solreflimit", 2)?;
+                    let solimp = ctx.vec_n(h, "joint", "solimplimit", 3)?;
+                    SoftConstraint {
+                        solref: solref.map(|v| [v[0], v[1]]).unwrap_or(d.solref),
+                        solimp: solimp
+                            .map(|v| {
+                                let mut s = d.solimp;
+                                s[..v.len().min(5)].copy_from_slice(&v[..v.len().min(5)]);
+                                s
+                            })
+                            .unwrap_or(d.solimp),
+                    }
+                },
+            });
+        }
+        let idx = bodies.len();
+        bodies.push(BodyDesc {
+            name: bname,
+            parent,
+            joint,
+            geoms,
+            mass_scale: 1.0,
+        });
+        // Depth-first, children in document order.
+        for c in children.into_iter().rev() {
+            stack.push((c, Some(idx), frame));
+        }
+    }
+    if notes_solver {
+        ctx.notes.push("geom solref/solimp: rapier's contact softness is set by the ground instead".into());
+    }
+
+    // Motors: gear and ctrl range onto the joints; every hinge must be actuated.
+    if let Some(act) = actuator {
+        for m in act.children().filter(Node::is_element) {
+            if m.tag_name().name() != "motor" {
+                let msg = format!("actuator <{}> (only <motor>)", m.tag_name().name());
+                ctx.unsupported(m, msg);
+                continue;
+            }
+            ctx.check_attrs(m, MOTOR_ATTRS);
+            let jname = m.attribute("joint").ok_or_else(|| ctx.field_err(m, "joint", "missing"))?;
+            let gear = ctx.num(m, "motor", "gear", 1.0)?;
+            let limited = ctx.attr(m, "motor", "ctrllimited").unwrap_or_else(|| "true".into());
+            let range = ctx.vec_n(m, "motor", "ctrlrange", 2)?;
+            let ctrl = match (limited.as_str(), range) {
+                ("false", _) => [-1.0, 1.0],
+                (_, Some(r)) => [r[0], r[1]],
+                (_, None) => [-1.0, 1.0],
+            };
+            let Some(j) = bodies
+                .iter_mut()
+                .filter_map(|b| b.joint.as_mut())
+                .find(|j| j.name == jname)
+            else {
+                return Err(ctx.field_err(m, "joint", format!("no hinge named `{jname}`")));
+            };
+            j.gear = gear;
+            j.ctrl_range = ctrl;
+        }
+    }
+    for b in &bodies {
+        if let Some(j) = &b.joint {
+            if j.gear == 0.0 {
+                ctx.unsupported(worldbody, format!("hinge `{}` has no motor (passive joints)", j.name));
+            }
+        }
+    }
+    if !ctx.unsupported.is_empty() {
+        return Err(MjcfError::Unsupported {
+            file: file.into(),
+            list: ctx.unsupported,
+        });
+    }
+    let mut robot = RobotDesc {
+        name: name.into(),
+        bodies,
+        origin,
+        root_ref,
+    };
+    if let Some(total) = total_mass {
+        let scale = total / robot.total_mass();
+        for b in &mut robot.bodies {
+            b.mass_scale *= scale;
+        }
+    }
+    robot.validate().map_err(|e| MjcfError::Field {
+        file: file.into(),
+        line: 1,
+        element: "mujoco".into(),
+        field: "model".into(),
+        message: e.to_string(),
+    })?;
+    Ok(Imported {
+        robot,
+        notes: ctx.notes,
+        timestep,
+    })
+}

@@ -1,0 +1,783 @@
+//! The physics of one robot on one ground: rapier2d multibody dynamics with MuJoCo-style
+//! soft joint limits and soft ground contacts.
+//!
+//! This module owns the mapping from a [`RobotDesc`] + [`GroundDesc`] to rapier objects, the
+//! generalized state `(qpos, qvel)` in MuJoCo's conventions, and the two constraint types
+//! that decide how a Hopper moves like MuJoCo's. It knows nothing of rewards or episodes.
+//!
+//! Design choices, each forced by matching MuJoCo's Hopper (see `sim/tests/data/README.md`):
+//! - the robot is one rapier **multibody** (reduced coordinates): only multibodies model the
+//!   joints' armature (rotor inertia), which dominates the Hopper's dynamics; rapier's
+//!   default 0.1 damping on every DOF is replaced by the robot's;
+//! - torques are applied as equal and opposite body torques on child and parent;
+//! - **joint limits and ground contacts are MuJoCo's soft constraints**, computed here and
+//!   applied as forces before each rapier step ([`crate::soft`]): rapier's own limits and
+//!   contacts are rigid (speculative, non-penetrating), while MuJoCo's let the leg sink into
+//!   its limits and the foot into the floor, which decides when a Hopper topples. rapier
+//!   still handles self-collision between non-adjacent links (jointed neighbours never
+//!   collide, as in MuJoCo);
+//! - sleeping is off; each body's mass properties are the *3-D* capsules';
+//! - reset restores a cloned snapshot of all sets, then writes the state through the
+//!   multibody's generalized coordinates: bit-identical whatever happened before.
+//!
+//! The constraint forces need the unconstrained acceleration `a₀`, which rapier computes only
+//! inside its step: it is taken from the previous step's generalized acceleration, corrected
+//! for the change in the forces applied since (exact up to the state change over one 2 ms
+//! substep).
+
+use crate::ground::GroundDesc;
+use crate::robot::RobotDesc;
+use crate::soft::SoftConstraint;
+use rapier2d::prelude::*;
+
+/// Physics time step in seconds (Hopper-v5's `opt.timestep`).
+pub const PHYSICS_DT: f64 = 0.002;
+
+/// MuJoCo's contact margin of the Hopper (0.001 per geom, summed): a ground contact exists
+/// from 2 mm of separation, and its soft constraint acts on `distance − margin`.
+pub const CONTACT_MARGIN: f64 = 0.002;
+
+/// Gauss–Seidel sweeps over the contact and limit constraints of one substep.
+const SOLVER_SWEEPS: usize = 12;
+
+/// The rapier sets that make up the mutable physical state: cloning them is a snapshot.
+#[derive(Clone)]
+struct Sets {
+    islands: IslandManager,
+    broad_phase: DefaultBroadPhase,
+    narrow_phase: NarrowPhase,
+    bodies: RigidBodySet,
+    colliders: ColliderSet,
+    impulse_joints: ImpulseJointSet,
+    multibody_joints: MultibodyJointSet,
+    soft_bodies: SoftBodySet,
+    /// Generalized forces of the constraints applied in the last step.
+    last_constraint_force: Vec<f64>,
+    /// Generalized motor forces applied in the last step.
+    last_action_force: Vec<f64>,
+}
+
+/// Generalized state in MuJoCo's layout: `qpos = [x, z, pitch, joint angles…]`,
+/// `qvel` = their time derivatives.
+#[derive(Clone, Debug, PartialEq)]
+pub struct State {
+    /// Generalized positions.
+    pub qpos: Vec<f64>,
+    /// Generalized velocities.
+    pub qvel: Vec<f64>,
+}
+
+/// A capsule end sphere that can touch the ground: body-frame centre, radius, friction.
+#[derive(Clone, Copy, Debug)]
+struct ContactSphere {
+    link: usize,
+    local: [f64; 2],
+    radius: f64,
+    friction: f64,
+}
+
+/// One one-sided soft constraint row of the current substep (rapier convention,
+/// generalized coordinates): `f ≥ 0` along `jac`.
+#[derive(Clone, Debug)]
+struct Row {
+    /// Jacobian row (length ndofs).
+    jac: Vec<f64>,
+    /// `M⁻¹ Jᵀ` (length ndofs).
+    minv_jt: Vec<f64>,
+    /// Distance (negative = violated), minus the margin for contacts.
+    r: f64,
+    /// MuJoCo's soft-constraint parameters.
+    soft: SoftConstraint,
+    /// MuJoCo's `diagApprox`-based regulariser weight: `R = (1 − d)/d · weight`.
+    weight: f64,
+    /// What the row is, for applying its force.
+    kind: RowKind,
+    /// Current force.
+    force: f64,
+}
+
+#[derive(Clone, Debug)]
+enum RowKind {
+    /// An edge of a ground contact's friction pyramid, `J = J_n + tangent·J_t`: it pushes
+    /// `force` along the normal and `tangent × force` along x, at `point` on body `body`.
+    Edge {
+        body: usize,
+        point: [f64; 2],
+        tangent: f64,
+    },
+    /// A joint limit on hinge DOF `dof` with Jacobian sign `sgn` (±1).
+    Limit { dof: usize, sgn: f64 },
+}
+
+/// One simulated robot on one ground.
+pub struct World {
+    sets: Sets,
+    reset_snapshot: Sets,
+    pipeline: PhysicsPipeline,
+    ccd: CCDSolver,
+    params: IntegrationParameters,
+    gravity: Vector,
+    body_handles: Vec<RigidBodyHandle>,
+    /// Multibody link id of each body (index = body index).
+    link_ids: Vec<usize>,
+    /// Parent body of each non-root body (index k for hinge k).
+    parent_of_joint: Vec<usize>,
+    /// `mujoco_angle = sign × rapier_angle` for each hinge (−axis_y).
+    joint_sign: Vec<f64>,
+    /// Torque per unit action for each hinge (gear).
+    gear: Vec<f64>,
+    /// Ctrl ranges of each hinge.
+    ctrl_range: Vec<[f64; 2]>,
+    /// Per hinge, in rapier's angle convention: `(low, high, softness)`.
+    limits: Vec<Option<(f64, f64, SoftConstraint)>>,
+    spheres: Vec<ContactSphere>,
+    ground: GroundDesc,
+    root_origin: [f64; 2],
+    root_ref: [f64; 2],
+    ground_contacts: usize,
+    rows: Vec<Row>,
+    /// MuJoCo's `dof_invweight0`: diagonal of `M⁻¹` at the reset pose, per DOF.
+    dof_invweight0: Vec<f64>,
+    /// MuJoCo's translational `body_invweight0` per body, at the reset pose.
+    body_invweight0: Vec<f64>,
+}
+
+/// MuJoCo's contact filter: `contype₁ & conaffinity₂ || contype₂ & conaffinity₁`.
+fn groups(contype: u32, conaffinity: u32) -> InteractionGroups {
+    InteractionGroups::new(
+        Group::from_bits_truncate(contype),
+        Group::from_bits_truncate(conaffinity),
+        InteractionTestMode::Or,
+    )
+}
+
+fn v2(p: [f64; 2]) -> Vector {
+    Vector::new(p[0] as f32, p[1] as f32)
+}
+
+impl World {
+    /// Builds the world; the robot must have passed [`RobotDesc::validate`].
+    pub fn new(robot: &RobotDesc, ground: &GroundDesc) -> Self {
+        let mut bodies = RigidBodySet::new();
+        let mut colliders = ColliderSet::new();
+        let mut multibody_joints = MultibodyJointSet::new();
+
+        let props = robot.mass_props();
+        let mut body_handles = Vec::with_capacity(robot.bodies.len());
+        let mut body_origin: Vec<[f64; 2]> = Vec::with_capacity(robot.bodies.len());
+        let mut joint_sign = Vec::new();
+        let mut gear = Vec::new();
+        let mut ctrl_range = Vec::new();
+        let mut joint_handles = Vec::new();
+        let mut limits = Vec::new();
+        let mut spheres = Vec::new();
+        let mut parent_of_joint = Vec::new();
+        for (i, b) in robot.bodies.iter().enumerate() {
+            // Each body's frame sits at its hinge (the root's at the robot origin), unrotated
+            // at the reset pose, so that all hinge angles read zero there.
+            let origin = match &b.joint {
+                Some(j) => j.anchor,
+                None => robot.origin,
+            };
+            let handle = bodies.insert(
+                RigidBodyBuilder::dynamic()
+                    .translation(v2(origin))
+                    .can_sleep(false)
+                    .angular_damping(0.0)
+                    .linear_damping(0.0),
+            );
+            let rel = |p: [f64; 2]| [p[0] - origin[0], p[1] - origin[1]];
+            // One collider carries the body's mass properties; the others are massless shapes.
+            for (gi, g) in b.geoms.iter().enumerate() {
+                let mut cb = ColliderBuilder::capsule_from_endpoints(
+                    v2(rel(g.from)),
+                    v2(rel(g.to)),
+                    g.radius as f32,
+                )
+                .friction(g.friction as f32)
+                .collision_groups(groups(g.contype, g.conaffinity));
+                cb = if gi == 0 {
+                    let p = props[i];
+                    cb.mass_properties(MassProperties::new(
+                        v2(rel(p.com)),
+                        p.mass as f32,
+                        p.inertia as f32,
+                    ))
+                } else {
+                    cb.mass_properties(MassProperties::new(Vector::ZERO, 0.0, 0.0))
+                };
+                colliders.insert_with_parent(cb, handle, &mut bodies);
+                // The ground is geom type 1/1: a geom touches it if its contype or
+                // conaffinity has bit 0 set (MuJoCo's filter against contype = conaffinity = 1).
+                if (g.contype | g.conaffinity) & 1 != 0 {
+                    for end in [g.from, g.to] {
+                        spheres.push(ContactSphere {
+                            link: i,
+                            local: rel(end),
+                            radius: g.radius,
+                            friction: g.friction,
+                        });
+                    }
+                }
+            }
+            if let (Some(j), Some(p)) = (&b.joint, b.parent) {
+                let sign = -j.axis_y;
+                let parent_origin = body_origin[p];
+                let jb = RevoluteJointBuilder::new()
+                    .local_anchor1(v2([
+                        j.anchor[0] - parent_origin[0],
+                        j.anchor[1] - parent_origin[1],
+                    ]))
+                    .local_anchor2(Vector::ZERO)
+                    .contacts_enabled(false);
+                limits.push(j.range.map(|[lo, hi]| {
+                    let (lo, hi) = (lo * sign, hi * sign);
+                    (lo.min(hi), lo.max(hi), j.limit_softness)
+                }));
+                let jh = multibody_joints
+                    .insert(body_handles[p], handle, jb, true)
+                    .expect("a validated robot is a tree");
+                joint_handles.push(jh);
+                joint_sign.push(sign);
+                gear.push(j.gear);
+                ctrl_range.push(j.ctrl_range);
+                parent_of_joint.push(p);
+            }
+            body_handles.push(handle);
+            body_origin.push(origin);
+        }
+
+        let mut link_ids = vec![0usize; body_handles.len()];
+        if let Some(&first) = joint_handles.first() {
+            let (mb, _) = multibody_joints.get_mut(first).expect("just inserted");
+            mb.set_self_contacts_enabled(true);
+            let ndofs = mb.ndofs();
+            for d in 0..ndofs {
+                mb.damping_mut()[d] = 0.0;
+                mb.armature_mut()[d] = 0.0;
+            }
+            for (k, j) in robot.joints().enumerate() {
+                mb.damping_mut()[3 + k] = j.damping as f32;
+                mb.armature_mut()[3 + k] = j.armature as f32;
+            }
+        }
+        for (i, h) in body_handles.iter().enumerate() {
+            if let Some(l) = multibody_joints.rigid_body_link(*h) {
+                link_ids[i] = l.id;
+            }
+        }
+        if let Some(&first) = joint_handles.first() {
+            let (mb, _) = multibody_joints.get_mut(first).expect("just inserted");
+            for (k, j) in robot.joints().enumerate() {
+                if j.stiffness > 0.0 {
+                    if let Some(link) = mb.link_mut(link_ids[k + 1]) {
+                        // Spatial axis 2 is the planar rotation; the spring pulls to angle 0.
+                        link.joint.set_spring(2, j.stiffness as f32, 0.0);
+                    }
+                }
+            }
+        }
+
+        let params = IntegrationParameters {
+            dt: PHYSICS_DT as f32,
+            ..IntegrationParameters::default()
+        };
+        let slope = ground.slope_deg.to_radians();
+        let g = 9.81;
+        let gravity = Vector::new((-g * slope.sin()) as f32, (-g * slope.cos()) as f32);
+        let ndofs = 3 + joint_sign.len();
+        let sets = Sets {
+            islands: IslandManager::new(),
+            broad_phase: DefaultBroadPhase::default(),
+            narrow_phase: NarrowPhase::new(),
+            bodies,
+            colliders,
+            impulse_joints: ImpulseJointSet::new(),
+            multibody_joints,
+            soft_bodies: SoftBodySet::new(),
+            last_constraint_force: vec![0.0; ndofs],
+            last_action_force: vec![0.0; ndofs],
+        };
+        let mut world = World {
+            reset_snapshot: sets.clone(),
+            sets,
+            pipeline: PhysicsPipeline::new(),
+            ccd: CCDSolver::new(),
+            params,
+            gravity,
+            body_handles,
+            link_ids,
+            parent_of_joint,
+            joint_sign,
+            gear,
+            ctrl_range,
+            limits,
+            spheres,
+            ground: ground.clone(),
+            root_origin: robot.origin,
+            root_ref: robot.root_ref,
+            ground_contacts: 0,
+            rows: Vec::new(),
+            dof_invweight0: vec![0.0; ndofs],
+            body_invweight0: vec![0.0; ndofs - 2],
+        };
+        world.prime_reset_snapshot();
+        world
+    }
+
+    /// Makes the reset snapshot hold the multibody's mass-matrix factorisation and its
+    /// gravity-only acceleration at the reset pose, which the soft constraints need from the
+    /// very first step: one zero-torque step, then the pose and velocities are put back.
+    fn prime_reset_snapshot(&mut self) {
+        let nq = self.nq();
+        self.step(&vec![0.0; nq - 3]);
+        let mut qpos = vec![0.0; nq];
+        qpos[0] = self.root_ref[0];
+        qpos[1] = self.root_ref[1];
+        self.reset_snapshot = self.sets.clone();
+        self.reset_to(&qpos, &vec![0.0; nq]);
+        self.sets.last_constraint_force.iter_mut().for_each(|f| *f = 0.0);
+        self.sets.last_action_force.iter_mut().for_each(|f| *f = 0.0);
+        self.reset_snapshot = self.sets.clone();
+        self.compute_invweights();
+    }
+
+    /// MuJoCo's `dof_invweight0` (diagonal of `M⁻¹`) and `body_invweight0` (mean of the
+    /// diagonal of `J M⁻¹ Jᵀ` over the three translations of the body's centre of mass; the
+    /// out-of-plane one is 0 in a planar model), at the reset pose: the constraint
+    /// regularisers scale with them.
+    fn compute_invweights(&mut self) {
+        let n = self.nq();
+        let Some(mb) = self.multibody() else { return };
+        let lu = mb.inv_augmented_mass();
+        if lu.lu_internal().ncols() != n {
+            return;
+        }
+        let solve = |rhs: &[f64]| -> Vec<f64> {
+            let mut v = DVector::from_iterator(n, rhs.iter().map(|&x| x as f32));
+            if lu.solve_mut(&mut v) {
+                v.iter().map(|&x| x as f64).collect()
+            } else {
+                vec![0.0; n]
+            }
+        };
+        let mut dof = vec![0.0; n];
+        for (i, w) in dof.iter_mut().enumerate() {
+            let mut e = vec![0.0; n];
+            e[i] = 1.0;
+            *w = solve(&e)[i];
+        }
+        let mut body = vec![0.0; self.body_handles.len()];
+        for (b, w) in body.iter_mut().enumerate() {
+            let j = mb.body_jacobian(self.link_ids[b]);
+            let mut sum = 0.0;
+            for axis in 0..2 {
+                let row: Vec<f64> = (0..n).map(|d| j[(axis, d)] as f64).collect();
+                let x = solve(&row);
+                sum += row.iter().zip(&x).map(|(a, b)| a * b).sum::<f64>();
+            }
+            *w = sum / 3.0;
+        }
+        self.dof_invweight0 = dof;
+        self.body_invweight0 = body;
+    }
+
+    /// Number of generalized coordinates (3 for the planar root + one per hinge).
+    pub fn nq(&self) -> usize {
+        3 + self.joint_sign.len()
+    }
+
+    /// The action range of each hinge.
+    pub fn ctrl_ranges(&self) -> &[[f64; 2]] {
+        &self.ctrl_range
+    }
+
+    /// The ground this world was built with.
+    pub fn ground(&self) -> &GroundDesc {
+        &self.ground
+    }
+
+    fn multibody(&self) -> Option<&Multibody> {
+        let link = self
+            .sets
+            .multibody_joints
+            .rigid_body_link(self.body_handles[0])?;
+        self.sets.multibody_joints.get_multibody(link.multibody)
+    }
+
+    /// Restores the reset pose, then sets `qpos`/`qvel` (MuJoCo layout, absolute values).
+    pub fn reset_to(&mut self, qpos: &[f64], qvel: &[f64]) {
+        self.sets = self.reset_snapshot.clone();
+        self.pipeline = PhysicsPipeline::new();
+        self.ccd = CCDSolver::new();
+        self.ground_contacts = 0;
+        let nq = self.nq();
+        let signs = &self.joint_sign;
+        let Some(link) = self
+            .sets
+            .multibody_joints
+            .rigid_body_link(self.body_handles[0])
+            .copied()
+        else {
+            return;
+        };
+        let Some(mb) = self.sets.multibody_joints.get_multibody_mut(link.multibody) else {
+            return;
+        };
+        // Generalized coordinates of rapier: root [x, y, angle], then each hinge's angle. The
+        // multibody moves by displacements, so subtract where each coordinate is now.
+        let mut target = vec![0.0f32; nq];
+        target[0] = (qpos[0] - self.root_ref[0] + self.root_origin[0]) as f32;
+        target[1] = (qpos[1] - self.root_ref[1] + self.root_origin[1]) as f32;
+        target[2] = -qpos[2] as f32;
+        for k in 0..signs.len() {
+            target[3 + k] = (qpos[3 + k] * signs[k]) as f32;
+        }
+        let mut disp = vec![0.0f32; nq];
+        let root_coords = mb.root().joint().coords();
+        for i in 0..3 {
+            disp[i] = target[i] - root_coords[i];
+        }
+        for k in 0..signs.len() {
+            let current = mb
+                .link(self.link_ids[k + 1])
+                .map(|l| l.joint().coords()[2])
+                .unwrap_or(0.0);
+            disp[3 + k] = target[3 + k] - current;
+        }
+        mb.apply_displacements(&disp);
+        let mut v = mb.generalized_velocity_mut();
+        v[0] = qvel[0] as f32;
+        v[1] = qvel[1] as f32;
+        v[2] = -qvel[2] as f32;
+        for k in 0..signs.len() {
+            v[3 + k] = (qvel[3 + k] * signs[k]) as f32;
+        }
+        mb.forward_kinematics(&self.sets.bodies, false);
+        mb.update_rigid_bodies(&mut self.sets.bodies, true);
+    }
+
+    /// Applies `gear × action` at each hinge plus the constraint forces, and advances one
+    /// physics step. `action` is already clamped to the ctrl range by the caller.
+    pub fn step(&mut self, action: &[f64]) {
+        let n = self.nq();
+        let mut action_force = vec![0.0; n];
+        for (k, &a) in action.iter().enumerate().take(self.gear.len()) {
+            action_force[3 + k] = self.gear[k] * a * self.joint_sign[k];
+        }
+        let constraint = self.solve_constraints(&action_force);
+        let Sets {
+            bodies,
+            last_constraint_force,
+            last_action_force,
+            ..
+        } = &mut self.sets;
+        for h in &self.body_handles {
+            if let Some(b) = bodies.get_mut(*h) {
+                b.reset_torques(false);
+                b.reset_forces(false);
+            }
+        }
+        // Body k + 1 carries hinge k; its parent gets the reaction.
+        for k in 0..self.gear.len() {
+            let tau = (action_force[3 + k] + constraint.joint_torque[k]) as f32;
+            if let Some(b) = bodies.get_mut(self.body_handles[k + 1]) {
+                b.add_torque(tau, false);
+            }
+            if let Some(p) = bodies.get_mut(self.body_handles[self.parent_of_joint[k]]) {
+                p.add_torque(-tau, false);
+            }
+        }
+        for (body, point, force) in &constraint.point_forces {
+            if let Some(b) = bodies.get_mut(self.body_handles[*body]) {
+                b.add_force_at_point(v2(*force), v2(*point), false);
+            }
+        }
+        last_constraint_force.copy_from_slice(&constraint.generalized);
+        last_action_force.copy_from_slice(&action_force);
+        self.pipeline.step(
+            self.gravity,
+            &self.params,
+            &mut self.sets.islands,
+            &mut self.sets.broad_phase,
+            &mut self.sets.narrow_phase,
+            &mut self.sets.bodies,
+            &mut self.sets.colliders,
+            &mut self.sets.impulse_joints,
+            &mut self.sets.multibody_joints,
+            &mut self.sets.soft_bodies,
+            &mut self.ccd,
+            &(),
+            &(),
+        );
+    }
+
+    /// The soft ground contacts and joint limits of this substep (see the module doc and
+    /// [`crate::soft`]). Contacts: at each capsule end sphere within the margin of the
+    /// ground, the four edges of MuJoCo's pyramidal friction cone. Limits: one row per hinge within
+    /// reach of its limit, whose scalar dynamics is integrated with MuJoCo's RK4 (the limit
+    /// is stiff and MuJoCo's RK4 decides how far the leg sinks in). All rows couple through
+    /// `A = J M⁻¹ Jᵀ`; projected Gauss–Seidel solves them together.
+    fn solve_constraints(&mut self, action_force: &[f64]) -> ConstraintForces {
+        let n = self.nq();
+        let mut out = ConstraintForces {
+            joint_torque: vec![0.0; self.gear.len()],
+            point_forces: Vec::new(),
+            generalized: vec![0.0; n],
+        };
+        let dt = PHYSICS_DT;
+        let mut rows = std::mem::take(&mut self.rows);
+        rows.clear();
+        let Some(link) = self
+            .sets
+            .multibody_joints
+            .rigid_body_link(self.body_handles[0])
+        else {
+            self.rows = rows;
+            return out;
+        };
+        let Some(mb) = self.sets.multibody_joints.get_multibody(link.multibody) else {
+            self.rows = rows;
+            return out;
+        };
+        let lu = mb.inv_augmented_mass();
+        if mb.ndofs() != n || lu.lu_internal().ncols() != n {
+            self.rows = rows;
+            return out;
+        }
+        let mut scratch = DVector::zeros(n);
+        let mut solve = |rhs: &[f64]| -> Vec<f64> {
+            for (s, r) in scratch.iter_mut().zip(rhs) {
+                *s = *r as f32;
+            }
+            if lu.solve_mut(&mut scratch) {
+                scratch.iter().map(|&x| x as f64).collect()
+            } else {
+                vec![0.0; n]
+            }
+        };
+        let acc = mb.generalized_acceleration();
+        let vel: Vec<f64> = mb.generalized_velocity().iter().map(|&v| v as f64).collect();
+        // a₀ now = last acceleration − effect of the last constraint forces + effect of the
+        // change in motor torques since then.
+        let delta: Vec<f64> = (0..n)
+            .map(|i| {
+                action_force[i]
+                    - self.sets.last_action_force[i]
+                    - self.sets.last_constraint_force[i]
+            })
+            .collect();
+        let change = solve(&delta);
+        let a0: Vec<f64> = (0..n).map(|i| acc[i] as f64 + change[i]).collect();
+
+        // Ground contacts.
+        let mut ground_contacts = 0;
+        for s in &self.spheres {
+            let Some(b) = self.sets.bodies.get(self.body_handles[s.link]) else {
+                continue;
+            };
+            let c = b.position() * v2(s.local);
+            let (cx, cz) = (c.x as f64, c.y as f64);
+            let dist = cz - s.radius;
+            if dist >= CONTACT_MARGIN {
+                continue;
+            }
+            ground_contacts += 1;
+            let surface = self.ground.surface_at(cx);
+            let mu = self
+                .ground
+                .friction_combine
+                .combine(s.friction, surface.friction);
+            let point = [cx, cz - s.radius];
+            let com = b.center_of_mass();
+            let (dx, dy) = (point[0] - com.x as f64, point[1] - com.y as f64);
+            let j = mb.body_jacobian(self.link_ids[s.link]);
+            let jn: Vec<f64> = (0..n)
+                .map(|d| j[(1, d)] as f64 + dx * j[(2, d)] as f64)
+                .collect();
+            let jt: Vec<f64> = (0..n)
+                .map(|d| j[(0, d)] as f64 - dy * j[(2, d)] as f64)
+                .collect();
+            let soft = surface.soft_constraint();
+            // MuJoCo's pyramidal cone, condim 3, in the plane: edges J_n ± μ J_t, and two
+            // edges along J_n (the out-of-plane tangent has no DOF here). All share
+            // R = 2μ²·(1 − d)/d·(1 + μ²)·tran, with tran the body's body_invweight0.
+            let weight = 2.0 * mu * mu * (1.0 + mu * mu) * self.body_invweight0[s.link];
+            for tangent in [mu, -mu, 0.0, 0.0] {
+                let jac: Vec<f64> = jn.iter().zip(&jt).map(|(n, t)| n + tangent * t).collect();
+                let minv_jt = solve(&jac);
+                rows.push(Row {
+                    jac,
+                    minv_jt,
+                    r: dist - CONTACT_MARGIN,
+                    soft,
+                    weight,
+                    kind: RowKind::Edge {
+                        body: s.link,
+                        point,
+                        tangent,
+                    },
+                    force: 0.0,
+                });
+            }
+        }
+        // Joint limits within reach this substep.
+        for (k, lim) in self.limits.iter().enumerate() {
+            let Some((lo, hi, soft)) = lim else { continue };
+            let Some(l) = mb.link(self.link_ids[k + 1]) else {
+                continue;
+            };
+            let dof = 3 + k;
+            let q = l.joint().coords()[2] as f64;
+            let reach = dt * vel[dof].abs() + dt * dt * a0[dof].abs();
+            let (sgn, r) = if hi - q < reach {
+                (-1.0, hi - q)
+            } else if q - lo < reach {
+                (1.0, q - lo)
+            } else {
+                continue;
+            };
+            let mut jac = vec![0.0; n];
+            jac[dof] = sgn;
+            let minv_jt = solve(&jac);
+            rows.push(Row {
+                jac,
+                minv_jt,
+                r,
+                soft: *soft,
+                weight: self.dof_invweight0[dof],
+                kind: RowKind::Limit { dof, sgn },
+                force: 0.0,
+            });
+        }
+        self.ground_contacts = ground_contacts;
+        if rows.is_empty() {
+            self.rows = rows;
+            return out;
+        }
+
+        // Projected Gauss–Seidel. `extra` = M⁻¹ Jᵀ f of all rows: the acceleration they add.
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let mut extra = vec![0.0; n];
+        for _ in 0..SOLVER_SWEEPS {
+            for i in 0..rows.len() {
+                let row = &rows[i];
+                let a_ii = dot(&row.jac, &row.minv_jt).max(1e-12);
+                // Acceleration of this row without its own force.
+                let a_other = dot(&row.jac, &a0) + dot(&row.jac, &extra) - a_ii * row.force;
+                let u = dot(&row.jac, &vel);
+                let new = match &row.kind {
+                    RowKind::Edge { .. } => {
+                        row.soft.force(row.r, u, a_other, a_ii, row.weight, dt)
+                    }
+                    RowKind::Limit { .. } => {
+                        let u1 = row.soft.rk4_rate(row.r, u, a_other, a_ii, row.weight, dt);
+                        (((u1 - u) / dt - a_other) / a_ii).max(0.0)
+                    }
+                };
+                let delta = new - row.force;
+                if delta != 0.0 {
+                    for (e, m) in extra.iter_mut().zip(&row.minv_jt) {
+                        *e += delta * m;
+                    }
+                }
+                rows[i].force = new;
+            }
+        }
+
+        // Forces to apply: limits as hinge torques, contacts as forces at points.
+        for row in &rows {
+            for (g, j) in out.generalized.iter_mut().zip(&row.jac) {
+                *g += j * row.force;
+            }
+            match &row.kind {
+                RowKind::Limit { dof, sgn } => {
+                    out.joint_torque[dof - 3] += sgn * row.force;
+                }
+                RowKind::Edge {
+                    body,
+                    point,
+                    tangent,
+                } => {
+                    out.point_forces
+                        .push((*body, *point, [tangent * row.force, row.force]));
+                }
+            }
+        }
+        self.rows = rows;
+        out
+    }
+
+    /// The generalized state in MuJoCo's layout and sign conventions.
+    pub fn state(&self) -> State {
+        let nq = self.nq();
+        let mut qpos = vec![f64::NAN; nq];
+        let mut qvel = vec![f64::NAN; nq];
+        let Some(mb) = self.multibody() else {
+            return State { qpos, qvel };
+        };
+        let v = mb.generalized_velocity();
+        if let Some(b) = self.sets.bodies.get(self.body_handles[0]) {
+            // The root's pose from its rigid body (kept in sync by the multibody).
+            let t = b.translation();
+            qpos[0] = t.x as f64 - self.root_origin[0] + self.root_ref[0];
+            qpos[1] = t.y as f64 - self.root_origin[1] + self.root_ref[1];
+            qpos[2] = -(b.rotation().angle() as f64);
+            qvel[0] = v[0] as f64;
+            qvel[1] = v[1] as f64;
+            qvel[2] = -(v[2] as f64);
+        }
+        for k in 0..self.joint_sign.len() {
+            let Some(l) = mb.link(self.link_ids[k + 1]) else {
+                continue;
+            };
+            let s = self.joint_sign[k];
+            qpos[3 + k] = l.joint().coords()[2] as f64 * s;
+            qvel[3 + k] = v[3 + k] as f64 * s;
+        }
+        State { qpos, qvel }
+    }
+
+    /// Number of contact points: ground contacts within the margin at the start of the last
+    /// step, plus rapier's active self-contacts.
+    pub fn num_contacts(&self) -> usize {
+        let own: usize = self
+            .sets
+            .narrow_phase
+            .contact_pairs()
+            .filter(|p| p.has_any_active_contact())
+            .map(|p| {
+                p.manifolds()
+                    .iter()
+                    .flat_map(|m| m.data.solver_contacts.iter())
+                    .filter(|c| c.dist <= 0.0)
+                    .count()
+            })
+            .sum();
+        own + self.ground_contacts
+    }
+
+    /// World poses `(x, z, angle)` of every body frame, for rendering; angle in MuJoCo's sense.
+    pub fn body_poses(&self) -> Vec<[f64; 3]> {
+        self.body_handles
+            .iter()
+            .map(|h| match self.sets.bodies.get(*h) {
+                Some(b) => {
+                    let t = b.translation();
+                    [t.x as f64, t.y as f64, -(b.rotation().angle() as f64)]
+                }
+                None => [f64::NAN; 3],
+            })
+            .collect()
+    }
+}
+
+/// The constraint forces of one substep.
+struct ConstraintForces {
+    /// Limit torque per hinge (rapier convention).
+    joint_torque: Vec<f64>,
+    /// `(body, world point, world force)` of each ground contact.
+    point_forces: Vec<(usize, [f64; 2], [f64; 2])>,
+    /// All constraint forces as generalized forces.
+    generalized: Vec<f64>,
+}
