@@ -1,6 +1,6 @@
 use strider_sim::*;
 fn main() {
-    let imp = mjcf::import_file(std::path::Path::new("sim/tests/data/hopper.xml")).unwrap();
+    let imp = mjcf::import_file(std::path::Path::new("sim/data/mjcf/hopper.xml")).unwrap();
     for b in imp.robot.mass_props() { println!("mass {:.6} I {:.6} com {:?}", b.mass, b.inertia, b.com); }
     println!("notes {:?}", imp.notes);
     let mut g = ground::GroundDesc::mujoco_default();

@@ -234,6 +234,16 @@ impl Env {
         o
     }
 
+    /// The observation laid out per graph node ([`strider_runtime::graph`]): row 0 the
+    /// torso, row `k + 1` hinge `k`.
+    pub fn node_observation(&self) -> Vec<[f64; strider_runtime::graph::NODE_OBS_DIM]> {
+        let flat = self.observation();
+        let mut out = vec![[0.0; strider_runtime::graph::NODE_OBS_DIM]; self.action_dim() + 1];
+        // The flat observation always has the length the layout expects.
+        let _ = strider_runtime::graph::split_observation(self.action_dim(), &flat, &mut out);
+        out
+    }
+
     /// Whether the current state is healthy (Hopper-v5's `is_healthy`).
     pub fn is_healthy(&self) -> bool {
         let c = &self.config;

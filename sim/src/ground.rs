@@ -73,6 +73,8 @@ pub struct TerrainSegment {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Surface {
+    /// How geom and ground frictions combine.
+    pub friction_combine: FrictionCombine,
     /// Friction coefficient of the ground.
     pub friction: f64,
     /// Coefficient of restitution in [0, 1].
@@ -93,8 +95,6 @@ pub struct GroundDesc {
     /// Free-text description.
     #[serde(default)]
     pub description: String,
-    /// How geom and ground frictions combine.
-    pub friction_combine: FrictionCombine,
     /// The surface properties (of the whole ground, or before the first segment).
     #[serde(flatten)]
     pub surface: Surface,
@@ -156,8 +156,8 @@ impl GroundDesc {
             name: "mujoco".into(),
             id: 0,
             description: "MuJoCo's default floor: friction 1.0, combined by max".into(),
-            friction_combine: FrictionCombine::Max,
             surface: Surface {
+                friction_combine: FrictionCombine::Max,
                 friction: 1.0,
                 restitution: 0.0,
                 softness: Softness {

@@ -114,6 +114,17 @@ pub struct MassProps {
     pub inertia: f64,
 }
 
+/// A robot's graph: what the GNN sees of its structure.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RobotGraph {
+    /// Node kinds; node 0 is the torso, node `k + 1` hinge `k`.
+    pub nodes: Vec<strider_runtime::graph::NodeKind>,
+    /// Undirected tree edges `(parent node, child node)`.
+    pub edges: Vec<(usize, usize)>,
+    /// Per node, the flat-observation index of each slot (`None` = zero).
+    pub slots: Vec<[Option<usize>; strider_runtime::graph::NODE_OBS_DIM]>,
+}
+
 /// A planar articulated robot: a tree of bodies rooted at the torso.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RobotDesc {
@@ -279,6 +290,22 @@ impl RobotDesc {
             .skip(1)
             .filter_map(|(i, b)| b.parent.map(|p| (p, i)))
             .collect()
+    }
+
+    /// The robot's graph in the runtime's layout ([`strider_runtime::graph`]): node kinds,
+    /// tree edges, and which flat-observation index fills each node's slots.
+    pub fn graph(&self) -> RobotGraph {
+        use strider_runtime::graph::{node_slots, NodeKind};
+        let joints = self.num_joints();
+        RobotGraph {
+            nodes: (0..=joints)
+                .map(|n| if n == 0 { NodeKind::Torso } else { NodeKind::Joint })
+                .collect(),
+            edges: self.graph_edges(),
+            slots: (0..=joints)
+                .map(|n| node_slots(joints, n).unwrap_or([None; strider_runtime::graph::NODE_OBS_DIM]))
+                .collect(),
+        }
     }
 
     /// Moves the whole robot by `(dx, dz)` (the root's `qpos` at reset moves with it).

@@ -126,6 +126,8 @@ pub struct World {
     joint_sign: Vec<f64>,
     /// Torque per unit action for each hinge (gear).
     gear: Vec<f64>,
+    /// Viscous damping of each hinge.
+    damping: Vec<f64>,
     /// Ctrl ranges of each hinge.
     ctrl_range: Vec<[f64; 2]>,
     /// Per hinge, in rapier's angle convention: `(low, high, softness)`.
@@ -167,6 +169,7 @@ impl World {
         let mut body_origin: Vec<[f64; 2]> = Vec::with_capacity(robot.bodies.len());
         let mut joint_sign = Vec::new();
         let mut gear = Vec::new();
+        let mut damping = Vec::new();
         let mut ctrl_range = Vec::new();
         let mut joint_handles = Vec::new();
         let mut limits = Vec::new();
@@ -240,6 +243,7 @@ impl World {
                 joint_handles.push(jh);
                 joint_sign.push(sign);
                 gear.push(j.gear);
+                damping.push(j.damping);
                 ctrl_range.push(j.ctrl_range);
                 parent_of_joint.push(p);
             }
@@ -256,8 +260,9 @@ impl World {
                 mb.damping_mut()[d] = 0.0;
                 mb.armature_mut()[d] = 0.0;
             }
+            // Damping is applied explicitly in `step` (as MuJoCo's RK4 does): rapier's
+            // implicit damping adds dt·D to the joint inertia, a 0.2 % error on the Hopper.
             for (k, j) in robot.joints().enumerate() {
-                mb.damping_mut()[3 + k] = j.damping as f32;
                 mb.armature_mut()[3 + k] = j.armature as f32;
             }
         }
@@ -280,6 +285,10 @@ impl World {
 
         let params = IntegrationParameters {
             dt: PHYSICS_DT as f32,
+            // One solver pass per step: the soft constraints are solved here, rapier only
+            // integrates the multibody and resolves the rare self-collisions; extra substeps
+            // would recompute the multibody's mass matrix for nothing.
+            num_solver_iterations: 1,
             ..IntegrationParameters::default()
         };
         let slope = ground.slope_deg.to_radians();
@@ -310,6 +319,7 @@ impl World {
             parent_of_joint,
             joint_sign,
             gear,
+            damping,
             ctrl_range,
             limits,
             spheres,
@@ -457,13 +467,17 @@ impl World {
         mb.update_rigid_bodies(&mut self.sets.bodies, true);
     }
 
-    /// Applies `gear × action` at each hinge plus the constraint forces, and advances one
-    /// physics step. `action` is already clamped to the ctrl range by the caller.
+    /// Applies `gear × action − damping × q̇` at each hinge plus the constraint forces, and
+    /// advances one physics step. `action` is already clamped to the ctrl range by the caller.
     pub fn step(&mut self, action: &[f64]) {
         let n = self.nq();
         let mut action_force = vec![0.0; n];
-        for (k, &a) in action.iter().enumerate().take(self.gear.len()) {
-            action_force[3 + k] = self.gear[k] * a * self.joint_sign[k];
+        if let Some(mb) = self.multibody() {
+            let v = mb.generalized_velocity();
+            for (k, &a) in action.iter().enumerate().take(self.gear.len()) {
+                action_force[3 + k] =
+                    self.gear[k] * a * self.joint_sign[k] - self.damping[k] * v[3 + k] as f64;
+            }
         }
         let constraint = self.solve_constraints(&action_force);
         let Sets {
@@ -495,6 +509,10 @@ impl World {
         }
         last_constraint_force.copy_from_slice(&constraint.generalized);
         last_action_force.copy_from_slice(&action_force);
+        let v_before: Vec<f32> = self
+            .multibody()
+            .map(|mb| mb.generalized_velocity().iter().copied().collect())
+            .unwrap_or_default();
         self.pipeline.step(
             self.gravity,
             &self.params,
@@ -510,6 +528,37 @@ impl World {
             &(),
             &(),
         );
+        self.trapezoid_correction(&v_before);
+    }
+
+    /// rapier moves positions with the end-of-step velocity (`q += dt·v₊`); MuJoCo's RK4 is
+    /// exact for constant accelerations. Moving back by `dt/2·(v₊ − v₋)` makes the position
+    /// update trapezoidal, `q += dt·(v₋ + v₊)/2`, which removes the O(dt) drift in free flight.
+    fn trapezoid_correction(&mut self, v_before: &[f32]) {
+        let Some(link) = self
+            .sets
+            .multibody_joints
+            .rigid_body_link(self.body_handles[0])
+            .copied()
+        else {
+            return;
+        };
+        let Some(mb) = self.sets.multibody_joints.get_multibody_mut(link.multibody) else {
+            return;
+        };
+        if v_before.len() != mb.ndofs() {
+            return;
+        }
+        let h = -0.5 * PHYSICS_DT as f32;
+        let disp: Vec<f32> = mb
+            .generalized_velocity()
+            .iter()
+            .zip(v_before)
+            .map(|(a, b)| h * (a - b))
+            .collect();
+        mb.apply_displacements(&disp);
+        mb.forward_kinematics(&self.sets.bodies, false);
+        mb.update_rigid_bodies(&mut self.sets.bodies, false);
     }
 
     /// The soft ground contacts and joint limits of this substep (see the module doc and
@@ -584,10 +633,7 @@ impl World {
             }
             ground_contacts += 1;
             let surface = self.ground.surface_at(cx);
-            let mu = self
-                .ground
-                .friction_combine
-                .combine(s.friction, surface.friction);
+            let mu = surface.friction_combine.combine(s.friction, surface.friction);
             let point = [cx, cz - s.radius];
             let com = b.center_of_mass();
             let (dx, dy) = (point[0] - com.x as f64, point[1] - com.y as f64);

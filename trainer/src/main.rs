@@ -1,1 +1,51 @@
-fn main() {}
+//! The `strider` command line: simulate, benchmark and (in later issues) train, evaluate,
+//! export and run GNN-embedding policies. Every subcommand is documented in `--help` and in
+//! the README; `--json` outputs are part of the interface.
+
+mod bench;
+mod demo;
+mod sim_cmd;
+mod util;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// strider: structure-aware unified robot policies that run on microcontrollers.
+#[derive(Parser)]
+#[command(name = "strider", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The simulator: import models, reference rollouts, robot families, tasks.
+    Sim {
+        #[command(subcommand)]
+        command: sim_cmd::SimCommand,
+    },
+    /// Benchmarks that print speed against a comparator measured in the same run.
+    Bench {
+        #[command(subcommand)]
+        command: bench::BenchCommand,
+    },
+    /// The newcomer's tour: a short simulated episode of each ground of the pool.
+    Demo(demo::DemoArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Sim { command } => sim_cmd::run(command),
+        Command::Bench { command } => bench::run(command),
+        Command::Demo(args) => demo::run(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,102 @@
+//! The robot graph and the per-node observation layout: the one definition that the
+//! simulator, the trainer and the controller share.
+//!
+//! A robot with `J` actuated hinges has `J + 1` graph nodes: node 0 is the torso (the
+//! floating base), node `k + 1` is hinge `k`. Edges follow the kinematic tree. Each node
+//! reads [`NODE_OBS_DIM`] values, taken from the flat Hopper-v5-style observation
+//! `[z, pitch, q₀…q_{J−1}, vx, vz, ω, q̇₀…q̇_{J−1}]` (length `2J + 5`):
+//!
+//! | node  | slot 0 | slot 1 | slot 2 | slot 3 | slot 4 |
+//! |-------|--------|--------|--------|--------|--------|
+//! | torso | z      | pitch  | vx     | vz     | ω      |
+//! | hinge k | q_k  | q̇_k   | 0      | 0      | 0      |
+//!
+//! Unused slots are zero. Nothing here allocates or panics on any input.
+
+/// Values per node.
+pub const NODE_OBS_DIM: usize = 5;
+
+/// Most nodes a graph may have (torso + 15 hinges).
+pub const MAX_NODES: usize = 16;
+
+/// Most edges a graph may have (a tree on `MAX_NODES` nodes).
+pub const MAX_EDGES: usize = MAX_NODES - 1;
+
+/// What a node stands for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NodeKind {
+    /// The floating base.
+    Torso,
+    /// An actuated hinge.
+    Joint,
+}
+
+/// The length of the flat observation of a robot with `joints` hinges.
+pub const fn flat_obs_len(joints: usize) -> usize {
+    2 * joints + 5
+}
+
+/// Which flat-observation index fills each slot of `node` (`None` = the slot is zero),
+/// for a robot with `joints` hinges. `None` overall if `node` is out of range.
+pub fn node_slots(joints: usize, node: usize) -> Option<[Option<usize>; NODE_OBS_DIM]> {
+    if node > joints || joints + 1 > MAX_NODES {
+        return None;
+    }
+    // Velocities start after [z, pitch, q₀…q_{J−1}].
+    let vel = joints + 2;
+    Some(if node == 0 {
+        [Some(0), Some(1), Some(vel), Some(vel + 1), Some(vel + 2)]
+    } else {
+        let k = node - 1;
+        [Some(2 + k), Some(vel + 3 + k), None, None, None]
+    })
+}
+
+/// Lays out a flat observation per node: `out[n]` gets node `n`'s values. Returns the
+/// number of nodes written, or `None` if `flat` has the wrong length for `joints` hinges
+/// or `out` is too short.
+pub fn split_observation<T: Copy + Default>(
+    joints: usize,
+    flat: &[T],
+    out: &mut [[T; NODE_OBS_DIM]],
+) -> Option<usize> {
+    let nodes = joints + 1;
+    if flat.len() != flat_obs_len(joints) || out.len() < nodes || nodes > MAX_NODES {
+        return None;
+    }
+    for (n, row) in out.iter_mut().enumerate().take(nodes) {
+        let slots = node_slots(joints, n)?;
+        for (v, s) in row.iter_mut().zip(slots) {
+            *v = match s {
+                Some(i) => *flat.get(i)?,
+                None => T::default(),
+            };
+        }
+    }
+    Some(nodes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hopper_layout() {
+        // Hopper: 3 hinges, flat obs of 11.
+        let flat: [f32; 11] = core::array::from_fn(|i| i as f32);
+        let mut out = [[0.0f32; NODE_OBS_DIM]; 4];
+        assert_eq!(split_observation(3, &flat, &mut out), Some(4));
+        assert_eq!(out[0], [0.0, 1.0, 5.0, 6.0, 7.0]);
+        assert_eq!(out[1], [2.0, 8.0, 0.0, 0.0, 0.0]);
+        assert_eq!(out[3], [4.0, 10.0, 0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn rejects_bad_lengths() {
+        let mut out = [[0.0f32; NODE_OBS_DIM]; 4];
+        assert_eq!(split_observation(3, &[0.0f32; 10], &mut out), None);
+        assert_eq!(split_observation(3, &[0.0f32; 11], &mut out[..3]), None);
+        assert_eq!(node_slots(3, 4), None);
+        assert_eq!(node_slots(40, 0), None);
+    }
+}
