@@ -3,6 +3,12 @@
 //! Owns parallel stepping and automatic resets. Each environment has its own seed, derived
 //! from the batch seed and its index, and shares nothing with the others, so a batch gives
 //! bit-identical trajectories whatever the number of threads.
+//!
+//! Two ways to step: [`Batch::step`] moves every environment by one step in lock-step (one
+//! parallel region per step), and [`Batch::par_chunks`] hands each thread a contiguous
+//! chunk of [`Slot`]s to run for as long as the caller likes, which avoids waking the
+//! thread pool every step (on a 2-core VM a lock-step round of a few environments is too
+//! short to pay for it).
 
 use crate::env::{ActionError, EndReason, Env, EnvConfig, StepInfo};
 use crate::ground::GroundDesc;
@@ -18,105 +24,125 @@ pub fn env_seed(seed: u64, index: usize) -> u64 {
     z ^ (z >> 31)
 }
 
-/// One environment's outcome of a batch step.
+/// One environment's outcome of a step.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BatchStep {
     /// The step's reward terms and flags.
     pub info: StepInfo,
     /// The observation after the step (before any reset).
     pub obs: Vec<f64>,
-    /// If the episode ended: its return and length. The environment was reset and
-    /// [`Batch::observations`] holds the new episode's first observation.
+    /// If the episode ended: its return, length and reason. The environment was reset and
+    /// its [`Slot::obs`] holds the new episode's first observation.
     pub finished: Option<(f64, usize, EndReason)>,
+}
+
+/// One environment of a batch, with its current observation and running return.
+pub struct Slot {
+    /// Index in the batch.
+    pub index: usize,
+    /// The environment.
+    pub env: Env,
+    /// The current observation (the next action's input).
+    pub obs: Vec<f64>,
+    /// Return of the running episode so far.
+    pub ret: f64,
+}
+
+impl Slot {
+    /// Steps the environment; an ended episode is reset (its return reported).
+    pub fn step(&mut self, action: &[f64]) -> Result<BatchStep, ActionError> {
+        let info = self.env.step(action)?;
+        let after = self.env.observation();
+        self.ret += info.reward;
+        let finished = match info.end {
+            Some(reason) => {
+                let done = (self.ret, self.env.steps(), reason);
+                self.ret = 0.0;
+                self.obs = self.env.reset();
+                Some(done)
+            }
+            None => {
+                self.obs.clone_from(&after);
+                None
+            }
+        };
+        Ok(BatchStep {
+            info,
+            obs: after,
+            finished,
+        })
+    }
 }
 
 /// A batch of environments.
 pub struct Batch {
-    envs: Vec<Env>,
-    obs: Vec<Vec<f64>>,
-    returns: Vec<f64>,
+    slots: Vec<Slot>,
 }
 
 impl Batch {
     /// One environment per `(robot, ground)`; all reset.
     pub fn new(worlds: &[(RobotDesc, GroundDesc)], config: &EnvConfig, seed: u64) -> Batch {
-        let mut envs: Vec<Env> = worlds
+        let slots = worlds
             .par_iter()
             .enumerate()
-            .map(|(i, (r, g))| Env::new(r, g, config.clone(), env_seed(seed, i)))
+            .map(|(i, (r, g))| {
+                let mut env = Env::new(r, g, config.clone(), env_seed(seed, i));
+                let obs = env.reset();
+                Slot {
+                    index: i,
+                    env,
+                    obs,
+                    ret: 0.0,
+                }
+            })
             .collect();
-        let obs = envs.iter_mut().map(|e| e.reset()).collect();
-        Batch {
-            returns: vec![0.0; envs.len()],
-            envs,
-            obs,
-        }
+        Batch { slots }
     }
 
     /// Number of environments.
     pub fn len(&self) -> usize {
-        self.envs.len()
+        self.slots.len()
     }
 
     /// Whether the batch is empty.
     pub fn is_empty(&self) -> bool {
-        self.envs.is_empty()
+        self.slots.is_empty()
     }
 
-    /// The current observation of each environment.
-    pub fn observations(&self) -> &[Vec<f64>] {
-        &self.obs
-    }
-
-    /// The environments.
-    pub fn envs(&self) -> &[Env] {
-        &self.envs
+    /// The environments with their state.
+    pub fn slots(&self) -> &[Slot] {
+        &self.slots
     }
 
     /// Steps every environment with its action, in parallel; ended episodes are reset.
     pub fn step(&mut self, actions: &[Vec<f64>]) -> Result<Vec<BatchStep>, (usize, ActionError)> {
-        if actions.len() != self.envs.len() {
+        if actions.len() != self.slots.len() {
             return Err((
-                actions.len().min(self.envs.len()),
+                0,
                 ActionError::WrongLength {
                     got: actions.len(),
-                    want: self.envs.len(),
+                    want: self.slots.len(),
                 },
             ));
         }
         let results: Vec<Result<BatchStep, ActionError>> = self
-            .envs
+            .slots
             .par_iter_mut()
-            .zip(self.obs.par_iter_mut())
-            .zip(self.returns.par_iter_mut())
             .zip(actions.par_iter())
-            .map(|(((env, obs), ret), action)| {
-                let info = env.step(action)?;
-                let after = env.observation();
-                *ret += info.reward;
-                let finished = match info.end {
-                    Some(reason) => {
-                        let done = (*ret, env.steps(), reason);
-                        *ret = 0.0;
-                        *obs = env.reset();
-                        Some(done)
-                    }
-                    None => {
-                        *obs = after.clone();
-                        None
-                    }
-                };
-                Ok(BatchStep {
-                    info,
-                    obs: after,
-                    finished,
-                })
-            })
+            .map(|(slot, action)| slot.step(action))
             .collect();
         results
             .into_iter()
             .enumerate()
             .map(|(i, r)| r.map_err(|e| (i, e)))
             .collect()
+    }
+
+    /// Runs `work` on contiguous chunks of slots in parallel, one chunk per thread of the
+    /// current rayon pool; returns the chunks' results in slot order.
+    pub fn par_chunks<R: Send>(&mut self, work: impl Fn(&mut [Slot]) -> R + Sync + Send) -> Vec<R> {
+        let threads = rayon::current_num_threads().max(1);
+        let chunk = self.slots.len().div_ceil(threads).max(1);
+        self.slots.par_chunks_mut(chunk).map(&work).collect()
     }
 }

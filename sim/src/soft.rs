@@ -31,12 +31,14 @@ impl SoftConstraint {
         } else {
             1.0
         };
+        // MuJoCo's default power is 2: spare the two `powf` calls then (hot path).
+        let pow = |b: f64, e: f64| if e == 2.0 { b * b } else if e == 1.0 { b } else { b.powf(e) };
         let y = if x >= 1.0 {
             1.0
         } else if x <= mid {
-            x.powf(power) / mid.powf(power - 1.0)
+            pow(x, power) / pow(mid, power - 1.0)
         } else {
-            1.0 - (1.0 - x).powf(power) / (1.0 - mid).powf(power - 1.0)
+            1.0 - pow(1.0 - x, power) / pow(1.0 - mid, power - 1.0)
         };
         (d0 + y * (dwidth - d0)).clamp(1e-4, 0.9999)
     }

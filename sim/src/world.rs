@@ -37,6 +37,10 @@ pub const PHYSICS_DT: f64 = 0.002;
 /// from 2 mm of separation, and its soft constraint acts on `distance − margin`.
 pub const CONTACT_MARGIN: f64 = 0.002;
 
+/// Most generalized coordinates a robot may have: the planar root and one per hinge of a
+/// graph of `strider_runtime::graph::MAX_NODES` nodes.
+pub const MAX_DOFS: usize = 2 + strider_runtime::graph::MAX_NODES;
+
 /// Gauss–Seidel sweeps over the contact and limit constraints of one substep.
 const SOLVER_SWEEPS: usize = 12;
 
@@ -80,10 +84,10 @@ struct ContactSphere {
 /// generalized coordinates): `f ≥ 0` along `jac`.
 #[derive(Clone, Debug)]
 struct Row {
-    /// Jacobian row (length ndofs).
-    jac: Vec<f64>,
-    /// `M⁻¹ Jᵀ` (length ndofs).
-    minv_jt: Vec<f64>,
+    /// Jacobian row (first ndofs entries).
+    jac: [f64; MAX_DOFS],
+    /// `M⁻¹ Jᵀ` (first ndofs entries).
+    minv_jt: [f64; MAX_DOFS],
     /// Distance (negative = violated), minus the margin for contacts.
     r: f64,
     /// MuJoCo's soft-constraint parameters.
@@ -94,6 +98,16 @@ struct Row {
     kind: RowKind,
     /// Current force.
     force: f64,
+    /// `J M⁻¹ Jᵀ` of the row.
+    a_ii: f64,
+    /// `J a₀`.
+    j_a0: f64,
+    /// `J v` at the start of the step.
+    u: f64,
+    /// Reference acceleration.
+    aref: f64,
+    /// `A_ii + R`.
+    a_plus_r: f64,
 }
 
 #[derive(Clone, Debug)]
@@ -138,6 +152,9 @@ pub struct World {
     root_ref: [f64; 2],
     ground_contacts: usize,
     rows: Vec<Row>,
+    point_forces: Vec<(usize, [f64; 2], [f64; 2])>,
+    constraint_force: [f64; MAX_DOFS],
+    solve_scratch: DVector,
     /// MuJoCo's `dof_invweight0`: diagonal of `M⁻¹` at the reset pose, per DOF.
     dof_invweight0: Vec<f64>,
     /// MuJoCo's translational `body_invweight0` per body, at the reset pose.
@@ -328,6 +345,9 @@ impl World {
             root_ref: robot.root_ref,
             ground_contacts: 0,
             rows: Vec::new(),
+            point_forces: Vec::new(),
+            constraint_force: [0.0; MAX_DOFS],
+            solve_scratch: DVector::zeros(0),
             dof_invweight0: vec![0.0; ndofs],
             body_invweight0: vec![0.0; ndofs - 2],
         };
@@ -471,15 +491,19 @@ impl World {
     /// advances one physics step. `action` is already clamped to the ctrl range by the caller.
     pub fn step(&mut self, action: &[f64]) {
         let n = self.nq();
-        let mut action_force = vec![0.0; n];
+        let mut applied = [0.0f64; MAX_DOFS];
+        let mut v_before = [0.0f32; MAX_DOFS];
         if let Some(mb) = self.multibody() {
             let v = mb.generalized_velocity();
             for (k, &a) in action.iter().enumerate().take(self.gear.len()) {
-                action_force[3 + k] =
+                applied[3 + k] =
                     self.gear[k] * a * self.joint_sign[k] - self.damping[k] * v[3 + k] as f64;
             }
+            for (dst, src) in v_before.iter_mut().zip(v.iter()) {
+                *dst = *src;
+            }
         }
-        let constraint = self.solve_constraints(&action_force);
+        let limit_torque = self.solve_constraints(&applied[..n]);
         let Sets {
             bodies,
             last_constraint_force,
@@ -494,7 +518,7 @@ impl World {
         }
         // Body k + 1 carries hinge k; its parent gets the reaction.
         for k in 0..self.gear.len() {
-            let tau = (action_force[3 + k] + constraint.joint_torque[k]) as f32;
+            let tau = (applied[3 + k] + limit_torque[3 + k]) as f32;
             if let Some(b) = bodies.get_mut(self.body_handles[k + 1]) {
                 b.add_torque(tau, false);
             }
@@ -502,17 +526,13 @@ impl World {
                 p.add_torque(-tau, false);
             }
         }
-        for (body, point, force) in &constraint.point_forces {
+        for (body, point, force) in &self.point_forces {
             if let Some(b) = bodies.get_mut(self.body_handles[*body]) {
                 b.add_force_at_point(v2(*force), v2(*point), false);
             }
         }
-        last_constraint_force.copy_from_slice(&constraint.generalized);
-        last_action_force.copy_from_slice(&action_force);
-        let v_before: Vec<f32> = self
-            .multibody()
-            .map(|mb| mb.generalized_velocity().iter().copied().collect())
-            .unwrap_or_default();
+        last_constraint_force.copy_from_slice(&self.constraint_force[..n]);
+        last_action_force.copy_from_slice(&applied[..n]);
         self.pipeline.step(
             self.gravity,
             &self.params,
@@ -528,7 +548,7 @@ impl World {
             &(),
             &(),
         );
-        self.trapezoid_correction(&v_before);
+        self.trapezoid_correction(&v_before[..n]);
     }
 
     /// rapier moves positions with the end-of-step velocity (`q += dt·v₊`); MuJoCo's RK4 is
@@ -546,78 +566,82 @@ impl World {
         let Some(mb) = self.sets.multibody_joints.get_multibody_mut(link.multibody) else {
             return;
         };
-        if v_before.len() != mb.ndofs() {
+        let n = mb.ndofs();
+        if v_before.len() != n {
             return;
         }
         let h = -0.5 * PHYSICS_DT as f32;
-        let disp: Vec<f32> = mb
-            .generalized_velocity()
-            .iter()
-            .zip(v_before)
-            .map(|(a, b)| h * (a - b))
-            .collect();
-        mb.apply_displacements(&disp);
+        let mut disp = [0.0f32; MAX_DOFS];
+        for ((d, a), b) in disp.iter_mut().zip(mb.generalized_velocity().iter()).zip(v_before) {
+            *d = h * (a - b);
+        }
+        mb.apply_displacements(&disp[..n]);
         mb.forward_kinematics(&self.sets.bodies, false);
         mb.update_rigid_bodies(&mut self.sets.bodies, false);
     }
 
     /// The soft ground contacts and joint limits of this substep (see the module doc and
     /// [`crate::soft`]). Contacts: at each capsule end sphere within the margin of the
-    /// ground, the four edges of MuJoCo's pyramidal friction cone. Limits: one row per hinge within
-    /// reach of its limit, whose scalar dynamics is integrated with MuJoCo's RK4 (the limit
-    /// is stiff and MuJoCo's RK4 decides how far the leg sinks in). All rows couple through
-    /// `A = J M⁻¹ Jᵀ`; projected Gauss–Seidel solves them together.
-    fn solve_constraints(&mut self, action_force: &[f64]) -> ConstraintForces {
+    /// ground, the edges of MuJoCo's pyramidal friction cone. Limits: one row per hinge
+    /// within reach of its limit, whose scalar dynamics is integrated with MuJoCo's RK4 (the
+    /// limit is stiff and MuJoCo's RK4 decides how far the leg sinks in). All rows couple
+    /// through `A = J M⁻¹ Jᵀ`; projected Gauss–Seidel solves them together.
+    ///
+    /// Returns the limit torques per DOF; leaves the contact forces in `self.point_forces`
+    /// and all constraint forces, as generalized forces, in `self.constraint_force`.
+    fn solve_constraints(&mut self, applied: &[f64]) -> [f64; MAX_DOFS] {
         let n = self.nq();
-        let mut out = ConstraintForces {
-            joint_torque: vec![0.0; self.gear.len()],
-            point_forces: Vec::new(),
-            generalized: vec![0.0; n],
-        };
         let dt = PHYSICS_DT;
-        let mut rows = std::mem::take(&mut self.rows);
-        rows.clear();
+        let mut limit_torque = [0.0f64; MAX_DOFS];
+        self.point_forces.clear();
+        self.constraint_force = [0.0; MAX_DOFS];
+        self.rows.clear();
         let Some(link) = self
             .sets
             .multibody_joints
             .rigid_body_link(self.body_handles[0])
         else {
-            self.rows = rows;
-            return out;
+            return limit_torque;
         };
         let Some(mb) = self.sets.multibody_joints.get_multibody(link.multibody) else {
-            self.rows = rows;
-            return out;
+            return limit_torque;
         };
         let lu = mb.inv_augmented_mass();
         if mb.ndofs() != n || lu.lu_internal().ncols() != n {
-            self.rows = rows;
-            return out;
+            return limit_torque;
         }
-        let mut scratch = DVector::zeros(n);
-        let mut solve = |rhs: &[f64]| -> Vec<f64> {
+        let scratch = &mut self.solve_scratch;
+        if scratch.len() != n {
+            *scratch = DVector::zeros(n);
+        }
+        // x = M⁻¹ rhs (rapier's factorisation of the multibody's mass matrix).
+        let mut solve = |rhs: &[f64; MAX_DOFS], x: &mut [f64; MAX_DOFS]| {
             for (s, r) in scratch.iter_mut().zip(rhs) {
                 *s = *r as f32;
             }
-            if lu.solve_mut(&mut scratch) {
-                scratch.iter().map(|&x| x as f64).collect()
-            } else {
-                vec![0.0; n]
+            let ok = lu.solve_mut(scratch);
+            for (xi, s) in x.iter_mut().zip(scratch.iter()) {
+                *xi = if ok { *s as f64 } else { 0.0 };
             }
         };
         let acc = mb.generalized_acceleration();
-        let vel: Vec<f64> = mb.generalized_velocity().iter().map(|&v| v as f64).collect();
+        let mut vel = [0.0f64; MAX_DOFS];
+        for (v, s) in vel.iter_mut().zip(mb.generalized_velocity().iter()) {
+            *v = *s as f64;
+        }
         // a₀ now = last acceleration − effect of the last constraint forces + effect of the
-        // change in motor torques since then.
-        let delta: Vec<f64> = (0..n)
-            .map(|i| {
-                action_force[i]
-                    - self.sets.last_action_force[i]
-                    - self.sets.last_constraint_force[i]
-            })
-            .collect();
-        let change = solve(&delta);
-        let a0: Vec<f64> = (0..n).map(|i| acc[i] as f64 + change[i]).collect();
+        // change in applied forces since then.
+        let mut delta = [0.0f64; MAX_DOFS];
+        for i in 0..n {
+            delta[i] = applied[i]
+                - self.sets.last_action_force[i]
+                - self.sets.last_constraint_force[i];
+        }
+        let mut a0 = [0.0f64; MAX_DOFS];
+        solve(&delta, &mut a0);
+        for i in 0..n {
+            a0[i] += acc[i] as f64;
+        }
 
         // Ground contacts.
         let mut ground_contacts = 0;
@@ -638,35 +662,41 @@ impl World {
             let com = b.center_of_mass();
             let (dx, dy) = (point[0] - com.x as f64, point[1] - com.y as f64);
             let j = mb.body_jacobian(self.link_ids[s.link]);
-            let jn: Vec<f64> = (0..n)
-                .map(|d| j[(1, d)] as f64 + dx * j[(2, d)] as f64)
-                .collect();
-            let jt: Vec<f64> = (0..n)
-                .map(|d| j[(0, d)] as f64 - dy * j[(2, d)] as f64)
-                .collect();
             let soft = surface.soft_constraint();
             // MuJoCo's pyramidal cone, condim 3, in the plane: edges J_n ± μ J_t, and two
-            // edges along J_n (the out-of-plane tangent has no DOF here). All share
-            // R = 2μ²·(1 − d)/d·(1 + μ²)·tran, with tran the body's body_invweight0.
+            // edges along J_n (the out-of-plane tangent has no DOF here), merged into one
+            // with half the regulariser. All share R = 2μ²·(1 − d)/d·(1 + μ²)·tran, with
+            // tran the body's body_invweight0.
             let weight = 2.0 * mu * mu * (1.0 + mu * mu) * self.body_invweight0[s.link];
-            for tangent in [mu, -mu, 0.0, 0.0] {
-                let jac: Vec<f64> = jn.iter().zip(&jt).map(|(n, t)| n + tangent * t).collect();
-                let minv_jt = solve(&jac);
-                rows.push(Row {
-                    jac,
-                    minv_jt,
+            for (tangent, w) in [(mu, weight), (-mu, weight), (0.0, 0.5 * weight)] {
+                let mut row = Row {
+                    jac: [0.0; MAX_DOFS],
+                    minv_jt: [0.0; MAX_DOFS],
                     r: dist - CONTACT_MARGIN,
                     soft,
-                    weight,
+                    weight: w,
                     kind: RowKind::Edge {
                         body: s.link,
                         point,
                         tangent,
                     },
                     force: 0.0,
-                });
+                    a_ii: 0.0,
+                    j_a0: 0.0,
+                    u: 0.0,
+                    aref: 0.0,
+                    a_plus_r: 0.0,
+                };
+                for d in 0..n {
+                    let jn = j[(1, d)] as f64 + dx * j[(2, d)] as f64;
+                    let jt = j[(0, d)] as f64 - dy * j[(2, d)] as f64;
+                    row.jac[d] = jn + tangent * jt;
+                }
+                solve(&row.jac, &mut row.minv_jt);
+                self.rows.push(row);
             }
         }
+        self.ground_contacts = ground_contacts;
         // Joint limits within reach this substep.
         for (k, lim) in self.limits.iter().enumerate() {
             let Some((lo, hi, soft)) = lim else { continue };
@@ -683,75 +713,82 @@ impl World {
             } else {
                 continue;
             };
-            let mut jac = vec![0.0; n];
-            jac[dof] = sgn;
-            let minv_jt = solve(&jac);
-            rows.push(Row {
-                jac,
-                minv_jt,
+            let mut row = Row {
+                jac: [0.0; MAX_DOFS],
+                minv_jt: [0.0; MAX_DOFS],
                 r,
                 soft: *soft,
                 weight: self.dof_invweight0[dof],
                 kind: RowKind::Limit { dof, sgn },
                 force: 0.0,
-            });
+                a_ii: 0.0,
+                j_a0: 0.0,
+                u: 0.0,
+                aref: 0.0,
+                a_plus_r: 0.0,
+            };
+            row.jac[dof] = sgn;
+            solve(&row.jac, &mut row.minv_jt);
+            self.rows.push(row);
         }
-        self.ground_contacts = ground_contacts;
-        if rows.is_empty() {
-            self.rows = rows;
-            return out;
+        if self.rows.is_empty() {
+            return limit_torque;
         }
 
         // Projected Gauss–Seidel. `extra` = M⁻¹ Jᵀ f of all rows: the acceleration they add.
-        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
-        let mut extra = vec![0.0; n];
+        let dot = |a: &[f64; MAX_DOFS], b: &[f64; MAX_DOFS]| {
+            a[..n].iter().zip(&b[..n]).map(|(x, y)| x * y).sum::<f64>()
+        };
+        // Per row, what does not change over the sweeps: A_ii, J·a₀, the rate u = J·v, and
+        // for contacts the reference acceleration and A_ii + R.
+        for row in self.rows.iter_mut() {
+            row.a_ii = dot(&row.jac, &row.minv_jt).max(1e-12);
+            row.j_a0 = dot(&row.jac, &a0);
+            row.u = dot(&row.jac, &vel);
+            row.aref = row.soft.reference(row.r, row.u, dt);
+            row.a_plus_r = row.a_ii + row.soft.regulariser(row.r, row.weight);
+        }
+        let mut extra = [0.0f64; MAX_DOFS];
         for _ in 0..SOLVER_SWEEPS {
-            for i in 0..rows.len() {
-                let row = &rows[i];
-                let a_ii = dot(&row.jac, &row.minv_jt).max(1e-12);
+            for row in self.rows.iter_mut() {
                 // Acceleration of this row without its own force.
-                let a_other = dot(&row.jac, &a0) + dot(&row.jac, &extra) - a_ii * row.force;
-                let u = dot(&row.jac, &vel);
+                let a_other = row.j_a0 + dot(&row.jac, &extra) - row.a_ii * row.force;
                 let new = match &row.kind {
-                    RowKind::Edge { .. } => {
-                        row.soft.force(row.r, u, a_other, a_ii, row.weight, dt)
-                    }
+                    RowKind::Edge { .. } => ((row.aref - a_other) / row.a_plus_r).max(0.0),
                     RowKind::Limit { .. } => {
-                        let u1 = row.soft.rk4_rate(row.r, u, a_other, a_ii, row.weight, dt);
-                        (((u1 - u) / dt - a_other) / a_ii).max(0.0)
+                        let u1 = row
+                            .soft
+                            .rk4_rate(row.r, row.u, a_other, row.a_ii, row.weight, dt);
+                        (((u1 - row.u) / dt - a_other) / row.a_ii).max(0.0)
                     }
                 };
-                let delta = new - row.force;
-                if delta != 0.0 {
-                    for (e, m) in extra.iter_mut().zip(&row.minv_jt) {
-                        *e += delta * m;
+                let change = new - row.force;
+                if change != 0.0 {
+                    for (e, m) in extra[..n].iter_mut().zip(&row.minv_jt[..n]) {
+                        *e += change * m;
                     }
                 }
-                rows[i].force = new;
+                row.force = new;
             }
         }
 
         // Forces to apply: limits as hinge torques, contacts as forces at points.
-        for row in &rows {
-            for (g, j) in out.generalized.iter_mut().zip(&row.jac) {
+        for row in &self.rows {
+            for (g, j) in self.constraint_force[..n].iter_mut().zip(&row.jac[..n]) {
                 *g += j * row.force;
             }
             match &row.kind {
-                RowKind::Limit { dof, sgn } => {
-                    out.joint_torque[dof - 3] += sgn * row.force;
-                }
+                RowKind::Limit { dof, sgn } => limit_torque[*dof] += sgn * row.force,
                 RowKind::Edge {
                     body,
                     point,
                     tangent,
-                } => {
-                    out.point_forces
-                        .push((*body, *point, [tangent * row.force, row.force]));
-                }
+                } => self
+                    .point_forces
+                    .push((*body, *point, [tangent * row.force, row.force])),
             }
         }
-        self.rows = rows;
-        out
+        limit_torque
     }
 
     /// The generalized state in MuJoCo's layout and sign conventions.
@@ -816,14 +853,4 @@ impl World {
             })
             .collect()
     }
-}
-
-/// The constraint forces of one substep.
-struct ConstraintForces {
-    /// Limit torque per hinge (rapier convention).
-    joint_torque: Vec<f64>,
-    /// `(body, world point, world force)` of each ground contact.
-    point_forces: Vec<(usize, [f64; 2], [f64; 2])>,
-    /// All constraint forces as generalized forces.
-    generalized: Vec<f64>,
 }

@@ -21,10 +21,14 @@ pub enum BenchCommand {
 #[derive(Args)]
 pub struct SimBenchArgs {
     /// Env steps per measurement.
-    #[arg(long, default_value_t = 60_000)]
+    #[arg(long, default_value_t = 40_000)]
     steps: usize,
-    /// Environments stepped in lock-step (as a rollout does).
-    #[arg(long, default_value_t = 8)]
+    /// Alternating repetitions of the 1-thread and all-cores measurements; medians are
+    /// reported (this machine's speed drifts between runs).
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    /// Environments, split into one contiguous chunk per thread (as a rollout runs).
+    #[arg(long, default_value_t = 16)]
     envs: usize,
     /// Skip the MuJoCo comparator.
     #[arg(long)]
@@ -59,23 +63,32 @@ fn measure(threads: usize, envs: usize, steps: usize) -> Result<Measured> {
     tp.install(|| {
         let worlds = vec![(base, ground); envs];
         let mut batch = Batch::new(&worlds, &EnvConfig::default(), 1);
-        let mut rngs: Vec<_> = (0..envs)
-            .map(|i| rand::rngs::SmallRng::seed_from_u64(env_seed(7, i)))
-            .collect();
         let rounds = steps.div_ceil(envs);
-        let mut episodes = 0;
         let t = Instant::now();
-        for _ in 0..rounds {
-            let actions: Vec<Vec<f64>> = rngs
-                .iter_mut()
-                .map(|r| (0..3).map(|_| r.random_range(-1.0..1.0)).collect())
+        // As a rollout runs: each thread steps its chunk of environments for the whole run.
+        let per_chunk = batch.par_chunks(|chunk| -> Result<usize> {
+            let mut rngs: Vec<_> = chunk
+                .iter()
+                .map(|s| rand::rngs::SmallRng::seed_from_u64(env_seed(7, s.index)))
                 .collect();
-            let out = batch
-                .step(&actions)
-                .map_err(|(i, e)| anyhow::anyhow!("env {i}: {e}"))?;
-            episodes += out.iter().filter(|s| s.finished.is_some()).count();
-        }
+            let mut episodes = 0;
+            let mut action = [0.0f64; 3];
+            for _ in 0..rounds {
+                for (slot, rng) in chunk.iter_mut().zip(&mut rngs) {
+                    action.iter_mut().for_each(|a| *a = rng.random_range(-1.0..1.0));
+                    let out = slot
+                        .step(&action)
+                        .map_err(|e| anyhow::anyhow!("env {}: {e}", slot.index))?;
+                    episodes += out.finished.is_some() as usize;
+                }
+            }
+            Ok(episodes)
+        });
         let dt = t.elapsed().as_secs_f64();
+        let mut episodes = 0;
+        for r in per_chunk {
+            episodes += r?;
+        }
         Ok(Measured {
             steps_per_s: (rounds * envs) as f64 / dt,
             episodes,
@@ -114,37 +127,75 @@ print(n / (time.perf_counter() - t))
     String::from_utf8(out.stdout).ok()?.trim().parse().ok()
 }
 
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    if n == 0 {
+        f64::NAN
+    } else if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
 fn bench_sim(a: SimBenchArgs) -> Result<()> {
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let one = measure(1, a.envs, a.steps)?;
-    let all = measure(cores, a.envs, a.steps)?;
-    let mujoco = if a.no_mujoco { None } else { measure_mujoco(a.steps / 4) };
+    let repeats = a.repeats.max(1);
+    let (mut one, mut all, mut ratio, mut mujoco) = (vec![], vec![], vec![], vec![]);
+    let mut episodes = 0;
+    for r in 0..repeats {
+        let m1 = measure(1, a.envs, a.steps)?;
+        let ma = measure(cores, a.envs, a.steps)?;
+        episodes = m1.episodes;
+        ratio.push(ma.steps_per_s / m1.steps_per_s);
+        one.push(m1.steps_per_s);
+        all.push(ma.steps_per_s);
+        if !a.no_mujoco {
+            if let Some(m) = measure_mujoco(a.steps / 2) {
+                mujoco.push(m);
+            }
+        }
+        if !a.json {
+            eprintln!(
+                "  run {}/{repeats}: {:.0} env-steps/s on 1 thread, {:.0} on {cores}{}",
+                r + 1,
+                m1.steps_per_s,
+                ma.steps_per_s,
+                mujoco.last().map(|m| format!(", MuJoCo {m:.0}")).unwrap_or_default()
+            );
+        }
+    }
+    let (one_m, all_m) = (median(one.clone()), median(all.clone()));
+    let mj = if mujoco.is_empty() { None } else { Some(median(mujoco.clone())) };
     let anchor = 14_000.0;
     let out = json!({
-        "env_steps_per_s_1thread": one.steps_per_s.round(),
-        "env_steps_per_s_all": all.steps_per_s.round(),
+        "env_steps_per_s_1thread": one_m.round(),
+        "env_steps_per_s_all": all_m.round(),
         "threads_all": cores,
-        "scaling_all_vs_1thread": all.steps_per_s / one.steps_per_s,
-        "physics_steps_per_s_1thread": (one.steps_per_s * 4.0).round(),
-        "episodes_1thread": one.episodes,
-        "mean_episode_len_1thread": (a.steps as f64) / one.episodes.max(1) as f64,
+        "scaling_all_vs_1thread": median(ratio),
+        "physics_steps_per_s_1thread": (one_m * 4.0).round(),
+        "runs_1thread": one.iter().map(|x| x.round()).collect::<Vec<_>>(),
+        "runs_all": all.iter().map(|x| x.round()).collect::<Vec<_>>(),
+        "episodes_per_run_1thread": episodes,
+        "mean_episode_len": (a.steps as f64) / episodes.max(1) as f64,
         "envs": a.envs,
-        "steps": a.steps,
-        "mujoco_env_steps_per_s_1thread": mujoco.map(|m| m.round()),
-        "mujoco_source": if mujoco.is_some() { "measured now (python mujoco, mj_step x4)" } else { "not measured: anchor figure 14000 from shared/reference/anchors.md" },
-        "ratio_1thread_vs_mujoco": one.steps_per_s / mujoco.unwrap_or(anchor),
+        "steps_per_run": a.steps,
+        "mujoco_env_steps_per_s_1thread": mj.map(|m| m.round()),
+        "mujoco_source": if mj.is_some() { "measured in this run: python mujoco, mj_step x frame_skip 4, random controls, resets" } else { "not measured (no python mujoco): anchor 14000 from shared/reference/anchors.md" },
+        "ratio_1thread_vs_mujoco": one_m / mj.unwrap_or(anchor),
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!(
-            "strider sim, Hopper-v5 random actions: {:.0} env-steps/s on 1 thread, {:.0} on {} threads ({:.2}x); MuJoCo {} → ratio {:.2}",
-            one.steps_per_s,
-            all.steps_per_s,
+            "strider sim, Hopper-v5 random actions (median of {repeats}): {:.0} env-steps/s on 1 thread, {:.0} on {} threads ({:.2}x); MuJoCo {} → {:.2}x MuJoCo",
+            one_m,
+            all_m,
             cores,
-            all.steps_per_s / one.steps_per_s,
-            mujoco.map(|m| format!("{m:.0} env-steps/s (measured now)")).unwrap_or_else(|| "14000 env-steps/s (anchor, not measured)".into()),
-            one.steps_per_s / mujoco.unwrap_or(anchor)
+            out["scaling_all_vs_1thread"].as_f64().unwrap_or(f64::NAN),
+            mj.map(|m| format!("{m:.0} env-steps/s (measured now)")).unwrap_or_else(|| "14000 env-steps/s (anchor, not measured)".into()),
+            one_m / mj.unwrap_or(anchor)
         );
     }
     Ok(())

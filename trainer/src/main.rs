@@ -8,6 +8,11 @@ mod sim_cmd;
 mod util;
 
 use clap::{Parser, Subcommand};
+
+/// A thread-friendly allocator: the simulator allocates per step inside rapier, and glibc's
+/// malloc made two rollout threads contend.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use std::process::ExitCode;
 
 /// strider: structure-aware unified robot policies that run on microcontrollers.
