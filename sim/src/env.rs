@@ -304,7 +304,11 @@ impl Env {
         // As Gymnasium: the control cost is scored on the action as given; MuJoCo clamps it
         // only inside the simulation.
         let reward_ctrl = -self.config.ctrl_cost_weight * action.iter().map(|a| a * a).sum::<f64>();
-        let reward_survive = if healthy { self.config.healthy_reward } else { 0.0 };
+        let reward_survive = if healthy {
+            self.config.healthy_reward
+        } else {
+            0.0
+        };
         let terminated = !healthy;
         let truncated = !terminated && self.steps >= self.config.max_episode_steps;
         let end = if !finite {

@@ -6,7 +6,7 @@
 //! range, damping, armature and gear. A ground family lists grounds. The pool file names the
 //! two families, the grounds of the pool and the task splits.
 
-use crate::ground::{GroundDesc, Surface};
+use crate::ground::{GroundDesc, GroundFile, Surface};
 use crate::robot::{BodyDesc, CapsuleDesc, JointDesc, RobotDesc};
 use crate::soft::SoftConstraint;
 use serde::{Deserialize, Serialize};
@@ -268,7 +268,10 @@ impl RobotFile {
             let parent = match &b.parent {
                 None => None,
                 Some(p) => Some(*index.get(p.as_str()).ok_or_else(|| {
-                    format!("{at}: body `{}`: parent `{p}` is not defined before it", b.name)
+                    format!(
+                        "{at}: body `{}`: parent `{p}` is not defined before it",
+                        b.name
+                    )
                 })?),
             };
             if index.insert(b.name.as_str(), i).is_some() {
@@ -563,7 +566,11 @@ impl RobotFamily {
                 imported.robot
             }
             (None, Some(r)) => r.to_desc(&file.family, "base.robot").map_err(invalid)?,
-            _ => return Err(invalid("[base] needs exactly one of `mjcf` or `robot`".into())),
+            _ => {
+                return Err(invalid(
+                    "[base] needs exactly one of `mjcf` or `robot`".into(),
+                ))
+            }
         };
         let mut seen_names = BTreeMap::new();
         let mut seen_ids = BTreeMap::new();
@@ -601,7 +608,7 @@ impl RobotFamily {
 pub struct GroundFamilyFile {
     /// The grounds.
     #[serde(rename = "ground")]
-    pub grounds: Vec<GroundDesc>,
+    pub grounds: Vec<GroundFile>,
 }
 
 /// Loads a ground family file; terrain segments are resolved against the family's grounds.
@@ -613,15 +620,15 @@ pub fn load_grounds(path: &Path) -> Result<Vec<GroundDesc>, FamilyError> {
         file: at.clone(),
         message,
     };
-    let surfaces: BTreeMap<String, Surface> = file
-        .grounds
+    let grounds: Vec<GroundDesc> = file.grounds.iter().map(GroundFile::to_desc).collect();
+    let surfaces: BTreeMap<String, Surface> = grounds
         .iter()
         .map(|g| (g.name.clone(), g.surface))
         .collect();
     let mut ids = BTreeMap::new();
     let mut names = BTreeMap::new();
     let mut out = Vec::new();
-    for mut g in file.grounds {
+    for mut g in grounds {
         if names.insert(g.name.clone(), ()).is_some() {
             return Err(invalid(format!("ground name `{}` is used twice", g.name)));
         }
@@ -644,7 +651,9 @@ pub fn load_grounds(path: &Path) -> Result<Vec<GroundDesc>, FamilyError> {
         out.push(g);
     }
     if out.is_empty() {
-        return Err(invalid("a ground family needs at least one [[ground]]".into()));
+        return Err(invalid(
+            "a ground family needs at least one [[ground]]".into(),
+        ));
     }
     Ok(out)
 }
@@ -728,7 +737,12 @@ impl Pool {
                 }
             }
         }
-        if let Some(t) = pool.file.train.iter().find(|t| pool.file.unseen.contains(t)) {
+        if let Some(t) = pool
+            .file
+            .train
+            .iter()
+            .find(|t| pool.file.unseen.contains(t))
+        {
             return Err(invalid(format!("task `{t}` is in both train and unseen")));
         }
         Ok(pool)

@@ -84,29 +84,72 @@ pub struct Surface {
     pub softness: Softness,
 }
 
-/// A ground: surface properties, combine rule, slope and optional terrain segments.
+/// A ground as written in a ground family file (`[[ground]]`): the surface fields sit at
+/// the top level of the entry. (Kept separate from [`GroundDesc`] because serde's `flatten`
+/// would lose the line numbers of errors.)
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
+pub struct GroundFile {
+    /// Stable name.
+    pub name: String,
+    /// Stable id.
+    pub id: u32,
+    /// Free-text description.
+    #[serde(default)]
+    pub description: String,
+    /// How geom and ground frictions combine.
+    pub friction_combine: FrictionCombine,
+    /// Friction coefficient.
+    pub friction: f64,
+    /// Coefficient of restitution in [0, 1].
+    #[serde(default)]
+    pub restitution: f64,
+    /// Contact softness.
+    pub softness: Softness,
+    /// Slope in degrees.
+    #[serde(default)]
+    pub slope_deg: f64,
+    /// Terrain segments.
+    #[serde(default)]
+    pub segments: Vec<TerrainSegment>,
+}
+
+impl GroundFile {
+    /// The description (segments still to be resolved by the loader).
+    pub fn to_desc(&self) -> GroundDesc {
+        GroundDesc {
+            name: self.name.clone(),
+            id: self.id,
+            description: self.description.clone(),
+            surface: Surface {
+                friction_combine: self.friction_combine,
+                friction: self.friction,
+                restitution: self.restitution,
+                softness: self.softness,
+            },
+            slope_deg: self.slope_deg,
+            segments: self.segments.clone(),
+            segment_surfaces: Vec::new(),
+        }
+    }
+}
+
+/// A ground: surface properties, combine rule, slope and optional terrain segments.
+#[derive(Clone, Debug, PartialEq)]
 pub struct GroundDesc {
     /// Stable name (tasks and embeddings refer to it).
     pub name: String,
     /// Stable id (the index of its embedding vector).
     pub id: u32,
     /// Free-text description.
-    #[serde(default)]
     pub description: String,
     /// The surface properties (of the whole ground, or before the first segment).
-    #[serde(flatten)]
     pub surface: Surface,
     /// Slope in degrees; positive means uphill when walking towards +x.
-    #[serde(default)]
     pub slope_deg: f64,
-    /// Terrain segments along x, in increasing `x_start`; resolved against the family's
-    /// grounds when the family is loaded.
-    #[serde(default)]
+    /// Terrain segments along x, in increasing `x_start`.
     pub segments: Vec<TerrainSegment>,
     /// The resolved surfaces of `segments` (same order); filled by the loader.
-    #[serde(skip)]
     pub segment_surfaces: Vec<Surface>,
 }
 
@@ -178,7 +221,10 @@ impl GroundDesc {
                 return Err(format!("{at}: friction {} must be ≥ 0", s.friction));
             }
             if !(0.0..=1.0).contains(&s.restitution) {
-                return Err(format!("{at}: restitution {} must be in [0, 1]", s.restitution));
+                return Err(format!(
+                    "{at}: restitution {} must be in [0, 1]",
+                    s.restitution
+                ));
             }
             if !(s.softness.timeconst.is_finite() && s.softness.timeconst > 0.0) {
                 return Err(format!("{at}: softness.timeconst must be > 0"));
@@ -207,7 +253,10 @@ impl GroundDesc {
             }
         }
         for (seg, s) in self.segments.iter().zip(&self.segment_surfaces) {
-            check(s, &format!("ground `{}`, segment at x = {}", self.name, seg.x_start))?;
+            check(
+                s,
+                &format!("ground `{}`, segment at x = {}", self.name, seg.x_start),
+            )?;
         }
         Ok(())
     }

@@ -10,12 +10,12 @@
 //! - [`family`]: robot families, ground families and the task pool (TOML files);
 //! - [`rollout`]: the reference rollouts and their CSV layout;
 //! - [`batch`]: many environments stepped in parallel (rayon), deterministic per seed.
+pub mod batch;
 pub mod env;
+pub mod family;
 pub mod ground;
 pub mod mjcf;
 pub mod robot;
+pub mod rollout;
 pub mod soft;
 pub mod world;
-pub mod rollout;
-pub mod family;
-pub mod batch;

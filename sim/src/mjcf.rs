@@ -118,19 +118,55 @@ struct Ctx<'a> {
 }
 
 const GEOM_ATTRS: &[&str] = &[
-    "name", "type", "size", "fromto", "pos", "quat", "axisangle", "euler", "friction",
-    "density", "mass", "contype", "conaffinity", "condim", "margin", "solimp", "solref",
-    "rgba", "material", "group",
+    "name",
+    "type",
+    "size",
+    "fromto",
+    "pos",
+    "quat",
+    "axisangle",
+    "euler",
+    "friction",
+    "density",
+    "mass",
+    "contype",
+    "conaffinity",
+    "condim",
+    "margin",
+    "solimp",
+    "solref",
+    "rgba",
+    "material",
+    "group",
 ];
 const JOINT_ATTRS: &[&str] = &[
-    "name", "type", "axis", "pos", "range", "limited", "damping", "armature", "stiffness",
-    "ref", "solimplimit", "solreflimit", "group",
+    "name",
+    "type",
+    "axis",
+    "pos",
+    "range",
+    "limited",
+    "damping",
+    "armature",
+    "stiffness",
+    "ref",
+    "solimplimit",
+    "solreflimit",
+    "group",
 ];
 const BODY_ATTRS: &[&str] = &["name", "pos", "quat", "axisangle", "euler"];
 const MOTOR_ATTRS: &[&str] = &["name", "joint", "gear", "ctrlrange", "ctrllimited"];
 /// Elements that only affect visuals, sizes of buffers or the viewer.
 const IGNORED: &[&str] = &[
-    "asset", "visual", "size", "statistic", "camera", "light", "site", "sensor", "extension",
+    "asset",
+    "visual",
+    "size",
+    "statistic",
+    "camera",
+    "light",
+    "site",
+    "sensor",
+    "extension",
 ];
 
 impl<'a> Ctx<'a> {
@@ -151,20 +187,23 @@ impl<'a> Ctx<'a> {
 
     fn unsupported(&mut self, n: Node, what: impl Into<String>) {
         let line = self.line(n);
-        self.unsupported.push(format!("  line {line}: {}", what.into()));
+        self.unsupported
+            .push(format!("  line {line}: {}", what.into()));
     }
 
     /// Attribute with the top-level `<default>` as fallback.
     fn attr(&self, n: Node<'a, 'a>, kind: &'static str, name: &str) -> Option<String> {
-        n.attribute(name).map(str::to_owned).or_else(|| {
-            self.defaults
-                .get(kind)
-                .and_then(|d| d.get(name))
-                .cloned()
-        })
+        n.attribute(name)
+            .map(str::to_owned)
+            .or_else(|| self.defaults.get(kind).and_then(|d| d.get(name)).cloned())
     }
 
-    fn nums(&self, n: Node<'a, 'a>, kind: &'static str, name: &str) -> Result<Option<Vec<f64>>, MjcfError> {
+    fn nums(
+        &self,
+        n: Node<'a, 'a>,
+        kind: &'static str,
+        name: &str,
+    ) -> Result<Option<Vec<f64>>, MjcfError> {
         let Some(v) = self.attr(n, kind, name) else {
             return Ok(None);
         };
@@ -179,21 +218,41 @@ impl<'a> Ctx<'a> {
             .map(Some)
     }
 
-    fn num(&self, n: Node<'a, 'a>, kind: &'static str, name: &str, default: f64) -> Result<f64, MjcfError> {
+    fn num(
+        &self,
+        n: Node<'a, 'a>,
+        kind: &'static str,
+        name: &str,
+        default: f64,
+    ) -> Result<f64, MjcfError> {
         Ok(match self.nums(n, kind, name)? {
             Some(v) if v.len() == 1 => v[0],
             Some(v) if !v.is_empty() && name == "friction" => v[0],
             Some(v) => {
-                return Err(self.field_err(n, name, format!("expected 1 number, found {}", v.len())))
+                return Err(self.field_err(
+                    n,
+                    name,
+                    format!("expected 1 number, found {}", v.len()),
+                ))
             }
             None => default,
         })
     }
 
-    fn vec_n(&self, n: Node<'a, 'a>, kind: &'static str, name: &str, len: usize) -> Result<Option<Vec<f64>>, MjcfError> {
+    fn vec_n(
+        &self,
+        n: Node<'a, 'a>,
+        kind: &'static str,
+        name: &str,
+        len: usize,
+    ) -> Result<Option<Vec<f64>>, MjcfError> {
         match self.nums(n, kind, name)? {
             Some(v) if v.len() >= len => Ok(Some(v)),
-            Some(v) => Err(self.field_err(n, name, format!("expected {len} numbers, found {}", v.len()))),
+            Some(v) => Err(self.field_err(
+                n,
+                name,
+                format!("expected {len} numbers, found {}", v.len()),
+            )),
             None => Ok(None),
         }
     }
@@ -319,11 +378,14 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
                 for a in child.attributes() {
                     match a.name() {
                         "timestep" => {
-                            timestep = a.value().parse::<f64>().map_err(|_| {
-                                ctx.field_err(child, "timestep", "not a number")
-                            })?
+                            timestep = a
+                                .value()
+                                .parse::<f64>()
+                                .map_err(|_| ctx.field_err(child, "timestep", "not a number"))?
                         }
-                        "gravity" if a.value().split_whitespace().collect::<Vec<_>>() == ["0", "0", "-9.81"] => {}
+                        "gravity"
+                            if a.value().split_whitespace().collect::<Vec<_>>()
+                                == ["0", "0", "-9.81"] => {}
                         "integrator" => ctx.notes.push(format!(
                             "integrator {}: rapier integrates semi-implicitly instead",
                             a.value()
@@ -365,13 +427,27 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
         }
     }
     if robot_roots.len() != 1 {
-        return Err(ctx.field_err(worldbody, "body", format!("expected exactly one robot body, found {}", robot_roots.len())));
+        return Err(ctx.field_err(
+            worldbody,
+            "body",
+            format!(
+                "expected exactly one robot body, found {}",
+                robot_roots.len()
+            ),
+        ));
     }
 
     let mut bodies: Vec<BodyDesc> = Vec::new();
     let mut origin = [0.0; 2];
     let mut root_ref = [0.0; 2];
-    let mut stack = vec![(robot_roots[0], None::<usize>, Frame { pos: [0.0, 0.0], angle: 0.0 })];
+    let mut stack = vec![(
+        robot_roots[0],
+        None::<usize>,
+        Frame {
+            pos: [0.0, 0.0],
+            angle: 0.0,
+        },
+    )];
     let mut notes_solver = false;
     while let Some((bnode, parent, parent_frame)) = stack.pop() {
         ctx.check_attrs(bnode, BODY_ATTRS);
@@ -389,7 +465,9 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
             match c.tag_name().name() {
                 "geom" => {
                     ctx.check_attrs(c, GEOM_ATTRS);
-                    let ty = ctx.attr(c, "geom", "type").unwrap_or_else(|| "sphere".into());
+                    let ty = ctx
+                        .attr(c, "geom", "type")
+                        .unwrap_or_else(|| "sphere".into());
                     if ty != "capsule" {
                         let m = format!("geom type `{ty}` (only capsules)");
                         ctx.unsupported(c, m);
@@ -401,12 +479,20 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
                     let radius = size[0];
                     let (from, to) = if let Some(ft) = ctx.vec_n(c, "geom", "fromto", 6)? {
                         if ft[1].abs() > 1e-9 || ft[4].abs() > 1e-9 {
-                            return Err(ctx.field_err(c, "fromto", "y must be 0 in a planar model"));
+                            return Err(ctx.field_err(
+                                c,
+                                "fromto",
+                                "y must be 0 in a planar model",
+                            ));
                         }
                         (frame.apply([ft[0], ft[2]]), frame.apply([ft[3], ft[5]]))
                     } else {
                         let half = *size.get(1).ok_or_else(|| {
-                            ctx.field_err(c, "size", "a capsule without fromto needs `radius half-length`")
+                            ctx.field_err(
+                                c,
+                                "size",
+                                "a capsule without fromto needs `radius half-length`",
+                            )
                         })?;
                         let g = frame.compose(Frame {
                             pos: ctx.pos(c, "geom")?,
@@ -426,13 +512,18 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
                         conaffinity: ctx.num(c, "geom", "conaffinity", 1.0)? as u32,
                     };
                     if let Some(m) = c.attribute("mass") {
-                        let m: f64 = m.parse().map_err(|_| ctx.field_err(c, "mass", "not a number"))?;
+                        let m: f64 = m
+                            .parse()
+                            .map_err(|_| ctx.field_err(c, "mass", "not a number"))?;
                         let (m1, _) = capsule.mass_inertia(1.0);
                         density = m / m1;
                     }
                     if c.attribute("solref").is_some()
                         || c.attribute("solimp").is_some()
-                        || ctx.defaults.get("geom").is_some_and(|d| d.contains_key("solref"))
+                        || ctx
+                            .defaults
+                            .get("geom")
+                            .is_some_and(|d| d.contains_key("solref"))
                     {
                         notes_solver = true;
                     }
@@ -440,7 +531,9 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
                 }
                 "joint" => {
                     ctx.check_attrs(c, JOINT_ATTRS);
-                    let ty = ctx.attr(c, "joint", "type").unwrap_or_else(|| "hinge".into());
+                    let ty = ctx
+                        .attr(c, "joint", "type")
+                        .unwrap_or_else(|| "hinge".into());
                     let axis = ctx
                         .vec_n(c, "joint", "axis", 3)?
                         .unwrap_or_else(|| vec![0.0, 0.0, 1.0]);
@@ -454,8 +547,8 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
                     }
                     let is_y = axis[0].abs() < 1e-9 && axis[2].abs() < 1e-9 && axis[1] != 0.0;
                     if ty == "hinge" && !is_y {
+                        // Listed; kept in the tree so that the walk goes on to report all.
                         ctx.unsupported(c, "hinge axis not along ±y (not planar)");
-                        continue;
                     }
                     if ty == "slide" {
                         let dir = if axis[1].abs() < 1e-9 && axis[2].abs() < 1e-9 {
@@ -483,14 +576,38 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
             }
         }
         if geoms.is_empty() {
-            return Err(ctx.field_err(bnode, "geom", format!("body `{bname}` has no capsule geom")));
+            if ctx.unsupported.is_empty() {
+                return Err(ctx.field_err(
+                    bnode,
+                    "geom",
+                    format!("body `{bname}` has no capsule geom"),
+                ));
+            }
+            // Its geoms are unsupported (already listed): a stand-in keeps the tree walk
+            // going so that every unsupported feature gets reported at once.
+            geoms.push(CapsuleDesc {
+                from: frame.pos,
+                to: frame.pos,
+                radius: 0.01,
+                friction: 1.0,
+                density: 1000.0,
+                contype: 0,
+                conaffinity: 0,
+            });
         }
         let mut joint = None;
         if parent.is_none() {
             // The root: slide x, slide z and a hinge about y.
             let dirs: Vec<usize> = root_dofs.iter().map(|d| d.1).collect();
-            if hinges.len() != 1 || !(dirs.contains(&0) && dirs.contains(&1)) || root_dofs.len() != 2 {
-                return Err(ctx.field_err(bnode, "joint", "the root body needs slide x, slide z and one hinge about y (planar root)"));
+            if hinges.len() != 1
+                || !(dirs.contains(&0) && dirs.contains(&1))
+                || root_dofs.len() != 2
+            {
+                return Err(ctx.field_err(
+                    bnode,
+                    "joint",
+                    "the root body needs slide x, slide z and one hinge about y (planar root)",
+                ));
             }
             origin = frame.pos;
             for (_, dir, r) in &root_dofs {
@@ -501,16 +618,32 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
                 ctx.unsupported(bnode, format!("slide joint on non-root body `{bname}`"));
             }
             if hinges.len() != 1 {
-                return Err(ctx.field_err(bnode, "joint", format!("body `{bname}` needs exactly one hinge, found {}", hinges.len())));
+                if !ctx.unsupported.is_empty() {
+                    break;
+                }
+                return Err(ctx.field_err(
+                    bnode,
+                    "joint",
+                    format!(
+                        "body `{bname}` needs exactly one hinge, found {}",
+                        hinges.len()
+                    ),
+                ));
             }
             let h = hinges[0];
-            let axis = ctx.vec_n(h, "joint", "axis", 3)?.unwrap_or_default();
-            let limited = ctx.attr(h, "joint", "limited").unwrap_or_else(|| "auto".into());
+            let axis = ctx
+                .vec_n(h, "joint", "axis", 3)?
+                .unwrap_or_else(|| vec![0.0, 0.0, 1.0]);
+            let limited = ctx
+                .attr(h, "joint", "limited")
+                .unwrap_or_else(|| "auto".into());
             let range = ctx.vec_n(h, "joint", "range", 2)?;
             let range = match (limited.as_str(), range) {
                 ("false", _) => None,
                 (_, Some(r)) => Some([ctx.angle(r[0]), ctx.angle(r[1])]),
-                ("true", None) => return Err(ctx.field_err(h, "range", "limited joint without range")),
+                ("true", None) => {
+                    return Err(ctx.field_err(h, "range", "limited joint without range"))
+                }
                 (_, None) => None,
             };
             if ctx.attr(h, "joint", "ref").is_some_and(|r| r.trim() != "0") {
@@ -519,7 +652,7 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
             joint = Some(JointDesc {
                 name: h.attribute("name").unwrap_or("joint").to_owned(),
                 anchor: frame.apply(ctx.pos(h, "joint")?),
-                axis_y: axis[1].signum(),
+                axis_y: axis.get(1).copied().unwrap_or(1.0).signum(),
                 range,
                 damping: ctx.num(h, "joint", "damping", 0.0)?,
                 armature: ctx.num(h, "joint", "armature", 0.0)?,
@@ -557,7 +690,8 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
         }
     }
     if notes_solver {
-        ctx.notes.push("geom solref/solimp: rapier's contact softness is set by the ground instead".into());
+        ctx.notes
+            .push("geom solref/solimp: the ground's softness sets the contacts instead".into());
     }
 
     // Motors: gear and ctrl range onto the joints; every hinge must be actuated.
@@ -569,9 +703,13 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
                 continue;
             }
             ctx.check_attrs(m, MOTOR_ATTRS);
-            let jname = m.attribute("joint").ok_or_else(|| ctx.field_err(m, "joint", "missing"))?;
+            let jname = m
+                .attribute("joint")
+                .ok_or_else(|| ctx.field_err(m, "joint", "missing"))?;
             let gear = ctx.num(m, "motor", "gear", 1.0)?;
-            let limited = ctx.attr(m, "motor", "ctrllimited").unwrap_or_else(|| "true".into());
+            let limited = ctx
+                .attr(m, "motor", "ctrllimited")
+                .unwrap_or_else(|| "true".into());
             let range = ctx.vec_n(m, "motor", "ctrlrange", 2)?;
             let ctrl = match (limited.as_str(), range) {
                 ("false", _) => [-1.0, 1.0],
@@ -592,7 +730,10 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
     for b in &bodies {
         if let Some(j) = &b.joint {
             if j.gear == 0.0 {
-                ctx.unsupported(worldbody, format!("hinge `{}` has no motor (passive joints)", j.name));
+                ctx.unsupported(
+                    worldbody,
+                    format!("hinge `{}` has no motor (passive joints)", j.name),
+                );
             }
         }
     }

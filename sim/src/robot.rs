@@ -163,6 +163,14 @@ impl RobotDesc {
         if self.bodies.is_empty() {
             return Err(RobotError::Empty(self.name.clone()));
         }
+        let max = strider_runtime::graph::MAX_NODES;
+        if self.bodies.len() > max {
+            return Err(RobotError::Invalid {
+                robot: self.name.clone(),
+                body: self.bodies[max].name.clone(),
+                what: format!("a robot has at most {max} bodies (the runtime's graph capacity)"),
+            });
+        }
         let bad = |body: &BodyDesc, what: String| RobotError::Invalid {
             robot: self.name.clone(),
             body: body.name.clone(),
@@ -171,23 +179,36 @@ impl RobotDesc {
         for (i, b) in self.bodies.iter().enumerate() {
             match (i, b.parent, &b.joint) {
                 (0, None, None) => {}
-                (0, _, _) => return Err(bad(b, "the root body has neither parent nor joint".into())),
+                (0, _, _) => {
+                    return Err(bad(b, "the root body has neither parent nor joint".into()))
+                }
                 (_, Some(p), Some(_)) if p < i => {}
                 (_, Some(_), Some(_)) => {
                     return Err(bad(b, "its parent must come before it".into()))
                 }
-                _ => return Err(bad(b, "every non-root body needs a parent and a hinge".into())),
+                _ => {
+                    return Err(bad(
+                        b,
+                        "every non-root body needs a parent and a hinge".into(),
+                    ))
+                }
             }
             if b.geoms.is_empty() {
                 return Err(bad(b, "has no geom".into()));
             }
             if !(b.mass_scale.is_finite() && b.mass_scale > 0.0) {
-                return Err(bad(b, format!("mass scale {} must be positive", b.mass_scale)));
+                return Err(bad(
+                    b,
+                    format!("mass scale {} must be positive", b.mass_scale),
+                ));
             }
             for g in &b.geoms {
                 let finite = g.from.iter().chain(&g.to).all(|v| v.is_finite());
-                if !finite || !(g.radius.is_finite() && g.radius > 0.0) {
-                    return Err(bad(b, "geom with a non-finite point or non-positive radius".into()));
+                if !(finite && g.radius.is_finite() && g.radius > 0.0) {
+                    return Err(bad(
+                        b,
+                        "geom with a non-finite point or non-positive radius".into(),
+                    ));
                 }
                 if !(g.density.is_finite() && g.density > 0.0) {
                     return Err(bad(b, format!("density {} must be positive", g.density)));
@@ -214,7 +235,10 @@ impl RobotDesc {
                     if !(lo <= 0.0 && 0.0 <= hi && lo < hi) {
                         return Err(bad(
                             b,
-                            format!("joint `{}` range [{lo}, {hi}] must contain the reset angle 0", j.name),
+                            format!(
+                                "joint `{}` range [{lo}, {hi}] must contain the reset angle 0",
+                                j.name
+                            ),
                         ));
                     }
                 }
@@ -299,11 +323,19 @@ impl RobotDesc {
         let joints = self.num_joints();
         RobotGraph {
             nodes: (0..=joints)
-                .map(|n| if n == 0 { NodeKind::Torso } else { NodeKind::Joint })
+                .map(|n| {
+                    if n == 0 {
+                        NodeKind::Torso
+                    } else {
+                        NodeKind::Joint
+                    }
+                })
                 .collect(),
             edges: self.graph_edges(),
             slots: (0..=joints)
-                .map(|n| node_slots(joints, n).unwrap_or([None; strider_runtime::graph::NODE_OBS_DIM]))
+                .map(|n| {
+                    node_slots(joints, n).unwrap_or([None; strider_runtime::graph::NODE_OBS_DIM])
+                })
                 .collect(),
         }
     }

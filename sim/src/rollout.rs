@@ -117,7 +117,9 @@ pub fn to_csv(rows: &[RolloutRow]) -> String {
         if r.t < 0 {
             s.push_str(&",".repeat(na));
         } else {
-            r.action.iter().for_each(|v| write!(s, ",{v}").unwrap_or(()));
+            r.action
+                .iter()
+                .for_each(|v| write!(s, ",{v}").unwrap_or(()));
         }
         r.obs.iter().for_each(|v| write!(s, ",{v}").unwrap_or(()));
         if r.t < 0 {
@@ -125,7 +127,10 @@ pub fn to_csv(rows: &[RolloutRow]) -> String {
         } else {
             write!(s, ",{},{},{}", r.reward, r.terminated as u8, r.x_velocity).unwrap_or(());
         }
-        r.qpos.iter().chain(&r.qvel).for_each(|v| write!(s, ",{v}").unwrap_or(()));
+        r.qpos
+            .iter()
+            .chain(&r.qvel)
+            .for_each(|v| write!(s, ",{v}").unwrap_or(()));
         writeln!(s, ",{}", r.ncon).unwrap_or(());
     }
     s

@@ -32,7 +32,15 @@ impl SoftConstraint {
             1.0
         };
         // MuJoCo's default power is 2: spare the two `powf` calls then (hot path).
-        let pow = |b: f64, e: f64| if e == 2.0 { b * b } else if e == 1.0 { b } else { b.powf(e) };
+        let pow = |b: f64, e: f64| {
+            if e == 2.0 {
+                b * b
+            } else if e == 1.0 {
+                b
+            } else {
+                b.powf(e)
+            }
+        };
         let y = if x >= 1.0 {
             1.0
         } else if x <= mid {

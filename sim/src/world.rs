@@ -366,8 +366,14 @@ impl World {
         qpos[1] = self.root_ref[1];
         self.reset_snapshot = self.sets.clone();
         self.reset_to(&qpos, &vec![0.0; nq]);
-        self.sets.last_constraint_force.iter_mut().for_each(|f| *f = 0.0);
-        self.sets.last_action_force.iter_mut().for_each(|f| *f = 0.0);
+        self.sets
+            .last_constraint_force
+            .iter_mut()
+            .for_each(|f| *f = 0.0);
+        self.sets
+            .last_action_force
+            .iter_mut()
+            .for_each(|f| *f = 0.0);
         self.reset_snapshot = self.sets.clone();
         self.compute_invweights();
     }
@@ -572,7 +578,11 @@ impl World {
         }
         let h = -0.5 * PHYSICS_DT as f32;
         let mut disp = [0.0f32; MAX_DOFS];
-        for ((d, a), b) in disp.iter_mut().zip(mb.generalized_velocity().iter()).zip(v_before) {
+        for ((d, a), b) in disp
+            .iter_mut()
+            .zip(mb.generalized_velocity().iter())
+            .zip(v_before)
+        {
             *d = h * (a - b);
         }
         mb.apply_displacements(&disp[..n]);
@@ -633,9 +643,8 @@ impl World {
         // change in applied forces since then.
         let mut delta = [0.0f64; MAX_DOFS];
         for i in 0..n {
-            delta[i] = applied[i]
-                - self.sets.last_action_force[i]
-                - self.sets.last_constraint_force[i];
+            delta[i] =
+                applied[i] - self.sets.last_action_force[i] - self.sets.last_constraint_force[i];
         }
         let mut a0 = [0.0f64; MAX_DOFS];
         solve(&delta, &mut a0);
@@ -657,7 +666,9 @@ impl World {
             }
             ground_contacts += 1;
             let surface = self.ground.surface_at(cx);
-            let mu = surface.friction_combine.combine(s.friction, surface.friction);
+            let mu = surface
+                .friction_combine
+                .combine(s.friction, surface.friction);
             let point = [cx, cz - s.radius];
             let com = b.center_of_mass();
             let (dx, dy) = (point[0] - com.x as f64, point[1] - com.y as f64);

@@ -75,7 +75,9 @@ fn measure(threads: usize, envs: usize, steps: usize) -> Result<Measured> {
             let mut action = [0.0f64; 3];
             for _ in 0..rounds {
                 for (slot, rng) in chunk.iter_mut().zip(&mut rngs) {
-                    action.iter_mut().for_each(|a| *a = rng.random_range(-1.0..1.0));
+                    action
+                        .iter_mut()
+                        .for_each(|a| *a = rng.random_range(-1.0..1.0));
                     let out = slot
                         .step(&action)
                         .map_err(|e| anyhow::anyhow!("env {}: {e}", slot.index))?;
@@ -140,7 +142,9 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn bench_sim(a: SimBenchArgs) -> Result<()> {
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     let repeats = a.repeats.max(1);
     let (mut one, mut all, mut ratio, mut mujoco) = (vec![], vec![], vec![], vec![]);
     let mut episodes = 0;
@@ -162,12 +166,19 @@ fn bench_sim(a: SimBenchArgs) -> Result<()> {
                 r + 1,
                 m1.steps_per_s,
                 ma.steps_per_s,
-                mujoco.last().map(|m| format!(", MuJoCo {m:.0}")).unwrap_or_default()
+                mujoco
+                    .last()
+                    .map(|m| format!(", MuJoCo {m:.0}"))
+                    .unwrap_or_default()
             );
         }
     }
     let (one_m, all_m) = (median(one.clone()), median(all.clone()));
-    let mj = if mujoco.is_empty() { None } else { Some(median(mujoco.clone())) };
+    let mj = if mujoco.is_empty() {
+        None
+    } else {
+        Some(median(mujoco.clone()))
+    };
     let anchor = 14_000.0;
     let out = json!({
         "env_steps_per_s_1thread": one_m.round(),

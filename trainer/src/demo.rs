@@ -24,7 +24,10 @@ pub fn run(a: DemoArgs) -> Result<()> {
         robot.total_mass(),
         robot.num_joints()
     );
-    println!("{:<12} {:>8} {:>7} {:>9} {:>10}  ended by", "ground", "friction", "steps", "return", "distance");
+    println!(
+        "{:<12} {:>8} {:>7} {:>9} {:>10}  ended by",
+        "ground", "friction", "steps", "return", "distance"
+    );
     for gname in &pool.file.pool_grounds {
         let Some(ground) = pool.grounds.iter().find(|g| &g.name == gname) else {
             continue;

@@ -146,14 +146,29 @@ fn import_mjcf(file: PathBuf, json: bool) -> Result<()> {
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!("{} ({}): {} bodies, {} hinges, total mass {:.6} kg", r.name, file.display(), r.bodies.len(), r.num_joints(), r.total_mass());
+        println!(
+            "{} ({}): {} bodies, {} hinges, total mass {:.6} kg",
+            r.name,
+            file.display(),
+            r.bodies.len(),
+            r.num_joints(),
+            r.total_mass()
+        );
         for (b, p) in r.bodies.iter().zip(&props) {
             let joint = b
                 .joint
                 .as_ref()
-                .map(|j| format!("hinge {} gear {} damping {} armature {}", j.name, j.gear, j.damping, j.armature))
+                .map(|j| {
+                    format!(
+                        "hinge {} gear {} damping {} armature {}",
+                        j.name, j.gear, j.damping, j.armature
+                    )
+                })
                 .unwrap_or_else(|| "planar root (x, z, pitch)".into());
-            println!("  {:<12} mass {:>9.6} kg  I_y {:>9.6}  {}", b.name, p.mass, p.inertia, joint);
+            println!(
+                "  {:<12} mass {:>9.6} kg  I_y {:>9.6}  {}",
+                b.name, p.mass, p.inertia, joint
+            );
         }
         for n in &imp.notes {
             println!("  note: {n}");
@@ -182,7 +197,10 @@ fn rollout_cmd(
                 .parent()
                 .map(|d| d.join("mjcf/hopper.xml"))
                 .context("locating the shipped hopper.xml")?;
-            (mjcf::import_file(&base)?.robot, GroundDesc::mujoco_default())
+            (
+                mjcf::import_file(&base)?.robot,
+                GroundDesc::mujoco_default(),
+            )
         }
     };
     let acts = match actions {
@@ -271,15 +289,34 @@ fn tasks(pool: Option<PathBuf>, json: bool) -> Result<()> {
     } else {
         println!("robots ({}):", p.family.robots.len());
         for (id, r) in &p.family.robots {
-            println!("  {id:>3} {:<12} total mass {:.3} kg", r.name, r.total_mass());
+            println!(
+                "  {id:>3} {:<12} total mass {:.3} kg",
+                r.name,
+                r.total_mass()
+            );
         }
         println!("grounds ({}):", p.grounds.len());
         for g in &p.grounds {
-            let pool = if p.file.pool_grounds.contains(&g.name) { "pool" } else { "    " };
-            println!("  {:>3} {:<20} {pool} friction {:.2} ({:?}) {}", g.id, g.name, g.surface.friction, g.surface.friction_combine, g.description);
+            let pool = if p.file.pool_grounds.contains(&g.name) {
+                "pool"
+            } else {
+                "    "
+            };
+            println!(
+                "  {:>3} {:<20} {pool} friction {:.2} ({:?}) {}",
+                g.id, g.name, g.surface.friction, g.surface.friction_combine, g.description
+            );
         }
-        println!("train split ({}): {}", p.file.train.len(), p.file.train.join(" "));
-        println!("unseen split ({}): {}", p.file.unseen.len(), p.file.unseen.join(" "));
+        println!(
+            "train split ({}): {}",
+            p.file.train.len(),
+            p.file.train.join(" ")
+        );
+        println!(
+            "unseen split ({}): {}",
+            p.file.unseen.len(),
+            p.file.unseen.join(" ")
+        );
     }
     Ok(())
 }

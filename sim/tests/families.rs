@@ -1,0 +1,166 @@
+//! Robot families, grounds, the default pool and its splits.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use strider_sim::family::{
+    hcp_hopper_sampling, load_grounds, sample_variants, Pool, RobotFamily, RobotFamilyFile,
+};
+
+fn data(p: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("data").join(p)
+}
+
+#[test]
+fn default_pool_has_20_robots_4_grounds_and_disjoint_splits() {
+    let pool = Pool::load_default().expect("default pool");
+    assert_eq!(pool.family.robots.len(), 20);
+    assert_eq!(pool.file.pool_grounds.len(), 4);
+    let names: BTreeSet<_> = pool
+        .family
+        .robots
+        .iter()
+        .map(|(_, r)| r.name.clone())
+        .collect();
+    let ids: BTreeSet<_> = pool.family.robots.iter().map(|(id, _)| *id).collect();
+    assert_eq!(names.len(), 20);
+    assert_eq!(ids, (0..20).collect());
+    let train = pool.split("train").expect("train");
+    let unseen = pool.split("unseen").expect("unseen");
+    assert_eq!(train.len(), 20);
+    assert_eq!(unseen.len(), 20);
+    let tr: BTreeSet<_> = train.iter().map(|t| t.name.clone()).collect();
+    let un: BTreeSet<_> = unseen.iter().map(|t| t.name.clone()).collect();
+    assert!(tr.is_disjoint(&un));
+    // Every robot appears in training; every pool ground is used by both splits.
+    let robots_in_train: BTreeSet<_> = train.iter().map(|t| t.robot_id).collect();
+    assert_eq!(robots_in_train, (0..20).collect());
+    for split in [&train, &unseen] {
+        let grounds: BTreeSet<_> = split.iter().map(|t| t.ground.name.clone()).collect();
+        let pool_grounds: BTreeSet<_> = pool.file.pool_grounds.iter().cloned().collect();
+        assert_eq!(grounds, pool_grounds);
+    }
+    // Friction spans at least 0.3 to 2.0 (effective, on the Hopper's foot).
+    let foot_mu: Vec<f64> = pool
+        .file
+        .pool_grounds
+        .iter()
+        .map(|g| {
+            let s = pool
+                .grounds
+                .iter()
+                .find(|x| &x.name == g)
+                .expect("ground")
+                .surface;
+            s.friction_combine.combine(2.0, s.friction)
+        })
+        .collect();
+    let lo = foot_mu.iter().cloned().fold(f64::INFINITY, f64::min);
+    let hi = foot_mu.iter().cloned().fold(0.0, f64::max);
+    assert!(lo <= 0.3 && hi >= 2.0, "{foot_mu:?}");
+}
+
+#[test]
+fn shipped_family_is_what_its_recorded_seed_generates() {
+    let text = std::fs::read_to_string(data("hopper-family.toml")).expect("family file");
+    let file: RobotFamilyFile = toml::from_str(&text).expect("parses");
+    let sampling = file.sampling.clone().expect("sampling recorded");
+    assert_eq!(sampling, hcp_hopper_sampling(sampling.seed));
+    let regenerated = sample_variants(&sampling, "hopper", file.robots.len());
+    assert_eq!(regenerated, file.robots);
+}
+
+#[test]
+fn variants_follow_their_overrides_and_keep_ground_clearance() {
+    let fam = RobotFamily::load(&data("hopper-family.toml")).expect("family");
+    let base_low = fam.base.lowest_point();
+    for (_, r) in &fam.robots {
+        let v = fam
+            .file
+            .robots
+            .iter()
+            .find(|v| v.name == r.name)
+            .expect("variant");
+        assert!((r.lowest_point() - base_low).abs() < 1e-9, "{}", r.name);
+        for (link, o) in &v.links {
+            let b = r.bodies.iter().find(|b| &b.name == link).expect("link");
+            if let Some(len) = o.length {
+                assert!(
+                    (b.geoms[0].segment_length() - len).abs() < 1e-9,
+                    "{} {link}",
+                    r.name
+                );
+            }
+        }
+        // Joints stay attached: each child's hinge lies on its parent's geometry line.
+        r.validate().expect("valid");
+    }
+    // Robot 0 is the unmodified base: Gymnasium's Hopper-v5.
+    assert_eq!(fam.robots[0].1.bodies, fam.base.bodies);
+    // Sampled lengths stay inside the HCP ranges, masses inside ×[0.5, 1.5].
+    let s = fam.file.sampling.clone().expect("sampling");
+    for v in &fam.file.robots[1..] {
+        for (link, o) in &v.links {
+            let [mean, half] = s.length[link];
+            let len = o.length.expect("length");
+            assert!((mean - half..=mean + half).contains(&len));
+            let m = o.mass_scale.expect("mass");
+            assert!((0.5..=1.5).contains(&m));
+        }
+    }
+}
+
+#[test]
+fn terrain_course_resolves_its_segments() {
+    let grounds = load_grounds(&data("grounds.toml")).expect("grounds");
+    let course = grounds
+        .iter()
+        .find(|g| g.name == "ice-grass-concrete")
+        .expect("course");
+    let ice = grounds
+        .iter()
+        .find(|g| g.name == "ice")
+        .expect("ice")
+        .surface;
+    let grass = grounds
+        .iter()
+        .find(|g| g.name == "grass")
+        .expect("grass")
+        .surface;
+    let concrete = grounds
+        .iter()
+        .find(|g| g.name == "concrete")
+        .expect("concrete")
+        .surface;
+    assert_eq!(*course.surface_at(0.5), ice);
+    assert_eq!(*course.surface_at(2.5), grass);
+    assert_eq!(*course.surface_at(10.0), concrete);
+    assert_eq!(course.segment_index_at(3.0), 1);
+}
+
+#[test]
+fn grounds_change_the_dynamics() {
+    // The same robot and actions on ice and on concrete end differently: friction reaches
+    // the contacts.
+    let pool = Pool::load_default().expect("pool");
+    let run = |task: &str| {
+        let t = pool.task(task).expect("task");
+        let mut env = strider_sim::env::Env::new(&t.robot, &t.ground, Default::default(), 0);
+        env.reset();
+        let mut x = 0.0;
+        for k in 0..120 {
+            let a = [
+                0.8 * (k as f64 * 0.25).sin(),
+                0.8 * (k as f64 * 0.25 + 1.0).sin(),
+                0.5,
+            ];
+            let info = env.step(&a).expect("step");
+            x = info.x_position;
+            if info.end.is_some() {
+                break;
+            }
+        }
+        (env.steps(), x)
+    };
+    assert_ne!(run("hopper-00:ice"), run("hopper-00:concrete"));
+    assert_ne!(run("hopper-00:snow"), run("hopper-00:concrete"));
+}

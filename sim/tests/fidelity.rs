@@ -1,0 +1,180 @@
+//! Fidelity against MuJoCo 4.0.1 + Gymnasium 1.4.0 Hopper-v5 (`tests/data/`).
+
+use std::path::{Path, PathBuf};
+use strider_sim::env::{Env, EnvConfig};
+use strider_sim::ground::GroundDesc;
+use strider_sim::mjcf;
+use strider_sim::rollout::{self, ReferenceActions, RolloutRow};
+
+fn data(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(name)
+}
+
+fn hopper_xml() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("data/mjcf/hopper.xml")
+}
+
+/// A reference CSV: per step (t ≥ 0) the qpos, qvel, reward, terminated and ncon columns.
+struct Reference {
+    qpos: Vec<Vec<f64>>,
+    qvel: Vec<Vec<f64>>,
+    reward: Vec<f64>,
+    terminated: Vec<bool>,
+    ncon: Vec<usize>,
+}
+
+fn load_reference(name: &str) -> Reference {
+    let text = std::fs::read_to_string(data(name)).expect("reference CSV");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let col = |n: &str| header.iter().position(|h| *h == n).expect("column");
+    let mut r = Reference {
+        qpos: vec![],
+        qvel: vec![],
+        reward: vec![],
+        terminated: vec![],
+        ncon: vec![],
+    };
+    for line in lines {
+        let f: Vec<&str> = line.split(',').collect();
+        if f[0] == "-1" {
+            continue;
+        }
+        let num = |i: usize| f[i].parse::<f64>().expect("number");
+        r.qpos
+            .push((0..6).map(|k| num(col(&format!("qpos{k}")))).collect());
+        r.qvel
+            .push((0..6).map(|k| num(col(&format!("qvel{k}")))).collect());
+        r.reward.push(num(col("reward")));
+        r.terminated.push(num(col("terminated")) != 0.0);
+        r.ncon.push(num(col("ncon")) as usize);
+    }
+    r
+}
+
+fn ours(actions: ReferenceActions) -> Vec<RolloutRow> {
+    let robot = mjcf::import_file(&hopper_xml()).expect("hopper.xml").robot;
+    let mut env = Env::new(
+        &robot,
+        &GroundDesc::mujoco_default(),
+        EnvConfig::default(),
+        0,
+    );
+    let rows = rollout::run(&mut env, actions, actions.reference_steps());
+    rows.into_iter().filter(|r| r.t >= 0).collect()
+}
+
+fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+fn first(v: impl IntoIterator<Item = bool>) -> Option<usize> {
+    v.into_iter().position(|x| x)
+}
+
+#[test]
+fn masses_match_mujoco_compiled_model() {
+    // From hopper_params.txt (MuJoCo's compiled body masses).
+    let want = [3.665191429, 4.057890511, 2.781356696, 5.31557477];
+    let robot = mjcf::import_file(&hopper_xml()).expect("import").robot;
+    let got: Vec<f64> = robot.mass_props().iter().map(|m| m.mass).collect();
+    for (g, w) in got.iter().zip(want) {
+        assert!((g - w).abs() / w < 1e-6, "mass {g} vs MuJoCo {w}");
+    }
+    let inertia = [0.06924594, 0.09329876, 0.07230254, 0.10352308];
+    for (m, w) in robot.mass_props().iter().zip(inertia) {
+        assert!(
+            (m.inertia - w).abs() / w < 1e-5,
+            "inertia {} vs {w}",
+            m.inertia
+        );
+    }
+}
+
+#[test]
+fn sine_rollout_matches_mujoco_until_contact_and_terminates_with_it() {
+    let reference = load_reference("hopper_ref_traj.csv");
+    let rows = ours(ReferenceActions::Sine);
+    let contact_ref = first(reference.ncon.iter().map(|&n| n > 0)).expect("contact");
+    let contact_ours = first(rows.iter().map(|r| r.ncon > 0)).expect("contact");
+    assert_eq!(contact_ref, 7);
+    assert_eq!(contact_ours, contact_ref, "first contact step");
+    for (t, row) in rows.iter().enumerate().take(contact_ref) {
+        let dq = max_abs_diff(&row.qpos, &reference.qpos[t]);
+        let dv = max_abs_diff(&row.qvel, &reference.qvel[t]);
+        assert!(dq < 1e-3, "step {t}: qpos differs by {dq}");
+        // Velocities: MuJoCo's own Euler integrator differs from its RK4 by 2.5e-2 here.
+        assert!(dv < 5e-3, "step {t}: qvel differs by {dv}");
+    }
+    let term_ref = first(reference.terminated.iter().copied()).expect("terminates");
+    let term_ours = first(rows.iter().map(|r| r.terminated)).expect("terminates");
+    assert_eq!(term_ref, 41);
+    assert!(
+        term_ours.abs_diff(term_ref) <= 2,
+        "termination at {term_ours}, MuJoCo {term_ref}"
+    );
+    let ret_ref: f64 = reference.reward[..=term_ref].iter().sum();
+    let ret_ours: f64 = rows[..=term_ours].iter().map(|r| r.reward).sum();
+    assert!(
+        (ret_ours - ret_ref).abs() / ret_ref < 0.05,
+        "return {ret_ours} vs {ret_ref}"
+    );
+}
+
+#[test]
+fn passive_drop_lands_on_the_foot_stands_and_topples_in_time() {
+    let reference = load_reference("hopper_passive_drop.csv");
+    let rows = ours(ReferenceActions::Zero);
+    let contact_ref = first(reference.ncon.iter().map(|&n| n > 0)).expect("contact");
+    let contact_ours = first(rows.iter().map(|r| r.ncon > 0)).expect("contact");
+    assert_eq!(contact_ref, 11);
+    assert_eq!(contact_ours, contact_ref);
+    // Free fall until contact matches closely.
+    for (t, row) in rows.iter().enumerate().take(contact_ref) {
+        let dq = max_abs_diff(&row.qpos, &reference.qpos[t]);
+        assert!(dq < 1e-4, "step {t}: qpos differs by {dq}");
+    }
+    // Lands on the foot: only the foot's two end spheres touch, and it stands (torso high,
+    // nearly upright) for the next 50 steps.
+    assert_eq!(rows[contact_ours].ncon, 2);
+    for r in &rows[contact_ours..contact_ours + 50] {
+        assert!(
+            r.qpos[1] > 1.15 && r.qpos[2].abs() < 0.05,
+            "not standing: {:?}",
+            r.qpos
+        );
+    }
+    // Topples: terminates through the pitch, within 25 % of MuJoCo's step.
+    let term_ref = first(reference.terminated.iter().copied()).expect("terminates");
+    assert_eq!(term_ref, 140);
+    let term_ours = first(rows.iter().map(|r| r.terminated)).expect("terminates");
+    assert!(
+        (105..=175).contains(&term_ours),
+        "terminated at {term_ours}, MuJoCo at {term_ref}"
+    );
+    let r = &rows[term_ours];
+    assert!(
+        r.qpos[2].abs() >= 0.2 && r.qpos[1] > 0.7,
+        "toppled: {:?}",
+        r.qpos
+    );
+    assert_eq!(
+        r.qpos[2].signum(),
+        reference.qpos[term_ref][2].signum(),
+        "same direction"
+    );
+}
+
+#[test]
+fn csv_has_the_reference_columns() {
+    let rows = ours(ReferenceActions::Zero);
+    let csv = rollout::to_csv(&rows);
+    let ours_header = csv.lines().next().expect("header").to_owned();
+    let text = std::fs::read_to_string(data("hopper_passive_drop.csv")).expect("reference");
+    assert_eq!(ours_header, text.lines().next().expect("header"));
+}
