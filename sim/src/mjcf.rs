@@ -603,6 +603,9 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
                 || !(dirs.contains(&0) && dirs.contains(&1))
                 || root_dofs.len() != 2
             {
+                if !ctx.unsupported.is_empty() {
+                    break;
+                }
                 return Err(ctx.field_err(
                     bnode,
                     "joint",

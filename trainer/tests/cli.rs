@@ -1,0 +1,204 @@
+//! The `strider` command line, run as a user would.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn strider(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_strider"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .expect("runs")
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn import_mjcf_json_gives_mujoco_masses() {
+    let o = strider(&["sim", "import-mjcf", "sim/data/mjcf/hopper.xml", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    // MuJoCo 4.0.1's compiled masses (sim/tests/data/hopper_params.txt).
+    let want = [3.665191429, 4.057890511, 2.781356696, 5.31557477];
+    let bodies = v["bodies"].as_array().expect("bodies");
+    assert_eq!(bodies.len(), 4);
+    for (b, w) in bodies.iter().zip(want) {
+        let m = b["mass"].as_f64().expect("mass");
+        assert!((m - w).abs() / w < 0.01, "{m} vs {w}");
+    }
+    assert!((v["total_mass"].as_f64().expect("total") - 15.82001341).abs() < 1e-3);
+    for f in ["walker2d_v5.xml", "half_cheetah.xml"] {
+        let o = strider(&[
+            "sim",
+            "import-mjcf",
+            &format!("sim/data/mjcf/{f}"),
+            "--json",
+        ]);
+        assert!(o.status.success(), "{f}: {}", stderr(&o));
+    }
+}
+
+#[test]
+fn rollout_writes_the_reference_csv_layout() {
+    let out = std::env::temp_dir().join(format!("strider-cli-rollout-{}.csv", std::process::id()));
+    let o = strider(&[
+        "sim",
+        "rollout",
+        "--actions",
+        "sine",
+        "--csv",
+        out.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = std::fs::read_to_string(&out).expect("csv written");
+    let reference =
+        std::fs::read_to_string(root().join("sim/tests/data/hopper_ref_traj.csv")).expect("ref");
+    assert_eq!(
+        text.lines().next(),
+        reference.lines().next(),
+        "same columns"
+    );
+    assert_eq!(text.lines().count(), 302, "header + reset row + 300 steps");
+    assert!(
+        stderr(&o).contains("first termination step Some(41)"),
+        "{}",
+        stderr(&o)
+    );
+    let o = strider(&[
+        "sim",
+        "rollout",
+        "--actions",
+        "zero",
+        "--csv",
+        out.to_str().expect("utf8"),
+        "--task",
+        "hopper-03:snow",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let _ = std::fs::remove_file(out);
+}
+
+#[test]
+fn tasks_json_lists_the_splits() {
+    let o = strider(&["sim", "tasks", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    assert_eq!(v["robots"].as_array().expect("robots").len(), 20);
+    assert_eq!(v["train"].as_array().expect("train").len(), 20);
+    assert_eq!(v["unseen"].as_array().expect("unseen").len(), 20);
+}
+
+#[test]
+fn bad_input_exits_non_zero_with_a_clear_message() {
+    let o = strider(&["sim", "import-mjcf", "/nonexistent/robot.xml"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("/nonexistent/robot.xml") && stderr(&o).contains("cannot read"),
+        "{}",
+        stderr(&o)
+    );
+    let o = strider(&[
+        "sim",
+        "rollout",
+        "--csv",
+        "/tmp/x.csv",
+        "--task",
+        "hopper-00:lava",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("unknown ground `lava`"),
+        "{}",
+        stderr(&o)
+    );
+    let o = strider(&["sim", "rollout", "--actions", "jump", "--csv", "/tmp/x.csv"]);
+    assert_eq!(o.status.code(), Some(2), "usage error");
+    let bad = std::env::temp_dir().join(format!("strider-cli-bad-{}.xml", std::process::id()));
+    std::fs::write(&bad, "<mujoco><worldbody><body name=\"a\"><geom type=\"box\" size=\"1 1 1\"/></body></worldbody></mujoco>").expect("write");
+    let o = strider(&["sim", "import-mjcf", bad.to_str().expect("utf8")]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("unsupported MJCF features") && stderr(&o).contains("box"),
+        "{}",
+        stderr(&o)
+    );
+    let _ = std::fs::remove_file(bad);
+}
+
+#[test]
+fn demo_runs_an_episode_on_each_ground() {
+    let o = strider(&["demo"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = stdout(&o);
+    for g in ["ice", "snow", "grass", "concrete"] {
+        assert!(s.lines().any(|l| l.starts_with(g)), "{g} missing:\n{s}");
+    }
+}
+
+#[test]
+fn bench_sim_json_has_the_documented_keys() {
+    let o = strider(&[
+        "bench",
+        "sim",
+        "--json",
+        "--steps",
+        "800",
+        "--repeats",
+        "1",
+        "--no-mujoco",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    for k in [
+        "env_steps_per_s_1thread",
+        "env_steps_per_s_all",
+        "scaling_all_vs_1thread",
+        "ratio_1thread_vs_mujoco",
+    ] {
+        assert!(v[k].as_f64().is_some_and(|x| x > 0.0), "{k}: {}", v[k]);
+    }
+}
+
+#[test]
+fn sample_robots_regenerates_the_shipped_family() {
+    let dir = std::env::temp_dir().join(format!("strider-cli-family-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("mjcf")).expect("dir");
+    std::fs::copy(
+        root().join("sim/data/mjcf/hopper.xml"),
+        dir.join("mjcf/hopper.xml"),
+    )
+    .expect("copy");
+    let out = dir.join("hopper-family.toml");
+    let o = strider(&[
+        "sim",
+        "sample-robots",
+        "--count",
+        "20",
+        "--seed",
+        "2026",
+        "--out",
+        out.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let body = |t: String| {
+        t.lines()
+            .filter(|l| !l.starts_with('#'))
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    let ours = body(std::fs::read_to_string(&out).expect("written"));
+    let shipped =
+        body(std::fs::read_to_string(root().join("sim/data/hopper-family.toml")).expect("shipped"));
+    assert_eq!(ours, shipped);
+    let _ = std::fs::remove_dir_all(dir);
+}
