@@ -1,10 +1,23 @@
 //! strider's `no_std` runtime: what runs on the robot's controller.
 //!
-//! This crate is the single source of truth for the formats and layouts that the trainer,
-//! the simulator and the firmware share. So far it holds:
-//! - [`graph`]: the robot graph and the per-node observation layout.
+//! This crate is the single source of truth for what the trainer, the simulator and the
+//! firmware share, and it allocates nothing:
+//! - [`graph`]: the robot graph and the per-node observation layout;
+//! - [`blob`]: the policy blob (format in `runtime/FORMAT.md`): encoder and in-place decoder;
+//! - [`model`]: the forward pass of GNN-embedding and the MLP baselines.
 #![no_std]
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
+)]
 
+pub mod blob;
 pub mod graph;
+pub mod model;

@@ -1,0 +1,879 @@
+//! The policy blob: a compact, versioned, checksummed image of a frozen policy that is read
+//! in place (from flash). The byte layout is specified in `runtime/FORMAT.md`.
+//!
+//! Who validates what: [`Policy::from_bytes`] checks everything — magic, version, declared
+//! length, CRC-32, the manifest, capacities, every tensor's shape, bounds, alignment and
+//! finiteness — and afterwards the forward pass indexes only what was checked. Nothing here
+//! panics on any input; the encoder writes into a caller-supplied buffer and reports a short
+//! one as an error.
+
+use crate::graph::{MAX_EDGES, MAX_NODES, NODE_OBS_DIM};
+use serde::{Deserialize, Serialize};
+
+/// The four magic bytes that start every blob.
+pub const MAGIC: [u8; 4] = *b"STRD";
+/// The format version this runtime reads and writes.
+pub const FORMAT_VERSION: u16 = 1;
+/// Size of the fixed header.
+pub const HEADER_LEN: usize = 24;
+/// Alignment of every tensor (bytes, relative to the blob start).
+pub const TENSOR_ALIGN: usize = 16;
+
+/// Widest hidden layer.
+pub const MAX_HIDDEN: usize = 128;
+/// Most message-passing rounds.
+pub const MAX_ROUNDS: usize = 4;
+/// Widest embedding.
+pub const MAX_EMBED: usize = 32;
+/// Most robots in an embedding table.
+pub const MAX_ROBOTS: usize = 64;
+/// Most grounds in an embedding table.
+pub const MAX_GROUNDS: usize = 16;
+/// Most hidden layers of a head or MLP.
+pub const MAX_LAYERS: usize = 4;
+/// Longest flat observation (torso + 15 hinges).
+pub const MAX_OBS: usize = 2 * (MAX_NODES - 1) + 5;
+/// Most actions (one per hinge).
+pub const MAX_ACTIONS: usize = MAX_NODES - 1;
+/// Most tensors in a blob.
+pub const MAX_TENSORS: usize = 32;
+/// Widest layer input: an MLP over the observation and both embeddings, or a GNN head over
+/// two node features and both embeddings.
+pub const MAX_INPUT: usize = {
+    let a = MAX_OBS + 2 * MAX_EMBED;
+    let b = 2 * MAX_HIDDEN + 2 * MAX_EMBED;
+    if a > b {
+        a
+    } else {
+        b
+    }
+};
+
+const CRC: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+
+/// The CRC-32 (ISO-HDLC, as zlib's `crc32`) of `bytes`.
+pub fn crc32(bytes: &[u8]) -> u32 {
+    CRC.checksum(bytes)
+}
+
+/// Which network the blob holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ModelKind {
+    /// The paper's GNN-embedding policy.
+    GnnEmbedding,
+    /// A plain MLP on the flat observation (the PPO baseline).
+    Mlp,
+    /// An MLP on the observation and the robot embedding (HCP-I style).
+    MlpRobotEmbedding,
+    /// An MLP on the observation and both embeddings (the paper's "w/o GNN").
+    MlpEmbedding,
+}
+
+impl ModelKind {
+    /// Whether the input carries the robot embedding.
+    pub fn uses_robot(self) -> bool {
+        !matches!(self, ModelKind::Mlp)
+    }
+    /// Whether the input carries the ground embedding.
+    pub fn uses_env(self) -> bool {
+        matches!(self, ModelKind::GnnEmbedding | ModelKind::MlpEmbedding)
+    }
+}
+
+/// Hidden-layer activation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Activation {
+    /// `tanh` (libm's `tanhf`, identical on every platform).
+    Tanh,
+}
+
+/// A named entry of an embedding table: row `id` of the table.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Named<'a> {
+    /// Stable id (the table row).
+    pub id: u16,
+    /// Name (e.g. `hopper-03`, `snow`).
+    pub name: &'a str,
+}
+
+/// What a tensor is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Role {
+    /// Observation normaliser mean, `[obs_dim]`.
+    ObsMean,
+    /// Observation normaliser variance, `[obs_dim]`.
+    ObsVar,
+    /// Robot embedding table, `[robots][robot_embed]`.
+    RobotEmbedding,
+    /// Ground embedding table, `[grounds][env_embed]`.
+    EnvEmbedding,
+    /// GNN round `t` feature update weight, `[hidden][2·in_t]` (blocked, see FORMAT.md).
+    RoundWeight(u8),
+    /// GNN round `t` bias, `[hidden]`.
+    RoundBias(u8),
+    /// Head / MLP layer `l` weight, `[out][in]` (blocked).
+    LayerWeight(u8),
+    /// Head / MLP layer `l` bias, `[out]`.
+    LayerBias(u8),
+    /// Lower action limit, `[action_dim]`.
+    ActionLow,
+    /// Upper action limit, `[action_dim]`.
+    ActionHigh,
+}
+
+/// Where a tensor sits and its logical shape.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TensorRef {
+    /// What it is.
+    pub role: Role,
+    /// Byte offset from the blob start (a multiple of [`TENSOR_ALIGN`]).
+    pub offset: u32,
+    /// Logical rows (outputs for weights; 1 for vectors).
+    pub rows: u16,
+    /// Logical columns (inputs for weights; length for vectors).
+    pub cols: u16,
+}
+
+impl TensorRef {
+    /// Number of f32 stored: weights are padded to whole 4-output blocks.
+    pub fn stored_len(&self) -> usize {
+        if is_weight(self.role) {
+            (self.rows as usize).div_ceil(4) * 4 * self.cols as usize
+        } else {
+            self.rows as usize * self.cols as usize
+        }
+    }
+}
+
+fn is_weight(r: Role) -> bool {
+    matches!(r, Role::RoundWeight(_) | Role::LayerWeight(_))
+}
+
+/// The robot graph as stored: node kinds (0 torso, 1 joint), edges as node pairs, and each
+/// node's observation slots (flat index, or 255 for a zero slot).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct GraphSpec<'a> {
+    /// One byte per node: 0 torso, 1 joint.
+    pub kinds: &'a [u8],
+    /// Edges, two node indices each.
+    pub edges: &'a [u8],
+    /// `NODE_OBS_DIM` bytes per node: the flat observation index of each slot, 255 = zero.
+    pub slots: &'a [u8],
+}
+
+/// The architecture: everything needed to run the network except the tensors.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Architecture {
+    /// The network.
+    pub model: ModelKind,
+    /// Hidden activation.
+    pub activation: Activation,
+    /// Flat observation length.
+    pub obs_dim: u16,
+    /// Action length (one per hinge).
+    pub action_dim: u16,
+    /// GNN feature width `H` (0 for MLPs).
+    pub hidden: u16,
+    /// GNN rounds `T` (0 for MLPs).
+    pub rounds: u8,
+    /// Robot embedding width (0 if unused).
+    pub robot_embed: u16,
+    /// Ground embedding width (0 if unused).
+    pub env_embed: u16,
+    /// Hidden layer widths of the head (GNN) or of the MLP; the output layer is implied.
+    pub layers: heapless::Vec<u16, MAX_LAYERS>,
+}
+
+/// Everything in a blob besides the tensor bytes. Serialized with postcard.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest<'a> {
+    /// The network.
+    pub arch: Architecture,
+    /// The robot graph.
+    #[serde(borrow)]
+    pub graph: GraphSpec<'a>,
+    /// Robots of the embedding table.
+    #[serde(borrow)]
+    pub robots: heapless::Vec<Named<'a>, MAX_ROBOTS>,
+    /// Grounds of the embedding table.
+    #[serde(borrow)]
+    pub grounds: heapless::Vec<Named<'a>, MAX_GROUNDS>,
+    /// Observation normaliser clip (after standardising).
+    pub obs_clip: f32,
+    /// Observation normaliser epsilon: `(o − mean) / sqrt(var + eps)`.
+    pub obs_eps: f32,
+    /// Control period in microseconds.
+    pub control_period_us: u32,
+    /// Free text (training run, date).
+    pub note: &'a str,
+    /// The tensors.
+    pub tensors: heapless::Vec<TensorRef, MAX_TENSORS>,
+}
+
+/// Why a blob was rejected. Every variant says what to check.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BlobError {
+    /// Shorter than a header and a CRC.
+    Truncated {
+        /// Bytes available.
+        len: usize,
+        /// Bytes needed at least.
+        need: usize,
+    },
+    /// Does not start with `STRD`.
+    BadMagic,
+    /// A format version this runtime does not read.
+    UnsupportedVersion {
+        /// Version found.
+        found: u16,
+    },
+    /// The header's total length disagrees with the bytes given.
+    LengthMismatch {
+        /// Declared.
+        declared: usize,
+        /// Given.
+        actual: usize,
+    },
+    /// The CRC does not match: corrupt or cut short.
+    CrcMismatch {
+        /// CRC stored in the blob.
+        stored: u32,
+        /// CRC computed over the bytes.
+        computed: u32,
+    },
+    /// The header's section offsets are inconsistent.
+    BadLayout,
+    /// The manifest does not decode.
+    Manifest,
+    /// A capacity of this runtime is exceeded.
+    Capacity {
+        /// What.
+        what: &'static str,
+        /// Found.
+        value: usize,
+        /// This runtime's maximum.
+        max: usize,
+    },
+    /// The architecture is inconsistent (e.g. a GNN without rounds).
+    Architecture {
+        /// What is wrong.
+        what: &'static str,
+    },
+    /// A tensor required by the architecture is missing.
+    MissingTensor {
+        /// Its role.
+        role: Role,
+    },
+    /// A tensor has the wrong shape.
+    Shape {
+        /// Its role.
+        role: Role,
+        /// Expected `(rows, cols)`.
+        expected: (u16, u16),
+        /// Found.
+        found: (u16, u16),
+    },
+    /// A tensor is not aligned or lies outside the data section.
+    OutOfBounds {
+        /// Its role.
+        role: Role,
+    },
+    /// A tensor holds NaN or ±∞.
+    NonFinite {
+        /// Its role.
+        role: Role,
+        /// Index of the first bad value.
+        index: usize,
+    },
+}
+
+impl core::fmt::Display for BlobError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            BlobError::Truncated { len, need } => write!(f, "blob truncated: {len} bytes, at least {need} needed — the file was cut short"),
+            BlobError::BadMagic => write!(f, "not a strider policy blob (bad magic, expected \"STRD\")"),
+            BlobError::UnsupportedVersion { found } => write!(f, "blob format version {found}; this runtime reads version {FORMAT_VERSION}"),
+            BlobError::LengthMismatch { declared, actual } => write!(f, "blob declares {declared} bytes but {actual} were given — the file was cut short or has trailing data"),
+            BlobError::CrcMismatch { stored, computed } => write!(f, "blob CRC mismatch: stored 0x{stored:08x}, computed 0x{computed:08x} — the file is corrupt"),
+            BlobError::BadLayout => write!(f, "blob header offsets are inconsistent"),
+            BlobError::Manifest => write!(f, "blob manifest does not decode"),
+            BlobError::Capacity { what, value, max } => write!(f, "blob needs {value} {what}, this runtime supports at most {max}"),
+            BlobError::Architecture { what } => write!(f, "blob architecture is inconsistent: {what}"),
+            BlobError::MissingTensor { role } => write!(f, "blob lacks tensor {role:?}"),
+            BlobError::Shape { role, expected, found } => write!(f, "tensor {role:?} has shape {found:?}, the architecture needs {expected:?}"),
+            BlobError::OutOfBounds { role } => write!(f, "tensor {role:?} is misaligned or outside the data section"),
+            BlobError::NonFinite { role, index } => write!(f, "tensor {role:?} holds a non-finite value at index {index}"),
+        }
+    }
+}
+
+fn le_u16(b: &[u8], at: usize) -> u16 {
+    b.get(at..at + 2)
+        .and_then(|s| <[u8; 2]>::try_from(s).ok())
+        .map_or(0, u16::from_le_bytes)
+}
+
+fn le_u32(b: &[u8], at: usize) -> u32 {
+    b.get(at..at + 4)
+        .and_then(|s| <[u8; 4]>::try_from(s).ok())
+        .map_or(0, u32::from_le_bytes)
+}
+
+/// A tensor's f32 values, read little-endian from the blob in place.
+#[derive(Clone, Copy, Debug)]
+pub struct Tensor<'a> {
+    bytes: &'a [u8],
+}
+
+impl Tensor<'static> {
+    /// A tensor with no values.
+    pub const EMPTY: Tensor<'static> = Tensor { bytes: &[] };
+}
+
+impl<'a> Tensor<'a> {
+    /// Number of stored values.
+    pub fn len(&self) -> usize {
+        self.bytes.len() / 4
+    }
+    /// Whether it stores nothing.
+    pub fn is_empty(&self) -> bool {
+        self.bytes.is_empty()
+    }
+    /// Value `i` (0.0 past the end — never reached after validation).
+    #[inline]
+    pub fn get(&self, i: usize) -> f32 {
+        self.bytes
+            .get(4 * i..4 * i + 4)
+            .and_then(|s| <[u8; 4]>::try_from(s).ok())
+            .map_or(0.0, f32::from_le_bytes)
+    }
+    /// The raw little-endian bytes.
+    pub fn bytes(&self) -> &'a [u8] {
+        self.bytes
+    }
+}
+
+/// The tensors an architecture needs, with their logical shapes, in canonical order
+/// (the order of the data section).
+pub fn required_tensors(
+    arch: &Architecture,
+    robots: usize,
+    grounds: usize,
+) -> heapless::Vec<(Role, u16, u16), MAX_TENSORS> {
+    let mut v: heapless::Vec<(Role, u16, u16), MAX_TENSORS> = heapless::Vec::new();
+    let mut push = |r, rows, cols| {
+        let _ = v.push((r, rows, cols));
+    };
+    push(Role::ObsMean, 1, arch.obs_dim);
+    push(Role::ObsVar, 1, arch.obs_dim);
+    if arch.model.uses_robot() {
+        push(Role::RobotEmbedding, robots as u16, arch.robot_embed);
+    }
+    if arch.model.uses_env() {
+        push(Role::EnvEmbedding, grounds as u16, arch.env_embed);
+    }
+    let (mut width, outputs) = match arch.model {
+        ModelKind::GnnEmbedding => {
+            let mut d = NODE_OBS_DIM as u16;
+            for t in 0..arch.rounds {
+                push(Role::RoundWeight(t), arch.hidden, 2 * d);
+                push(Role::RoundBias(t), 1, arch.hidden);
+                d = arch.hidden;
+            }
+            (2 * arch.hidden + arch.robot_embed + arch.env_embed, 1)
+        }
+        m => {
+            let mut w = arch.obs_dim;
+            if m.uses_robot() {
+                w += arch.robot_embed;
+            }
+            if m.uses_env() {
+                w += arch.env_embed;
+            }
+            (w, arch.action_dim)
+        }
+    };
+    let n = arch.layers.len();
+    for (l, &h) in arch.layers.iter().enumerate() {
+        push(Role::LayerWeight(l as u8), h, width);
+        push(Role::LayerBias(l as u8), 1, h);
+        width = h;
+    }
+    push(Role::LayerWeight(n as u8), outputs, width);
+    push(Role::LayerBias(n as u8), 1, outputs);
+    push(Role::ActionLow, 1, arch.action_dim);
+    push(Role::ActionHigh, 1, arch.action_dim);
+    v
+}
+
+/// Checks an architecture and its graph against this runtime's capacities.
+pub fn check_architecture(arch: &Architecture, graph: &GraphSpec<'_>) -> Result<(), BlobError> {
+    let cap = |what, value: usize, max: usize| {
+        if value > max {
+            Err(BlobError::Capacity { what, value, max })
+        } else {
+            Ok(())
+        }
+    };
+    cap("observation values", arch.obs_dim as usize, MAX_OBS)?;
+    cap("actions", arch.action_dim as usize, MAX_ACTIONS)?;
+    cap("hidden units", arch.hidden as usize, MAX_HIDDEN)?;
+    cap("rounds", arch.rounds as usize, MAX_ROUNDS)?;
+    cap(
+        "robot embedding values",
+        arch.robot_embed as usize,
+        MAX_EMBED,
+    )?;
+    cap(
+        "ground embedding values",
+        arch.env_embed as usize,
+        MAX_EMBED,
+    )?;
+    for &h in &arch.layers {
+        cap("layer units", h as usize, MAX_HIDDEN)?;
+        if h == 0 {
+            return Err(BlobError::Architecture {
+                what: "a layer has no units",
+            });
+        }
+    }
+    if arch.action_dim == 0 || arch.obs_dim == 0 {
+        return Err(BlobError::Architecture {
+            what: "no observation or no action",
+        });
+    }
+    if arch.model.uses_robot() && arch.robot_embed == 0 {
+        return Err(BlobError::Architecture {
+            what: "the model needs a robot embedding",
+        });
+    }
+    if arch.model.uses_env() && arch.env_embed == 0 {
+        return Err(BlobError::Architecture {
+            what: "the model needs a ground embedding",
+        });
+    }
+    let nodes = graph.kinds.len();
+    cap("graph nodes", nodes, MAX_NODES)?;
+    cap("graph edges", graph.edges.len() / 2, MAX_EDGES)?;
+    if graph.edges.len() % 2 != 0 || graph.slots.len() != nodes * NODE_OBS_DIM {
+        return Err(BlobError::Architecture {
+            what: "graph tables have the wrong lengths",
+        });
+    }
+    if graph.edges.iter().any(|&n| n as usize >= nodes) {
+        return Err(BlobError::Architecture {
+            what: "an edge names a node that does not exist",
+        });
+    }
+    if graph
+        .slots
+        .iter()
+        .any(|&s| s != 255 && s as usize >= arch.obs_dim as usize)
+    {
+        return Err(BlobError::Architecture {
+            what: "an observation slot is out of range",
+        });
+    }
+    if arch.model == ModelKind::GnnEmbedding {
+        if arch.rounds == 0 || arch.hidden == 0 {
+            return Err(BlobError::Architecture {
+                what: "a GNN needs rounds and hidden units",
+            });
+        }
+        if graph.kinds.first() != Some(&0) || graph.kinds.iter().skip(1).any(|&k| k != 1) {
+            return Err(BlobError::Architecture {
+                what: "node 0 must be the torso and the others joints",
+            });
+        }
+        if nodes != arch.action_dim as usize + 1 {
+            return Err(BlobError::Architecture {
+                what: "a GNN needs one joint node per action",
+            });
+        }
+    }
+    Ok(())
+}
+
+/// A validated blob: the manifest and the tensors, borrowed from the bytes.
+#[derive(Clone, Debug)]
+pub struct Policy<'a> {
+    /// The manifest.
+    pub manifest: Manifest<'a>,
+    bytes: &'a [u8],
+    crc: u32,
+}
+
+impl<'a> Policy<'a> {
+    /// Validates `bytes` completely (see the module doc) and borrows them.
+    pub fn from_bytes(bytes: &'a [u8]) -> Result<Policy<'a>, BlobError> {
+        let need = HEADER_LEN + 4;
+        if bytes.len() < need {
+            return Err(BlobError::Truncated {
+                len: bytes.len(),
+                need,
+            });
+        }
+        if bytes.get(0..4) != Some(&MAGIC[..]) {
+            return Err(BlobError::BadMagic);
+        }
+        let version = le_u16(bytes, 4);
+        if version != FORMAT_VERSION {
+            return Err(BlobError::UnsupportedVersion { found: version });
+        }
+        let manifest_len = le_u32(bytes, 8) as usize;
+        let data_offset = le_u32(bytes, 12) as usize;
+        let total = le_u32(bytes, 16) as usize;
+        if total != bytes.len() {
+            return Err(BlobError::LengthMismatch {
+                declared: total,
+                actual: bytes.len(),
+            });
+        }
+        let body = bytes.get(..total - 4).ok_or(BlobError::BadLayout)?;
+        let stored = le_u32(bytes, total - 4);
+        let computed = crc32(body);
+        if stored != computed {
+            return Err(BlobError::CrcMismatch { stored, computed });
+        }
+        let manifest_end = HEADER_LEN
+            .checked_add(manifest_len)
+            .ok_or(BlobError::BadLayout)?;
+        if manifest_end > data_offset || data_offset > total - 4 || data_offset % TENSOR_ALIGN != 0
+        {
+            return Err(BlobError::BadLayout);
+        }
+        let mbytes = bytes
+            .get(HEADER_LEN..manifest_end)
+            .ok_or(BlobError::BadLayout)?;
+        let manifest: Manifest<'a> =
+            postcard::from_bytes(mbytes).map_err(|_| BlobError::Manifest)?;
+        let arch = &manifest.arch;
+        check_architecture(arch, &manifest.graph)?;
+        for (list, what, max) in [
+            (manifest.robots.len(), "robots", MAX_ROBOTS),
+            (manifest.grounds.len(), "grounds", MAX_GROUNDS),
+        ] {
+            if list == 0
+                && ((what == "robots" && arch.model.uses_robot())
+                    || (what == "grounds" && arch.model.uses_env()))
+            {
+                return Err(BlobError::Architecture {
+                    what: "an embedding table has no entries",
+                });
+            }
+            if list > max {
+                return Err(BlobError::Capacity {
+                    what,
+                    value: list,
+                    max,
+                });
+            }
+        }
+        for (i, r) in manifest.robots.iter().enumerate() {
+            if r.id as usize != i {
+                return Err(BlobError::Architecture {
+                    what: "robot ids must be 0, 1, … in order",
+                });
+            }
+        }
+        for (i, g) in manifest.grounds.iter().enumerate() {
+            if g.id as usize != i {
+                return Err(BlobError::Architecture {
+                    what: "ground ids must be 0, 1, … in order",
+                });
+            }
+        }
+        if !(manifest.obs_clip > 0.0
+            && manifest.obs_eps >= 0.0
+            && manifest.obs_clip.is_finite()
+            && manifest.obs_eps.is_finite())
+        {
+            return Err(BlobError::Architecture {
+                what: "observation clip must be > 0 and eps ≥ 0",
+            });
+        }
+        if manifest.control_period_us == 0 {
+            return Err(BlobError::Architecture {
+                what: "the control period is zero",
+            });
+        }
+        let policy = Policy {
+            manifest,
+            bytes,
+            crc: stored,
+        };
+        let required = required_tensors(
+            &policy.manifest.arch,
+            policy.manifest.robots.len(),
+            policy.manifest.grounds.len(),
+        );
+        if required.len() != policy.manifest.tensors.len() {
+            return Err(BlobError::Architecture {
+                what: "the tensor table does not match the architecture",
+            });
+        }
+        for (role, rows, cols) in required {
+            let t = policy
+                .tensor_ref(role)
+                .ok_or(BlobError::MissingTensor { role })?;
+            if (t.rows, t.cols) != (rows, cols) {
+                return Err(BlobError::Shape {
+                    role,
+                    expected: (rows, cols),
+                    found: (t.rows, t.cols),
+                });
+            }
+            let start = t.offset as usize;
+            let end = start
+                .checked_add(4 * t.stored_len())
+                .ok_or(BlobError::OutOfBounds { role })?;
+            if start % TENSOR_ALIGN != 0 || start < data_offset || end > total - 4 {
+                return Err(BlobError::OutOfBounds { role });
+            }
+            let tensor = policy.tensor(role).ok_or(BlobError::OutOfBounds { role })?;
+            if let Some(index) = (0..tensor.len()).find(|&i| !tensor.get(i).is_finite()) {
+                return Err(BlobError::NonFinite { role, index });
+            }
+        }
+        // Variances must be non-negative for the normaliser's square root.
+        if let Some(var) = policy.tensor(Role::ObsVar) {
+            if let Some(index) = (0..var.len()).find(|&i| var.get(i) < 0.0) {
+                return Err(BlobError::NonFinite {
+                    role: Role::ObsVar,
+                    index,
+                });
+            }
+        }
+        Ok(policy)
+    }
+
+    fn tensor_ref(&self, role: Role) -> Option<&TensorRef> {
+        self.manifest.tensors.iter().find(|t| t.role == role)
+    }
+
+    /// The tensor with this role.
+    pub fn tensor(&self, role: Role) -> Option<Tensor<'a>> {
+        let t = self.tensor_ref(role)?;
+        let start = t.offset as usize;
+        let bytes = self.bytes.get(start..start + 4 * t.stored_len())?;
+        Some(Tensor { bytes })
+    }
+
+    /// The blob's CRC-32.
+    pub fn crc(&self) -> u32 {
+        self.crc
+    }
+
+    /// Total blob size in bytes (what it takes in flash).
+    pub fn size(&self) -> usize {
+        self.bytes.len()
+    }
+
+    /// Bytes of tensor data.
+    pub fn tensor_bytes(&self) -> usize {
+        self.manifest
+            .tensors
+            .iter()
+            .map(|t| 4 * t.stored_len())
+            .sum()
+    }
+
+    /// Row of a robot by name.
+    pub fn robot_id(&self, name: &str) -> Option<u16> {
+        self.manifest
+            .robots
+            .iter()
+            .find(|r| r.name == name)
+            .map(|r| r.id)
+    }
+
+    /// Row of a ground by name.
+    pub fn ground_id(&self, name: &str) -> Option<u16> {
+        self.manifest
+            .grounds
+            .iter()
+            .find(|g| g.name == name)
+            .map(|g| g.id)
+    }
+}
+
+/// Why encoding failed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EncodeError {
+    /// The output buffer is too small; `need` bytes are required.
+    BufferTooSmall {
+        /// Bytes needed.
+        need: usize,
+    },
+    /// A tensor value list has the wrong length for its role.
+    TensorLength {
+        /// Role.
+        role: Role,
+        /// Expected logical length.
+        expected: usize,
+        /// Given.
+        found: usize,
+    },
+    /// The architecture or manifest is invalid (the decoder would reject it).
+    Invalid(BlobError),
+    /// The manifest does not fit the postcard scratch area.
+    Manifest,
+}
+
+impl core::fmt::Display for EncodeError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            EncodeError::BufferTooSmall { need } => {
+                write!(f, "output buffer too small: {need} bytes needed")
+            }
+            EncodeError::TensorLength {
+                role,
+                expected,
+                found,
+            } => write!(
+                f,
+                "tensor {role:?}: {found} values given, {expected} expected"
+            ),
+            EncodeError::Invalid(e) => write!(f, "invalid policy: {e}"),
+            EncodeError::Manifest => write!(f, "manifest too large"),
+        }
+    }
+}
+
+/// The size of the blob [`encode`] would write for this manifest (its tensor table is
+/// ignored and recomputed).
+pub fn encoded_len(manifest: &Manifest<'_>) -> Result<usize, EncodeError> {
+    let mut scratch = [0u8; 4096];
+    let (m, _) = layout(manifest, &mut scratch)?;
+    Ok(m)
+}
+
+fn align(x: usize) -> usize {
+    x.div_ceil(TENSOR_ALIGN) * TENSOR_ALIGN
+}
+
+/// Computes the tensor table and serialises the manifest into `scratch`; returns the total
+/// blob length and the manifest length.
+fn layout(manifest: &Manifest<'_>, scratch: &mut [u8]) -> Result<(usize, usize), EncodeError> {
+    let mut m = manifest.clone();
+    check_architecture(&m.arch, &m.graph).map_err(EncodeError::Invalid)?;
+    let req = required_tensors(&m.arch, m.robots.len(), m.grounds.len());
+    // The manifest size depends on the offsets (varints), so iterate to a fixed point.
+    let mut data_offset = align(HEADER_LEN + 256);
+    for _ in 0..8 {
+        m.tensors.clear();
+        let mut at = data_offset;
+        for &(role, rows, cols) in &req {
+            let t = TensorRef {
+                role,
+                offset: at as u32,
+                rows,
+                cols,
+            };
+            at = align(at + 4 * t.stored_len());
+            let _ = m.tensors.push(t);
+        }
+        let used = postcard::to_slice(&m, scratch)
+            .map_err(|_| EncodeError::Manifest)?
+            .len();
+        let want = align(HEADER_LEN + used);
+        if want == data_offset {
+            return Ok((at + 4, used));
+        }
+        data_offset = want;
+    }
+    Err(EncodeError::Manifest)
+}
+
+/// Writes a blob into `out` and returns its length. `values[i]` are the logical values of
+/// the i-th tensor of [`required_tensors`] (weights row-major `[out][in]`; they are blocked
+/// here). The manifest's tensor table is ignored and recomputed.
+pub fn encode(
+    manifest: &Manifest<'_>,
+    values: &[&[f32]],
+    out: &mut [u8],
+) -> Result<usize, EncodeError> {
+    let mut m = manifest.clone();
+    let req = required_tensors(&m.arch, m.robots.len(), m.grounds.len());
+    if values.len() != req.len() {
+        return Err(EncodeError::Invalid(BlobError::Architecture {
+            what: "one value list per required tensor",
+        }));
+    }
+    for (&(role, rows, cols), v) in req.iter().zip(values) {
+        let expected = rows as usize * cols as usize;
+        if v.len() != expected {
+            return Err(EncodeError::TensorLength {
+                role,
+                expected,
+                found: v.len(),
+            });
+        }
+        if let Some(index) = v.iter().position(|x| !x.is_finite()) {
+            return Err(EncodeError::Invalid(BlobError::NonFinite { role, index }));
+        }
+    }
+    let mut scratch = [0u8; 4096];
+    let (total, _) = layout(&m, &mut scratch)?;
+    if out.len() < total {
+        return Err(EncodeError::BufferTooSmall { need: total });
+    }
+    // Recompute the final table into `m`, then serialise into the output.
+    {
+        let (_, mlen) = layout(&m, &mut scratch)?;
+        let data_offset = align(HEADER_LEN + mlen);
+        m.tensors.clear();
+        let mut at = data_offset;
+        for &(role, rows, cols) in &req {
+            let t = TensorRef {
+                role,
+                offset: at as u32,
+                rows,
+                cols,
+            };
+            at = align(at + 4 * t.stored_len());
+            let _ = m.tensors.push(t);
+        }
+    }
+    let Some(out) = out.get_mut(..total) else {
+        return Err(EncodeError::BufferTooSmall { need: total });
+    };
+    out.fill(0);
+    let mlen = match out.get_mut(HEADER_LEN..) {
+        Some(rest) => postcard::to_slice(&m, rest)
+            .map_err(|_| EncodeError::Manifest)?
+            .len(),
+        None => return Err(EncodeError::BufferTooSmall { need: total }),
+    };
+    let data_offset = align(HEADER_LEN + mlen);
+    let mut put_bytes = |at: usize, b: &[u8]| {
+        if let Some(s) = out.get_mut(at..at + b.len()) {
+            s.copy_from_slice(b);
+        }
+    };
+    put_bytes(0, &MAGIC);
+    put_bytes(4, &FORMAT_VERSION.to_le_bytes());
+    put_bytes(8, &(mlen as u32).to_le_bytes());
+    put_bytes(12, &(data_offset as u32).to_le_bytes());
+    put_bytes(16, &(total as u32).to_le_bytes());
+    for (t, v) in m.tensors.iter().zip(values) {
+        let base = t.offset as usize;
+        if is_weight(t.role) {
+            let (rows, cols) = (t.rows as usize, t.cols as usize);
+            for (i, &x) in v.iter().enumerate().take(rows * cols) {
+                let (r, c) = (i / cols, i % cols);
+                let at = base + 4 * ((r / 4 * cols + c) * 4 + r % 4);
+                put_bytes(at, &x.to_le_bytes());
+            }
+        } else {
+            for (i, &x) in v.iter().enumerate() {
+                put_bytes(base + 4 * i, &x.to_le_bytes());
+            }
+        }
+    }
+    let crc = crc32(out.get(..total - 4).unwrap_or(&[]));
+    if let Some(s) = out.get_mut(total - 4..total) {
+        s.copy_from_slice(&crc.to_le_bytes());
+    }
+    Ok(total)
+}

@@ -1,0 +1,261 @@
+//! Blob round trips, every malformed case, and the forward pass against an independent f64
+//! reference on random policies of several shapes.
+
+mod common;
+
+use common::{random_policy, GROUND_NAMES, ROBOT_NAMES};
+use rand::{Rng, SeedableRng};
+use strider_runtime::blob::{crc32, BlobError, ModelKind, Policy, Role, HEADER_LEN};
+use strider_runtime::model::{forward, macs, Workspace};
+
+fn shapes() -> Vec<(ModelKind, usize, u16, u8, Vec<u16>, u16, bool)> {
+    vec![
+        (ModelKind::GnnEmbedding, 3, 64, 3, vec![64], 16, false),
+        (ModelKind::GnnEmbedding, 3, 32, 2, vec![32], 8, false),
+        (ModelKind::GnnEmbedding, 6, 16, 1, vec![16, 8], 4, true),
+        (ModelKind::GnnEmbedding, 1, 8, 4, vec![], 2, false),
+        (ModelKind::Mlp, 3, 0, 0, vec![64, 64], 0, false),
+        (
+            ModelKind::MlpRobotEmbedding,
+            3,
+            0,
+            0,
+            vec![64, 64],
+            16,
+            false,
+        ),
+        (ModelKind::MlpEmbedding, 5, 0, 0, vec![32], 8, false),
+    ]
+}
+
+#[test]
+fn forward_matches_the_f64_reference_on_random_blobs() {
+    let mut ws = Workspace::new();
+    for (i, (kind, joints, hidden, rounds, layers, embed, tree)) in shapes().into_iter().enumerate()
+    {
+        for seed in 0..4u64 {
+            let r = random_policy(
+                kind,
+                joints,
+                hidden,
+                rounds,
+                &layers,
+                embed,
+                tree,
+                100 * i as u64 + seed,
+            );
+            let p = Policy::from_bytes(&r.blob).expect("valid");
+            let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+            for _ in 0..8 {
+                let obs: Vec<f32> = (0..r.arch.obs_dim)
+                    .map(|_| rng.random_range(-3.0..3.0))
+                    .collect();
+                let (robot, ground) = (
+                    rng.random_range(0..ROBOT_NAMES.len()),
+                    rng.random_range(0..GROUND_NAMES.len()),
+                );
+                let mut act = [0.0f32; 16];
+                let n = forward(&p, &mut ws, &obs, robot as u16, ground as u16, &mut act)
+                    .expect("forward");
+                assert_eq!(n, joints);
+                let want = r.reference(&obs, robot, ground);
+                for k in 0..n {
+                    let d = (act[k] as f64 - want[k]).abs();
+                    assert!(
+                        d < 1e-5,
+                        "{kind:?} seed {seed} action {k}: {} vs {} (Δ {d})",
+                        act[k],
+                        want[k]
+                    );
+                }
+            }
+            assert!(macs(&p) > 0);
+        }
+    }
+}
+
+#[test]
+fn forward_is_deterministic_and_embeddings_matter() {
+    let r = random_policy(ModelKind::GnnEmbedding, 3, 32, 2, &[32], 8, false, 7);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    let obs = [
+        1.2f32, 0.01, -0.2, -0.3, 0.1, 0.5, -0.1, 0.2, 1.0, -2.0, 0.3,
+    ];
+    let mut ws = Workspace::new();
+    let run = |ws: &mut Workspace, robot, ground| {
+        let mut a = [0.0f32; 3];
+        forward(&p, ws, &obs, robot, ground, &mut a).expect("forward");
+        a.map(f32::to_bits)
+    };
+    let a = run(&mut ws, 1, 2);
+    assert_eq!(
+        a,
+        run(&mut Workspace::new(), 1, 2),
+        "same bits from a fresh workspace"
+    );
+    assert_ne!(a, run(&mut ws, 0, 2), "robot embedding changes the action");
+    assert_ne!(a, run(&mut ws, 1, 0), "ground embedding changes the action");
+}
+
+#[test]
+fn forward_rejects_bad_calls() {
+    use strider_runtime::model::ForwardError;
+    let r = random_policy(ModelKind::GnnEmbedding, 3, 8, 1, &[8], 4, false, 1);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    let mut ws = Workspace::new();
+    let mut a = [0.0f32; 3];
+    let obs = [0.0f32; 11];
+    assert_eq!(
+        forward(&p, &mut ws, &obs[..10], 0, 0, &mut a),
+        Err(ForwardError::ObsLength { got: 10, want: 11 })
+    );
+    assert_eq!(
+        forward(&p, &mut ws, &obs, 9, 0, &mut a),
+        Err(ForwardError::UnknownRobot(9))
+    );
+    assert_eq!(
+        forward(&p, &mut ws, &obs, 0, 3, &mut a),
+        Err(ForwardError::UnknownGround(3))
+    );
+    assert_eq!(
+        forward(&p, &mut ws, &obs, 0, 0, &mut a[..2]),
+        Err(ForwardError::ActionBuffer { got: 2, want: 3 })
+    );
+    let mut bad = obs;
+    bad[4] = f32::NAN;
+    assert_eq!(
+        forward(&p, &mut ws, &bad, 0, 0, &mut a),
+        Err(ForwardError::NonFiniteObservation { index: 4 })
+    );
+}
+
+#[test]
+fn round_trip_keeps_manifest_and_tensors() {
+    let r = random_policy(ModelKind::GnnEmbedding, 3, 64, 3, &[64], 16, false, 3);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    assert_eq!(p.manifest.arch, r.arch);
+    assert_eq!(p.robot_id("r3"), Some(3));
+    assert_eq!(p.ground_id("snow"), Some(1));
+    assert_eq!(p.size(), r.blob.len());
+    assert_eq!(p.manifest.control_period_us, 8000);
+    for (role, rows, _cols, values) in &r.tensors {
+        let t = p.tensor(*role).expect("tensor");
+        if matches!(role, Role::RoundWeight(_) | Role::LayerWeight(_)) {
+            assert_eq!(
+                t.len(),
+                (*rows as usize).div_ceil(4) * 4 * values.len() / *rows as usize
+            );
+        } else {
+            let got: Vec<f32> = (0..t.len()).map(|i| t.get(i)).collect();
+            assert_eq!(&got, values);
+        }
+    }
+    // Tensors are 16-byte aligned in the blob.
+    for t in &p.manifest.tensors {
+        assert_eq!(t.offset % 16, 0);
+    }
+}
+
+fn fix_crc(b: &mut [u8]) {
+    let n = b.len();
+    let c = crc32(&b[..n - 4]);
+    b[n - 4..].copy_from_slice(&c.to_le_bytes());
+}
+
+#[test]
+fn every_malformed_case_has_its_own_error() {
+    let r = random_policy(ModelKind::GnnEmbedding, 3, 8, 1, &[8], 4, false, 5);
+    let good = r.blob.clone();
+    assert!(matches!(
+        Policy::from_bytes(&good[..10]),
+        Err(BlobError::Truncated { .. })
+    ));
+    assert!(matches!(
+        Policy::from_bytes(&good[..good.len() - 1]),
+        Err(BlobError::LengthMismatch { .. })
+    ));
+    let mut b = good.clone();
+    b[0] = b'X';
+    assert_eq!(Policy::from_bytes(&b).err(), Some(BlobError::BadMagic));
+    let mut b = good.clone();
+    b[4] = 9;
+    assert_eq!(
+        Policy::from_bytes(&b).err(),
+        Some(BlobError::UnsupportedVersion { found: 9 })
+    );
+    let mut b = good.clone();
+    let last = b.len() - 10;
+    b[last] ^= 0x40;
+    assert!(matches!(
+        Policy::from_bytes(&b),
+        Err(BlobError::CrcMismatch { .. })
+    ));
+    // NaN weight, with a valid CRC: rejected by the finiteness check.
+    let mut b = good.clone();
+    let p = Policy::from_bytes(&good).expect("valid");
+    let at = p
+        .manifest
+        .tensors
+        .iter()
+        .find(|t| t.role == Role::LayerWeight(0))
+        .expect("w")
+        .offset as usize;
+    b[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    fix_crc(&mut b);
+    assert!(matches!(
+        Policy::from_bytes(&b),
+        Err(BlobError::NonFinite {
+            role: Role::LayerWeight(0),
+            index: 0
+        })
+    ));
+    // Garbage manifest with a valid CRC.
+    let mut b = good.clone();
+    for x in &mut b[HEADER_LEN..HEADER_LEN + 6] {
+        *x = 0xff;
+    }
+    fix_crc(&mut b);
+    assert!(matches!(
+        Policy::from_bytes(&b),
+        Err(BlobError::Manifest)
+            | Err(BlobError::Architecture { .. })
+            | Err(BlobError::Capacity { .. })
+    ));
+    // Capacity: a hidden width beyond the runtime's.
+    let big = std::panic::catch_unwind(|| {
+        random_policy(ModelKind::GnnEmbedding, 3, 200, 1, &[8], 4, false, 1)
+    });
+    assert!(
+        big.is_err(),
+        "the encoder refuses capacities the decoder would refuse"
+    );
+}
+
+#[test]
+fn shape_mismatch_is_its_own_error() {
+    use strider_runtime::blob::{encode, encoded_len, required_tensors, Manifest};
+    let r = random_policy(ModelKind::Mlp, 3, 0, 0, &[16], 0, false, 2);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    // Re-encode with a manifest whose layer is wider than its tensors: the encoder refuses.
+    let mut m: Manifest = p.manifest.clone();
+    m.arch.layers[0] = 17;
+    let values: Vec<&[f32]> = r.tensors.iter().map(|t| t.3.as_slice()).collect();
+    let mut out = vec![0u8; encoded_len(&m).expect("len")];
+    assert!(encode(&m, &values, &mut out).is_err());
+    assert_eq!(required_tensors(&m.arch, 5, 3).len(), values.len());
+}
+
+#[test]
+fn flipping_any_single_byte_is_rejected() {
+    let r = random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 11);
+    for i in 0..r.blob.len() {
+        for bit in [0x01u8, 0x80] {
+            let mut b = r.blob.clone();
+            b[i] ^= bit;
+            assert!(
+                Policy::from_bytes(&b).is_err(),
+                "flip of byte {i} (mask {bit:#x}) accepted"
+            );
+        }
+    }
+}
