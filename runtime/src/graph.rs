@@ -16,6 +16,10 @@
 /// Values per node.
 pub const NODE_OBS_DIM: usize = 5;
 
+/// Velocities in the flat observation are clipped to ±this (Gymnasium Hopper-v5's
+/// `observation` clips `qvel` to ±10).
+pub const VELOCITY_CLIP: f32 = 10.0;
+
 /// Most nodes a graph may have (torso + 15 hinges).
 pub const MAX_NODES: usize = 16;
 
@@ -34,6 +38,35 @@ pub enum NodeKind {
 /// The length of the flat observation of a robot with `joints` hinges.
 pub const fn flat_obs_len(joints: usize) -> usize {
     2 * joints + 5
+}
+
+/// Assembles the flat observation `[z, pitch, q…, vx, vz, ω, q̇…]` from sensor values, with
+/// velocities clipped to ±[`VELOCITY_CLIP`]; returns its length, or `None` if `out` is too
+/// short or `angles` and `velocities` differ in length.
+pub fn assemble_observation(
+    base: [f32; 5],
+    angles: &[f32],
+    velocities: &[f32],
+    out: &mut [f32],
+) -> Option<usize> {
+    let j = angles.len();
+    if velocities.len() != j {
+        return None;
+    }
+    let n = flat_obs_len(j);
+    let out = out.get_mut(..n)?;
+    let clip = |v: f32| v.clamp(-VELOCITY_CLIP, VELOCITY_CLIP);
+    let [z, pitch, vx, vz, w] = base;
+    *out.get_mut(0)? = z;
+    *out.get_mut(1)? = pitch;
+    out.get_mut(2..2 + j)?.copy_from_slice(angles);
+    *out.get_mut(2 + j)? = clip(vx);
+    *out.get_mut(3 + j)? = clip(vz);
+    *out.get_mut(4 + j)? = clip(w);
+    for (o, v) in out.get_mut(5 + j..)?.iter_mut().zip(velocities) {
+        *o = clip(*v);
+    }
+    Some(n)
 }
 
 /// Which flat-observation index fills each slot of `node` (`None` = the slot is zero),

@@ -4,7 +4,9 @@
 //! firmware share, and it allocates nothing:
 //! - [`graph`]: the robot graph and the per-node observation layout;
 //! - [`blob`]: the policy blob (format in `runtime/FORMAT.md`): encoder and in-place decoder;
-//! - [`model`]: the forward pass of GNN-embedding and the MLP baselines.
+//! - [`model`]: the forward pass of GNN-embedding and the MLP baselines;
+//! - [`protocol`]: the bus messages, as CAN frames and as serial frames (`runtime/PROTOCOL.md`);
+//! - [`controller`]: the sans-IO control loop with its fault handling.
 #![no_std]
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
@@ -19,5 +21,7 @@
 )]
 
 pub mod blob;
+pub mod controller;
 pub mod graph;
 pub mod model;
+pub mod protocol;

@@ -1,0 +1,427 @@
+//! The controller: a sans-IO state machine fed messages and timestamps from outside (after
+//! smoltcp's interface), which runs the policy at the blob's fixed control period.
+//!
+//! `on_message(msg, now)` records sensors and task selection; `poll(now)` runs any control
+//! tick that is due and hands out the messages to send, one per call. Time is microseconds
+//! from any origin, passed in — never read inside. At each tick, with a selected task and a
+//! complete, fresh and plausible sensor set, the controller assembles the observation
+//! ([`crate::graph::assemble_observation`]), runs [`crate::model::forward`] and emits one
+//! command per joint. Otherwise it enters its safe state: zero effort (or damping against the
+//! last valid joint velocity, if configured) and a status frame with the reason; it recovers
+//! on the first good tick. Ticks that were missed entirely are counted as overruns and
+//! skipped (as ros2_control does), never run late in a burst.
+
+use crate::blob::{Policy, MAX_ACTIONS, MAX_OBS};
+use crate::graph::assemble_observation;
+use crate::model::{forward, Workspace};
+use crate::protocol::{FaultCode, Message, NodeState};
+
+/// Tunables of the controller.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ControllerConfig {
+    /// A sensor value older than this (µs) is stale. Default: 1.5 control periods (as
+    /// CANopen's SYNC timeout).
+    pub sensor_timeout_us: u64,
+    /// Safe-state damping: effort = −damping × joint velocity (clamped to ±1); 0 = zero torque.
+    pub safe_damping: f32,
+    /// |joint angle| above this (rad) is implausible.
+    pub max_angle: f32,
+    /// |velocity| above this (rad/s or m/s) is implausible.
+    pub max_velocity: f32,
+    /// |torso height| above this (m) is implausible.
+    pub max_height: f32,
+    /// Heartbeat period (µs); 0 = no heartbeats.
+    pub heartbeat_us: u64,
+    /// This node's id in heartbeats.
+    pub node_id: u8,
+}
+
+impl ControllerConfig {
+    /// Defaults for a control period of `period_us`.
+    pub fn for_period(period_us: u32) -> Self {
+        ControllerConfig {
+            sensor_timeout_us: (period_us as u64 * 3).div_ceil(2),
+            safe_damping: 0.0,
+            max_angle: 10.0,
+            max_velocity: 100.0,
+            max_height: 10.0,
+            heartbeat_us: 100_000,
+            node_id: 1,
+        }
+    }
+}
+
+/// Counters, for status reports and tests.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Counters {
+    /// Control ticks run.
+    pub ticks: u32,
+    /// Ticks missed entirely (skipped).
+    pub overruns: u32,
+    /// Ticks that found a stale sensor.
+    pub stale: u32,
+    /// Frames the caller reported as rejected (bad CRC, unknown id, …).
+    pub rejected_frames: u32,
+    /// Messages accepted.
+    pub messages: u32,
+    /// Faults raised (entries into the safe state).
+    pub faults: u32,
+    /// Ticks that ran the policy.
+    pub policy_ticks: u32,
+}
+
+/// Sensor sources, as `detail` of a status frame: joints are `0..16`, the base frames follow.
+pub mod source {
+    /// Base pose (z, pitch).
+    pub const BASE_POSE: u16 = 0x100;
+    /// Base velocity (vx, vz).
+    pub const BASE_VELOCITY: u16 = 0x101;
+    /// Base pitch rate.
+    pub const BASE_RATE: u16 = 0x102;
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Reading<const N: usize> {
+    values: [f32; N],
+    at: Option<u64>,
+}
+
+impl<const N: usize> Reading<N> {
+    const NONE: Self = Reading {
+        values: [0.0; N],
+        at: None,
+    };
+}
+
+/// The controller (see the module doc). Holds the policy's workspace: tens of kB, so keep
+/// it in a `static` on a microcontroller.
+pub struct Controller<'a> {
+    policy: Policy<'a>,
+    ws: Workspace,
+    config: ControllerConfig,
+    period: u64,
+    joints: usize,
+    task: Option<(u16, u16)>,
+    joint: [Reading<2>; MAX_ACTIONS],
+    pose: Reading<2>,
+    velocity: Reading<2>,
+    rate: Reading<1>,
+    next_tick: u64,
+    next_heartbeat: u64,
+    state: NodeState,
+    fault: (FaultCode, u16),
+    cycle: u16,
+    heartbeat_counter: u8,
+    counters: Counters,
+    outbox: heapless::Deque<Message, 40>,
+    last_effort: [f32; MAX_ACTIONS],
+}
+
+impl<'a> Controller<'a> {
+    /// A controller for `policy`, whose first tick is due at `now`.
+    pub fn new(policy: Policy<'a>, config: ControllerConfig, now: u64) -> Self {
+        let period = policy.manifest.control_period_us as u64;
+        let joints = policy.manifest.arch.action_dim as usize;
+        Controller {
+            policy,
+            ws: Workspace::new(),
+            config,
+            period,
+            joints,
+            task: None,
+            joint: [Reading::NONE; MAX_ACTIONS],
+            pose: Reading::NONE,
+            velocity: Reading::NONE,
+            rate: Reading::NONE,
+            next_tick: now,
+            next_heartbeat: now,
+            state: NodeState::Ready,
+            fault: (FaultCode::None, 0),
+            cycle: 0,
+            heartbeat_counter: 0,
+            counters: Counters::default(),
+            outbox: heapless::Deque::new(),
+            last_effort: [0.0; MAX_ACTIONS],
+        }
+    }
+
+    /// The policy.
+    pub fn policy(&self) -> &Policy<'a> {
+        &self.policy
+    }
+
+    /// The control period, µs.
+    pub fn period_us(&self) -> u64 {
+        self.period
+    }
+
+    /// Current state.
+    pub fn state(&self) -> NodeState {
+        self.state
+    }
+
+    /// Current fault and its detail.
+    pub fn fault(&self) -> (FaultCode, u16) {
+        self.fault
+    }
+
+    /// The counters.
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// The selected task, if any.
+    pub fn task(&self) -> Option<(u16, u16)> {
+        self.task
+    }
+
+    /// When `poll` next has work (a tick or a heartbeat), µs.
+    pub fn poll_at(&self) -> u64 {
+        if !self.outbox.is_empty() {
+            return 0;
+        }
+        if self.config.heartbeat_us > 0 {
+            self.next_tick.min(self.next_heartbeat)
+        } else {
+            self.next_tick
+        }
+    }
+
+    /// Counts a frame that failed to decode (the caller's decoder saw it).
+    pub fn on_rejected_frame(&mut self) {
+        self.counters.rejected_frames = self.counters.rejected_frames.wrapping_add(1);
+    }
+
+    /// Records a message received at `now`. Messages the controller sends (commands,
+    /// status) or does not use (other nodes' heartbeats, SYNC) are ignored.
+    pub fn on_message(&mut self, msg: Message, now: u64) {
+        self.counters.messages = self.counters.messages.wrapping_add(1);
+        match msg {
+            Message::TaskSelect { robot, ground } => self.task = Some((robot, ground)),
+            Message::JointSensor {
+                joint,
+                angle,
+                velocity,
+            } => {
+                if let Some(r) = self.joint.get_mut(joint as usize) {
+                    *r = Reading {
+                        values: [angle, velocity],
+                        at: Some(now),
+                    };
+                }
+            }
+            Message::BasePose { z, pitch } => {
+                self.pose = Reading {
+                    values: [z, pitch],
+                    at: Some(now),
+                }
+            }
+            Message::BaseVelocity { vx, vz } => {
+                self.velocity = Reading {
+                    values: [vx, vz],
+                    at: Some(now),
+                }
+            }
+            Message::BaseRate { pitch_rate } => {
+                self.rate = Reading {
+                    values: [pitch_rate],
+                    at: Some(now),
+                }
+            }
+            Message::Sync { .. }
+            | Message::Command { .. }
+            | Message::Heartbeat { .. }
+            | Message::Status { .. } => {}
+        }
+    }
+
+    /// Runs what is due at `now` and returns the next message to send, if any. Call until
+    /// it returns `None`.
+    pub fn poll(&mut self, now: u64) -> Option<Message> {
+        if let Some(m) = self.outbox.pop_front() {
+            return Some(m);
+        }
+        if now >= self.next_tick {
+            // Skip ticks missed entirely: run only the latest due one.
+            let late = (now - self.next_tick) / self.period;
+            if late > 0 {
+                self.counters.overruns = self.counters.overruns.wrapping_add(late as u32);
+                self.next_tick += late * self.period;
+            }
+            self.tick(now);
+            self.next_tick += self.period;
+        }
+        if self.config.heartbeat_us > 0 && now >= self.next_heartbeat {
+            self.heartbeat_counter = self.heartbeat_counter.wrapping_add(1);
+            let _ = self.outbox.push_back(Message::Heartbeat {
+                node: self.config.node_id,
+                state: self.state,
+                counter: self.heartbeat_counter,
+            });
+            while self.next_heartbeat <= now {
+                self.next_heartbeat += self.config.heartbeat_us;
+            }
+        }
+        self.outbox.pop_front()
+    }
+
+    fn check(&self, now: u64) -> Result<(), (FaultCode, u16)> {
+        let Some((robot, ground)) = self.task else {
+            return Err((FaultCode::NoTask, 0));
+        };
+        let m = &self.policy.manifest;
+        if (m.arch.model.uses_robot() && robot as usize >= m.robots.len())
+            || (m.arch.model.uses_env() && ground as usize >= m.grounds.len())
+        {
+            return Err((FaultCode::UnknownTask, 0));
+        }
+        let fresh = |at: Option<u64>| {
+            at.is_some_and(|t| now.saturating_sub(t) <= self.config.sensor_timeout_us)
+        };
+        let sources = self
+            .joint
+            .iter()
+            .take(self.joints)
+            .enumerate()
+            .map(|(k, r)| (k as u16, r.at, &r.values[..], self.config.max_angle))
+            .chain([
+                (
+                    source::BASE_POSE,
+                    self.pose.at,
+                    &self.pose.values[..],
+                    self.config.max_height,
+                ),
+                (
+                    source::BASE_VELOCITY,
+                    self.velocity.at,
+                    &self.velocity.values[..],
+                    self.config.max_velocity,
+                ),
+                (
+                    source::BASE_RATE,
+                    self.rate.at,
+                    &self.rate.values[..],
+                    self.config.max_velocity,
+                ),
+            ]);
+        for (src, at, values, limit) in sources {
+            if !fresh(at) {
+                return Err((FaultCode::SensorTimeout, src));
+            }
+            if values.iter().any(|v| !v.is_finite()) {
+                return Err((FaultCode::SensorNonFinite, src));
+            }
+            // Joint frames carry an angle then a velocity: each has its own limit.
+            let limits = if src < 0x100 {
+                [limit, self.config.max_velocity]
+            } else {
+                [limit, limit]
+            };
+            if values.iter().zip(limits).any(|(v, l)| v.abs() > l) {
+                return Err((FaultCode::SensorOutOfRange, src));
+            }
+        }
+        Ok(())
+    }
+
+    fn tick(&mut self, now: u64) {
+        self.counters.ticks = self.counters.ticks.wrapping_add(1);
+        self.cycle = self.cycle.wrapping_add(1);
+        let mut effort = [0.0f32; MAX_ACTIONS];
+        let outcome = self.check(now).and_then(|()| {
+            let mut angles = [0.0f32; MAX_ACTIONS];
+            let mut vels = [0.0f32; MAX_ACTIONS];
+            for (k, r) in self.joint.iter().take(self.joints).enumerate() {
+                if let (Some(a), Some(v)) = (angles.get_mut(k), vels.get_mut(k)) {
+                    *a = r.values[0];
+                    *v = r.values[1];
+                }
+            }
+            let base = [
+                self.pose.values[0],
+                self.pose.values[1],
+                self.velocity.values[0],
+                self.velocity.values[1],
+                self.rate.values[0],
+            ];
+            let mut obs = [0.0f32; MAX_OBS];
+            let n = assemble_observation(
+                base,
+                angles.get(..self.joints).unwrap_or(&[]),
+                vels.get(..self.joints).unwrap_or(&[]),
+                &mut obs,
+            )
+            .ok_or((FaultCode::SensorOutOfRange, 0))?;
+            let (robot, ground) = self.task.unwrap_or((0, 0));
+            forward(
+                &self.policy,
+                &mut self.ws,
+                obs.get(..n).unwrap_or(&[]),
+                robot,
+                ground,
+                &mut effort,
+            )
+            .map_err(|_| (FaultCode::SensorNonFinite, 0))?;
+            Ok(())
+        });
+        match outcome {
+            Ok(()) => {
+                self.counters.policy_ticks = self.counters.policy_ticks.wrapping_add(1);
+                if self.state != NodeState::Running {
+                    self.state = NodeState::Running;
+                    self.fault = (FaultCode::None, 0);
+                    self.push_status();
+                }
+            }
+            Err((code, detail)) => {
+                if code == FaultCode::SensorTimeout {
+                    self.counters.stale = self.counters.stale.wrapping_add(1);
+                }
+                // The safe state: zero effort, or damping against the last valid velocity.
+                for (k, e) in effort.iter_mut().enumerate().take(self.joints) {
+                    let v = self.joint.get(k).map_or(0.0, |r| r.values[1]);
+                    let v = if v.is_finite() { v } else { 0.0 };
+                    *e = (-self.config.safe_damping * v).clamp(-1.0, 1.0);
+                }
+                // From Running, any failure is a fault; while still Ready (booting), only a
+                // wrong task is — sensors and the task may simply not have arrived yet.
+                let entering = match self.state {
+                    NodeState::Running => true,
+                    NodeState::SafeStop => false,
+                    _ => !matches!(code, FaultCode::NoTask | FaultCode::SensorTimeout),
+                };
+                if entering || (self.state == NodeState::SafeStop && self.fault.0 != code) {
+                    if entering {
+                        self.counters.faults = self.counters.faults.wrapping_add(1);
+                    }
+                    self.state = NodeState::SafeStop;
+                    self.fault = (code, detail);
+                    self.push_status();
+                }
+            }
+        }
+        for (k, e) in effort.iter().enumerate().take(self.joints) {
+            let _ = self.outbox.push_back(Message::Command {
+                joint: k as u8,
+                effort: *e,
+                cycle: self.cycle,
+            });
+        }
+        self.last_effort = effort;
+    }
+
+    fn push_status(&mut self) {
+        let _ = self.outbox.push_back(Message::Status {
+            state: self.state,
+            fault: self.fault.0,
+            detail: self.fault.1,
+            cycle: self.cycle,
+            faults: self.counters.faults as u16,
+        });
+    }
+
+    /// The efforts of the last tick (for logs and tests).
+    pub fn last_effort(&self) -> &[f32] {
+        self.last_effort.get(..self.joints).unwrap_or(&[])
+    }
+}

@@ -1,0 +1,242 @@
+//! A full controller scenario: task select, sensors, commands at the fixed rate, a sensor
+//! dropout into the safe state with a fault frame, and recovery.
+
+mod common;
+
+use strider_runtime::blob::{ModelKind, Policy};
+use strider_runtime::controller::{source, Controller, ControllerConfig};
+use strider_runtime::protocol::{decode_can, encode_can, FaultCode, Message, NodeState};
+
+const PERIOD: u64 = 8000;
+
+fn sensors(c: &mut Controller, now: u64, skip_joint: Option<u8>) {
+    for j in 0..3u8 {
+        if Some(j) != skip_joint {
+            c.on_message(
+                Message::JointSensor {
+                    joint: j,
+                    angle: -0.1 * j as f32,
+                    velocity: 0.3,
+                },
+                now,
+            );
+        }
+    }
+    c.on_message(
+        Message::BasePose {
+            z: 1.24,
+            pitch: 0.01,
+        },
+        now,
+    );
+    c.on_message(Message::BaseVelocity { vx: 0.2, vz: -0.1 }, now);
+    c.on_message(Message::BaseRate { pitch_rate: 0.05 }, now);
+}
+
+fn drain(c: &mut Controller, now: u64) -> Vec<Message> {
+    let mut out = Vec::new();
+    while let Some(m) = c.poll(now) {
+        // Every outgoing message also survives the CAN encoding.
+        let back = decode_can(&encode_can(&m).expect("fits a frame")).expect("decodes");
+        assert_eq!(format!("{back:?}"), format!("{m:?}"));
+        out.push(m);
+    }
+    out
+}
+
+fn commands(out: &[Message]) -> Vec<f32> {
+    out.iter()
+        .filter_map(|m| {
+            if let Message::Command { effort, .. } = m {
+                Some(*effort)
+            } else {
+                None
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn scenario_task_sensors_dropout_and_recovery() {
+    let r = common::random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 21);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    let mut cfg = ControllerConfig::for_period(PERIOD as u32);
+    cfg.heartbeat_us = 0;
+    assert_eq!(cfg.sensor_timeout_us, 12_000, "1.5 periods");
+    let mut c = Controller::new(p, cfg, 0);
+
+    // Booting: no task yet → zero commands, still Ready, no fault.
+    sensors(&mut c, 0, None);
+    let out = drain(&mut c, 0);
+    assert_eq!(commands(&out), vec![0.0; 3]);
+    assert_eq!(c.state(), NodeState::Ready);
+    assert_eq!(c.counters().faults, 0);
+
+    // Task select; sensors each period; commands every period from the policy.
+    c.on_message(
+        Message::TaskSelect {
+            robot: 2,
+            ground: 1,
+        },
+        1000,
+    );
+    let mut t = PERIOD;
+    let mut running_efforts = Vec::new();
+    for _ in 0..10 {
+        sensors(&mut c, t - 500, None);
+        let out = drain(&mut c, t);
+        let cmds = commands(&out);
+        assert_eq!(cmds.len(), 3, "one command per joint per tick");
+        running_efforts.push(cmds);
+        assert_eq!(c.state(), NodeState::Running);
+        // Nothing more until the next period.
+        assert!(drain(&mut c, t + PERIOD / 2).is_empty());
+        t += PERIOD;
+    }
+    assert!(
+        running_efforts.iter().any(|e| e.iter().any(|&x| x != 0.0)),
+        "the policy acts"
+    );
+    assert_eq!(c.poll_at(), t);
+
+    // Joint 1 drops out: its last frame is at t - 500 - PERIOD... find the first tick where
+    // it is older than the timeout; the fault must come within one period after that.
+    let last_j1 = t - PERIOD - 500;
+    let mut fault_at = None;
+    for _ in 0..4 {
+        sensors(&mut c, t - 500, Some(1));
+        let out = drain(&mut c, t);
+        if let Some(Message::Status {
+            state,
+            fault,
+            detail,
+            ..
+        }) = out.iter().find(|m| matches!(m, Message::Status { .. }))
+        {
+            assert_eq!(
+                (*state, *fault, *detail),
+                (NodeState::SafeStop, FaultCode::SensorTimeout, 1)
+            );
+            fault_at = Some(t);
+            assert_eq!(commands(&out), vec![0.0; 3], "safe state: zero torque");
+            break;
+        }
+        t += PERIOD;
+    }
+    let fault_at = fault_at.expect("a fault frame");
+    assert!(
+        fault_at - last_j1 > 12_000 && fault_at - last_j1 <= 12_000 + PERIOD,
+        "within one period after the timeout"
+    );
+    assert_eq!(c.counters().faults, 1);
+    assert!(c.counters().stale >= 1);
+
+    // Still faulted on the next tick: zero commands, no duplicate fault.
+    t += PERIOD;
+    sensors(&mut c, t - 500, Some(1));
+    let out = drain(&mut c, t);
+    assert_eq!(commands(&out), vec![0.0; 3]);
+    assert_eq!(c.counters().faults, 1);
+
+    // Recovery: fresh joint 1 again.
+    t += PERIOD;
+    sensors(&mut c, t - 500, None);
+    let out = drain(&mut c, t);
+    assert!(out.iter().any(|m| matches!(
+        m,
+        Message::Status {
+            state: NodeState::Running,
+            fault: FaultCode::None,
+            ..
+        }
+    )));
+    assert_eq!(c.state(), NodeState::Running);
+    assert_eq!(commands(&out).len(), 3);
+}
+
+#[test]
+fn bad_values_unknown_tasks_and_overruns() {
+    let r = common::random_policy(ModelKind::MlpEmbedding, 3, 0, 0, &[8], 4, false, 22);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    let mut cfg = ControllerConfig::for_period(PERIOD as u32);
+    cfg.heartbeat_us = 0;
+    cfg.safe_damping = 0.5;
+    let mut c = Controller::new(p, cfg, 0);
+    c.on_message(
+        Message::TaskSelect {
+            robot: 99,
+            ground: 0,
+        },
+        0,
+    );
+    sensors(&mut c, 0, None);
+    let out = drain(&mut c, 0);
+    assert!(out.iter().any(|m| matches!(
+        m,
+        Message::Status {
+            fault: FaultCode::UnknownTask,
+            ..
+        }
+    )));
+    // Damping safe state: effort = -0.5 × velocity 0.3.
+    assert_eq!(commands(&out), vec![-0.15; 3]);
+
+    c.on_message(
+        Message::TaskSelect {
+            robot: 1,
+            ground: 2,
+        },
+        100,
+    );
+    sensors(&mut c, PERIOD, None);
+    drain(&mut c, PERIOD);
+    assert_eq!(c.state(), NodeState::Running);
+    // A NaN velocity.
+    sensors(&mut c, 2 * PERIOD, None);
+    c.on_message(
+        Message::BaseVelocity {
+            vx: f32::NAN,
+            vz: 0.0,
+        },
+        2 * PERIOD,
+    );
+    let out = drain(&mut c, 2 * PERIOD);
+    assert!(
+        out.iter().any(|m| matches!(
+            m,
+            Message::Status {
+                fault: FaultCode::SensorNonFinite,
+                detail: source::BASE_VELOCITY,
+                ..
+            }
+        )),
+        "{out:?}"
+    );
+    // An implausible angle.
+    sensors(&mut c, 3 * PERIOD, None);
+    c.on_message(
+        Message::JointSensor {
+            joint: 0,
+            angle: 50.0,
+            velocity: 0.0,
+        },
+        3 * PERIOD,
+    );
+    let out = drain(&mut c, 3 * PERIOD);
+    assert!(
+        out.iter().any(|m| matches!(
+            m,
+            Message::Status {
+                fault: FaultCode::SensorOutOfRange,
+                detail: 0,
+                ..
+            }
+        )),
+        "{out:?}"
+    );
+    // Three periods missed: counted, skipped, one tick run.
+    sensors(&mut c, 7 * PERIOD, None);
+    let out = drain(&mut c, 7 * PERIOD + 10);
+    assert_eq!(commands(&out).len(), 3);
+    assert_eq!(c.counters().overruns, 3);
+}
