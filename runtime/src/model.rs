@@ -118,6 +118,8 @@ fn dense(w: &Tensor<'_>, b: &Tensor<'_>, rows: usize, x: &[f32], out: &mut [f32]
         }
         let base = block * cols * 16;
         if let Some(ws) = wb.get(base..base + cols * 16) {
+            // Four independent lanes (one per output of the block), each summed in input
+            // order: the compiler may run them as one SIMD vector without changing a bit.
             for (wj, &xj) in ws.chunks_exact(16).zip(x) {
                 acc[0] += f32::from_le_bytes([wj[0], wj[1], wj[2], wj[3]]) * xj;
                 acc[1] += f32::from_le_bytes([wj[4], wj[5], wj[6], wj[7]]) * xj;

@@ -8,7 +8,10 @@ use rand::{Rng, SeedableRng};
 use strider_runtime::blob::{crc32, BlobError, ModelKind, Policy, Role, HEADER_LEN};
 use strider_runtime::model::{forward, macs, Workspace};
 
-fn shapes() -> Vec<(ModelKind, usize, u16, u8, Vec<u16>, u16, bool)> {
+/// (kind, joints, hidden, rounds, head layers, embedding width, tree graph)
+type Shape = (ModelKind, usize, u16, u8, Vec<u16>, u16, bool);
+
+fn shapes() -> Vec<Shape> {
     vec![
         (ModelKind::GnnEmbedding, 3, 64, 3, vec![64], 16, false),
         (ModelKind::GnnEmbedding, 3, 32, 2, vec![32], 8, false),

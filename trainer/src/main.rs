@@ -3,7 +3,9 @@
 //! the README; `--json` outputs are part of the interface.
 
 mod bench;
+mod blobgen;
 mod demo;
+mod inspect;
 mod sim_cmd;
 mod util;
 
@@ -35,6 +37,8 @@ enum Command {
         #[command(subcommand)]
         command: bench::BenchCommand,
     },
+    /// Show what a policy blob holds, its sizes and RAM needs, and whether it is intact.
+    Inspect(inspect::InspectArgs),
     /// The newcomer's tour: a short simulated episode of each ground of the pool.
     Demo(demo::DemoArgs),
 }
@@ -45,6 +49,7 @@ fn main() -> ExitCode {
         Command::Sim { command } => sim_cmd::run(command),
         Command::Bench { command } => bench::run(command),
         Command::Demo(args) => demo::run(args),
+        Command::Inspect(args) => inspect::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -202,3 +202,53 @@ fn sample_robots_regenerates_the_shipped_family() {
     assert_eq!(ours, shipped);
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[test]
+fn inspect_reports_valid_blobs_and_rejects_corrupt_ones() {
+    let o = strider(&[
+        "inspect",
+        "runtime/tests/data/golden-gnn-paper.blob",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    assert_eq!(v["valid"], true);
+    assert_eq!(v["model"], "GnnEmbedding");
+    assert_eq!(v["hidden"], 64);
+    assert_eq!(v["macs_per_step"], 99008);
+    assert!(v["ram_bytes_controller"].as_u64().expect("ram") > 0);
+    let mut bytes =
+        std::fs::read(root().join("runtime/tests/data/golden-gnn-paper.blob")).expect("blob");
+    bytes[7000] ^= 1;
+    let bad = std::env::temp_dir().join(format!("strider-cli-corrupt-{}.blob", std::process::id()));
+    std::fs::write(&bad, &bytes).expect("write");
+    let o = strider(&["inspect", bad.to_str().expect("utf8"), "--json"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("CRC mismatch"), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    assert_eq!(v["valid"], false);
+    std::fs::write(&bad, &bytes[..100]).expect("write");
+    let o = strider(&["inspect", bad.to_str().expect("utf8")]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("cut short"), "{}", stderr(&o));
+    let _ = std::fs::remove_file(bad);
+    let o = strider(&["inspect", "/nonexistent.blob"]);
+    assert_eq!(o.status.code(), Some(1));
+}
+
+#[test]
+fn bench_runtime_json_has_the_documented_keys() {
+    let o = strider(&["bench", "runtime", "--json", "--steps", "300"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    for cfg in ["paper", "compact"] {
+        for k in ["p50_ns", "p99_ns", "max_ns", "macs"] {
+            assert!(
+                v[cfg][k].as_u64().is_some_and(|x| x > 0),
+                "{cfg}.{k}: {}",
+                v[cfg][k]
+            );
+        }
+    }
+    assert!(v["paper"]["macs"].as_u64() > v["compact"]["macs"].as_u64());
+}

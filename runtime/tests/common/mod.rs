@@ -24,6 +24,7 @@ pub const ROBOT_NAMES: [&str; 5] = ["r0", "r1", "r2", "r3", "r4"];
 pub const GROUND_NAMES: [&str; 3] = ["ice", "snow", "grass"];
 
 /// Builds a policy; `joints` hinges in a chain (`tree` = a branching tree instead).
+#[allow(clippy::too_many_arguments)]
 pub fn random_policy(
     kind: ModelKind,
     joints: usize,
@@ -107,6 +108,14 @@ pub fn random_policy(
                 Role::ActionLow => vec![-1.0; n],
                 Role::ActionHigh => vec![1.0; n],
                 Role::ObsMean => (0..n).map(|_| rng.random_range(-0.5..0.5)).collect(),
+                Role::LayerBias(_) | Role::RoundBias(_) => {
+                    (0..n).map(|_| rng.random_range(-0.1..0.1)).collect()
+                }
+                Role::LayerWeight(l) if l as usize == layers.len() => {
+                    // A small output layer keeps actions inside the limits (not clamped).
+                    let scale = 0.4 / (cols as f32).sqrt();
+                    (0..n).map(|_| rng.random_range(-scale..scale)).collect()
+                }
                 _ => {
                     let scale = 1.5 / (cols as f32).sqrt();
                     (0..n).map(|_| rng.random_range(-scale..scale)).collect()

@@ -1,0 +1,73 @@
+//! Arbitrary bytes into every decoder never panic. CI runs 100,000 cases per decoder
+//! (`PROPTEST_CASES` overrides); `runtime/fuzz/` has cargo-fuzz targets for longer runs.
+
+mod common;
+
+use proptest::prelude::*;
+use strider_runtime::blob::{ModelKind, Policy};
+use strider_runtime::model::{forward, Workspace};
+use strider_runtime::protocol::{decode_can, decode_serial, CanFrame, SerialDecoder};
+
+fn cases() -> u32 {
+    std::env::var("PROPTEST_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(100_000)
+}
+
+fn load_and_run(b: &[u8]) {
+    if let Ok(p) = Policy::from_bytes(b) {
+        let mut ws = Workspace::new();
+        let mut a = [0.0f32; 16];
+        let obs = vec![0.5f32; p.manifest.arch.obs_dim as usize];
+        let _ = forward(&p, &mut ws, &obs, 0, 0, &mut a);
+    }
+}
+
+fn valid_blob() -> Vec<u8> {
+    common::random_policy(ModelKind::GnnEmbedding, 3, 8, 2, &[8], 4, false, 99).blob
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: cases(), failure_persistence: None, ..ProptestConfig::default() })]
+
+    #[test]
+    fn blob_decoder_never_panics(bytes in proptest::collection::vec(any::<u8>(), 0..256)) {
+        let _ = Policy::from_bytes(&bytes);
+    }
+
+    #[test]
+    fn can_decoder_never_panics(id in 0u16..0x800, data in proptest::collection::vec(any::<u8>(), 0..=8)) {
+        let f = CanFrame::new(id, &data).expect("valid frame");
+        let _ = decode_can(&f);
+    }
+
+    #[test]
+    fn serial_and_cobs_decoders_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..64)) {
+        let _ = decode_serial(&bytes);
+        let mut d = SerialDecoder::new();
+        for b in &bytes {
+            let _ = d.feed(*b);
+        }
+        let _ = d.feed(0);
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: cases() / 10, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// Mutated valid blobs: rejected, or (if the mutation kept the CRC valid, which a random
+    /// mutation practically never does) runnable without panicking.
+    #[test]
+    fn mutated_blobs_are_rejected_or_run(edits in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..4), cut in any::<usize>()) {
+        let mut b = valid_blob();
+        for (i, v) in edits {
+            let n = b.len();
+            b[i % n] = v;
+        }
+        if cut % 5 == 0 {
+            b.truncate(cut % (b.len() + 1));
+        }
+        load_and_run(&b);
+    }
+}

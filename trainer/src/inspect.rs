@@ -1,0 +1,153 @@
+//! `strider inspect FILE.blob`: what a policy blob holds, what it needs, and whether it is
+//! intact. On an invalid blob it prints the typed error and exits non-zero.
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde_json::json;
+use std::path::PathBuf;
+use strider_runtime::blob::{self, Policy};
+use strider_runtime::controller::Controller;
+use strider_runtime::model::{macs, Workspace};
+
+/// Options of `inspect`.
+#[derive(Args)]
+pub struct InspectArgs {
+    /// The blob.
+    file: PathBuf,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Bytes of RAM the runtime needs to run this policy: the controller (which holds the
+/// workspace, sized by the runtime's capacities), and what of the workspace this
+/// architecture actually touches.
+fn ram(p: &Policy<'_>) -> (usize, usize) {
+    let a = &p.manifest.arch;
+    let nodes = p.manifest.graph.kinds.len();
+    let widest = a.layers.iter().copied().max().unwrap_or(0).max(a.hidden) as usize;
+    let used = 4
+        * (a.obs_dim as usize
+            + 2 * nodes * (a.hidden as usize).max(strider_runtime::graph::NODE_OBS_DIM)
+            + (2 * a.hidden as usize + a.robot_embed as usize + a.env_embed as usize)
+                .max(a.obs_dim as usize + a.robot_embed as usize + a.env_embed as usize)
+            + 2 * widest);
+    (std::mem::size_of::<Controller<'static>>(), used)
+}
+
+/// Runs `inspect`.
+pub fn run(a: InspectArgs) -> Result<()> {
+    let bytes =
+        std::fs::read(&a.file).with_context(|| format!("cannot read {}", a.file.display()))?;
+    let p = match Policy::from_bytes(&bytes) {
+        Ok(p) => p,
+        Err(e) => {
+            if a.json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(
+                        &json!({"file": a.file.display().to_string(), "valid": false, "error": e.to_string(), "error_kind": format!("{e:?}")})
+                    )?
+                );
+            }
+            bail!("{}: invalid policy blob: {e}", a.file.display());
+        }
+    };
+    let m = &p.manifest;
+    let (controller_ram, used_ram) = ram(&p);
+    let tensors: Vec<_> = m.tensors.iter().map(|t| json!({"role": format!("{:?}", t.role), "offset": t.offset, "rows": t.rows, "cols": t.cols, "bytes": 4 * t.stored_len()})).collect();
+    let out = json!({
+        "file": a.file.display().to_string(),
+        "valid": true,
+        "format_version": blob::FORMAT_VERSION,
+        "crc32": format!("0x{:08x}", p.crc()),
+        "crc_ok": true,
+        "size_bytes": p.size(),
+        "tensor_bytes": p.tensor_bytes(),
+        "model": format!("{:?}", m.arch.model),
+        "obs_dim": m.arch.obs_dim,
+        "action_dim": m.arch.action_dim,
+        "hidden": m.arch.hidden,
+        "rounds": m.arch.rounds,
+        "robot_embed": m.arch.robot_embed,
+        "env_embed": m.arch.env_embed,
+        "layers": m.arch.layers.iter().collect::<Vec<_>>(),
+        "graph": {"nodes": m.graph.kinds.len(), "edges": m.graph.edges.chunks(2).map(|e| e.to_vec()).collect::<Vec<_>>()},
+        "robots": m.robots.iter().map(|r| r.name).collect::<Vec<_>>(),
+        "grounds": m.grounds.iter().map(|g| g.name).collect::<Vec<_>>(),
+        "obs_clip": m.obs_clip,
+        "control_period_us": m.control_period_us,
+        "macs_per_step": macs(&p),
+        "ram_bytes_controller": controller_ram,
+        "ram_bytes_workspace": std::mem::size_of::<Workspace>(),
+        "ram_bytes_used_by_this_architecture": used_ram,
+        "flash_bytes": p.size(),
+        "note": m.note,
+        "tensors": tensors,
+        "capacities": {
+            "max_nodes": strider_runtime::graph::MAX_NODES, "max_hidden": blob::MAX_HIDDEN,
+            "max_rounds": blob::MAX_ROUNDS, "max_embed": blob::MAX_EMBED, "max_robots": blob::MAX_ROBOTS,
+            "max_grounds": blob::MAX_GROUNDS, "max_layers": blob::MAX_LAYERS, "max_obs": blob::MAX_OBS,
+            "max_actions": blob::MAX_ACTIONS,
+        },
+    });
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!(
+            "{}: valid strider policy blob, format v{}, CRC-32 {} OK",
+            a.file.display(),
+            blob::FORMAT_VERSION,
+            out["crc32"].as_str().unwrap_or("")
+        );
+        println!(
+            "  model      {:?}: obs {} → actions {}, H {}, T {}, embeddings {} + {}, layers {:?}",
+            m.arch.model,
+            m.arch.obs_dim,
+            m.arch.action_dim,
+            m.arch.hidden,
+            m.arch.rounds,
+            m.arch.robot_embed,
+            m.arch.env_embed,
+            m.arch.layers
+        );
+        println!(
+            "  graph      {} nodes, edges {:?}",
+            m.graph.kinds.len(),
+            m.graph.edges.chunks(2).collect::<Vec<_>>()
+        );
+        println!(
+            "  robots     {} ({})",
+            m.robots.len(),
+            m.robots
+                .iter()
+                .map(|r| r.name)
+                .collect::<Vec<_>>()
+                .join(" ")
+        );
+        println!(
+            "  grounds    {} ({})",
+            m.grounds.len(),
+            m.grounds
+                .iter()
+                .map(|g| g.name)
+                .collect::<Vec<_>>()
+                .join(" ")
+        );
+        println!(
+            "  control    every {} µs; observation clip ±{}",
+            m.control_period_us, m.obs_clip
+        );
+        println!(
+            "  size       {} bytes in flash ({} of tensors); {} MACs per step",
+            p.size(),
+            p.tensor_bytes(),
+            macs(&p)
+        );
+        println!("  RAM        {} bytes for the controller (workspace {} at capacity; this architecture uses {})", controller_ram, std::mem::size_of::<Workspace>(), used_ram);
+        if !m.note.is_empty() {
+            println!("  note       {}", m.note);
+        }
+    }
+    Ok(())
+}
