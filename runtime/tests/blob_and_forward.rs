@@ -262,3 +262,41 @@ fn flipping_any_single_byte_is_rejected() {
         }
     }
 }
+
+#[test]
+fn decoder_reports_capacity_exceeded() {
+    use strider_runtime::blob::{Manifest, MAX_HIDDEN};
+    let r = random_policy(ModelKind::GnnEmbedding, 3, 8, 1, &[8], 4, false, 8);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    // Rewrite the manifest with a hidden width beyond the runtime's, keep the rest, and
+    // re-seal the header and CRC by hand (the encoder would refuse to write it).
+    let mut m: Manifest = p.manifest.clone();
+    m.arch.hidden = (MAX_HIDDEN + 1) as u16;
+    let mbytes = postcard::to_allocvec_fallback(&m);
+    let data_offset = u32::from_le_bytes(r.blob[12..16].try_into().expect("4")) as usize;
+    assert!(
+        HEADER_LEN + mbytes.len() <= data_offset,
+        "fits the old slot"
+    );
+    let mut b = r.blob.clone();
+    b[HEADER_LEN..HEADER_LEN + mbytes.len()].copy_from_slice(&mbytes);
+    b[8..12].copy_from_slice(&(mbytes.len() as u32).to_le_bytes());
+    fix_crc(&mut b);
+    assert_eq!(
+        Policy::from_bytes(&b).err(),
+        Some(BlobError::Capacity {
+            what: "hidden units",
+            value: MAX_HIDDEN + 1,
+            max: MAX_HIDDEN
+        })
+    );
+}
+
+mod postcard {
+    pub fn to_allocvec_fallback<T: serde::Serialize>(t: &T) -> Vec<u8> {
+        let mut buf = vec![0u8; 8192];
+        let n = ::postcard::to_slice(t, &mut buf).expect("serialise").len();
+        buf.truncate(n);
+        buf
+    }
+}
