@@ -92,6 +92,24 @@ impl GraphBytes {
                 .collect(),
         }
     }
+    /// From edges and per-node slots.
+    pub fn from_parts(
+        edges: &[(usize, usize)],
+        slots: &[[Option<usize>; strider_runtime::graph::NODE_OBS_DIM]],
+    ) -> Self {
+        GraphBytes {
+            kinds: (0..slots.len()).map(|n| (n > 0) as u8).collect(),
+            edges: edges
+                .iter()
+                .flat_map(|&(a, b)| [a as u8, b as u8])
+                .collect(),
+            slots: slots
+                .iter()
+                .flat_map(|s| s.iter().map(|x| x.map_or(255, |i| i as u8)))
+                .collect(),
+        }
+    }
+
     fn spec(&self) -> GraphSpec<'_> {
         GraphSpec {
             kinds: &self.kinds,

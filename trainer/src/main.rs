@@ -5,8 +5,13 @@
 mod bench;
 mod blobgen;
 mod demo;
+mod eval;
 mod inspect;
+mod model;
+mod nn;
+mod ppo;
 mod sim_cmd;
+mod train;
 mod util;
 
 use clap::{Parser, Subcommand};
@@ -37,6 +42,12 @@ enum Command {
         #[command(subcommand)]
         command: bench::BenchCommand,
     },
+    /// Train a policy with PPO over a set of tasks (the paper's Algorithm 1).
+    Train(train::TrainArgs),
+    /// Evaluate a policy blob with the runtime's forward pass in the simulator, per task.
+    Eval(eval::EvalArgs),
+    /// Export a run's checkpoint into a policy blob.
+    Export(train::ExportArgs),
     /// Show what a policy blob holds, its sizes and RAM needs, and whether it is intact.
     Inspect(inspect::InspectArgs),
     /// The newcomer's tour: a short simulated episode of each ground of the pool.
@@ -50,6 +61,9 @@ fn main() -> ExitCode {
         Command::Bench { command } => bench::run(command),
         Command::Demo(args) => demo::run(args),
         Command::Inspect(args) => inspect::run(args),
+        Command::Train(args) => train::run(args),
+        Command::Eval(args) => eval::run(args),
+        Command::Export(args) => train::export(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,131 @@
+//! `strider eval`: runs an exported blob through the **runtime's** forward pass
+//! (deterministic actions: the Gaussian mean, clamped) in the simulator, per task.
+
+use crate::util::load_pool;
+use anyhow::{Context, Result};
+use clap::Args;
+use rayon::prelude::*;
+use serde_json::json;
+use std::path::PathBuf;
+use strider_runtime::blob::Policy;
+use strider_runtime::model::{forward, Workspace};
+use strider_sim::env::{Env, EnvConfig};
+
+/// The default episode seed base, shared with `strider hil` so the two are comparable:
+/// episode `k` is seeded with `EVAL_SEED + k`.
+pub const EVAL_SEED: u64 = 20_261_214;
+
+/// Options of `eval`.
+#[derive(Args)]
+pub struct EvalArgs {
+    /// The policy blob.
+    #[arg(long)]
+    policy: PathBuf,
+    /// Tasks: `train`, `unseen` or `ROBOT:GROUND[,…]`.
+    #[arg(long, default_value = "train")]
+    tasks: String,
+    /// Episodes per task.
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// Episode seed base.
+    #[arg(long, default_value_t = EVAL_SEED)]
+    seed: u64,
+    /// Pool file (default: the shipped pool).
+    #[arg(long)]
+    pool: Option<PathBuf>,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// One episode with the runtime's forward pass: (return, length).
+pub fn episode(
+    policy: &Policy<'_>,
+    env: &mut Env,
+    robot: u16,
+    ground: u16,
+) -> Result<(f64, usize)> {
+    let mut ws = Box::new(Workspace::new());
+    let mut obs = env.reset();
+    let mut ret = 0.0;
+    let mut a = vec![0.0f32; env.action_dim()];
+    loop {
+        let o: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
+        forward(policy, &mut ws, &o, robot, ground, &mut a)
+            .map_err(|e| anyhow::anyhow!("runtime forward: {e}"))?;
+        let act: Vec<f64> = a.iter().map(|&v| v as f64).collect();
+        let info = env.step(&act)?;
+        ret += info.reward;
+        obs = env.observation();
+        if info.end.is_some() {
+            return Ok((ret, env.steps()));
+        }
+    }
+}
+
+/// Runs `eval`.
+pub fn run(a: EvalArgs) -> Result<()> {
+    let bytes =
+        std::fs::read(&a.policy).with_context(|| format!("cannot read {}", a.policy.display()))?;
+    let policy = Policy::from_bytes(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: invalid policy blob: {e}", a.policy.display()))?;
+    let pool = load_pool(a.pool.as_deref())?;
+    let tasks = crate::train::resolve_tasks(&pool, std::slice::from_ref(&a.tasks))?;
+    let jobs: Vec<(usize, usize)> = (0..tasks.len())
+        .flat_map(|t| (0..a.episodes).map(move |e| (t, e)))
+        .collect();
+    let results: Vec<Result<(usize, f64, usize)>> = jobs
+        .par_iter()
+        .map(|&(t, e)| {
+            let task = &tasks[t];
+            let robot = policy
+                .robot_id(&task.robot.name)
+                .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
+            let ground = policy
+                .ground_id(&task.ground.name)
+                .with_context(|| format!("the blob has no ground `{}`", task.ground.name))?;
+            let mut env = Env::new(
+                &task.robot,
+                &task.ground,
+                EnvConfig::default(),
+                a.seed + e as u64,
+            );
+            let (r, l) = episode(&policy, &mut env, robot, ground)?;
+            Ok((t, r, l))
+        })
+        .collect();
+    let mut per: Vec<Vec<(f64, usize)>> = vec![Vec::new(); tasks.len()];
+    for r in results {
+        let (t, ret, len) = r?;
+        per[t].push((ret, len));
+    }
+    let rows: Vec<serde_json::Value> = tasks
+        .iter()
+        .zip(&per)
+        .map(|(t, eps)| {
+            let n = eps.len().max(1) as f64;
+            let mean = eps.iter().map(|e| e.0).sum::<f64>() / n;
+            let std = (eps.iter().map(|e| (e.0 - mean).powi(2)).sum::<f64>() / n).sqrt();
+            let len = eps.iter().map(|e| e.1 as f64).sum::<f64>() / n;
+            json!({"task": t.name, "mean_return": mean, "std_return": std, "mean_length": len, "episodes": eps.len()})
+        })
+        .collect();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        println!(
+            "{:<24} {:>12} {:>10} {:>10}",
+            "task", "mean return", "std", "length"
+        );
+        for r in &rows {
+            println!(
+                "{:<24} {:>12.1} {:>10.1} {:>10.1}",
+                r["task"].as_str().unwrap_or(""),
+                r["mean_return"].as_f64().unwrap_or(f64::NAN),
+                r["std_return"].as_f64().unwrap_or(f64::NAN),
+                r["mean_length"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,694 @@
+//! The trainer's networks: GNN-embedding and the MLP baselines, as policy (Gaussian mean +
+//! state-independent log-std) and value, batched, with forward and backward passes built
+//! from [`crate::nn`]. The architecture mirrors the runtime's forward pass exactly
+//! (`strider_runtime::model`), and [`Model::export`] writes the policy into the runtime's
+//! blob; the parity test holds them within 1e-5.
+//!
+//! All parameters live in one flat vector (for Adam and global gradient clipping); the
+//! robot and ground embedding tables are shared by policy and value and trained by the same
+//! gradient (the paper's eq. 7).
+
+use crate::nn::{self, Dense, Neighbours, Real};
+use strider_runtime::blob::ModelKind;
+use strider_runtime::graph::NODE_OBS_DIM;
+
+/// A network's shape and the task pool it embeds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Spec {
+    /// Which network.
+    pub kind: ModelKind,
+    /// Actuated hinges.
+    pub joints: usize,
+    /// GNN width H.
+    pub hidden: usize,
+    /// GNN rounds T.
+    pub rounds: usize,
+    /// Hidden layer widths of the head (GNN) or of the MLP.
+    pub layers: Vec<usize>,
+    /// Robot embedding width.
+    pub robot_embed: usize,
+    /// Ground embedding width.
+    pub env_embed: usize,
+    /// Robots in the table.
+    pub robots: usize,
+    /// Grounds in the table.
+    pub grounds: usize,
+    /// Graph edges (node 0 torso, node k + 1 hinge k).
+    pub edges: Vec<(usize, usize)>,
+    /// Per node, the flat observation index of each slot.
+    pub slots: Vec<[Option<usize>; NODE_OBS_DIM]>,
+}
+
+impl Spec {
+    /// Flat observation length.
+    pub fn obs_dim(&self) -> usize {
+        2 * self.joints + 5
+    }
+    fn nodes(&self) -> usize {
+        self.joints + 1
+    }
+    fn re(&self) -> usize {
+        if self.kind.uses_robot() {
+            self.robot_embed
+        } else {
+            0
+        }
+    }
+    fn ee(&self) -> usize {
+        if self.kind.uses_env() {
+            self.env_embed
+        } else {
+            0
+        }
+    }
+}
+
+/// One network (policy or value) inside the flat parameters.
+#[derive(Clone, Debug)]
+struct Trunk {
+    rounds: Vec<Dense>,
+    head: Vec<Dense>,
+}
+
+/// Where everything sits in the flat parameter vector.
+#[derive(Clone, Debug)]
+pub struct Layout {
+    /// Total parameters.
+    pub len: usize,
+    robot_emb: usize,
+    env_emb: usize,
+    log_std: usize,
+    policy: Trunk,
+    value: Trunk,
+}
+
+/// A model: spec, layout and graph.
+#[derive(Clone, Debug)]
+pub struct Model {
+    /// The shape.
+    pub spec: Spec,
+    /// The parameter layout.
+    pub layout: Layout,
+    neighbours: Neighbours,
+}
+
+/// Activations kept for the backward pass of one trunk.
+#[derive(Clone, Debug, Default)]
+struct TrunkCache<R> {
+    /// GNN: round inputs `[h ; mean h_N]`, tanh outputs, norms, normalised outputs.
+    round_in: Vec<Vec<R>>,
+    round_tanh: Vec<Vec<R>>,
+    round_norm: Vec<Vec<R>>,
+    round_out: Vec<Vec<R>>,
+    /// Head input and hidden-layer outputs.
+    head_in: Vec<R>,
+    head_out: Vec<Vec<R>>,
+    /// Final outputs (GNN: per joint node; MLP: per sample).
+    out: Vec<R>,
+}
+
+/// Everything a forward pass produced and the backward pass needs.
+#[derive(Clone, Debug, Default)]
+pub struct Cache<R> {
+    /// Samples.
+    pub batch: usize,
+    /// Policy means `[batch × joints]`.
+    pub mean: Vec<R>,
+    /// Values `[batch]`.
+    pub value: Vec<R>,
+    robot: Vec<usize>,
+    ground: Vec<usize>,
+    node_in: Vec<R>,
+    obs: Vec<R>,
+    policy: TrunkCache<R>,
+    value_cache: TrunkCache<R>,
+}
+
+impl Model {
+    /// Lays out the parameters of `spec`.
+    pub fn new(spec: Spec) -> Model {
+        let mut len = 0;
+        let robot_emb = len;
+        len += spec.robots * spec.re();
+        let env_emb = len;
+        len += spec.grounds * spec.ee();
+        let log_std = len;
+        len += spec.joints;
+        let trunk = |value: bool, len: &mut usize| {
+            let mut rounds = Vec::new();
+            let mut width;
+            let outputs;
+            if spec.kind == ModelKind::GnnEmbedding {
+                let mut d = NODE_OBS_DIM;
+                for _ in 0..spec.rounds {
+                    rounds.push(Dense::alloc(2 * d, spec.hidden, len));
+                    d = spec.hidden;
+                }
+                width = 2 * spec.hidden + spec.re() + spec.ee();
+                outputs = 1;
+            } else {
+                width = spec.obs_dim() + spec.re() + spec.ee();
+                outputs = if value { 1 } else { spec.joints };
+            }
+            let mut head = Vec::new();
+            for &h in &spec.layers {
+                head.push(Dense::alloc(width, h, len));
+                width = h;
+            }
+            head.push(Dense::alloc(width, outputs, len));
+            Trunk { rounds, head }
+        };
+        let policy = trunk(false, &mut len);
+        let value = trunk(true, &mut len);
+        let neighbours = Neighbours::new(spec.nodes(), &spec.edges);
+        Model {
+            layout: Layout {
+                len,
+                robot_emb,
+                env_emb,
+                log_std,
+                policy,
+                value,
+            },
+            spec,
+            neighbours,
+        }
+    }
+
+    /// Orthogonal-style initialisation as CleanRL's (std √2 hidden, 0.01 policy output, 1
+    /// value output; zero biases), embeddings N(0, 0.1²)-like, log-std 0. Uniform scaled
+    /// rows stand in for orthogonal matrices: same variance, simpler, seeded.
+    pub fn init<R: Real>(&self, seed: u64) -> Vec<R> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+        let mut p = vec![R::ZERO; self.layout.len];
+        let fill = |d: &Dense, gain: f64, p: &mut [R], rng: &mut rand::rngs::SmallRng| {
+            let a = gain * (3.0 / d.inputs as f64).sqrt();
+            for v in &mut p[d.w..d.w + d.inputs * d.outputs] {
+                *v = R::of(rng.random_range(-a..a));
+            }
+        };
+        for (trunk, out_gain) in [(&self.layout.policy, 0.01), (&self.layout.value, 1.0)] {
+            for d in &trunk.rounds {
+                fill(d, 1.0, &mut p, &mut rng);
+            }
+            let n = trunk.head.len();
+            for (i, d) in trunk.head.iter().enumerate() {
+                fill(
+                    d,
+                    if i + 1 == n { out_gain } else { 2f64.sqrt() },
+                    &mut p,
+                    &mut rng,
+                );
+            }
+        }
+        let emb = self.spec.robots * self.spec.re() + self.spec.grounds * self.spec.ee();
+        for v in &mut p[self.layout.robot_emb..self.layout.robot_emb + emb] {
+            *v = R::of(rng.random_range(-0.17..0.17));
+        }
+        p
+    }
+
+    /// Offset of the log-std parameters in the flat vector.
+    pub fn layout_log_std(&self) -> usize {
+        self.layout.log_std
+    }
+
+    /// The log-std slice.
+    pub fn log_std<'p, R>(&self, p: &'p [R]) -> &'p [R] {
+        &p[self.layout.log_std..self.layout.log_std + self.spec.joints]
+    }
+
+    /// Forward pass of policy mean and value for a batch: `obs` normalised `[batch × obs]`.
+    pub fn forward<R: Real>(
+        &self,
+        p: &[R],
+        obs: &[R],
+        robot: &[usize],
+        ground: &[usize],
+    ) -> Cache<R> {
+        let s = &self.spec;
+        let batch = robot.len();
+        let mut c = Cache {
+            batch,
+            robot: robot.to_vec(),
+            ground: ground.to_vec(),
+            obs: obs.to_vec(),
+            ..Default::default()
+        };
+        if s.kind == ModelKind::GnnEmbedding {
+            let n = s.nodes();
+            let mut h0 = vec![R::ZERO; batch * n * NODE_OBS_DIM];
+            for b in 0..batch {
+                for (node, slots) in s.slots.iter().enumerate() {
+                    for (k, slot) in slots.iter().enumerate() {
+                        if let Some(i) = slot {
+                            h0[(b * n + node) * NODE_OBS_DIM + k] = obs[b * s.obs_dim() + i];
+                        }
+                    }
+                }
+            }
+            c.node_in = h0;
+        }
+        c.policy = self.trunk_forward(p, &self.layout.policy, &c);
+        c.value_cache = self.trunk_forward(p, &self.layout.value, &c);
+        // Outputs.
+        if s.kind == ModelKind::GnnEmbedding {
+            c.mean = c.policy.out.clone();
+            c.value = c
+                .value_cache
+                .out
+                .chunks_exact(s.joints)
+                .map(|v| v.iter().fold(R::ZERO, |a, &x| a + x) / R::of(s.joints as f64))
+                .collect();
+        } else {
+            c.mean = c.policy.out.clone();
+            c.value = c.value_cache.out.clone();
+        }
+        c
+    }
+
+    fn embed_into<R: Real>(&self, p: &[R], robot: usize, ground: usize, out: &mut [R]) {
+        let (re, ee) = (self.spec.re(), self.spec.ee());
+        out[..re].copy_from_slice(
+            &p[self.layout.robot_emb + robot * re..self.layout.robot_emb + (robot + 1) * re],
+        );
+        out[re..re + ee].copy_from_slice(
+            &p[self.layout.env_emb + ground * ee..self.layout.env_emb + (ground + 1) * ee],
+        );
+    }
+
+    fn trunk_forward<R: Real>(&self, p: &[R], t: &Trunk, c: &Cache<R>) -> TrunkCache<R> {
+        let s = &self.spec;
+        let batch = c.batch;
+        let mut tc = TrunkCache::default();
+        let (re, ee) = (s.re(), s.ee());
+        let rows;
+        if s.kind == ModelKind::GnnEmbedding {
+            let n = s.nodes();
+            let mut h = c.node_in.clone();
+            let mut d = NODE_OBS_DIM;
+            for layer in &t.rounds {
+                let mut x = vec![R::ZERO; batch * n * 2 * d];
+                nn::concat_mean_forward(&h, batch, n, d, &self.neighbours, &mut x);
+                let hd = layer.outputs;
+                let mut y = vec![R::ZERO; batch * n * hd];
+                layer.forward(p, &x, batch * n, &mut y);
+                nn::tanh_inplace(&mut y);
+                let mut norms = vec![R::ZERO; batch * n];
+                let mut out = vec![R::ZERO; batch * n * hd];
+                nn::l2norm_forward(&y, hd, &mut out, &mut norms);
+                tc.round_in.push(x);
+                tc.round_tanh.push(y);
+                tc.round_norm.push(norms);
+                h = out.clone();
+                tc.round_out.push(out);
+                d = hd;
+            }
+            // Head input per joint node: [h_i ; h_torso ; e_robot ; e_env].
+            let width = 2 * d + re + ee;
+            let j = s.joints;
+            rows = batch * j;
+            let mut x = vec![R::ZERO; rows * width];
+            for b in 0..batch {
+                for k in 0..j {
+                    let r = &mut x[(b * j + k) * width..(b * j + k + 1) * width];
+                    r[..d].copy_from_slice(&h[(b * n + k + 1) * d..(b * n + k + 2) * d]);
+                    r[d..2 * d].copy_from_slice(&h[(b * n) * d..(b * n + 1) * d]);
+                    self.embed_into(p, c.robot[b], c.ground[b], &mut r[2 * d..]);
+                }
+            }
+            tc.head_in = x;
+        } else {
+            let od = s.obs_dim();
+            let width = od + re + ee;
+            rows = batch;
+            let mut x = vec![R::ZERO; rows * width];
+            for b in 0..batch {
+                let r = &mut x[b * width..(b + 1) * width];
+                r[..od].copy_from_slice(&c.obs[b * od..(b + 1) * od]);
+                self.embed_into(p, c.robot[b], c.ground[b], &mut r[od..]);
+            }
+            tc.head_in = x;
+        }
+        let nl = t.head.len();
+        for (i, layer) in t.head.iter().enumerate() {
+            let input = if i == 0 {
+                &tc.head_in
+            } else {
+                &tc.head_out[i - 1]
+            };
+            let mut y = vec![R::ZERO; rows * layer.outputs];
+            layer.forward(p, input, rows, &mut y);
+            if i + 1 < nl {
+                nn::tanh_inplace(&mut y);
+                tc.head_out.push(y);
+            } else {
+                tc.out = y;
+            }
+        }
+        tc
+    }
+
+    /// Backward: accumulates into `g` the gradients of `Σ dmean ⊙ mean + Σ dvalue ⊙ value`.
+    pub fn backward<R: Real>(&self, p: &[R], c: &Cache<R>, dmean: &[R], dvalue: &[R], g: &mut [R]) {
+        let s = &self.spec;
+        if s.kind == ModelKind::GnnEmbedding {
+            let inv = R::ONE / R::of(s.joints as f64);
+            let dv: Vec<R> = dvalue
+                .iter()
+                .flat_map(|&d| std::iter::repeat_n(d * inv, s.joints))
+                .collect();
+            self.trunk_backward(p, &self.layout.policy, &c.policy, c, dmean, g);
+            self.trunk_backward(p, &self.layout.value, &c.value_cache, c, &dv, g);
+        } else {
+            self.trunk_backward(p, &self.layout.policy, &c.policy, c, dmean, g);
+            self.trunk_backward(p, &self.layout.value, &c.value_cache, c, dvalue, g);
+        }
+    }
+
+    fn embed_backward<R: Real>(&self, robot: usize, ground: usize, d: &[R], g: &mut [R]) {
+        let (re, ee) = (self.spec.re(), self.spec.ee());
+        for (a, &v) in g
+            [self.layout.robot_emb + robot * re..self.layout.robot_emb + (robot + 1) * re]
+            .iter_mut()
+            .zip(&d[..re])
+        {
+            *a += v;
+        }
+        for (a, &v) in g[self.layout.env_emb + ground * ee..self.layout.env_emb + (ground + 1) * ee]
+            .iter_mut()
+            .zip(&d[re..re + ee])
+        {
+            *a += v;
+        }
+    }
+
+    fn trunk_backward<R: Real>(
+        &self,
+        p: &[R],
+        t: &Trunk,
+        tc: &TrunkCache<R>,
+        c: &Cache<R>,
+        dout: &[R],
+        g: &mut [R],
+    ) {
+        let s = &self.spec;
+        let batch = c.batch;
+        let rows = if s.kind == ModelKind::GnnEmbedding {
+            batch * s.joints
+        } else {
+            batch
+        };
+        let nl = t.head.len();
+        let mut dy = dout.to_vec();
+        for i in (0..nl).rev() {
+            let layer = &t.head[i];
+            let input = if i == 0 {
+                &tc.head_in
+            } else {
+                &tc.head_out[i - 1]
+            };
+            let mut dx = vec![R::ZERO; rows * layer.inputs];
+            layer.backward(p, input, &dy, rows, g, Some(&mut dx));
+            if i > 0 {
+                nn::tanh_backward(&tc.head_out[i - 1], &mut dx);
+            }
+            dy = dx;
+        }
+        let dhead_in = dy;
+        let (re, ee) = (s.re(), s.ee());
+        if s.kind == ModelKind::GnnEmbedding {
+            let n = s.nodes();
+            let j = s.joints;
+            let d = t.rounds.last().map_or(NODE_OBS_DIM, |l| l.outputs);
+            let width = 2 * d + re + ee;
+            let mut dh = vec![R::ZERO; batch * n * d];
+            for b in 0..batch {
+                for k in 0..j {
+                    let r = &dhead_in[(b * j + k) * width..(b * j + k + 1) * width];
+                    for (a, &v) in dh[(b * n + k + 1) * d..(b * n + k + 2) * d]
+                        .iter_mut()
+                        .zip(&r[..d])
+                    {
+                        *a += v;
+                    }
+                    for (a, &v) in dh[(b * n) * d..(b * n + 1) * d]
+                        .iter_mut()
+                        .zip(&r[d..2 * d])
+                    {
+                        *a += v;
+                    }
+                    self.embed_backward(c.robot[b], c.ground[b], &r[2 * d..], g);
+                }
+            }
+            for (ti, layer) in t.rounds.iter().enumerate().rev() {
+                let hd = layer.outputs;
+                let mut dy = vec![R::ZERO; batch * n * hd];
+                nn::l2norm_backward(&tc.round_out[ti], &tc.round_norm[ti], hd, &dh, &mut dy);
+                nn::tanh_backward(&tc.round_tanh[ti], &mut dy);
+                let mut dx = vec![R::ZERO; batch * n * layer.inputs];
+                layer.backward(p, &tc.round_in[ti], &dy, batch * n, g, Some(&mut dx));
+                let din = layer.inputs / 2;
+                let mut dprev = vec![R::ZERO; batch * n * din];
+                nn::concat_mean_backward(&dx, batch, n, din, &self.neighbours, &mut dprev);
+                dh = dprev;
+            }
+        } else {
+            let od = s.obs_dim();
+            let width = od + re + ee;
+            for b in 0..batch {
+                self.embed_backward(
+                    c.robot[b],
+                    c.ground[b],
+                    &dhead_in[b * width + od..(b + 1) * width],
+                    g,
+                );
+            }
+        }
+    }
+}
+
+/// The observation normaliser as the runtime applies it:
+/// `clamp((o − mean) / sqrt(var + eps), ±clip)`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ObsNorm {
+    /// Mean per observation value.
+    pub mean: Vec<f32>,
+    /// Variance per observation value.
+    pub var: Vec<f32>,
+    /// Clip after standardising.
+    pub clip: f32,
+    /// Epsilon under the square root.
+    pub eps: f32,
+}
+
+impl ObsNorm {
+    /// Normalises one raw observation, exactly as the runtime does in f32.
+    pub fn apply(&self, raw: &[f32], out: &mut [f32]) {
+        for (i, (o, &x)) in out.iter_mut().zip(raw).enumerate() {
+            let z = (x - self.mean[i]) / (self.var[i] + self.eps).sqrt();
+            *o = z.clamp(-self.clip, self.clip);
+        }
+    }
+}
+
+impl Model {
+    /// Writes the policy (not the value net) into a runtime blob.
+    pub fn export(
+        &self,
+        p: &[f32],
+        norm: &ObsNorm,
+        robots: &[String],
+        grounds: &[String],
+        control_period_us: u32,
+        note: &str,
+    ) -> anyhow::Result<Vec<u8>> {
+        use crate::blobgen::{architecture, build_blob, BlobParts, GraphBytes, Shape};
+        let s = &self.spec;
+        anyhow::ensure!(
+            robots.len() == s.robots && grounds.len() == s.grounds,
+            "export: {} robot and {} ground names for a model of {} and {}",
+            robots.len(),
+            grounds.len(),
+            s.robots,
+            s.grounds
+        );
+        let shape = Shape {
+            kind: s.kind,
+            hidden: s.hidden as u16,
+            rounds: s.rounds as u8,
+            layers: s.layers.iter().map(|&l| l as u16).collect(),
+            robot_embed: s.robot_embed as u16,
+            env_embed: s.env_embed as u16,
+        };
+        let arch = architecture(&shape, s.joints)?;
+        let mut values: Vec<Vec<f32>> = vec![norm.mean.clone(), norm.var.clone()];
+        let (re, ee) = (s.re(), s.ee());
+        if s.kind.uses_robot() {
+            values.push(p[self.layout.robot_emb..self.layout.robot_emb + s.robots * re].to_vec());
+        }
+        if s.kind.uses_env() {
+            values.push(p[self.layout.env_emb..self.layout.env_emb + s.grounds * ee].to_vec());
+        }
+        for d in self
+            .layout
+            .policy
+            .rounds
+            .iter()
+            .chain(&self.layout.policy.head)
+        {
+            values.push(d.weight(p).to_vec());
+            values.push(d.bias(p).to_vec());
+        }
+        values.push(vec![-1.0; s.joints]);
+        values.push(vec![1.0; s.joints]);
+        let graph = GraphBytes::from_parts(&s.edges, &s.slots);
+        let parts = BlobParts {
+            robots,
+            grounds,
+            obs_clip: norm.clip,
+            obs_eps: norm.eps,
+            control_period_us,
+            note,
+        };
+        build_blob(&arch, &graph, &parts, &values)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// The trainer's forward and the runtime's forward on the exported blob agree within
+    /// 1e-5 (actions before clamping are inside ±1 here).
+    #[test]
+    fn exported_blob_matches_the_trainer_forward() {
+        use strider_runtime::blob::Policy;
+        use strider_runtime::model::{forward, Workspace};
+        for kind in [
+            ModelKind::GnnEmbedding,
+            ModelKind::Mlp,
+            ModelKind::MlpRobotEmbedding,
+            ModelKind::MlpEmbedding,
+        ] {
+            let mut sp = spec(kind);
+            sp.hidden = 64;
+            sp.rounds = 3;
+            sp.layers = vec![64];
+            sp.robot_embed = 16;
+            sp.env_embed = 16;
+            let m = Model::new(sp);
+            let mut rng = rand::rngs::SmallRng::seed_from_u64(3);
+            let mut p: Vec<f32> = m.init(4);
+            // Make the policy output layer matter (the init's 0.01 gain is tiny).
+            for v in &mut p {
+                *v += rng.random_range(-0.05..0.05);
+            }
+            let norm = ObsNorm {
+                mean: (0..11).map(|_| rng.random_range(-0.5..0.5)).collect(),
+                var: (0..11).map(|_| rng.random_range(0.1..4.0)).collect(),
+                clip: 10.0,
+                eps: 1e-8,
+            };
+            let robots: Vec<String> = (0..4).map(|i| format!("r{i}")).collect();
+            let grounds: Vec<String> = (0..3).map(|i| format!("g{i}")).collect();
+            let blob = m
+                .export(&p, &norm, &robots, &grounds, 8000, "parity")
+                .expect("export");
+            let policy = Policy::from_bytes(&blob).expect("valid blob");
+            let mut ws = Workspace::new();
+            for case in 0..20 {
+                let raw: Vec<f32> = (0..11).map(|_| rng.random_range(-3.0..3.0)).collect();
+                let (r, g) = (case % 4, case % 3);
+                let mut normed = vec![0.0f32; 11];
+                norm.apply(&raw, &mut normed);
+                let c = m.forward(&p, &normed, &[r], &[g]);
+                let mut a = [0.0f32; 3];
+                forward(&policy, &mut ws, &raw, r as u16, g as u16, &mut a)
+                    .expect("runtime forward");
+                for (k, &ak) in a.iter().enumerate() {
+                    let want = c.mean[k].clamp(-1.0, 1.0);
+                    assert!(
+                        (ak - want).abs() < 1e-5,
+                        "{kind:?} case {case} action {k}: runtime {} trainer {}",
+                        ak,
+                        c.mean[k]
+                    );
+                }
+            }
+        }
+    }
+
+    fn spec(kind: ModelKind) -> Spec {
+        let joints = 3;
+        Spec {
+            kind,
+            joints,
+            hidden: 6,
+            rounds: 2,
+            layers: vec![5],
+            robot_embed: 3,
+            env_embed: 2,
+            robots: 4,
+            grounds: 3,
+            edges: vec![(0, 1), (1, 2), (2, 3)],
+            slots: (0..=joints)
+                .map(|n| strider_runtime::graph::node_slots(joints, n).expect("slots"))
+                .collect(),
+        }
+    }
+
+    /// The whole network's gradient (policy mean and value, all parameters including the
+    /// embedding tables) against central differences, in f64.
+    #[test]
+    fn full_model_gradients_match_finite_differences() {
+        for kind in [
+            ModelKind::GnnEmbedding,
+            ModelKind::Mlp,
+            ModelKind::MlpRobotEmbedding,
+            ModelKind::MlpEmbedding,
+        ] {
+            let m = Model::new(spec(kind));
+            let mut p: Vec<f64> = m.init(1);
+            let mut rng = rand::rngs::SmallRng::seed_from_u64(2);
+            // Larger output weights than the init, so every path carries gradient.
+            p.iter_mut().for_each(|v| *v += rng.random_range(-0.3..0.3));
+            let batch = 4;
+            let obs: Vec<f64> = (0..batch * 11)
+                .map(|_| rng.random_range(-2.0..2.0))
+                .collect();
+            let robot = vec![0, 3, 1, 3];
+            let ground = vec![2, 0, 1, 1];
+            let wm: Vec<f64> = (0..batch * 3)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let wv: Vec<f64> = (0..batch).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let loss = |p: &[f64]| {
+                let c = m.forward(p, &obs, &robot, &ground);
+                c.mean.iter().zip(&wm).map(|(a, b)| a * b).sum::<f64>()
+                    + c.value.iter().zip(&wv).map(|(a, b)| a * b).sum::<f64>()
+            };
+            let c = m.forward(&p, &obs, &robot, &ground);
+            let mut g = vec![0.0; p.len()];
+            m.backward(&p, &c, &wm, &wv, &mut g);
+            let h = 1e-6;
+            let mut worst = 0.0f64;
+            for i in 0..p.len() {
+                let mut q = p.clone();
+                q[i] += h;
+                let fp = loss(&q);
+                q[i] -= 2.0 * h;
+                let fm = loss(&q);
+                let num = (fp - fm) / (2.0 * h);
+                let rel = (num - g[i]).abs() / num.abs().max(g[i].abs()).max(1e-4);
+                worst = worst.max(rel);
+            }
+            assert!(
+                worst < 1e-5,
+                "{kind:?}: worst relative gradient error {worst}"
+            );
+        }
+    }
+}

@@ -1,0 +1,586 @@
+//! The closed set of layers the trainer differentiates, batched, with hand-written backward
+//! passes: dense (over `matrixmultiply`'s gemm), tanh, mean aggregation over a graph, L2
+//! normalisation, row gather (embeddings) and the diagonal Gaussian's log-density and
+//! entropy. Generic over [`Real`] so that the very same code runs in f32 for training and in
+//! f64 for the finite-difference gradient checks.
+//!
+//! Layout: activations are row-major `[rows × features]`; a dense layer's weight is
+//! row-major `[out × in]` (the runtime blob's logical layout), its bias `[out]`.
+
+/// The scalar types the layers run on.
+pub trait Real:
+    Copy
+    + Default
+    + PartialOrd
+    + Send
+    + Sync
+    + std::fmt::Debug
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::ops::Neg<Output = Self>
+    + std::ops::AddAssign
+    + std::ops::SubAssign
+    + std::ops::MulAssign
+    + 'static
+{
+    /// Zero.
+    const ZERO: Self;
+    /// One.
+    const ONE: Self;
+    /// From f64 (rounding).
+    fn of(x: f64) -> Self;
+    /// To f64.
+    fn f64(self) -> f64;
+    /// tanh.
+    fn tanh(self) -> Self;
+    /// Square root.
+    fn sqrt(self) -> Self;
+    /// e^x.
+    fn exp(self) -> Self;
+    /// `C = α·A·B + β·C` for general strides (row stride, column stride) of each matrix.
+    #[allow(clippy::too_many_arguments)]
+    fn gemm(
+        m: usize,
+        k: usize,
+        n: usize,
+        alpha: Self,
+        a: &[Self],
+        rsa: usize,
+        csa: usize,
+        b: &[Self],
+        rsb: usize,
+        csb: usize,
+        beta: Self,
+        c: &mut [Self],
+        rsc: usize,
+        csc: usize,
+    );
+}
+
+/// The largest index a strided `rows × cols` matrix touches, plus one.
+fn extent(rows: usize, cols: usize, rs: usize, cs: usize) -> usize {
+    if rows == 0 || cols == 0 {
+        0
+    } else {
+        (rows - 1) * rs + (cols - 1) * cs + 1
+    }
+}
+
+macro_rules! real_impl {
+    ($t:ty, $gemm:path) => {
+        impl Real for $t {
+            const ZERO: Self = 0.0;
+            const ONE: Self = 1.0;
+            fn of(x: f64) -> Self {
+                x as $t
+            }
+            fn f64(self) -> f64 {
+                self as f64
+            }
+            fn tanh(self) -> Self {
+                <$t>::tanh(self)
+            }
+            fn sqrt(self) -> Self {
+                <$t>::sqrt(self)
+            }
+            fn exp(self) -> Self {
+                <$t>::exp(self)
+            }
+            fn gemm(
+                m: usize,
+                k: usize,
+                n: usize,
+                alpha: Self,
+                a: &[Self],
+                rsa: usize,
+                csa: usize,
+                b: &[Self],
+                rsb: usize,
+                csb: usize,
+                beta: Self,
+                c: &mut [Self],
+                rsc: usize,
+                csc: usize,
+            ) {
+                // The bounds the kernel will touch are checked here, once, so the unsafe
+                // call below only ever reads and writes inside the three slices.
+                assert!(extent(m, k, rsa, csa) <= a.len(), "gemm: A out of bounds");
+                assert!(extent(k, n, rsb, csb) <= b.len(), "gemm: B out of bounds");
+                assert!(extent(m, n, rsc, csc) <= c.len(), "gemm: C out of bounds");
+                if m == 0 || n == 0 {
+                    return;
+                }
+                // SAFETY: every index the kernel uses, i·rs + j·cs for i < rows and j < cols,
+                // lies inside its slice (asserted above); C does not alias A or B (a
+                // `&mut` and two `&` borrows cannot overlap).
+                unsafe {
+                    $gemm(
+                        m,
+                        k,
+                        n,
+                        alpha,
+                        a.as_ptr(),
+                        rsa as isize,
+                        csa as isize,
+                        b.as_ptr(),
+                        rsb as isize,
+                        csb as isize,
+                        beta,
+                        c.as_mut_ptr(),
+                        rsc as isize,
+                        csc as isize,
+                    )
+                }
+            }
+        }
+    };
+}
+
+real_impl!(f32, matrixmultiply::sgemm);
+real_impl!(f64, matrixmultiply::dgemm);
+
+/// A dense layer's shape and where its parameters sit in a flat parameter vector.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Dense {
+    /// Inputs.
+    pub inputs: usize,
+    /// Outputs.
+    pub outputs: usize,
+    /// Offset of the weight `[out × in]`.
+    pub w: usize,
+    /// Offset of the bias `[out]`.
+    pub b: usize,
+}
+
+impl Dense {
+    /// Allocates the layer at the end of a parameter layout of length `*len`.
+    pub fn alloc(inputs: usize, outputs: usize, len: &mut usize) -> Dense {
+        let d = Dense {
+            inputs,
+            outputs,
+            w: *len,
+            b: *len + inputs * outputs,
+        };
+        *len += inputs * outputs + outputs;
+        d
+    }
+
+    /// The weight slice.
+    pub fn weight<'p, R>(&self, p: &'p [R]) -> &'p [R] {
+        &p[self.w..self.w + self.inputs * self.outputs]
+    }
+
+    /// The bias slice.
+    pub fn bias<'p, R>(&self, p: &'p [R]) -> &'p [R] {
+        &p[self.b..self.b + self.outputs]
+    }
+
+    /// `y = x Wᵀ + b` for `rows` rows.
+    pub fn forward<R: Real>(&self, p: &[R], x: &[R], rows: usize, y: &mut [R]) {
+        let (i, o) = (self.inputs, self.outputs);
+        let b = self.bias(p);
+        for r in y[..rows * o].chunks_exact_mut(o) {
+            r.copy_from_slice(b);
+        }
+        R::gemm(
+            rows,
+            i,
+            o,
+            R::ONE,
+            x,
+            i,
+            1,
+            self.weight(p),
+            1,
+            i,
+            R::ONE,
+            y,
+            o,
+            1,
+        );
+    }
+
+    /// Given `dy`, accumulates `dW += dyᵀ x`, `db += Σ dy` into `g`, and writes `dx = dy W`
+    /// (if asked).
+    pub fn backward<R: Real>(
+        &self,
+        p: &[R],
+        x: &[R],
+        dy: &[R],
+        rows: usize,
+        g: &mut [R],
+        dx: Option<&mut [R]>,
+    ) {
+        let (i, o) = (self.inputs, self.outputs);
+        {
+            let gw = &mut g[self.w..self.w + i * o];
+            R::gemm(o, rows, i, R::ONE, dy, 1, o, x, i, 1, R::ONE, gw, i, 1);
+        }
+        {
+            let gb = &mut g[self.b..self.b + o];
+            for r in dy[..rows * o].chunks_exact(o) {
+                for (a, v) in gb.iter_mut().zip(r) {
+                    *a += *v;
+                }
+            }
+        }
+        if let Some(dx) = dx {
+            R::gemm(
+                rows,
+                o,
+                i,
+                R::ONE,
+                dy,
+                o,
+                1,
+                self.weight(p),
+                i,
+                1,
+                R::ZERO,
+                dx,
+                i,
+                1,
+            );
+        }
+    }
+}
+
+/// `y = tanh(x)` in place.
+pub fn tanh_inplace<R: Real>(x: &mut [R]) {
+    x.iter_mut().for_each(|v| *v = v.tanh());
+}
+
+/// Backward of tanh given its output `y`: `dx = dy · (1 − y²)`, in place on `dy`.
+pub fn tanh_backward<R: Real>(y: &[R], dy: &mut [R]) {
+    for (d, &v) in dy.iter_mut().zip(y) {
+        *d *= R::ONE - v * v;
+    }
+}
+
+/// Smallest norm L2 normalisation divides by (as the runtime's).
+pub const L2_EPS: f64 = 1e-12;
+
+/// Row-wise `y = x / max(‖x‖, ε)`; writes the norms into `norms`.
+pub fn l2norm_forward<R: Real>(x: &[R], width: usize, y: &mut [R], norms: &mut [R]) {
+    for ((xr, yr), n) in x
+        .chunks_exact(width)
+        .zip(y.chunks_exact_mut(width))
+        .zip(norms.iter_mut())
+    {
+        let s = xr.iter().fold(R::ZERO, |a, &v| a + v * v).sqrt();
+        let d = if s.f64() > L2_EPS { s } else { R::of(L2_EPS) };
+        *n = d;
+        for (o, &v) in yr.iter_mut().zip(xr) {
+            *o = v / d;
+        }
+    }
+}
+
+/// Backward of L2 normalisation: `dx = (dy − y (y·dy)) / ‖x‖` (or `dy / ε` when clamped).
+pub fn l2norm_backward<R: Real>(y: &[R], norms: &[R], width: usize, dy: &[R], dx: &mut [R]) {
+    for (((yr, dyr), dxr), &n) in y
+        .chunks_exact(width)
+        .zip(dy.chunks_exact(width))
+        .zip(dx.chunks_exact_mut(width))
+        .zip(norms)
+    {
+        if n.f64() > L2_EPS {
+            let dot = yr.iter().zip(dyr).fold(R::ZERO, |a, (&u, &v)| a + u * v);
+            for ((o, &u), &v) in dxr.iter_mut().zip(yr).zip(dyr) {
+                *o = (v - u * dot) / n;
+            }
+        } else {
+            for (o, &v) in dxr.iter_mut().zip(dyr) {
+                *o = v / n;
+            }
+        }
+    }
+}
+
+/// A graph's neighbour lists (undirected edges, in edge-list order as the runtime sums).
+#[derive(Clone, Debug)]
+pub struct Neighbours {
+    /// Per node, its neighbours.
+    pub of: Vec<Vec<usize>>,
+}
+
+impl Neighbours {
+    /// From undirected edges on `nodes` nodes.
+    pub fn new(nodes: usize, edges: &[(usize, usize)]) -> Self {
+        let mut of = vec![Vec::new(); nodes];
+        for (i, list) in of.iter_mut().enumerate() {
+            for &(a, b) in edges {
+                if a == i {
+                    list.push(b);
+                } else if b == i {
+                    list.push(a);
+                }
+            }
+        }
+        Neighbours { of }
+    }
+}
+
+/// For `samples` graphs of `nodes` rows each (row = sample·nodes + node) of width `d`:
+/// writes `[h_i ; mean_{j∈N(i)} h_j]` (width `2d`) into `out`.
+pub fn concat_mean_forward<R: Real>(
+    h: &[R],
+    samples: usize,
+    nodes: usize,
+    d: usize,
+    nb: &Neighbours,
+    out: &mut [R],
+) {
+    for s in 0..samples {
+        for i in 0..nodes {
+            let row = (s * nodes + i) * 2 * d;
+            let (own, agg) = out[row..row + 2 * d].split_at_mut(d);
+            own.copy_from_slice(&h[(s * nodes + i) * d..(s * nodes + i + 1) * d]);
+            agg.iter_mut().for_each(|v| *v = R::ZERO);
+            for &j in &nb.of[i] {
+                for (a, &v) in agg
+                    .iter_mut()
+                    .zip(&h[(s * nodes + j) * d..(s * nodes + j + 1) * d])
+                {
+                    *a += v;
+                }
+            }
+            let c = nb.of[i].len();
+            if c > 0 {
+                let c = R::of(c as f64);
+                agg.iter_mut().for_each(|v| *v = *v / c);
+            }
+        }
+    }
+}
+
+/// Backward of [`concat_mean_forward`]: `dh` (zeroed by the caller or accumulated into).
+pub fn concat_mean_backward<R: Real>(
+    dout: &[R],
+    samples: usize,
+    nodes: usize,
+    d: usize,
+    nb: &Neighbours,
+    dh: &mut [R],
+) {
+    for s in 0..samples {
+        for i in 0..nodes {
+            let row = (s * nodes + i) * 2 * d;
+            let (own, agg) = dout[row..row + 2 * d].split_at(d);
+            for (a, &v) in dh[(s * nodes + i) * d..(s * nodes + i + 1) * d]
+                .iter_mut()
+                .zip(own)
+            {
+                *a += v;
+            }
+            let c = nb.of[i].len();
+            if c == 0 {
+                continue;
+            }
+            let inv = R::ONE / R::of(c as f64);
+            for &j in &nb.of[i] {
+                for (a, &v) in dh[(s * nodes + j) * d..(s * nodes + j + 1) * d]
+                    .iter_mut()
+                    .zip(agg)
+                {
+                    *a += v * inv;
+                }
+            }
+        }
+    }
+}
+
+/// `log N(a | μ, σ²)` summed over `k` dimensions, for rows of `mean` and `action`, with
+/// per-dimension `log σ`.
+pub fn gaussian_log_prob<R: Real>(
+    mean: &[R],
+    log_std: &[R],
+    action: &[R],
+    k: usize,
+    out: &mut [R],
+) {
+    let half_log_2pi = R::of(0.5 * (2.0 * std::f64::consts::PI).ln());
+    for ((m, a), o) in mean
+        .chunks_exact(k)
+        .zip(action.chunks_exact(k))
+        .zip(out.iter_mut())
+    {
+        let mut s = R::ZERO;
+        for j in 0..k {
+            let z = (a[j] - m[j]) / log_std[j].exp();
+            s -= R::of(0.5) * z * z + log_std[j] + half_log_2pi;
+        }
+        *o = s;
+    }
+}
+
+/// Gradients of `Σ_rows w_row · log p(row)` with respect to the mean (per row) and `log σ`
+/// (accumulated).
+pub fn gaussian_log_prob_backward<R: Real>(
+    mean: &[R],
+    log_std: &[R],
+    action: &[R],
+    k: usize,
+    w: &[R],
+    dmean: &mut [R],
+    dlog_std: &mut [R],
+) {
+    for (((m, a), dm), &wr) in mean
+        .chunks_exact(k)
+        .zip(action.chunks_exact(k))
+        .zip(dmean.chunks_exact_mut(k))
+        .zip(w)
+    {
+        for j in 0..k {
+            let s = log_std[j].exp();
+            let z = (a[j] - m[j]) / s;
+            dm[j] = wr * z / s;
+            dlog_std[j] += wr * (z * z - R::ONE);
+        }
+    }
+}
+
+/// Entropy of the diagonal Gaussian, `Σ_j (½ + ½ ln 2π + log σ_j)`; its gradient with
+/// respect to each `log σ_j` is 1.
+pub fn gaussian_entropy<R: Real>(log_std: &[R]) -> R {
+    let c = R::of(0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
+    log_std.iter().fold(R::ZERO, |a, &l| a + c + l)
+}
+
+#[cfg(test)]
+mod tests {
+    //! Finite-difference gradient checks of every layer, in f64 (relative error ≤ 1e-6,
+    //! well inside the 1e-3).
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn rand_vec(n: usize, seed: u64) -> Vec<f64> {
+        let mut r = rand::rngs::SmallRng::seed_from_u64(seed);
+        (0..n).map(|_| r.random_range(-1.0..1.0)).collect()
+    }
+
+    /// Checks `analytic` against central differences of `f` at `x`.
+    fn check(x: &[f64], f: &dyn Fn(&[f64]) -> f64, analytic: &[f64], what: &str) {
+        let h = 1e-6;
+        let mut worst = 0.0f64;
+        for i in 0..x.len() {
+            let mut p = x.to_vec();
+            p[i] += h;
+            let fp = f(&p);
+            p[i] -= 2.0 * h;
+            let fm = f(&p);
+            let num = (fp - fm) / (2.0 * h);
+            let rel = (num - analytic[i]).abs() / num.abs().max(analytic[i].abs()).max(1e-3);
+            worst = worst.max(rel);
+        }
+        assert!(worst < 1e-6, "{what}: worst relative error {worst}");
+    }
+
+    #[test]
+    fn dense_gradients() {
+        let (rows, i, o) = (5, 7, 4);
+        let mut len = 0;
+        let d = Dense::alloc(i, o, &mut len);
+        let p = rand_vec(len, 1);
+        let x = rand_vec(rows * i, 2);
+        let up = rand_vec(rows * o, 3); // loss = Σ up ⊙ y
+        let loss = |p: &[f64], x: &[f64]| {
+            let mut y = vec![0.0; rows * o];
+            d.forward(p, x, rows, &mut y);
+            y.iter().zip(&up).map(|(a, b)| a * b).sum::<f64>()
+        };
+        let mut g = vec![0.0; len];
+        let mut dx = vec![0.0; rows * i];
+        d.backward(&p, &x, &up, rows, &mut g, Some(&mut dx));
+        check(&p, &|p| loss(p, &x), &g, "dense dW, db");
+        check(&x, &|x| loss(&p, x), &dx, "dense dx");
+    }
+
+    #[test]
+    fn tanh_and_l2norm_gradients() {
+        let (rows, w) = (3, 6);
+        let x = rand_vec(rows * w, 4);
+        let up = rand_vec(rows * w, 5);
+        let loss = |x: &[f64]| {
+            let mut y = x.to_vec();
+            tanh_inplace(&mut y);
+            let mut z = vec![0.0; rows * w];
+            let mut n = vec![0.0; rows];
+            l2norm_forward(&y, w, &mut z, &mut n);
+            z.iter().zip(&up).map(|(a, b)| a * b).sum::<f64>()
+        };
+        let mut y = x.clone();
+        tanh_inplace(&mut y);
+        let mut z = vec![0.0; rows * w];
+        let mut n = vec![0.0; rows];
+        l2norm_forward(&y, w, &mut z, &mut n);
+        let mut dy = vec![0.0; rows * w];
+        l2norm_backward(&z, &n, w, &up, &mut dy);
+        tanh_backward(&y, &mut dy);
+        check(&x, &loss, &dy, "tanh ∘ l2norm");
+    }
+
+    #[test]
+    fn mean_aggregation_gradients() {
+        let (samples, nodes, d) = (2, 5, 3);
+        let nb = Neighbours::new(nodes, &[(0, 1), (1, 2), (1, 3), (3, 4)]);
+        let h = rand_vec(samples * nodes * d, 6);
+        let up = rand_vec(samples * nodes * 2 * d, 7);
+        let loss = |h: &[f64]| {
+            let mut o = vec![0.0; samples * nodes * 2 * d];
+            concat_mean_forward(h, samples, nodes, d, &nb, &mut o);
+            o.iter().zip(&up).map(|(a, b)| a * b).sum::<f64>()
+        };
+        let mut dh = vec![0.0; h.len()];
+        concat_mean_backward(&up, samples, nodes, d, &nb, &mut dh);
+        check(&h, &loss, &dh, "concat + mean aggregation");
+    }
+
+    #[test]
+    fn gaussian_gradients() {
+        let (rows, k) = (4, 3);
+        let mean = rand_vec(rows * k, 8);
+        let ls: Vec<f64> = rand_vec(k, 9).iter().map(|v| 0.5 * v).collect();
+        let act = rand_vec(rows * k, 10);
+        let w = rand_vec(rows, 11);
+        let lp = |mean: &[f64], ls: &[f64]| {
+            let mut o = vec![0.0; rows];
+            gaussian_log_prob(mean, ls, &act, k, &mut o);
+            o.iter().zip(&w).map(|(a, b)| a * b).sum::<f64>()
+        };
+        let mut dm = vec![0.0; rows * k];
+        let mut dls = vec![0.0; k];
+        gaussian_log_prob_backward(&mean, &ls, &act, k, &w, &mut dm, &mut dls);
+        check(&mean, &|m| lp(m, &ls), &dm, "log-prob d mean");
+        check(&ls, &|l| lp(&mean, l), &dls, "log-prob d log σ");
+        let ones = vec![1.0; k];
+        check(&ls, &|l| gaussian_entropy(l), &ones, "entropy d log σ");
+        // And the density itself against the closed form for one dimension.
+        let mut o = [0.0];
+        gaussian_log_prob(&[0.3], &[0.2f64.ln()], &[0.5], 1, &mut o);
+        let want = -0.5 * ((0.5 - 0.3) / 0.2f64).powi(2)
+            - 0.2f64.ln()
+            - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        assert!((o[0] - want).abs() < 1e-12);
+    }
+
+    #[test]
+    fn f32_and_f64_agree() {
+        let (rows, i, o) = (64, 33, 17);
+        let mut len = 0;
+        let d = Dense::alloc(i, o, &mut len);
+        let p64 = rand_vec(len, 12);
+        let x64 = rand_vec(rows * i, 13);
+        let p32: Vec<f32> = p64.iter().map(|&v| v as f32).collect();
+        let x32: Vec<f32> = x64.iter().map(|&v| v as f32).collect();
+        let mut y64 = vec![0.0; rows * o];
+        let mut y32 = vec![0.0f32; rows * o];
+        d.forward(&p64, &x64, rows, &mut y64);
+        d.forward(&p32, &x32, rows, &mut y32);
+        for (a, b) in y64.iter().zip(&y32) {
+            assert!((a - *b as f64).abs() < 1e-5);
+        }
+    }
+}

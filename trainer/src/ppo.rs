@@ -1,0 +1,679 @@
+//! PPO over the task pool, after CleanRL's `ppo_continuous_action.py`; read it top to bottom
+//! against the paper's Algorithm 1: hyper-parameters, rollout, GAE, the minibatch loop with
+//! its losses, and the metrics, in that order.
+//!
+//! Differences from CleanRL, each for determinism on any number of threads: every world has
+//! its own seeded RNG and a fixed task (a balanced schedule: the pool's tasks are assigned to
+//! the worlds round-robin, so each iteration samples every task equally); the observation
+//! and reward normalisers are updated from each rollout after it, in world order, and used
+//! frozen during the next one; truncated episodes bootstrap with the value of their last
+//! observation instead of being treated as terminal.
+
+use crate::model::{Cache, Model, ObsNorm};
+use crate::nn;
+use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
+use strider_sim::batch::{env_seed, Batch, Slot};
+
+/// PPO hyper-parameters (defaults: CleanRL's).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Worlds stepped in parallel.
+    pub num_envs: usize,
+    /// Steps per world per rollout (`num_envs × num_steps` samples per iteration).
+    pub num_steps: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Anneal the learning rate linearly to 0.
+    pub anneal_lr: bool,
+    /// Discount.
+    pub gamma: f64,
+    /// GAE λ.
+    pub gae_lambda: f64,
+    /// Minibatches per epoch.
+    pub num_minibatches: usize,
+    /// Epochs per iteration.
+    pub update_epochs: usize,
+    /// Normalise advantages per minibatch.
+    pub norm_adv: bool,
+    /// Surrogate clip ε.
+    pub clip_coef: f64,
+    /// Clip the value loss too.
+    pub clip_vloss: bool,
+    /// Entropy bonus weight.
+    pub ent_coef: f64,
+    /// Value loss weight.
+    pub vf_coef: f64,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f64,
+    /// Observation clip after normalising.
+    pub obs_clip: f64,
+    /// Scaled-reward clip.
+    pub reward_clip: f64,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            num_envs: 8,
+            num_steps: 256,
+            learning_rate: 3e-4,
+            anneal_lr: true,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            num_minibatches: 32,
+            update_epochs: 10,
+            norm_adv: true,
+            clip_coef: 0.2,
+            clip_vloss: true,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            obs_clip: 10.0,
+            reward_clip: 10.0,
+        }
+    }
+}
+
+/// Running mean and variance (Welford / Chan's parallel merge), in f64.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RunningStat {
+    /// Mean.
+    pub mean: Vec<f64>,
+    /// Variance.
+    pub var: Vec<f64>,
+    /// Count (starts at 1e-4 as Gymnasium's).
+    pub count: f64,
+}
+
+impl RunningStat {
+    /// For `dim` values.
+    pub fn new(dim: usize) -> Self {
+        RunningStat {
+            mean: vec![0.0; dim],
+            var: vec![1.0; dim],
+            count: 1e-4,
+        }
+    }
+
+    /// Merges a batch of rows.
+    pub fn update(&mut self, rows: &[Vec<f64>]) {
+        if rows.is_empty() {
+            return;
+        }
+        let n = rows.len() as f64;
+        let dim = self.mean.len();
+        let mut bm = vec![0.0; dim];
+        for r in rows {
+            for (m, v) in bm.iter_mut().zip(r) {
+                *m += v / n;
+            }
+        }
+        let mut bv = vec![0.0; dim];
+        for r in rows {
+            for ((s, v), m) in bv.iter_mut().zip(r).zip(&bm) {
+                *s += (v - m) * (v - m) / n;
+            }
+        }
+        let tot = self.count + n;
+        for i in 0..dim {
+            let delta = bm[i] - self.mean[i];
+            let m_a = self.var[i] * self.count;
+            let m_b = bv[i] * n;
+            self.var[i] = (m_a + m_b + delta * delta * self.count * n / tot) / tot;
+            self.mean[i] += delta * n / tot;
+        }
+        self.count = tot;
+    }
+}
+
+/// The learner's state: everything a checkpoint holds.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct Learner {
+    /// Parameters.
+    pub params: Vec<f32>,
+    /// Adam first moments.
+    pub m: Vec<f32>,
+    /// Adam second moments.
+    pub v: Vec<f32>,
+    /// Adam step.
+    pub t: u64,
+    /// Observation statistics.
+    pub obs_stat: RunningStat,
+    /// Discounted-return statistics for reward scaling.
+    pub ret_stat: RunningStat,
+    /// Running discounted return per world.
+    pub returns: Vec<f64>,
+    /// Iterations done.
+    pub iteration: u64,
+    /// Env steps done.
+    pub env_steps: u64,
+    /// Seed of the minibatch permutations and action noise.
+    pub seed: u64,
+}
+
+/// One world's assignment.
+#[derive(Clone, Debug)]
+pub struct WorldTask {
+    /// Task name.
+    pub name: String,
+    /// Robot row.
+    pub robot: usize,
+    /// Ground row.
+    pub ground: usize,
+}
+
+/// Per-iteration metrics (the literature's names).
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct Metrics {
+    /// Iteration.
+    pub iteration: u64,
+    /// Env steps so far.
+    pub env_steps: u64,
+    /// Policy loss.
+    pub policy_loss: f64,
+    /// Value loss.
+    pub value_loss: f64,
+    /// Entropy.
+    pub entropy: f64,
+    /// Approximate KL.
+    pub approx_kl: f64,
+    /// Fraction of clipped ratios.
+    pub clipfrac: f64,
+    /// Explained variance of the value targets.
+    pub explained_variance: f64,
+    /// Learning rate used.
+    pub learning_rate: f64,
+    /// Episodes finished in this rollout, per task: (return sum, count, length sum).
+    pub episodes: Vec<(f64, usize, f64)>,
+    /// Seconds spent in the rollout.
+    pub rollout_s: f64,
+    /// Seconds spent in the update.
+    pub update_s: f64,
+}
+
+/// The rollout buffer of one world.
+#[derive(Clone, Debug, Default)]
+struct Trajectory {
+    obs: Vec<f32>,
+    raw_obs: Vec<Vec<f64>>,
+    actions: Vec<f32>,
+    logp: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f64>,
+    terminal: Vec<bool>,
+    /// Bootstrap value added at truncations (already discounted by γ).
+    bootstrap: Vec<f64>,
+    last_value: f32,
+    finished: Vec<(f64, usize)>,
+}
+
+/// Trains `model` on `tasks` (one per world, round-robin) — the training loop's state.
+pub struct Ppo {
+    /// The network.
+    pub model: Model,
+    /// Hyper-parameters.
+    pub config: PpoConfig,
+    /// Learner state.
+    pub learner: Learner,
+    /// The worlds.
+    pub batch: Batch,
+    /// Task per world.
+    pub tasks: Vec<WorldTask>,
+    /// Distinct task names, in first-seen order (metrics columns).
+    pub task_names: Vec<String>,
+    total_iterations: u64,
+}
+
+fn normalise(stat: &RunningStat, clip: f64, raw: &[f64], out: &mut [f32]) {
+    let norm = ObsNorm {
+        mean: stat.mean.iter().map(|&v| v as f32).collect(),
+        var: stat.var.iter().map(|&v| v as f32).collect(),
+        clip: clip as f32,
+        eps: 1e-8,
+    };
+    let r: Vec<f32> = raw.iter().map(|&v| v as f32).collect();
+    norm.apply(&r, out);
+}
+
+impl Ppo {
+    /// A fresh learner.
+    pub fn new(
+        model: Model,
+        config: PpoConfig,
+        batch: Batch,
+        tasks: Vec<WorldTask>,
+        seed: u64,
+        total_steps: u64,
+    ) -> Ppo {
+        let params = model.init::<f32>(seed);
+        let n = params.len();
+        let obs_dim = model.spec.obs_dim();
+        let worlds = batch.len();
+        let mut task_names: Vec<String> = Vec::new();
+        for t in &tasks {
+            if !task_names.contains(&t.name) {
+                task_names.push(t.name.clone());
+            }
+        }
+        let per_iter = (config.num_envs * config.num_steps) as u64;
+        Ppo {
+            learner: Learner {
+                params,
+                m: vec![0.0; n],
+                v: vec![0.0; n],
+                t: 0,
+                obs_stat: RunningStat::new(obs_dim),
+                ret_stat: RunningStat::new(1),
+                returns: vec![0.0; worlds],
+                iteration: 0,
+                env_steps: 0,
+                seed,
+            },
+            total_iterations: total_steps.div_ceil(per_iter).max(1),
+            model,
+            config,
+            batch,
+            tasks,
+            task_names,
+        }
+    }
+
+    /// Iterations the budget allows.
+    pub fn total_iterations(&self) -> u64 {
+        self.total_iterations
+    }
+
+    /// The observation normaliser to export.
+    pub fn obs_norm(&self) -> ObsNorm {
+        ObsNorm {
+            mean: self
+                .learner
+                .obs_stat
+                .mean
+                .iter()
+                .map(|&v| v as f32)
+                .collect(),
+            var: self
+                .learner
+                .obs_stat
+                .var
+                .iter()
+                .map(|&v| v as f32)
+                .collect(),
+            clip: self.config.obs_clip as f32,
+            eps: 1e-8,
+        }
+    }
+
+    /// Step 1, the rollout: every world runs `num_steps` steps with the current policy, in
+    /// parallel, each thread over its own chunk of worlds (no per-step synchronisation).
+    fn rollout(&mut self) -> Vec<Trajectory> {
+        let model = &self.model;
+        let params = &self.learner.params;
+        let stat = &self.learner.obs_stat;
+        let cfg = &self.config;
+        let tasks = &self.tasks;
+        let iteration = self.learner.iteration;
+        let seed = self.learner.seed;
+        let log_std: Vec<f32> = model.log_std(params).to_vec();
+        let od = model.spec.obs_dim();
+        let a_dim = model.spec.joints;
+        let chunks = self.batch.par_chunks(|chunk: &mut [Slot]| {
+            let mut out = Vec::with_capacity(chunk.len());
+            for slot in chunk.iter_mut() {
+                let task = &tasks[slot.index];
+                let mut rng = rand::rngs::SmallRng::seed_from_u64(env_seed(
+                    seed ^ iteration.wrapping_mul(0xA24B_AED4_963E_E407),
+                    slot.index,
+                ));
+                let mut tr = Trajectory::default();
+                let mut norm = vec![0.0f32; od];
+                for _ in 0..cfg.num_steps {
+                    normalise(stat, cfg.obs_clip, &slot.obs, &mut norm);
+                    let c: Cache<f32> = model.forward(params, &norm, &[task.robot], &[task.ground]);
+                    let action: Vec<f32> = (0..a_dim)
+                        .map(|k| {
+                            let eps: f32 = standard_normal(&mut rng);
+                            c.mean[k] + log_std[k].exp() * eps
+                        })
+                        .collect();
+                    let mut lp = [0.0f32];
+                    nn::gaussian_log_prob(&c.mean, &log_std, &action, a_dim, &mut lp);
+                    tr.raw_obs.push(slot.obs.clone());
+                    tr.obs.extend_from_slice(&norm);
+                    tr.actions.extend_from_slice(&action);
+                    tr.logp.push(lp[0]);
+                    tr.values.push(c.value[0]);
+                    let a64: Vec<f64> = action.iter().map(|&a| a as f64).collect();
+                    let step = match slot.step(&a64) {
+                        Ok(s) => s,
+                        Err(_) => break,
+                    };
+                    tr.rewards.push(step.info.reward);
+                    tr.terminal.push(step.info.terminated);
+                    let mut boot = 0.0;
+                    if step.info.truncated {
+                        normalise(stat, cfg.obs_clip, &step.obs, &mut norm);
+                        let v = model
+                            .forward(params, &norm, &[task.robot], &[task.ground])
+                            .value[0];
+                        boot = v as f64;
+                    }
+                    tr.bootstrap.push(boot);
+                    if let Some((ret, len, _)) = step.finished {
+                        tr.finished.push((ret, len));
+                    }
+                }
+                normalise(stat, cfg.obs_clip, &slot.obs, &mut norm);
+                tr.last_value = model
+                    .forward(params, &norm, &[task.robot], &[task.ground])
+                    .value[0];
+                out.push(tr);
+            }
+            out
+        });
+        chunks.into_iter().flatten().collect()
+    }
+
+    /// One iteration: rollout, normaliser updates, GAE, and `update_epochs` epochs of
+    /// minibatch updates.
+    pub fn iterate(&mut self) -> Metrics {
+        let cfg = self.config.clone();
+        let t0 = std::time::Instant::now();
+        let mut trajs = self.rollout();
+        let rollout_s = t0.elapsed().as_secs_f64();
+        let t1 = std::time::Instant::now();
+        let worlds = trajs.len();
+        let steps = cfg.num_steps;
+
+        // Reward scaling: discounted return statistics, updated in world order, then each
+        // reward divided by the return's standard deviation and clipped.
+        let mut ret_rows = Vec::with_capacity(worlds * steps);
+        for (w, tr) in trajs.iter().enumerate() {
+            let mut ret = self.learner.returns[w];
+            for (k, &r) in tr.rewards.iter().enumerate() {
+                ret = ret * cfg.gamma + r;
+                ret_rows.push(vec![ret]);
+                if tr.terminal[k] || tr.bootstrap[k] != 0.0 {
+                    ret = 0.0;
+                }
+            }
+            self.learner.returns[w] = ret;
+        }
+        self.learner.ret_stat.update(&ret_rows);
+        let rscale = 1.0 / (self.learner.ret_stat.var[0] + 1e-8).sqrt();
+        // Observation statistics from this rollout (used from the next one on).
+        let rows: Vec<Vec<f64>> = trajs
+            .iter()
+            .flat_map(|t| t.raw_obs.iter().cloned())
+            .collect();
+        self.learner.obs_stat.update(&rows);
+
+        // 2. GAE(λ) per world.
+        let mut adv = vec![0.0f32; worlds * steps];
+        let mut target = vec![0.0f32; worlds * steps];
+        for (w, tr) in trajs.iter_mut().enumerate() {
+            let n = tr.rewards.len();
+            let mut last = 0.0f64;
+            for k in (0..n).rev() {
+                let r = (tr.rewards[k] * rscale).clamp(-cfg.reward_clip, cfg.reward_clip);
+                let (next_v, nonterminal) = if tr.bootstrap[k] != 0.0 {
+                    (tr.bootstrap[k], 1.0)
+                } else if tr.terminal[k] {
+                    (0.0, 0.0)
+                } else if k + 1 < n {
+                    (tr.values[k + 1] as f64, 1.0)
+                } else {
+                    (tr.last_value as f64, 1.0)
+                };
+                // An episode boundary stops the λ-accumulation too.
+                let cont = if tr.terminal[k] || tr.bootstrap[k] != 0.0 {
+                    0.0
+                } else {
+                    1.0
+                };
+                let delta = r + cfg.gamma * next_v * nonterminal - tr.values[k] as f64;
+                last = delta + cfg.gamma * cfg.gae_lambda * cont * last;
+                adv[w * steps + k] = last as f32;
+                target[w * steps + k] = (last + tr.values[k] as f64) as f32;
+            }
+        }
+
+        // Flatten.
+        let od = self.model.spec.obs_dim();
+        let a_dim = self.model.spec.joints;
+        let total = worlds * steps;
+        let mut obs = Vec::with_capacity(total * od);
+        let mut act = Vec::with_capacity(total * a_dim);
+        let mut logp = Vec::with_capacity(total);
+        let mut vals = Vec::with_capacity(total);
+        let mut robot = Vec::with_capacity(total);
+        let mut ground = Vec::with_capacity(total);
+        for (w, tr) in trajs.iter().enumerate() {
+            obs.extend_from_slice(&tr.obs);
+            act.extend_from_slice(&tr.actions);
+            logp.extend_from_slice(&tr.logp);
+            vals.extend_from_slice(&tr.values);
+            robot.extend(std::iter::repeat_n(self.tasks[w].robot, tr.rewards.len()));
+            ground.extend(std::iter::repeat_n(self.tasks[w].ground, tr.rewards.len()));
+        }
+        let total = logp.len();
+
+        // 3. The minibatch loop.
+        let frac = 1.0 - self.learner.iteration as f64 / self.total_iterations as f64;
+        let lr = if cfg.anneal_lr {
+            cfg.learning_rate * frac.max(0.0)
+        } else {
+            cfg.learning_rate
+        };
+        let mb = (total / cfg.num_minibatches.max(1)).max(1);
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(
+            self.learner.seed ^ 0x5EED ^ self.learner.iteration,
+        );
+        let mut sums = [0.0f64; 5];
+        let mut count = 0.0;
+        for _epoch in 0..cfg.update_epochs {
+            let mut perm: Vec<usize> = (0..total).collect();
+            for i in (1..total).rev() {
+                perm.swap(i, rng.random_range(0..=i));
+            }
+            for idx in perm.chunks(mb) {
+                let stats = self.minibatch(
+                    idx, &obs, &act, &logp, &vals, &adv, &target, &robot, &ground, lr,
+                );
+                for (s, v) in sums.iter_mut().zip(stats) {
+                    *s += v;
+                }
+                count += 1.0;
+            }
+        }
+        let (var_y, var_res) = {
+            let mean_t = target.iter().map(|&v| v as f64).sum::<f64>() / total.max(1) as f64;
+            let vy = target
+                .iter()
+                .map(|&v| (v as f64 - mean_t).powi(2))
+                .sum::<f64>();
+            let vr = target
+                .iter()
+                .zip(&vals)
+                .map(|(&t, &v)| (t as f64 - v as f64).powi(2))
+                .sum::<f64>();
+            (vy, vr)
+        };
+        let mut episodes = vec![(0.0, 0usize, 0.0); self.task_names.len()];
+        for (w, tr) in trajs.iter().enumerate() {
+            let k = self
+                .task_names
+                .iter()
+                .position(|n| n == &self.tasks[w].name)
+                .unwrap_or(0);
+            for &(ret, len) in &tr.finished {
+                episodes[k].0 += ret;
+                episodes[k].1 += 1;
+                episodes[k].2 += len as f64;
+            }
+        }
+        self.learner.iteration += 1;
+        self.learner.env_steps += total as u64;
+        Metrics {
+            iteration: self.learner.iteration,
+            env_steps: self.learner.env_steps,
+            policy_loss: sums[0] / count,
+            value_loss: sums[1] / count,
+            entropy: nn::gaussian_entropy(self.model.log_std(&self.learner.params)) as f64,
+            approx_kl: sums[3] / count,
+            clipfrac: sums[4] / count,
+            explained_variance: if var_y > 0.0 {
+                1.0 - var_res / var_y
+            } else {
+                f64::NAN
+            },
+            learning_rate: lr,
+            episodes,
+            rollout_s,
+            update_s: t1.elapsed().as_secs_f64(),
+        }
+    }
+
+    /// Losses and one Adam step on the samples `idx`; returns (policy loss, value loss, 0,
+    /// approx KL, clip fraction). The gradient is computed in parallel over fixed chunks of
+    /// the minibatch and summed in chunk order (deterministic for any thread count).
+    #[allow(clippy::too_many_arguments)]
+    fn minibatch(
+        &mut self,
+        idx: &[usize],
+        obs: &[f32],
+        act: &[f32],
+        logp: &[f32],
+        vals: &[f32],
+        adv: &[f32],
+        target: &[f32],
+        robot: &[usize],
+        ground: &[usize],
+        lr: f64,
+    ) -> [f64; 5] {
+        let cfg = &self.config;
+        let model = &self.model;
+        let p = &self.learner.params;
+        let od = model.spec.obs_dim();
+        let a_dim = model.spec.joints;
+        let n = idx.len() as f32;
+        // Advantage normalisation over the minibatch.
+        let (am, asd) = if cfg.norm_adv && idx.len() > 1 {
+            let m = idx.iter().map(|&i| adv[i] as f64).sum::<f64>() / idx.len() as f64;
+            let v = idx
+                .iter()
+                .map(|&i| (adv[i] as f64 - m).powi(2))
+                .sum::<f64>()
+                / (idx.len() - 1) as f64;
+            (m as f32, (v.sqrt() + 1e-8) as f32)
+        } else {
+            (0.0, 1.0)
+        };
+        let log_std: Vec<f32> = model.log_std(p).to_vec();
+        let clip = cfg.clip_coef as f32;
+        let parts: Vec<(Vec<f32>, [f64; 5])> = idx
+            .par_chunks(idx.len().div_ceil(4).max(16))
+            .map(|ids| {
+                let b = ids.len();
+                let mut o = Vec::with_capacity(b * od);
+                let mut a = Vec::with_capacity(b * a_dim);
+                let (mut r, mut g) = (Vec::with_capacity(b), Vec::with_capacity(b));
+                for &i in ids {
+                    o.extend_from_slice(&obs[i * od..(i + 1) * od]);
+                    a.extend_from_slice(&act[i * a_dim..(i + 1) * a_dim]);
+                    r.push(robot[i]);
+                    g.push(ground[i]);
+                }
+                let c = model.forward(p, &o, &r, &g);
+                let mut newlp = vec![0.0f32; b];
+                nn::gaussian_log_prob(&c.mean, &log_std, &a, a_dim, &mut newlp);
+                let mut w = vec![0.0f32; b];
+                let mut dv = vec![0.0f32; b];
+                let mut st = [0.0f64; 5];
+                for (k, &i) in ids.iter().enumerate() {
+                    let ratio = (newlp[k] - logp[i]).exp();
+                    let av = (adv[i] - am) / asd;
+                    let (u1, u2) = (-av * ratio, -av * ratio.clamp(1.0 - clip, 1.0 + clip));
+                    st[0] += u1.max(u2) as f64 / n as f64;
+                    // d/dlogp of max(u1, u2): the unclipped branch is active when u1 ≥ u2.
+                    w[k] = if u1 >= u2 { -av * ratio / n } else { 0.0 };
+                    st[3] += (((ratio - 1.0) - (newlp[k] - logp[i])) as f64) / n as f64;
+                    st[4] += ((ratio - 1.0).abs() > clip) as u8 as f64 / n as f64;
+                    let v = c.value[k];
+                    let (vt, vo) = (target[i], vals[i]);
+                    let vf = cfg.vf_coef as f32;
+                    if cfg.clip_vloss {
+                        let vc = vo + (v - vo).clamp(-clip, clip);
+                        let (l1, l2) = ((v - vt).powi(2), (vc - vt).powi(2));
+                        st[1] += 0.5 * l1.max(l2) as f64 / n as f64;
+                        dv[k] = if l1 >= l2 {
+                            vf * (v - vt) / n
+                        } else if (v - vo).abs() < clip {
+                            vf * (vc - vt) / n
+                        } else {
+                            0.0
+                        };
+                    } else {
+                        st[1] += 0.5 * (v - vt).powi(2) as f64 / n as f64;
+                        dv[k] = vf * (v - vt) / n;
+                    }
+                }
+                let mut grad = vec![0.0f32; p.len()];
+                let mut dmean = vec![0.0f32; b * a_dim];
+                let mut dls = vec![0.0f32; a_dim];
+                nn::gaussian_log_prob_backward(
+                    &c.mean, &log_std, &a, a_dim, &w, &mut dmean, &mut dls,
+                );
+                model.backward(p, &c, &dmean, &dv, &mut grad);
+                let ls = model.layout_log_std();
+                for (gi, d) in grad[ls..ls + a_dim].iter_mut().zip(&dls) {
+                    *gi += *d;
+                }
+                (grad, st)
+            })
+            .collect();
+        let mut grad = vec![0.0f32; p.len()];
+        let mut st = [0.0f64; 5];
+        for (g, s) in &parts {
+            for (a, b) in grad.iter_mut().zip(g) {
+                *a += *b;
+            }
+            for (a, b) in st.iter_mut().zip(s) {
+                *a += *b;
+            }
+        }
+        // Entropy bonus: −ent_coef · Σ (const + log σ) ⇒ −ent_coef per log σ.
+        let ls = model.layout_log_std();
+        for gi in &mut grad[ls..ls + a_dim] {
+            *gi -= cfg.ent_coef as f32;
+        }
+        // Global gradient-norm clip, then Adam (ε 1e-5 as CleanRL's).
+        let norm = grad.iter().map(|&g| (g as f64).powi(2)).sum::<f64>().sqrt();
+        if norm > cfg.max_grad_norm {
+            let s = (cfg.max_grad_norm / norm) as f32;
+            grad.iter_mut().for_each(|g| *g *= s);
+        }
+        let l = &mut self.learner;
+        l.t += 1;
+        let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-5f64);
+        let bc1 = 1.0 - b1.powi(l.t as i32);
+        let bc2 = 1.0 - b2.powi(l.t as i32);
+        let step = (lr * bc2.sqrt() / bc1) as f32;
+        for (((p, m), v), g) in l.params.iter_mut().zip(&mut l.m).zip(&mut l.v).zip(&grad) {
+            *m = b1 as f32 * *m + (1.0 - b1 as f32) * g;
+            *v = b2 as f32 * *v + (1.0 - b2 as f32) * g * g;
+            *p -= step * *m / (v.sqrt() + eps as f32);
+        }
+        st
+    }
+}
+
+/// A standard normal draw (Box–Muller), deterministic per RNG.
+fn standard_normal(rng: &mut rand::rngs::SmallRng) -> f32 {
+    let u1: f64 = rng.random_range(f64::MIN_POSITIVE..1.0);
+    let u2: f64 = rng.random_range(0.0..1.0);
+    ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+}
