@@ -211,6 +211,14 @@ pub fn setup(cfg: &TrainConfig) -> Result<Setup> {
     })
 }
 
+/// The note a run's blobs carry (the same from `train` and `export`).
+fn run_note(cfg: &TrainConfig, iteration: u64) -> String {
+    format!(
+        "strider {:?} seed {} iteration {}",
+        cfg.method, cfg.seed, iteration
+    )
+}
+
 /// Options of `export`.
 #[derive(Args)]
 pub struct ExportArgs {
@@ -255,10 +263,7 @@ pub fn export(a: ExportArgs) -> Result<()> {
         &s.robots,
         &s.grounds,
         8000,
-        &format!(
-            "strider export {:?} seed {} iteration {}",
-            cfg.method, cfg.seed, learner.iteration
-        ),
+        &run_note(&cfg, learner.iteration),
     )?;
     write_atomic(&a.out, &blob)?;
     eprintln!(
@@ -300,18 +305,30 @@ pub fn run(a: TrainArgs) -> Result<()> {
     if cfg.ppo.num_envs == 0 || cfg.ppo.num_steps == 0 || cfg.ppo.num_minibatches == 0 {
         bail!("ppo.num_envs, ppo.num_steps and ppo.num_minibatches must be positive");
     }
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    write_atomic(
-        &a.out.join("config.toml"),
-        toml::to_string(&cfg)?.as_bytes(),
-    )?;
-
     let Setup {
         tasks,
         model,
         robots,
         grounds,
     } = setup(&cfg)?;
+    // Every task needs a world: with more tasks than worlds, use one world per task and
+    // keep the samples per iteration about the same.
+    if cfg.ppo.num_envs < tasks.len() {
+        let per_iteration = cfg.ppo.num_envs * cfg.ppo.num_steps;
+        cfg.ppo.num_envs = tasks.len();
+        cfg.ppo.num_steps = (per_iteration / tasks.len()).max(1);
+        eprintln!(
+            "{} tasks: using {} worlds × {} steps per iteration",
+            tasks.len(),
+            cfg.ppo.num_envs,
+            cfg.ppo.num_steps
+        );
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    write_atomic(
+        &a.out.join("config.toml"),
+        toml::to_string(&cfg)?.as_bytes(),
+    )?;
     // Worlds: tasks assigned round-robin (a balanced schedule).
     let n = cfg.ppo.num_envs;
     let world_tasks: Vec<WorldTask> = (0..n)
@@ -421,10 +438,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
                 &robots,
                 &grounds,
                 8000,
-                &format!(
-                    "strider train {:?} seed {} iteration {}",
-                    cfg.method, cfg.seed, m.iteration
-                ),
+                &run_note(&cfg, m.iteration),
             )?;
             write_atomic(&a.out.join("policy.blob"), &blob)?;
         }

@@ -252,3 +252,147 @@ fn bench_runtime_json_has_the_documented_keys() {
     }
     assert!(v["paper"]["macs"].as_u64() > v["compact"]["macs"].as_u64());
 }
+
+fn run_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("strider-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn returns(metrics: &std::path::Path) -> Vec<f64> {
+    let text = std::fs::read_to_string(metrics).expect("metrics.csv");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let col = header
+        .iter()
+        .position(|h| *h == "mean_return")
+        .expect("mean_return column");
+    lines
+        .map(|l| {
+            l.split(',')
+                .nth(col)
+                .expect("value")
+                .parse::<f64>()
+                .unwrap_or(f64::NAN)
+        })
+        .collect()
+}
+
+/// A short PPO run on the reference Hopper must show the return rising; its blob must
+/// export, inspect and evaluate through the runtime.
+#[test]
+fn smoke_training_raises_the_return_and_exports_a_runnable_blob() {
+    let out = run_dir("train-mlp");
+    let o = strider(&[
+        "train",
+        "--method",
+        "mlp",
+        "--tasks",
+        "hopper-00:concrete",
+        "--steps",
+        "32768",
+        "--seed",
+        "3",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: Vec<f64> = returns(&out.join("metrics.csv"))
+        .into_iter()
+        .filter(|v| v.is_finite())
+        .collect();
+    assert!(r.len() >= 10, "{r:?}");
+    let early = r[..3].iter().sum::<f64>() / 3.0;
+    let late = r[r.len() - 3..].iter().sum::<f64>() / 3.0;
+    assert!(
+        late > early + 50.0,
+        "return did not rise: early {early:.1}, late {late:.1} ({r:?})"
+    );
+    for f in [
+        "config.toml",
+        "metrics.csv",
+        "checkpoint.json",
+        "policy.blob",
+    ] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    let blob = out.join("exported.blob");
+    let o = strider(&[
+        "export",
+        "--checkpoint",
+        out.to_str().expect("utf8"),
+        "--out",
+        blob.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        std::fs::read(&blob).expect("exported")
+            == std::fs::read(out.join("policy.blob")).expect("policy"),
+        "export reproduces the run's blob"
+    );
+    let o = strider(&["inspect", blob.to_str().expect("utf8"), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = strider(&[
+        "eval",
+        "--policy",
+        blob.to_str().expect("utf8"),
+        "--tasks",
+        "hopper-00:concrete",
+        "--episodes",
+        "3",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    assert_eq!(v[0]["task"], "hopper-00:concrete");
+    assert!(v[0]["mean_return"].as_f64().expect("return") > 0.0);
+    assert!(v[0]["mean_length"].as_f64().expect("length") >= 1.0);
+    let _ = std::fs::remove_dir_all(out);
+}
+
+#[test]
+fn gnn_embedding_trains_on_the_split_and_evaluates_unseen_tasks() {
+    let out = run_dir("train-gnn");
+    let o = strider(&[
+        "train",
+        "--method",
+        "gnn-embedding",
+        "--steps",
+        "4096",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("20 tasks: using 20 worlds"),
+        "{}",
+        stderr(&o)
+    );
+    let o = strider(&[
+        "eval",
+        "--policy",
+        out.join("policy.blob").to_str().expect("utf8"),
+        "--tasks",
+        "unseen",
+        "--episodes",
+        "1",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    assert_eq!(v.as_array().expect("rows").len(), 20);
+    let o = strider(&[
+        "train",
+        "--method",
+        "mlp",
+        "--steps",
+        "100",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--resume",
+    ]);
+    assert_eq!(o.status.code(), Some(1), "resume is refused, not faked");
+    let _ = std::fs::remove_dir_all(out);
+}
