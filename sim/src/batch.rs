@@ -46,18 +46,32 @@ pub struct Slot {
     pub obs: Vec<f64>,
     /// Return of the running episode so far.
     pub ret: f64,
+    /// Actions since the last reset: with the episode index, they reproduce the world.
+    pub actions: Vec<Vec<f64>>,
+}
+
+/// What reproduces one world bit for bit: its current episode's index and the actions
+/// taken since that episode's reset (the simulator is deterministic).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WorldSnapshot {
+    /// Index of the running episode.
+    pub episode: u64,
+    /// Actions since its reset.
+    pub actions: Vec<Vec<f64>>,
 }
 
 impl Slot {
     /// Steps the environment; an ended episode is reset (its return reported).
     pub fn step(&mut self, action: &[f64]) -> Result<BatchStep, ActionError> {
         let info = self.env.step(action)?;
+        self.actions.push(action.to_vec());
         let after = self.env.observation();
         self.ret += info.reward;
         let finished = match info.end {
             Some(reason) => {
                 let done = (self.ret, self.env.steps(), reason);
                 self.ret = 0.0;
+                self.actions.clear();
                 self.obs = self.env.reset();
                 Some(done)
             }
@@ -93,6 +107,7 @@ impl Batch {
                     env,
                     obs,
                     ret: 0.0,
+                    actions: Vec::new(),
                 }
             })
             .collect();
@@ -135,6 +150,51 @@ impl Batch {
             .into_iter()
             .enumerate()
             .map(|(i, r)| r.map_err(|e| (i, e)))
+            .collect()
+    }
+
+    /// What reproduces every world (see [`WorldSnapshot`]).
+    pub fn snapshot(&self) -> Vec<WorldSnapshot> {
+        self.slots
+            .iter()
+            .map(|s| WorldSnapshot {
+                episode: s.env.episodes().saturating_sub(1),
+                actions: s.actions.clone(),
+            })
+            .collect()
+    }
+
+    /// Puts every world back where a [`Batch::snapshot`] of a batch of the same worlds and
+    /// seed left it, by resetting to the episode and replaying its actions.
+    pub fn restore(&mut self, snap: &[WorldSnapshot]) -> Result<(), String> {
+        if snap.len() != self.slots.len() {
+            return Err(format!(
+                "snapshot of {} worlds for a batch of {}",
+                snap.len(),
+                self.slots.len()
+            ));
+        }
+        self.slots
+            .par_iter_mut()
+            .zip(snap.par_iter())
+            .map(|(slot, w)| {
+                slot.env.set_episodes(w.episode);
+                slot.obs = slot.env.reset();
+                slot.ret = 0.0;
+                slot.actions.clear();
+                for a in &w.actions {
+                    let step = slot
+                        .step(a)
+                        .map_err(|e| format!("world {}: {e}", slot.index))?;
+                    if step.finished.is_some() {
+                        return Err(format!(
+                            "world {}: the replayed episode ended early",
+                            slot.index
+                        ));
+                    }
+                }
+                Ok(())
+            })
             .collect()
     }
 

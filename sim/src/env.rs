@@ -136,7 +136,8 @@ pub struct Env {
     world: World,
     config: EnvConfig,
     init_qpos: Vec<f64>,
-    rng: SmallRng,
+    seed: u64,
+    episodes: u64,
     state: State,
     steps: usize,
     clamped: Vec<f64>,
@@ -158,16 +159,29 @@ impl Env {
             world,
             config,
             init_qpos,
-            rng: SmallRng::seed_from_u64(seed),
+            seed,
+            episodes: 0,
             state,
             steps: 0,
             clamped: vec![0.0; nq - 3],
         }
     }
 
-    /// Re-seeds the reset-noise generator (Gymnasium's `reset(seed=…)`).
+    /// Re-seeds the reset noise (Gymnasium's `reset(seed=…)`) and restarts the episode count.
     pub fn seed(&mut self, seed: u64) {
-        self.rng = SmallRng::seed_from_u64(seed);
+        self.seed = seed;
+        self.episodes = 0;
+    }
+
+    /// Resets done so far. Episode `k`'s reset noise depends only on the seed and `k`, so a
+    /// world is reproduced by its episode index and the actions taken since that reset.
+    pub fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    /// Makes the next reset the one of episode `k`.
+    pub fn set_episodes(&mut self, k: u64) {
+        self.episodes = k;
     }
 
     /// Number of actuated joints.
@@ -203,15 +217,18 @@ impl Env {
     /// Resets with uniform noise of `reset_noise_scale` on every coordinate; returns the
     /// observation.
     pub fn reset(&mut self) -> Vec<f64> {
+        let mut rng =
+            SmallRng::seed_from_u64(crate::batch::env_seed(self.seed, self.episodes as usize));
+        self.episodes += 1;
         let s = self.config.reset_noise_scale;
         let mut qpos = self.init_qpos.clone();
         let mut qvel = vec![0.0; qpos.len()];
         if s > 0.0 {
             for q in qpos.iter_mut() {
-                *q += self.rng.random_range(-s..=s);
+                *q += rng.random_range(-s..=s);
             }
             for v in qvel.iter_mut() {
-                *v += self.rng.random_range(-s..=s);
+                *v += rng.random_range(-s..=s);
             }
         }
         self.reset_to(&qpos, &qvel)

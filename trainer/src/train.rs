@@ -124,9 +124,14 @@ pub struct TrainArgs {
     /// Run directory.
     #[arg(long)]
     out: PathBuf,
-    /// Continue from the run directory's checkpoint (not yet supported: refused with an error).
+    /// Continue the run in `--out` from its checkpoint, bit for bit (the configuration comes
+    /// from the run directory).
     #[arg(long)]
     resume: bool,
+    /// Stop (with a checkpoint) after this many iterations of this invocation — to split a
+    /// long run across sessions; continue with `--resume`.
+    #[arg(long)]
+    stop_after_iterations: Option<u64>,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -240,8 +245,9 @@ pub fn export(a: ExportArgs) -> Result<()> {
     let ck_path = a.checkpoint.join("checkpoint.json");
     let ck =
         std::fs::read(&ck_path).with_context(|| format!("cannot read {}", ck_path.display()))?;
-    let learner: crate::ppo::Learner = serde_json::from_slice(&ck)
-        .with_context(|| format!("{}: not a strider checkpoint", ck_path.display()))?;
+    let learner = serde_json::from_slice::<Checkpoint>(&ck)
+        .with_context(|| format!("{}: not a strider checkpoint", ck_path.display()))?
+        .learner;
     let s = setup(&cfg)?;
     if learner.params.len() != s.model.layout.len {
         bail!(
@@ -276,32 +282,83 @@ pub fn export(a: ExportArgs) -> Result<()> {
     Ok(())
 }
 
+/// Everything a resumed run needs, written atomically into `checkpoint.json`.
+#[derive(serde::Serialize, serde::Deserialize)]
+pub struct Checkpoint {
+    /// The learner (parameters, Adam, normalisers, counters).
+    pub learner: crate::ppo::Learner,
+    /// Each world's episode index and actions since its reset.
+    pub worlds: Vec<strider_sim::batch::WorldSnapshot>,
+    /// Last known mean return per task (the metrics' columns).
+    pub last_returns: Vec<f64>,
+}
+
+fn save(
+    out: &std::path::Path,
+    ppo: &Ppo,
+    last_returns: &[f64],
+    cfg: &TrainConfig,
+    robots: &[String],
+    grounds: &[String],
+) -> Result<()> {
+    let ck = Checkpoint {
+        learner: ppo.learner.clone(),
+        worlds: ppo.batch.snapshot(),
+        last_returns: last_returns.to_vec(),
+    };
+    write_atomic(&out.join("checkpoint.json"), &serde_json::to_vec(&ck)?)?;
+    let blob = ppo.model.export(
+        &ppo.learner.params,
+        &ppo.obs_norm(),
+        robots,
+        grounds,
+        8000,
+        &run_note(cfg, ppo.learner.iteration),
+    )?;
+    write_atomic(&out.join("policy.blob"), &blob)
+}
+
 /// Runs `train`.
 pub fn run(a: TrainArgs) -> Result<()> {
-    let mut cfg = match &a.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("cannot read {}", p.display()))?;
-            toml::from_str::<TrainConfig>(&text)
-                .map_err(|e| anyhow::anyhow!("{}: {}", p.display(), e.to_string().trim_end()))?
+    let resume = a.resume;
+    let mut cfg = if resume {
+        if a.config.is_some()
+            || a.method.is_some()
+            || a.steps.is_some()
+            || a.seed.is_some()
+            || a.tasks.is_some()
+        {
+            bail!("--resume takes the configuration from {}/config.toml; drop --config, --method, --steps, --seed and --tasks", a.out.display());
         }
-        None => TrainConfig::default(),
+        let p = a.out.join("config.toml");
+        let text = std::fs::read_to_string(&p)
+            .with_context(|| format!("--resume: cannot read {}", p.display()))?;
+        toml::from_str::<TrainConfig>(&text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", p.display(), e.to_string().trim_end()))?
+    } else {
+        let mut cfg = match &a.config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("cannot read {}", p.display()))?;
+                toml::from_str::<TrainConfig>(&text)
+                    .map_err(|e| anyhow::anyhow!("{}: {}", p.display(), e.to_string().trim_end()))?
+            }
+            None => TrainConfig::default(),
+        };
+        if let Some(m) = a.method {
+            cfg.method = m;
+        }
+        if let Some(s) = a.steps {
+            cfg.steps = s;
+        }
+        if let Some(s) = a.seed {
+            cfg.seed = s;
+        }
+        if let Some(t) = &a.tasks {
+            cfg.tasks = vec![t.clone()];
+        }
+        cfg
     };
-    if let Some(m) = a.method {
-        cfg.method = m;
-    }
-    if let Some(s) = a.steps {
-        cfg.steps = s;
-    }
-    if let Some(s) = a.seed {
-        cfg.seed = s;
-    }
-    if let Some(t) = &a.tasks {
-        cfg.tasks = vec![t.clone()];
-    }
-    if a.resume {
-        bail!("--resume is not implemented yet: checkpoints do not hold the simulators' mid-episode state, so a resumed run would not continue bit for bit");
-    }
     if cfg.ppo.num_envs == 0 || cfg.ppo.num_steps == 0 || cfg.ppo.num_minibatches == 0 {
         bail!("ppo.num_envs, ppo.num_steps and ppo.num_minibatches must be positive");
     }
@@ -325,10 +382,12 @@ pub fn run(a: TrainArgs) -> Result<()> {
         );
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    write_atomic(
-        &a.out.join("config.toml"),
-        toml::to_string(&cfg)?.as_bytes(),
-    )?;
+    if !resume {
+        write_atomic(
+            &a.out.join("config.toml"),
+            toml::to_string(&cfg)?.as_bytes(),
+        )?;
+    }
     // Worlds: tasks assigned round-robin (a balanced schedule).
     let n = cfg.ppo.num_envs;
     let world_tasks: Vec<WorldTask> = (0..n)
@@ -358,15 +417,58 @@ pub fn run(a: TrainArgs) -> Result<()> {
         cfg.seed,
         cfg.steps,
     );
+    let mut last_returns = vec![f64::NAN; ppo.task_names.len()];
 
     let metrics_path = a.out.join("metrics.csv");
-    let mut csv = std::fs::File::create(&metrics_path)
-        .with_context(|| format!("creating {}", metrics_path.display()))?;
     let mut header = String::from("iteration,env_steps,wall_s,mean_return,policy_loss,value_loss,entropy,approx_kl,clipfrac,explained_variance,learning_rate,rollout_s,update_s");
     for t in &ppo.task_names {
         header.push_str(&format!(",return:{t}"));
     }
-    writeln!(csv, "{header}")?;
+    let mut kept = vec![header.clone()];
+    if resume {
+        let p = a.out.join("checkpoint.json");
+        let bytes =
+            std::fs::read(&p).with_context(|| format!("--resume: cannot read {}", p.display()))?;
+        let ck: Checkpoint = serde_json::from_slice(&bytes)
+            .with_context(|| format!("{}: not a strider checkpoint", p.display()))?;
+        if ck.learner.params.len() != ppo.model.layout.len
+            || ck.last_returns.len() != last_returns.len()
+        {
+            bail!("{}: does not match the run's configuration", p.display());
+        }
+        ppo.batch
+            .restore(&ck.worlds)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+        ppo.learner = ck.learner;
+        last_returns = ck.last_returns;
+        // Keep the metrics rows up to the checkpoint; the rest is recomputed identically.
+        if let Ok(text) = std::fs::read_to_string(&metrics_path) {
+            kept.extend(
+                text.lines()
+                    .skip(1)
+                    .take(ppo.learner.iteration as usize)
+                    .map(str::to_owned),
+            );
+        }
+        eprintln!(
+            "resuming {} at iteration {} ({} env steps)",
+            a.out.display(),
+            ppo.learner.iteration,
+            ppo.learner.env_steps
+        );
+    }
+    write_atomic(&metrics_path, (kept.join("\n") + "\n").as_bytes())?;
+    let mut csv = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)
+        .with_context(|| format!("opening {}", metrics_path.display()))?;
+
+    let interrupted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    {
+        let flag = interrupted.clone();
+        // A second handler registration (tests call run twice in one process) is harmless.
+        let _ = ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst));
+    }
     let total = ppo.total_iterations();
     let bar = if a.quiet {
         indicatif::ProgressBar::hidden()
@@ -377,19 +479,18 @@ pub fn run(a: TrainArgs) -> Result<()> {
         indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {human_pos}/{human_len} env steps, {per_sec}, ETA {eta} {msg}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
+    bar.set_position(ppo.learner.env_steps.min(cfg.steps));
     let start = std::time::Instant::now();
-    let mut last_returns = vec![f64::NAN; ppo.task_names.len()];
-    for _ in 0..total {
+    let steps_at_start = ppo.learner.env_steps;
+    let mut run_iterations = 0u64;
+    while ppo.learner.iteration < total {
         let m = ppo.iterate();
+        run_iterations += 1;
         if !m.policy_loss.is_finite()
             || !m.value_loss.is_finite()
             || ppo.learner.params.iter().any(|p| !p.is_finite())
         {
-            bail!(
-                "iteration {}: non-finite loss or parameters; the last checkpoint in {} is kept",
-                m.iteration,
-                a.out.display()
-            );
+            bail!("iteration {}: non-finite loss or parameters; the last good checkpoint in {} is kept", m.iteration, a.out.display());
         }
         for (k, e) in m.episodes.iter().enumerate() {
             if e.1 > 0 {
@@ -429,28 +530,30 @@ pub fn run(a: TrainArgs) -> Result<()> {
         csv.flush()?;
         bar.set_position(m.env_steps.min(cfg.steps));
         bar.set_message(format!("return {mean_ret:.1}"));
-        if m.iteration % 10 == 0 || m.iteration == total {
-            let ckpt = serde_json::to_vec(&ppo.learner)?;
-            write_atomic(&a.out.join("checkpoint.json"), &ckpt)?;
-            let blob = ppo.model.export(
-                &ppo.learner.params,
-                &ppo.obs_norm(),
-                &robots,
-                &grounds,
-                8000,
-                &run_note(&cfg, m.iteration),
-            )?;
-            write_atomic(&a.out.join("policy.blob"), &blob)?;
+        let stop = a.stop_after_iterations.is_some_and(|k| run_iterations >= k);
+        let interrupt = interrupted.load(std::sync::atomic::Ordering::SeqCst);
+        if m.iteration % 10 == 0 || m.iteration == total || stop || interrupt {
+            save(&a.out, &ppo, &last_returns, &cfg, &robots, &grounds)?;
+        }
+        if interrupt {
+            bar.finish_and_clear();
+            eprintln!(
+                "interrupted: checkpoint at iteration {} written to {}; continue with --resume",
+                m.iteration,
+                a.out.display()
+            );
+            std::process::exit(130);
+        }
+        if stop {
+            break;
         }
     }
     bar.finish_and_clear();
+    let secs = start.elapsed().as_secs_f64();
+    let done = ppo.learner.env_steps - steps_at_start;
     eprintln!(
-        "trained {:?} for {} env steps in {:.1} s ({:.0} env-steps/s); wrote {}",
-        cfg.method,
-        ppo.learner.env_steps,
-        start.elapsed().as_secs_f64(),
-        ppo.learner.env_steps as f64 / start.elapsed().as_secs_f64(),
-        a.out.display()
+        "trained {:?} for {} env steps in {:.1} s ({:.0} env-steps/s), now at iteration {}/{}; wrote {}",
+        cfg.method, done, secs, done as f64 / secs.max(1e-9), ppo.learner.iteration, total, a.out.display()
     );
     Ok(())
 }

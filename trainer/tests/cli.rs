@@ -396,3 +396,102 @@ fn gnn_embedding_trains_on_the_split_and_evaluates_unseen_tasks() {
     assert_eq!(o.status.code(), Some(1), "resume is refused, not faked");
     let _ = std::fs::remove_dir_all(out);
 }
+
+/// Metrics rows without the wall-clock columns.
+fn stable_rows(metrics: &std::path::Path) -> Vec<String> {
+    let text = std::fs::read_to_string(metrics).expect("metrics.csv");
+    let header: Vec<&str> = text.lines().next().expect("header").split(',').collect();
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&i| !matches!(header[i], "wall_s" | "rollout_s" | "update_s"))
+        .collect();
+    text.lines()
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&i| f[i]).collect::<Vec<_>>().join(",")
+        })
+        .collect()
+}
+
+#[test]
+fn stop_and_resume_continue_bit_for_bit() {
+    let straight = run_dir("resume-a");
+    let split = run_dir("resume-b");
+    let common = [
+        "train",
+        "--method",
+        "mlp",
+        "--tasks",
+        "hopper-00:concrete,hopper-03:snow",
+        "--steps",
+        "24576",
+        "--seed",
+        "9",
+        "--quiet",
+    ];
+    let mut args = common.to_vec();
+    args.extend(["--out", straight.to_str().expect("utf8")]);
+    let o = strider(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let mut args = common.to_vec();
+    args.extend([
+        "--out",
+        split.to_str().expect("utf8"),
+        "--stop-after-iterations",
+        "5",
+    ]);
+    let o = strider(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("now at iteration 5/12"),
+        "{}",
+        stderr(&o)
+    );
+    let o = strider(&[
+        "train",
+        "--resume",
+        "--out",
+        split.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("resuming") && stderr(&o).contains("at iteration 5"),
+        "{}",
+        stderr(&o)
+    );
+    let a: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(straight.join("checkpoint.json")).expect("a"))
+            .expect("json");
+    let b: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(split.join("checkpoint.json")).expect("b"))
+            .expect("json");
+    assert_eq!(a["learner"]["iteration"], 12);
+    assert!(
+        a["learner"] == b["learner"],
+        "learner state differs after resume"
+    );
+    assert!(
+        a["worlds"] == b["worlds"],
+        "world state differs after resume"
+    );
+    assert_eq!(
+        stable_rows(&straight.join("metrics.csv")),
+        stable_rows(&split.join("metrics.csv"))
+    );
+    assert!(
+        std::fs::read(straight.join("policy.blob")).expect("a")
+            == std::fs::read(split.join("policy.blob")).expect("b")
+    );
+    // Resuming with a conflicting flag is refused.
+    let o = strider(&[
+        "train",
+        "--resume",
+        "--seed",
+        "2",
+        "--out",
+        split.to_str().expect("utf8"),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let _ = std::fs::remove_dir_all(straight);
+    let _ = std::fs::remove_dir_all(split);
+}
