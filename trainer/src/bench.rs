@@ -18,6 +18,21 @@ pub enum BenchCommand {
     /// Control-step latency of the runtime (sensor messages in, policy, commands out) and
     /// multiply-accumulates per step, for the paper-size and the compact GNN-embedding.
     Runtime(RuntimeBenchArgs),
+    /// End-to-end PPO speed (rollout + update) for the PPO MLP (CleanRL hyper-parameters,
+    /// one Hopper) and GNN-embedding paper-size and compact (the 20 training tasks), on one
+    /// thread and on all cores, with the update's GFLOP/s next to a same-run sgemm peak.
+    Train(TrainBenchArgs),
+}
+
+/// Options of `bench train`.
+#[derive(Args)]
+pub struct TrainBenchArgs {
+    /// Measured PPO iterations per configuration (after one warm-up iteration).
+    #[arg(long, default_value_t = 3)]
+    iterations: u64,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Options of `bench runtime`.
@@ -57,6 +72,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Sim(a) => bench_sim(a),
         BenchCommand::Runtime(a) => bench_runtime(a),
+        BenchCommand::Train(a) => bench_train(a),
     }
 }
 
@@ -374,6 +390,172 @@ fn bench_runtime(a: RuntimeBenchArgs) -> Result<()> {
                 c["p50_ns"], c["p99_ns"], c["max_ns"], c["forward_p50_ns"], c["macs"], c["forward_gmacs_per_s"].as_f64().unwrap_or(0.0)
             );
         }
+    }
+    Ok(())
+}
+
+/// sgemm GFLOP/s at `n × n × n` on `threads` threads (each thread its own product).
+fn sgemm_peak(n: usize, threads: usize) -> f64 {
+    use crate::nn::Real;
+    let a = vec![0.5f32; n * n];
+    let b = vec![0.25f32; n * n];
+    let run = || {
+        let mut c = vec![0.0f32; n * n];
+        let t = Instant::now();
+        let reps = 3;
+        for _ in 0..reps {
+            f32::gemm(n, n, n, 1.0, &a, n, 1, &b, n, 1, 0.0, &mut c, n, 1);
+        }
+        std::hint::black_box(&c);
+        (2.0 * (n * n * n) as f64 * reps as f64) / t.elapsed().as_secs_f64() / 1e9
+    };
+    run(); // warm-up
+    std::thread::scope(|s| {
+        let hs: Vec<_> = (0..threads).map(|_| s.spawn(run)).collect();
+        hs.into_iter().map(|h| h.join().unwrap_or(0.0)).sum()
+    })
+}
+
+fn train_config(
+    method: crate::train::Method,
+    compact: bool,
+    iterations: u64,
+    threads: usize,
+) -> Result<serde_json::Value> {
+    use crate::train::{setup, Method, TrainConfig};
+    let mut cfg = TrainConfig {
+        method,
+        seed: 1,
+        ..TrainConfig::default()
+    };
+    if method == Method::Mlp {
+        cfg.tasks = vec!["hopper-00:concrete".into()];
+    } else {
+        cfg.ppo.num_envs = 20;
+        cfg.ppo.num_steps = 102;
+        if compact {
+            cfg.net.hidden = 32;
+            cfg.net.rounds = 2;
+            cfg.net.head = vec![32];
+        }
+    }
+    let per_iter = (cfg.ppo.num_envs * cfg.ppo.num_steps) as u64;
+    cfg.steps = per_iter * (iterations + 1);
+    let s = setup(&cfg)?;
+    let macs = s.model.macs_per_sample();
+    let tp = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("thread pool")?;
+    tp.install(|| -> Result<serde_json::Value> {
+        let n = cfg.ppo.num_envs;
+        let worlds: Vec<_> = (0..n)
+            .map(|i| {
+                (
+                    s.tasks[i % s.tasks.len()].robot.clone(),
+                    s.tasks[i % s.tasks.len()].ground.clone(),
+                )
+            })
+            .collect();
+        let world_tasks = (0..n)
+            .map(|i| {
+                let t = &s.tasks[i % s.tasks.len()];
+                crate::ppo::WorldTask {
+                    name: t.name.clone(),
+                    robot: t.robot_id as usize,
+                    ground: t.ground_id as usize,
+                }
+            })
+            .collect();
+        let batch = Batch::new(&worlds, &EnvConfig::default(), cfg.seed);
+        let mut ppo = crate::ppo::Ppo::new(
+            s.model.clone(),
+            cfg.ppo.clone(),
+            batch,
+            world_tasks,
+            cfg.seed,
+            cfg.steps,
+        );
+        ppo.iterate(); // warm-up
+        let (mut roll, mut upd) = (0.0, 0.0);
+        let t = Instant::now();
+        for _ in 0..iterations {
+            let m = ppo.iterate();
+            roll += m.rollout_s;
+            upd += m.update_s;
+        }
+        let wall = t.elapsed().as_secs_f64();
+        let samples = (per_iter * iterations) as f64;
+        // Update work: forward + backward ≈ 3 × the forward MACs, 2 FLOP each, per sample
+        // per epoch.
+        let flops = 6.0 * macs as f64 * samples * cfg.ppo.update_epochs as f64;
+        Ok(json!({
+            "env_steps_per_s": samples / wall,
+            "rollout_env_steps_per_s": samples / roll,
+            "update_s_per_iteration": upd / iterations as f64,
+            "update_gflops": flops / upd / 1e9,
+            "macs_per_sample": macs,
+            "samples_per_iteration": per_iter,
+            "threads": threads,
+        }))
+    })
+}
+
+fn bench_train(a: TrainBenchArgs) -> Result<()> {
+    use crate::train::Method;
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let peak_1 = sgemm_peak(512, 1);
+    let peak_all = sgemm_peak(512, cores);
+    let mut out = serde_json::Map::new();
+    for (key, method, compact) in [
+        ("mlp", Method::Mlp, false),
+        ("gnn_paper", Method::GnnEmbedding, false),
+        ("gnn_compact", Method::GnnEmbedding, true),
+    ] {
+        let one = train_config(method, compact, a.iterations, 1)?;
+        let all = train_config(method, compact, a.iterations, cores)?;
+        let mut v = all.clone();
+        if let Some(o) = v.as_object_mut() {
+            o.insert(
+                "env_steps_per_s_1thread".into(),
+                one["env_steps_per_s"].clone(),
+            );
+            o.insert("update_gflops_1thread".into(), one["update_gflops"].clone());
+            o.insert(
+                "scaling_all_vs_1thread".into(),
+                json!(
+                    all["env_steps_per_s"].as_f64().unwrap_or(0.0)
+                        / one["env_steps_per_s"].as_f64().unwrap_or(1.0)
+                ),
+            );
+            o.insert(
+                "update_fraction_of_sgemm_peak".into(),
+                json!(all["update_gflops"].as_f64().unwrap_or(0.0) / peak_all),
+            );
+        }
+        if !a.json {
+            eprintln!(
+                "{key:<12} {:>8.0} env-steps/s on {cores} threads ({:.0} on 1), update {:.1} GFLOP/s ({:.0} % of sgemm peak)",
+                all["env_steps_per_s"].as_f64().unwrap_or(0.0),
+                one["env_steps_per_s"].as_f64().unwrap_or(0.0),
+                all["update_gflops"].as_f64().unwrap_or(0.0),
+                100.0 * all["update_gflops"].as_f64().unwrap_or(0.0) / peak_all
+            );
+        }
+        out.insert(key.into(), v);
+    }
+    out.insert("sgemm_peak_gflops".into(), json!(peak_all));
+    out.insert("sgemm_peak_gflops_1thread".into(), json!(peak_1));
+    out.insert("threads".into(), json!(cores));
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::Value::Object(out))?
+        );
+    } else {
+        println!("sgemm peak (512³, matrixmultiply, same run): {peak_all:.1} GFLOP/s on {cores} threads, {peak_1:.1} on 1");
     }
     Ok(())
 }

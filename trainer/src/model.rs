@@ -209,6 +209,26 @@ impl Model {
         p
     }
 
+    /// Multiply-accumulates of one sample's forward pass through policy and value.
+    pub fn macs_per_sample(&self) -> usize {
+        let s = &self.spec;
+        let (nodes, heads) = if s.kind == ModelKind::GnnEmbedding {
+            (s.nodes(), s.joints)
+        } else {
+            (0, 1)
+        };
+        [&self.layout.policy, &self.layout.value]
+            .iter()
+            .map(|t| {
+                t.rounds
+                    .iter()
+                    .map(|d| nodes * d.inputs * d.outputs)
+                    .sum::<usize>()
+                    + heads * t.head.iter().map(|d| d.inputs * d.outputs).sum::<usize>()
+            })
+            .sum()
+    }
+
     /// Offset of the log-std parameters in the flat vector.
     pub fn layout_log_std(&self) -> usize {
         self.layout.log_std

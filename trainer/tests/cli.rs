@@ -495,3 +495,25 @@ fn stop_and_resume_continue_bit_for_bit() {
     let _ = std::fs::remove_dir_all(straight);
     let _ = std::fs::remove_dir_all(split);
 }
+
+#[test]
+fn bench_train_json_has_the_documented_keys() {
+    let o = strider(&["bench", "train", "--json", "--iterations", "1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+    for k in ["mlp", "gnn_paper", "gnn_compact"] {
+        for f in [
+            "env_steps_per_s",
+            "env_steps_per_s_1thread",
+            "update_gflops",
+            "scaling_all_vs_1thread",
+        ] {
+            assert!(
+                v[k][f].as_f64().is_some_and(|x| x > 0.0),
+                "{k}.{f}: {}",
+                v[k][f]
+            );
+        }
+    }
+    assert!(v["sgemm_peak_gflops"].as_f64().is_some_and(|x| x > 0.0));
+}
