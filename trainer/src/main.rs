@@ -9,6 +9,7 @@ mod eval;
 mod inspect;
 mod model;
 mod nn;
+mod plot;
 mod ppo;
 mod sim_cmd;
 mod train;

@@ -315,7 +315,13 @@ fn save(
         8000,
         &run_note(cfg, ppo.learner.iteration),
     )?;
-    write_atomic(&out.join("policy.blob"), &blob)
+    write_atomic(&out.join("policy.blob"), &blob)?;
+    // The plot is a convenience: a missing font must not stop a training run.
+    if let Err(e) = crate::plot::write_curves(out, &format!("{:?}, seed {}", cfg.method, cfg.seed))
+    {
+        eprintln!("warning: curves.png not written: {e:#}");
+    }
+    Ok(())
 }
 
 /// Runs `train`.
