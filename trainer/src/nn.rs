@@ -68,8 +68,38 @@ fn extent(rows: usize, cols: usize, rs: usize, cs: usize) -> usize {
     }
 }
 
+/// A branch-light rational tanh for f32 (Eigen's `ptanh_float` coefficients: a degree-13/6
+/// odd Padé form on `[−7.9988, 7.9988]`, max error ~1e-7). libm's `tanhf` costs ~2,000 calls
+/// per GNN sample and dominated the update; the runtime keeps libm (its result differs from
+/// this one by far less than the 1e-5 parity tolerance).
+#[inline]
+pub fn fast_tanh(x: f32) -> f32 {
+    const CLAMP: f32 = 7.998_811_7;
+    let x = x.clamp(-CLAMP, CLAMP);
+    if x.abs() < 4e-4 {
+        return x;
+    }
+    let x2 = x * x;
+    let mut p = -2.760_768_5e-16f32;
+    p = p * x2 + 2.000_187_9e-13;
+    p = p * x2 - 8.604_671_5e-11;
+    p = p * x2 + 5.122_297e-8;
+    p = p * x2 + 1.485_722_4e-5;
+    p = p * x2 + 6.372_619_3e-4;
+    p = p * x2 + 4.893_524_6e-3;
+    let mut q = 1.198_258_4e-6f32;
+    q = q * x2 + 1.185_347_1e-4;
+    q = q * x2 + 2.268_434_6e-3;
+    q = q * x2 + 4.893_525_2e-3;
+    x * p / q
+}
+
+fn exact_tanh(x: f64) -> f64 {
+    x.tanh()
+}
+
 macro_rules! real_impl {
-    ($t:ty, $gemm:path) => {
+    ($t:ty, $gemm:path, $tanh:path) => {
         impl Real for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -80,7 +110,7 @@ macro_rules! real_impl {
                 self as f64
             }
             fn tanh(self) -> Self {
-                <$t>::tanh(self)
+                $tanh(self)
             }
             fn sqrt(self) -> Self {
                 <$t>::sqrt(self)
@@ -138,8 +168,8 @@ macro_rules! real_impl {
     };
 }
 
-real_impl!(f32, matrixmultiply::sgemm);
-real_impl!(f64, matrixmultiply::dgemm);
+real_impl!(f32, matrixmultiply::sgemm, fast_tanh);
+real_impl!(f64, matrixmultiply::dgemm, exact_tanh);
 
 /// A dense layer's shape and where its parameters sit in a flat parameter vector.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -564,6 +594,18 @@ mod tests {
             - 0.2f64.ln()
             - 0.5 * (2.0 * std::f64::consts::PI).ln();
         assert!((o[0] - want).abs() < 1e-12);
+    }
+
+    #[test]
+    fn fast_tanh_is_accurate() {
+        let mut worst = 0.0f64;
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 1e-4;
+            worst = worst.max((fast_tanh(x) as f64 - (x as f64).tanh()).abs());
+        }
+        assert!(worst < 5e-7, "max |fast_tanh − tanh| = {worst}");
+        assert_eq!(fast_tanh(50.0), fast_tanh(8.0));
+        assert!((fast_tanh(50.0) - 1.0).abs() < 1e-6);
     }
 
     #[test]
