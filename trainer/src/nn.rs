@@ -73,6 +73,7 @@ fn extent(rows: usize, cols: usize, rs: usize, cs: usize) -> usize {
 /// per GNN sample and dominated the update; the runtime keeps libm (its result differs from
 /// this one by far less than the 1e-5 parity tolerance).
 #[inline]
+#[allow(clippy::excessive_precision)] // the published coefficients, as given
 pub fn fast_tanh(x: f32) -> f32 {
     const CLAMP: f32 = 7.998_811_7;
     let x = x.clamp(-CLAMP, CLAMP);
