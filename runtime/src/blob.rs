@@ -744,41 +744,45 @@ impl core::fmt::Display for EncodeError {
 /// ignored and recomputed).
 pub fn encoded_len(manifest: &Manifest<'_>) -> Result<usize, EncodeError> {
     let mut scratch = [0u8; 4096];
-    let (m, _) = layout(manifest, &mut scratch)?;
-    Ok(m)
+    layout(&mut manifest.clone(), &mut scratch)
 }
 
 fn align(x: usize) -> usize {
     x.div_ceil(TENSOR_ALIGN) * TENSOR_ALIGN
 }
 
-/// Computes the tensor table and serialises the manifest into `scratch`; returns the total
-/// blob length and the manifest length.
-fn layout(manifest: &Manifest<'_>, scratch: &mut [u8]) -> Result<(usize, usize), EncodeError> {
-    let mut m = manifest.clone();
-    check_architecture(&m.arch, &m.graph).map_err(EncodeError::Invalid)?;
+/// Fills `m.tensors` with the required tensors laid out from `data_offset`; returns the end
+/// of the data section.
+fn fill_table(m: &mut Manifest<'_>, data_offset: usize) -> usize {
     let req = required_tensors(&m.arch, m.robots.len(), m.grounds.len());
-    // The manifest size depends on the offsets (varints), so iterate to a fixed point.
+    m.tensors.clear();
+    let mut at = data_offset;
+    for &(role, rows, cols) in &req {
+        let t = TensorRef {
+            role,
+            offset: at as u32,
+            rows,
+            cols,
+        };
+        at = align(at + 4 * t.stored_len());
+        let _ = m.tensors.push(t);
+    }
+    at
+}
+
+/// Lays out the tensor table in `m` (the manifest's size depends on the offsets, varints, so
+/// iterate to a fixed point); returns the total blob length.
+fn layout(m: &mut Manifest<'_>, scratch: &mut [u8]) -> Result<usize, EncodeError> {
+    check_architecture(&m.arch, &m.graph).map_err(EncodeError::Invalid)?;
     let mut data_offset = align(HEADER_LEN + 256);
     for _ in 0..8 {
-        m.tensors.clear();
-        let mut at = data_offset;
-        for &(role, rows, cols) in &req {
-            let t = TensorRef {
-                role,
-                offset: at as u32,
-                rows,
-                cols,
-            };
-            at = align(at + 4 * t.stored_len());
-            let _ = m.tensors.push(t);
-        }
-        let used = postcard::to_slice(&m, scratch)
+        let end = fill_table(m, data_offset);
+        let used = postcard::to_slice(&*m, scratch)
             .map_err(|_| EncodeError::Manifest)?
             .len();
         let want = align(HEADER_LEN + used);
         if want == data_offset {
-            return Ok((at + 4, used));
+            return Ok(end + 4);
         }
         data_offset = want;
     }
@@ -814,26 +818,9 @@ pub fn encode(
         }
     }
     let mut scratch = [0u8; 4096];
-    let (total, _) = layout(&m, &mut scratch)?;
+    let total = layout(&mut m, &mut scratch)?;
     if out.len() < total {
         return Err(EncodeError::BufferTooSmall { need: total });
-    }
-    // Recompute the final table into `m`, then serialise into the output.
-    {
-        let (_, mlen) = layout(&m, &mut scratch)?;
-        let data_offset = align(HEADER_LEN + mlen);
-        m.tensors.clear();
-        let mut at = data_offset;
-        for &(role, rows, cols) in &req {
-            let t = TensorRef {
-                role,
-                offset: at as u32,
-                rows,
-                cols,
-            };
-            at = align(at + 4 * t.stored_len());
-            let _ = m.tensors.push(t);
-        }
     }
     let Some(out) = out.get_mut(..total) else {
         return Err(EncodeError::BufferTooSmall { need: total });

@@ -161,6 +161,17 @@ pub struct World {
     body_invweight0: Vec<f64>,
 }
 
+/// The multibody whose root is `root`.
+fn multibody(set: &MultibodyJointSet, root: RigidBodyHandle) -> Option<&Multibody> {
+    set.get_multibody(set.rigid_body_link(root)?.multibody)
+}
+
+/// The multibody whose root is `root`, mutably.
+fn multibody_mut(set: &mut MultibodyJointSet, root: RigidBodyHandle) -> Option<&mut Multibody> {
+    let index = set.rigid_body_link(root)?.multibody;
+    set.get_multibody_mut(index)
+}
+
 /// MuJoCo's contact filter: `contype₁ & conaffinity₂ || contype₂ & conaffinity₁`.
 fn groups(contype: u32, conaffinity: u32) -> InteractionGroups {
     InteractionGroups::new(
@@ -434,11 +445,7 @@ impl World {
     }
 
     fn multibody(&self) -> Option<&Multibody> {
-        let link = self
-            .sets
-            .multibody_joints
-            .rigid_body_link(self.body_handles[0])?;
-        self.sets.multibody_joints.get_multibody(link.multibody)
+        multibody(&self.sets.multibody_joints, self.body_handles[0])
     }
 
     /// Restores the reset pose, then sets `qpos`/`qvel` (MuJoCo layout, absolute values).
@@ -449,15 +456,7 @@ impl World {
         self.ground_contacts = 0;
         let nq = self.nq();
         let signs = &self.joint_sign;
-        let Some(link) = self
-            .sets
-            .multibody_joints
-            .rigid_body_link(self.body_handles[0])
-            .copied()
-        else {
-            return;
-        };
-        let Some(mb) = self.sets.multibody_joints.get_multibody_mut(link.multibody) else {
+        let Some(mb) = multibody_mut(&mut self.sets.multibody_joints, self.body_handles[0]) else {
             return;
         };
         // Generalized coordinates of rapier: root [x, y, angle], then each hinge's angle. The
@@ -561,15 +560,7 @@ impl World {
     /// exact for constant accelerations. Moving back by `dt/2·(v₊ − v₋)` makes the position
     /// update trapezoidal, `q += dt·(v₋ + v₊)/2`, which removes the O(dt) drift in free flight.
     fn trapezoid_correction(&mut self, v_before: &[f32]) {
-        let Some(link) = self
-            .sets
-            .multibody_joints
-            .rigid_body_link(self.body_handles[0])
-            .copied()
-        else {
-            return;
-        };
-        let Some(mb) = self.sets.multibody_joints.get_multibody_mut(link.multibody) else {
+        let Some(mb) = multibody_mut(&mut self.sets.multibody_joints, self.body_handles[0]) else {
             return;
         };
         let n = mb.ndofs();
@@ -606,14 +597,7 @@ impl World {
         self.point_forces.clear();
         self.constraint_force = [0.0; MAX_DOFS];
         self.rows.clear();
-        let Some(link) = self
-            .sets
-            .multibody_joints
-            .rigid_body_link(self.body_handles[0])
-        else {
-            return limit_torque;
-        };
-        let Some(mb) = self.sets.multibody_joints.get_multibody(link.multibody) else {
+        let Some(mb) = multibody(&self.sets.multibody_joints, self.body_handles[0]) else {
             return limit_torque;
         };
         let lu = mb.inv_augmented_mass();

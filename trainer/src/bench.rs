@@ -448,26 +448,7 @@ fn train_config(
         .build()
         .context("thread pool")?;
     tp.install(|| -> Result<serde_json::Value> {
-        let n = cfg.ppo.num_envs;
-        let worlds: Vec<_> = (0..n)
-            .map(|i| {
-                (
-                    s.tasks[i % s.tasks.len()].robot.clone(),
-                    s.tasks[i % s.tasks.len()].ground.clone(),
-                )
-            })
-            .collect();
-        let world_tasks = (0..n)
-            .map(|i| {
-                let t = &s.tasks[i % s.tasks.len()];
-                crate::ppo::WorldTask {
-                    name: t.name.clone(),
-                    robot: t.robot_id as usize,
-                    ground: t.ground_id as usize,
-                }
-            })
-            .collect();
-        let batch = Batch::new(&worlds, &EnvConfig::default(), cfg.seed);
+        let (batch, world_tasks) = crate::train::worlds(&s.tasks, &cfg);
         let mut ppo = crate::ppo::Ppo::new(
             s.model.clone(),
             cfg.ppo.clone(),

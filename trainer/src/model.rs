@@ -693,18 +693,7 @@ mod tests {
             let c = m.forward(&p, &obs, &robot, &ground);
             let mut g = vec![0.0; p.len()];
             m.backward(&p, &c, &wm, &wv, &mut g);
-            let h = 1e-6;
-            let mut worst = 0.0f64;
-            for i in 0..p.len() {
-                let mut q = p.clone();
-                q[i] += h;
-                let fp = loss(&q);
-                q[i] -= 2.0 * h;
-                let fm = loss(&q);
-                let num = (fp - fm) / (2.0 * h);
-                let rel = (num - g[i]).abs() / num.abs().max(g[i].abs()).max(1e-4);
-                worst = worst.max(rel);
-            }
+            let worst = crate::nn::worst_fd_error(&p, &g, 1e-4, &loss);
             assert!(
                 worst < 1e-5,
                 "{kind:?}: worst relative gradient error {worst}"

@@ -480,6 +480,30 @@ pub fn gaussian_entropy<R: Real>(log_std: &[R]) -> R {
     log_std.iter().fold(R::ZERO, |a, &l| a + c + l)
 }
 
+/// The worst relative error between `analytic` and central differences of `f` at `x`
+/// (step 1e-6; relative to max(|numeric|, |analytic|, `floor`)). For the gradient checks.
+#[cfg(test)]
+pub(crate) fn worst_fd_error(
+    x: &[f64],
+    analytic: &[f64],
+    floor: f64,
+    f: &dyn Fn(&[f64]) -> f64,
+) -> f64 {
+    let h = 1e-6;
+    let mut worst = 0.0f64;
+    let mut p = x.to_vec();
+    for i in 0..x.len() {
+        p[i] = x[i] + h;
+        let fp = f(&p);
+        p[i] = x[i] - h;
+        let fm = f(&p);
+        p[i] = x[i];
+        let num = (fp - fm) / (2.0 * h);
+        worst = worst.max((num - analytic[i]).abs() / num.abs().max(analytic[i].abs()).max(floor));
+    }
+    worst
+}
+
 #[cfg(test)]
 mod tests {
     //! Finite-difference gradient checks of every layer, in f64 (relative error ≤ 1e-6,
@@ -494,18 +518,7 @@ mod tests {
 
     /// Checks `analytic` against central differences of `f` at `x`.
     fn check(x: &[f64], f: &dyn Fn(&[f64]) -> f64, analytic: &[f64], what: &str) {
-        let h = 1e-6;
-        let mut worst = 0.0f64;
-        for i in 0..x.len() {
-            let mut p = x.to_vec();
-            p[i] += h;
-            let fp = f(&p);
-            p[i] -= 2.0 * h;
-            let fm = f(&p);
-            let num = (fp - fm) / (2.0 * h);
-            let rel = (num - analytic[i]).abs() / num.abs().max(analytic[i].abs()).max(1e-3);
-            worst = worst.max(rel);
-        }
+        let worst = worst_fd_error(x, analytic, 1e-3, f);
         assert!(worst < 1e-6, "{what}: worst relative error {worst}");
     }
 

@@ -821,17 +821,7 @@ mod tests {
             n: b,
         };
         let (_, _, g) = ppo_loss(&m, &p, &s, &k, 0.01);
-        let h = 1e-6;
-        let mut worst = 0.0f64;
-        for i in 0..p.len() {
-            let mut q = p.clone();
-            q[i] += h;
-            let fp = ppo_loss(&m, &q, &s, &k, 0.01).0;
-            q[i] -= 2.0 * h;
-            let fm = ppo_loss(&m, &q, &s, &k, 0.01).0;
-            let num = (fp - fm) / (2.0 * h);
-            worst = worst.max((num - g[i]).abs() / num.abs().max(g[i].abs()).max(1e-4));
-        }
+        let worst = crate::nn::worst_fd_error(&p, &g, 1e-4, &|q| ppo_loss(&m, q, &s, &k, 0.01).0);
         assert!(worst < 1e-5, "worst relative gradient error {worst}");
     }
 }

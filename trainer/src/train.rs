@@ -224,6 +224,27 @@ fn run_note(cfg: &TrainConfig, iteration: u64) -> String {
     )
 }
 
+/// The worlds of a run: `num_envs` of them, tasks assigned round-robin (a balanced
+/// schedule), seeded from the run's seed.
+pub fn worlds(tasks: &[strider_sim::family::Task], cfg: &TrainConfig) -> (Batch, Vec<WorldTask>) {
+    let n = cfg.ppo.num_envs;
+    let task = |i: usize| &tasks[i % tasks.len()];
+    let world_tasks = (0..n)
+        .map(|i| WorldTask {
+            name: task(i).name.clone(),
+            robot: task(i).robot_id as usize,
+            ground: task(i).ground_id as usize,
+        })
+        .collect();
+    let descs: Vec<_> = (0..n)
+        .map(|i| (task(i).robot.clone(), task(i).ground.clone()))
+        .collect();
+    (
+        Batch::new(&descs, &EnvConfig::default(), cfg.seed),
+        world_tasks,
+    )
+}
+
 /// Options of `export`.
 #[derive(Args)]
 pub struct ExportArgs {
@@ -394,27 +415,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
             toml::to_string(&cfg)?.as_bytes(),
         )?;
     }
-    // Worlds: tasks assigned round-robin (a balanced schedule).
-    let n = cfg.ppo.num_envs;
-    let world_tasks: Vec<WorldTask> = (0..n)
-        .map(|i| {
-            let t = &tasks[i % tasks.len()];
-            WorldTask {
-                name: t.name.clone(),
-                robot: t.robot_id as usize,
-                ground: t.ground_id as usize,
-            }
-        })
-        .collect();
-    let worlds: Vec<_> = (0..n)
-        .map(|i| {
-            (
-                tasks[i % tasks.len()].robot.clone(),
-                tasks[i % tasks.len()].ground.clone(),
-            )
-        })
-        .collect();
-    let batch = Batch::new(&worlds, &EnvConfig::default(), cfg.seed);
+    let (batch, world_tasks) = worlds(&tasks, &cfg);
     let mut ppo = Ppo::new(
         model,
         cfg.ppo.clone(),
