@@ -416,6 +416,28 @@ fn sgemm_peak(n: usize, threads: usize) -> f64 {
     })
 }
 
+/// sgemm GFLOP/s for `m × k × n` products on `threads` threads, many repetitions.
+fn sgemm_shape(m: usize, k: usize, n: usize, threads: usize) -> f64 {
+    use crate::nn::Real;
+    let a = vec![0.5f32; m * k];
+    let b = vec![0.25f32; k * n];
+    let run = || {
+        let mut c = vec![0.0f32; m * n];
+        let reps = 2000;
+        let t = Instant::now();
+        for _ in 0..reps {
+            f32::gemm(m, k, n, 1.0, &a, k, 1, &b, n, 1, 0.0, &mut c, n, 1);
+        }
+        std::hint::black_box(&c);
+        (2.0 * (m * k * n) as f64 * reps as f64) / t.elapsed().as_secs_f64() / 1e9
+    };
+    run();
+    std::thread::scope(|s| {
+        let hs: Vec<_> = (0..threads).map(|_| s.spawn(run)).collect();
+        hs.into_iter().map(|h| h.join().unwrap_or(0.0)).sum()
+    })
+}
+
 fn train_config(
     method: crate::train::Method,
     compact: bool,
@@ -489,6 +511,9 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
         .unwrap_or(1);
     let peak_1 = sgemm_peak(512, 1);
     let peak_all = sgemm_peak(512, cores);
+    // The update's own largest product: a GNN round on a minibatch chunk (rows = 32 samples ×
+    // 4 nodes, k = 2H = 128, n = H = 64), as anchors.md's "at the model's shape".
+    let model_shape = sgemm_shape(128, 128, 64, cores);
     let mut out = serde_json::Map::new();
     for (key, method, compact) in [
         ("mlp", Method::Mlp, false),
@@ -529,6 +554,7 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
     }
     out.insert("sgemm_peak_gflops".into(), json!(peak_all));
     out.insert("sgemm_peak_gflops_1thread".into(), json!(peak_1));
+    out.insert("sgemm_gflops_at_model_shape".into(), json!(model_shape));
     out.insert("threads".into(), json!(cores));
     if a.json {
         println!(
@@ -536,7 +562,7 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
             serde_json::to_string_pretty(&serde_json::Value::Object(out))?
         );
     } else {
-        println!("sgemm peak (512³, matrixmultiply, same run): {peak_all:.1} GFLOP/s on {cores} threads, {peak_1:.1} on 1");
+        println!("sgemm peak (512³, matrixmultiply, same run): {peak_all:.1} GFLOP/s on {cores} threads, {peak_1:.1} on 1; at the update's shape (128×128×64): {model_shape:.1}");
     }
     Ok(())
 }

@@ -175,24 +175,24 @@ impl Model {
         }
     }
 
-    /// Orthogonal-style initialisation as CleanRL's (std √2 hidden, 0.01 policy output, 1
-    /// value output; zero biases), embeddings N(0, 0.1²)-like, log-std 0. Uniform scaled
-    /// rows stand in for orthogonal matrices: same variance, simpler, seeded.
+    /// CleanRL's initialisation: orthogonal weights (as `torch.nn.init.orthogonal_`) with
+    /// gain √2 on hidden layers, 0.01 on the policy output and 1 on the value output, zero
+    /// biases, log-std 0; embeddings uniform in ±0.17 (std 0.1).
     pub fn init<R: Real>(&self, seed: u64) -> Vec<R> {
         use rand::{Rng, SeedableRng};
         let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
         let mut p = vec![R::ZERO; self.layout.len];
         let fill = |d: &Dense, gain: f64, p: &mut [R], rng: &mut rand::rngs::SmallRng| {
-            let a = gain * (3.0 / d.inputs as f64).sqrt();
-            for v in &mut p[d.w..d.w + d.inputs * d.outputs] {
-                *v = R::of(rng.random_range(-a..a));
+            let w = orthogonal(d.outputs, d.inputs, gain, rng);
+            for (v, x) in p[d.w..d.w + d.inputs * d.outputs].iter_mut().zip(w) {
+                *v = R::of(x);
             }
         };
         for (trunk, out_gain) in [(&self.layout.policy, 0.01), (&self.layout.value, 1.0)] {
-            for d in &trunk.rounds {
-                fill(d, 1.0, &mut p, &mut rng);
-            }
             let n = trunk.head.len();
+            for d in &trunk.rounds {
+                fill(d, 2f64.sqrt(), &mut p, &mut rng);
+            }
             for (i, d) in trunk.head.iter().enumerate() {
                 fill(
                     d,
@@ -489,6 +489,34 @@ impl Model {
     }
 }
 
+/// A `rows × cols` row-major matrix with orthonormal rows or columns (whichever are fewer),
+/// times `gain`: the Q of a Gaussian matrix's QR, signs fixed by R's diagonal.
+pub fn orthogonal(rows: usize, cols: usize, gain: f64, rng: &mut rand::rngs::SmallRng) -> Vec<f64> {
+    use rand::Rng;
+    let (tall, wide) = (rows.max(cols), rows.min(cols));
+    let mut normal = || {
+        let u1: f64 = rng.random_range(f64::MIN_POSITIVE..1.0);
+        let u2: f64 = rng.random_range(0.0..1.0);
+        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+    };
+    let a = nalgebra::DMatrix::<f64>::from_fn(tall, wide, |_, _| normal());
+    let qr = a.qr();
+    let (q, r) = (qr.q(), qr.r());
+    let mut out = vec![0.0; rows * cols];
+    for i in 0..tall {
+        for j in 0..wide {
+            let v = gain * q[(i, j)] * r[(j, j)].signum();
+            // tall × wide is W itself when rows ≥ cols, else its transpose.
+            if rows >= cols {
+                out[i * cols + j] = v;
+            } else {
+                out[j * cols + i] = v;
+            }
+        }
+    }
+    out
+}
+
 /// The observation normaliser as the runtime applies it:
 /// `clamp((o − mean) / sqrt(var + eps), ±clip)`.
 #[derive(Clone, Debug, PartialEq)]
@@ -657,6 +685,35 @@ mod tests {
             slots: (0..=joints)
                 .map(|n| strider_runtime::graph::node_slots(joints, n).expect("slots"))
                 .collect(),
+        }
+    }
+
+    #[test]
+    fn orthogonal_init_is_orthogonal() {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(1);
+        for (rows, cols) in [(8, 5), (5, 8), (6, 6)] {
+            let w = orthogonal(rows, cols, 2.0, &mut rng);
+            // The smaller side is orthonormal (× gain²).
+            let (n, m) = (rows.min(cols), rows.max(cols));
+            for a in 0..n {
+                for b in 0..n {
+                    let dot: f64 = (0..m)
+                        .map(|k| {
+                            if rows >= cols {
+                                w[k * cols + a] * w[k * cols + b]
+                            } else {
+                                w[a * cols + k] * w[b * cols + k]
+                            }
+                        })
+                        .sum();
+                    let want = if a == b { 4.0 } else { 0.0 };
+                    assert!(
+                        (dot - want).abs() < 1e-9,
+                        "{rows}x{cols}: <{a},{b}> = {dot}"
+                    );
+                }
+            }
         }
     }
 

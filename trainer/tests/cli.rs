@@ -517,3 +517,70 @@ fn bench_train_json_has_the_documented_keys() {
     }
     assert!(v["sgemm_peak_gflops"].as_f64().is_some_and(|x| x > 0.0));
 }
+
+#[test]
+fn ctrl_c_writes_a_checkpoint_that_resumes() {
+    let out = run_dir("sigint");
+    let child = Command::new(env!("CARGO_BIN_EXE_strider"))
+        .args([
+            "train",
+            "--method",
+            "mlp",
+            "--tasks",
+            "hopper-00:concrete",
+            "--steps",
+            "2000000",
+            "--quiet",
+            "--out",
+            out.to_str().expect("utf8"),
+        ])
+        .current_dir(root())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    // Wait for a few iterations, then interrupt as a user's Ctrl-C would.
+    let metrics = out.join("metrics.csv");
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(&metrics)
+        .map(|t| t.lines().count())
+        .unwrap_or(0)
+        < 4
+    {
+        assert!(t0.elapsed().as_secs() < 120, "training did not start");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .expect("kill");
+    assert!(status.success());
+    let o = child.wait_with_output().expect("wait");
+    assert_eq!(o.status.code(), Some(130), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("interrupted: checkpoint at iteration"),
+        "{}",
+        stderr(&o)
+    );
+    let ck: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("checkpoint.json")).expect("checkpoint"))
+            .expect("json");
+    let it = ck["learner"]["iteration"].as_u64().expect("iteration");
+    assert!(it >= 3);
+    // The interrupted run resumes (stopping again right away).
+    let o = strider(&[
+        "train",
+        "--resume",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+        "--stop-after-iterations",
+        "1",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains(&format!("now at iteration {}/", it + 1)),
+        "{}",
+        stderr(&o)
+    );
+    let _ = std::fs::remove_dir_all(out);
+}
