@@ -30,9 +30,25 @@ pub struct TrainBenchArgs {
     /// Measured PPO iterations per configuration (after one warm-up iteration).
     #[arg(long, default_value_t = 3)]
     iterations: u64,
+    /// Alternating repetitions (1 thread, all threads); medians are reported (this machine's
+    /// speed drifts between runs).
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
     /// Print JSON.
     #[arg(long)]
     json: bool,
+}
+
+/// The per-field median of JSON objects with numeric fields.
+fn median_object(runs: &[serde_json::Value]) -> serde_json::Value {
+    let mut out = serde_json::Map::new();
+    if let Some(first) = runs.first().and_then(|v| v.as_object()) {
+        for k in first.keys() {
+            let vals: Vec<f64> = runs.iter().filter_map(|r| r[k].as_f64()).collect();
+            out.insert(k.clone(), json!(median(vals)));
+        }
+    }
+    serde_json::Value::Object(out)
 }
 
 /// Options of `bench runtime`.
@@ -520,8 +536,22 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
         ("gnn_paper", Method::GnnEmbedding, false),
         ("gnn_compact", Method::GnnEmbedding, true),
     ] {
-        let one = train_config(method, compact, a.iterations, 1)?;
-        let all = train_config(method, compact, a.iterations, cores)?;
+        let (mut ones, mut alls) = (Vec::new(), Vec::new());
+        for _ in 0..a.repeats.max(1) {
+            ones.push(train_config(method, compact, a.iterations, 1)?);
+            alls.push(train_config(method, compact, a.iterations, cores)?);
+        }
+        let runs_all: Vec<f64> = alls
+            .iter()
+            .filter_map(|r| r["env_steps_per_s"].as_f64())
+            .map(f64::round)
+            .collect();
+        let runs_one: Vec<f64> = ones
+            .iter()
+            .filter_map(|r| r["env_steps_per_s"].as_f64())
+            .map(f64::round)
+            .collect();
+        let (one, all) = (median_object(&ones), median_object(&alls));
         let mut v = all.clone();
         if let Some(o) = v.as_object_mut() {
             o.insert(
@@ -540,6 +570,12 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
                 "update_fraction_of_sgemm_peak".into(),
                 json!(all["update_gflops"].as_f64().unwrap_or(0.0) / peak_all),
             );
+            o.insert(
+                "update_fraction_of_sgemm_at_model_shape".into(),
+                json!(all["update_gflops"].as_f64().unwrap_or(0.0) / model_shape),
+            );
+            o.insert("runs_env_steps_per_s".into(), json!(runs_all));
+            o.insert("runs_env_steps_per_s_1thread".into(), json!(runs_one));
         }
         if !a.json {
             eprintln!(
