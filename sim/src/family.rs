@@ -753,6 +753,20 @@ impl Pool {
         Self::load(&default_pool_path())
     }
 
+    /// Robot names by id (the embedding table's rows).
+    pub fn robot_names(&self) -> Vec<String> {
+        self.family
+            .robots
+            .iter()
+            .map(|(_, r)| r.name.clone())
+            .collect()
+    }
+
+    /// Ground names by id.
+    pub fn ground_names(&self) -> Vec<String> {
+        self.grounds.iter().map(|g| g.name.clone()).collect()
+    }
+
     /// Resolves `ROBOT:GROUND`.
     pub fn task(&self, name: &str) -> Result<Task, String> {
         let (r, g) = name

@@ -367,12 +367,7 @@ fn runtime_config(blob: &[u8], steps: usize) -> Result<serde_json::Value> {
 fn bench_runtime(a: RuntimeBenchArgs) -> Result<()> {
     let pool = strider_sim::family::Pool::load_default()?;
     let robot = &pool.family.robots[0].1;
-    let robots: Vec<String> = pool
-        .family
-        .robots
-        .iter()
-        .map(|(_, r)| r.name.clone())
-        .collect();
+    let robots = pool.robot_names();
     let grounds = pool.file.pool_grounds.clone();
     let paper = crate::blobgen::random_blob(
         robot,

@@ -605,7 +605,7 @@ impl Model {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
@@ -669,7 +669,8 @@ mod tests {
         }
     }
 
-    fn spec(kind: ModelKind) -> Spec {
+    /// A small model of the Hopper's graph for the tests.
+    pub(crate) fn spec(kind: ModelKind) -> Spec {
         let joints = 3;
         Spec {
             kind,

@@ -754,7 +754,6 @@ fn standard_normal(rng: &mut rand::rngs::SmallRng) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::Spec;
     use strider_runtime::blob::ModelKind;
 
     /// The whole PPO loss of GNN-embedding (clipped surrogate, clipped value loss, entropy)
@@ -762,21 +761,7 @@ mod tests {
     #[test]
     fn full_gnn_embedding_loss_gradient_matches_finite_differences() {
         let joints = 3;
-        let spec = Spec {
-            kind: ModelKind::GnnEmbedding,
-            joints,
-            hidden: 6,
-            rounds: 2,
-            layers: vec![5],
-            robot_embed: 3,
-            env_embed: 2,
-            robots: 3,
-            grounds: 2,
-            edges: vec![(0, 1), (1, 2), (2, 3)],
-            slots: (0..=joints)
-                .map(|n| strider_runtime::graph::node_slots(joints, n).expect("slots"))
-                .collect(),
-        };
+        let spec = crate::model::tests::spec(ModelKind::GnnEmbedding);
         let m = Model::new(spec);
         let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
         let mut p: Vec<f64> = m.init(2);

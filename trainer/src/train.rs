@@ -182,13 +182,8 @@ pub fn setup(cfg: &TrainConfig) -> Result<Setup> {
     {
         bail!("all tasks of one run need the same number of joints");
     }
-    let robots: Vec<String> = pool
-        .family
-        .robots
-        .iter()
-        .map(|(_, r)| r.name.clone())
-        .collect();
-    let grounds: Vec<String> = pool.grounds.iter().map(|g| g.name.clone()).collect();
+    let robots = pool.robot_names();
+    let grounds = pool.ground_names();
     let g = robot0.graph();
     let kind = cfg.method.kind();
     let spec = Spec {
