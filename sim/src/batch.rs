@@ -46,8 +46,9 @@ pub struct Slot {
     pub obs: Vec<f64>,
     /// Return of the running episode so far.
     pub ret: f64,
-    /// Actions since the last reset: with the episode index, they reproduce the world.
-    pub actions: Vec<Vec<f64>>,
+    /// Actions since the last reset, flat (`action_dim` per step): with the episode index
+    /// they reproduce the world. Flat so that the step does not allocate.
+    pub actions: Vec<f64>,
 }
 
 /// What reproduces one world bit for bit: its current episode's index and the actions
@@ -64,7 +65,7 @@ impl Slot {
     /// Steps the environment; an ended episode is reset (its return reported).
     pub fn step(&mut self, action: &[f64]) -> Result<BatchStep, ActionError> {
         let info = self.env.step(action)?;
-        self.actions.push(action.to_vec());
+        self.actions.extend_from_slice(action);
         let after = self.env.observation();
         self.ret += info.reward;
         let finished = match info.end {
@@ -159,7 +160,11 @@ impl Batch {
             .iter()
             .map(|s| WorldSnapshot {
                 episode: s.env.episodes().saturating_sub(1),
-                actions: s.actions.clone(),
+                actions: s
+                    .actions
+                    .chunks(s.env.action_dim().max(1))
+                    .map(<[f64]>::to_vec)
+                    .collect(),
             })
             .collect()
     }

@@ -426,17 +426,7 @@ impl RobotDesc {
             let mut subtree = self.descendants(c);
             subtree.push(c);
             for k in subtree {
-                let b = &mut self.bodies[k];
-                for g in &mut b.geoms {
-                    for p in [&mut g.from, &mut g.to] {
-                        p[0] += dx;
-                        p[1] += dz;
-                    }
-                }
-                if let Some(j) = &mut b.joint {
-                    j.anchor[0] += dx;
-                    j.anchor[1] += dz;
-                }
+                self.bodies[k].translate(dx, dz);
             }
         }
         Ok(())

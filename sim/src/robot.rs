@@ -103,6 +103,22 @@ pub struct BodyDesc {
     pub mass_scale: f64,
 }
 
+impl BodyDesc {
+    /// Moves the body's geoms and hinge by `(dx, dz)`.
+    pub fn translate(&mut self, dx: f64, dz: f64) {
+        for g in &mut self.geoms {
+            for p in [&mut g.from, &mut g.to] {
+                p[0] += dx;
+                p[1] += dz;
+            }
+        }
+        if let Some(j) = &mut self.joint {
+            j.anchor[0] += dx;
+            j.anchor[1] += dz;
+        }
+    }
+}
+
 /// Mass properties of one body, in world coordinates at the reset pose.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MassProps {
@@ -347,16 +363,7 @@ impl RobotDesc {
         self.root_ref[0] += dx;
         self.root_ref[1] += dz;
         for b in &mut self.bodies {
-            for g in &mut b.geoms {
-                for p in [&mut g.from, &mut g.to] {
-                    p[0] += dx;
-                    p[1] += dz;
-                }
-            }
-            if let Some(j) = &mut b.joint {
-                j.anchor[0] += dx;
-                j.anchor[1] += dz;
-            }
+            b.translate(dx, dz);
         }
     }
 }
