@@ -307,18 +307,6 @@ impl core::fmt::Display for BlobError {
     }
 }
 
-fn le_u16(b: &[u8], at: usize) -> u16 {
-    b.get(at..at + 2)
-        .and_then(|s| <[u8; 2]>::try_from(s).ok())
-        .map_or(0, u16::from_le_bytes)
-}
-
-fn le_u32(b: &[u8], at: usize) -> u32 {
-    b.get(at..at + 4)
-        .and_then(|s| <[u8; 4]>::try_from(s).ok())
-        .map_or(0, u32::from_le_bytes)
-}
-
 /// A tensor's f32 values, read little-endian from the blob in place.
 #[derive(Clone, Copy, Debug)]
 pub struct Tensor<'a> {
@@ -342,10 +330,7 @@ impl<'a> Tensor<'a> {
     /// Value `i` (0.0 past the end — never reached after validation).
     #[inline]
     pub fn get(&self, i: usize) -> f32 {
-        self.bytes
-            .get(4 * i..4 * i + 4)
-            .and_then(|s| <[u8; 4]>::try_from(s).ok())
-            .map_or(0.0, f32::from_le_bytes)
+        crate::le::f32_at(self.bytes, 4 * i)
     }
     /// The raw little-endian bytes.
     pub fn bytes(&self) -> &'a [u8] {
@@ -516,13 +501,13 @@ impl<'a> Policy<'a> {
         if bytes.get(0..4) != Some(&MAGIC[..]) {
             return Err(BlobError::BadMagic);
         }
-        let version = le_u16(bytes, 4);
+        let version = crate::le::u16_at(bytes, 4);
         if version != FORMAT_VERSION {
             return Err(BlobError::UnsupportedVersion { found: version });
         }
-        let manifest_len = le_u32(bytes, 8) as usize;
-        let data_offset = le_u32(bytes, 12) as usize;
-        let total = le_u32(bytes, 16) as usize;
+        let manifest_len = crate::le::u32_at(bytes, 8) as usize;
+        let data_offset = crate::le::u32_at(bytes, 12) as usize;
+        let total = crate::le::u32_at(bytes, 16) as usize;
         if total != bytes.len() {
             return Err(BlobError::LengthMismatch {
                 declared: total,
@@ -530,7 +515,7 @@ impl<'a> Policy<'a> {
             });
         }
         let body = bytes.get(..total - 4).ok_or(BlobError::BadLayout)?;
-        let stored = le_u32(bytes, total - 4);
+        let stored = crate::le::u32_at(bytes, total - 4);
         let computed = crc32(body);
         if stored != computed {
             return Err(BlobError::CrcMismatch { stored, computed });

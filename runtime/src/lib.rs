@@ -23,5 +23,6 @@
 pub mod blob;
 pub mod controller;
 pub mod graph;
+mod le;
 pub mod model;
 pub mod protocol;

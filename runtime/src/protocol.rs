@@ -300,17 +300,7 @@ impl embedded_can::Frame for CanFrame {
     }
 }
 
-fn f32_at(d: &[u8], at: usize) -> f32 {
-    d.get(at..at + 4)
-        .and_then(|s| <[u8; 4]>::try_from(s).ok())
-        .map_or(0.0, f32::from_le_bytes)
-}
-
-fn u16_at(d: &[u8], at: usize) -> u16 {
-    d.get(at..at + 2)
-        .and_then(|s| <[u8; 2]>::try_from(s).ok())
-        .map_or(0, u16::from_le_bytes)
-}
+use crate::le::{f32_at, u16_at};
 
 fn byte(d: &[u8], at: usize) -> u8 {
     d.get(at).copied().unwrap_or(0)
