@@ -8,17 +8,41 @@
 //! ([`crate::graph::assemble_observation`]), runs [`crate::model::forward`] and emits one
 //! command per joint. Otherwise it enters its safe state: zero effort (or damping against the
 //! last valid joint velocity, if configured) and a status frame with the reason; it recovers
-//! on the first good tick. Ticks that were missed entirely are counted as overruns and
-//! skipped (as ros2_control does), never run late in a burst.
+//! on the first good tick.
+//!
+//! When a tick runs is the [`TickMode`]: on a free-running fixed-period clock
+//! ([`TickMode::Timer`]; ticks missed entirely are counted as overruns and skipped, as
+//! ros2_control does, never run late in a burst), or as soon as a complete sensor set has
+//! arrived ([`TickMode::SensorSet`], as a CANopen node acts on its synchronous PDOs), which
+//! keeps the observation-to-action latency at the compute time instead of up to a period.
 
 use crate::blob::{Policy, MAX_ACTIONS, MAX_OBS};
 use crate::graph::assemble_observation;
 use crate::model::{forward, Workspace};
 use crate::protocol::{FaultCode, Message, NodeState};
 
+/// When the controller ticks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TickMode {
+    /// Every control period on the caller's clock, whatever has arrived.
+    Timer,
+    /// As soon as every sensor has been updated since the previous tick. If the set is
+    /// incomplete `set_wait_us` after its first frame (a frame was lost), the tick runs
+    /// then with the older readings (still fresh if only one period old); if nothing
+    /// arrives at all, a tick runs half a period past the sensor timeout after the last one
+    /// (2 periods by default) — on stale readings, so it enters the safe state.
+    SensorSet,
+}
+
 /// Tunables of the controller.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ControllerConfig {
+    /// When ticks run. Default: [`TickMode::Timer`].
+    pub tick: TickMode,
+    /// [`TickMode::SensorSet`]: how long after a set's first frame an incomplete set is
+    /// given up on (µs). Must exceed the time the link takes to carry a whole set.
+    /// Default: a quarter period.
+    pub set_wait_us: u64,
     /// A sensor value older than this (µs) is stale. Default: 1.5 control periods (as
     /// CANopen's SYNC timeout).
     pub sensor_timeout_us: u64,
@@ -40,6 +64,8 @@ impl ControllerConfig {
     /// Defaults for a control period of `period_us`.
     pub fn for_period(period_us: u32) -> Self {
         ControllerConfig {
+            tick: TickMode::Timer,
+            set_wait_us: period_us as u64 / 4,
             sensor_timeout_us: (period_us as u64 * 3).div_ceil(2),
             safe_damping: 0.0,
             max_angle: 10.0,
@@ -68,6 +94,8 @@ pub struct Counters {
     pub faults: u32,
     /// Ticks that ran the policy.
     pub policy_ticks: u32,
+    /// [`TickMode::SensorSet`]: ticks that ran on an incomplete set (deadline or silence).
+    pub incomplete_ticks: u32,
 }
 
 /// Sensor sources, as `detail` of a status frame: joints are `0..16`, the base frames follow.
@@ -115,7 +143,14 @@ pub struct Controller<'a> {
     counters: Counters,
     outbox: heapless::Deque<Message, 40>,
     last_effort: [f32; MAX_ACTIONS],
+    /// Sensor sources updated since the last tick: bit `k` joint `k`, bits 16–18 the base.
+    updated: u32,
 }
+
+/// Bits of the base sources in `Controller::updated`.
+const UPDATED_POSE: u32 = 1 << 16;
+const UPDATED_VELOCITY: u32 = 1 << 17;
+const UPDATED_RATE: u32 = 1 << 18;
 
 impl<'a> Controller<'a> {
     /// A controller for `policy`, whose first tick is due at `now`.
@@ -133,7 +168,12 @@ impl<'a> Controller<'a> {
             pose: Reading::NONE,
             velocity: Reading::NONE,
             rate: Reading::NONE,
-            next_tick: now,
+            // On sensor sets, the first tick waits for the first set (or the silence
+            // fallback); on the timer, it is due at once.
+            next_tick: match config.tick {
+                TickMode::Timer => now,
+                TickMode::SensorSet => now + config.sensor_timeout_us + period / 2,
+            },
             next_heartbeat: now,
             state: NodeState::Ready,
             fault: (FaultCode::None, 0),
@@ -142,6 +182,36 @@ impl<'a> Controller<'a> {
             counters: Counters::default(),
             outbox: heapless::Deque::new(),
             last_effort: [0.0; MAX_ACTIONS],
+            updated: 0,
+        }
+    }
+
+    /// [`TickMode::SensorSet`]: how long after a tick a tick runs if no sensor arrives —
+    /// half a period past the sensor timeout, so a set that is merely late (a busy host)
+    /// is not mistaken for silence, and silence finds the readings stale.
+    fn silence_fallback(&self) -> u64 {
+        self.config.sensor_timeout_us + self.period / 2
+    }
+
+    /// The `updated` mask of a complete sensor set.
+    fn complete_set(&self) -> u32 {
+        ((1u32 << self.joints) - 1) | UPDATED_POSE | UPDATED_VELOCITY | UPDATED_RATE
+    }
+
+    /// [`TickMode::SensorSet`]: notes that `bit` was updated at `now` and moves the next
+    /// tick: to now if the set is complete, else to `set_wait_us` after its first frame.
+    fn sensor_updated(&mut self, bit: u32, now: u64) {
+        if self.config.tick != TickMode::SensorSet {
+            return;
+        }
+        if self.updated == 0 {
+            // A set has begun: wait for it (this replaces the silence fallback, which
+            // would otherwise cut a slow link's set in two).
+            self.next_tick = now + self.config.set_wait_us;
+        }
+        self.updated |= bit;
+        if self.updated == self.complete_set() {
+            self.next_tick = now;
         }
     }
 
@@ -208,25 +278,31 @@ impl<'a> Controller<'a> {
                         values: [angle, velocity],
                         at: Some(now),
                     };
+                    if (joint as usize) < self.joints {
+                        self.sensor_updated(1 << joint, now);
+                    }
                 }
             }
             Message::BasePose { z, pitch } => {
                 self.pose = Reading {
                     values: [z, pitch],
                     at: Some(now),
-                }
+                };
+                self.sensor_updated(UPDATED_POSE, now);
             }
             Message::BaseVelocity { vx, vz } => {
                 self.velocity = Reading {
                     values: [vx, vz],
                     at: Some(now),
-                }
+                };
+                self.sensor_updated(UPDATED_VELOCITY, now);
             }
             Message::BaseRate { pitch_rate } => {
                 self.rate = Reading {
                     values: [pitch_rate],
                     at: Some(now),
-                }
+                };
+                self.sensor_updated(UPDATED_RATE, now);
             }
             Message::Sync { .. }
             | Message::Command { .. }
@@ -242,14 +318,27 @@ impl<'a> Controller<'a> {
             return Some(m);
         }
         if now >= self.next_tick {
-            // Skip ticks missed entirely: run only the latest due one.
-            let late = (now - self.next_tick) / self.period;
-            if late > 0 {
-                self.counters.overruns = self.counters.overruns.wrapping_add(late as u32);
-                self.next_tick += late * self.period;
+            match self.config.tick {
+                TickMode::Timer => {
+                    // Skip ticks missed entirely: run only the latest due one.
+                    let late = (now - self.next_tick) / self.period;
+                    if late > 0 {
+                        self.counters.overruns = self.counters.overruns.wrapping_add(late as u32);
+                        self.next_tick += late * self.period;
+                    }
+                    self.tick(now);
+                    self.next_tick += self.period;
+                }
+                TickMode::SensorSet => {
+                    if self.updated != self.complete_set() {
+                        self.counters.incomplete_ticks =
+                            self.counters.incomplete_ticks.wrapping_add(1);
+                    }
+                    self.tick(now);
+                    self.updated = 0;
+                    self.next_tick = now + self.silence_fallback();
+                }
             }
-            self.tick(now);
-            self.next_tick += self.period;
         }
         if self.config.heartbeat_us > 0 && now >= self.next_heartbeat {
             self.heartbeat_counter = self.heartbeat_counter.wrapping_add(1);

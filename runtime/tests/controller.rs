@@ -240,3 +240,60 @@ fn bad_values_unknown_tasks_and_overruns() {
     assert_eq!(commands(&out).len(), 3);
     assert_eq!(c.counters().overruns, 3);
 }
+
+#[test]
+fn sensor_set_mode_ticks_on_complete_sets_and_tolerates_one_lost_frame() {
+    use strider_runtime::controller::TickMode;
+    let r = common::random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 22);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    let mut cfg = ControllerConfig::for_period(PERIOD as u32);
+    cfg.heartbeat_us = 0;
+    cfg.tick = TickMode::SensorSet;
+    let mut c = Controller::new(p, cfg, 0);
+    c.on_message(
+        Message::TaskSelect {
+            robot: 0,
+            ground: 0,
+        },
+        0,
+    );
+    // Nothing is due at boot; the first complete set ticks at once, at any phase.
+    assert!(drain(&mut c, 0).is_empty());
+    assert_eq!(c.poll_at(), 2 * PERIOD, "the silence fallback");
+    let t = 3_100;
+    sensors(&mut c, t, None);
+    assert_eq!(c.poll_at(), t, "a complete set makes the tick due now");
+    let out = drain(&mut c, t);
+    assert_eq!(commands(&out).len(), 3);
+    assert_eq!(c.state(), NodeState::Running);
+    // Nothing more is due until a new set or the silence fallback (1.5 periods).
+    assert!(drain(&mut c, t + PERIOD - 1).is_empty());
+
+    // One joint frame lost: the tick waits a quarter period after the set's first frame,
+    // then runs on the one-period-old reading, still fresh — no fault.
+    let t2 = t + PERIOD;
+    let incomplete = c.counters().incomplete_ticks;
+    sensors(&mut c, t2, Some(1));
+    assert_eq!(c.poll_at(), t2 + PERIOD / 4);
+    assert!(drain(&mut c, t2 + PERIOD / 4 - 1).is_empty());
+    let out = drain(&mut c, t2 + PERIOD / 4);
+    assert_eq!(commands(&out).len(), 3);
+    assert_eq!(c.state(), NodeState::Running);
+    assert_eq!(c.counters().incomplete_ticks, incomplete + 1);
+    assert_eq!(c.counters().faults, 0);
+
+    // Silence: the fallback tick 2 periods later finds stale readings → safe state.
+    let t3 = t2 + PERIOD / 4 + 2 * PERIOD;
+    assert_eq!(c.poll_at(), t3);
+    let out = drain(&mut c, t3);
+    assert_eq!(commands(&out), vec![0.0; 3]);
+    assert_eq!(c.state(), NodeState::SafeStop);
+    assert_eq!(c.fault().0, FaultCode::SensorTimeout);
+
+    // A complete set again: back to Running at once.
+    let t4 = t3 + 1_000;
+    sensors(&mut c, t4, None);
+    drain(&mut c, t4);
+    assert_eq!(c.state(), NodeState::Running);
+    assert_eq!(c.counters().faults, 1);
+}

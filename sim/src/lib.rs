@@ -9,11 +9,13 @@
 //! - [`env`]: Hopper-v5 episodes — reset noise, observation, reward, termination;
 //! - [`family`]: robot families, ground families and the task pool (TOML files);
 //! - [`rollout`]: the reference rollouts and their CSV layout;
-//! - [`batch`]: many environments stepped in parallel (rayon), deterministic per seed.
+//! - [`batch`]: many environments stepped in parallel (rayon), deterministic per seed;
+//! - [`hil`]: the simulator as the robot on the bus, for hardware-in-the-loop runs.
 pub mod batch;
 pub mod env;
 pub mod family;
 pub mod ground;
+pub mod hil;
 pub mod mjcf;
 pub mod robot;
 pub mod rollout;

@@ -6,11 +6,13 @@ mod bench;
 mod blobgen;
 mod demo;
 mod eval;
+mod hil;
 mod inspect;
 mod model;
 mod nn;
 mod plot;
 mod ppo;
+mod qemu;
 mod sim_cmd;
 mod train;
 mod util;
@@ -51,6 +53,11 @@ enum Command {
     Export(train::ExportArgs),
     /// Show what a policy blob holds, its sizes and RAM needs, and whether it is intact.
     Inspect(inspect::InspectArgs),
+    /// Hardware in the loop: the simulator as the robot on the bus, the runtime as the
+    /// controller (in process, over TCP, or as firmware under QEMU).
+    Hil(hil::HilArgs),
+    /// Host the runtime as a controller on a TCP port at the blob's control rate.
+    Controller(hil::ControllerArgs),
     /// The newcomer's tour: a short simulated episode of each ground of the pool.
     Demo(demo::DemoArgs),
 }
@@ -65,6 +72,8 @@ fn main() -> ExitCode {
         Command::Train(args) => train::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Export(args) => train::export(args),
+        Command::Hil(args) => hil::run(args),
+        Command::Controller(args) => hil::controller(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,450 @@
+//! Hardware in the loop: the simulator as the robot, speaking the runtime's bus protocol.
+//!
+//! Every control period the robot stand-in sends the task selection, SYNC and the sensor
+//! frames of its current state, waits for one command per joint until its deadline, applies
+//! them with zero-order hold and steps the physics by one control step. A joint whose
+//! command misses the deadline holds its previous command — or the safe action (zero
+//! effort) once the controller has reported SafeStop — and the cycle counts as a deadline
+//! miss. A command is fresh if it arrived after this cycle's sensors were sent. Before the
+//! first cycle the robot waits for the controller's first frame (its boot heartbeat).
+//!
+//! - [`transport`]: how frames travel (in process on virtual time, or TCP);
+//! - [`faults`]: the seeded fault injector (drop, bit flips, delay, jitter);
+//! - [`capture`]: the candump log of every frame.
+//!
+//! On a perfect in-process link with the controller ticking on complete sensor sets, each
+//! command is the runtime's forward pass of exactly the observation `strider eval` uses, so
+//! the two give bit-identical actions and returns.
+
+pub mod capture;
+pub mod faults;
+pub mod transport;
+
+use crate::env::Env;
+use capture::Capture;
+use faults::{Fate, FaultConfig, FaultCounts, FaultInjector};
+use std::collections::VecDeque;
+use strider_runtime::protocol::{
+    encode_serial, Message, NodeState, SerialDecoder, MAX_SERIAL_FRAME,
+};
+use transport::{LinkError, Transport};
+
+/// How the robot stand-in runs.
+#[derive(Clone, Debug)]
+pub struct HilConfig {
+    /// Control period, µs (the blob's).
+    pub period_us: u64,
+    /// Commands must arrive within this long after the sensors were sent, µs.
+    pub deadline_us: u64,
+    /// Episodes to run.
+    pub episodes: usize,
+    /// Episode `k` is seeded `seed + k` (as `strider eval`).
+    pub seed: u64,
+    /// The task's embedding rows in the blob.
+    pub robot_id: u16,
+    /// The ground's embedding row in the blob.
+    pub ground_id: u16,
+    /// Faults injected in both directions.
+    pub faults: FaultConfig,
+    /// Keep every applied action in the report (for comparisons).
+    pub record_actions: bool,
+    /// How long to wait for the controller's first frame before the first cycle, µs.
+    pub startup_timeout_us: u64,
+}
+
+/// One episode's outcome.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct EpisodeReport {
+    /// Undiscounted return.
+    pub ret: f64,
+    /// Control steps.
+    pub length: usize,
+    /// Why it ended (`unhealthy`, `physics_blow_up`, `time_limit`).
+    pub end: &'static str,
+}
+
+/// What a run measured, from the robot's side of the bus.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct HilReport {
+    /// Episodes, in order.
+    pub episodes: Vec<EpisodeReport>,
+    /// Control cycles run.
+    pub cycles: u64,
+    /// Frames the robot sent (before the injector).
+    pub frames_sent: u64,
+    /// Frames the robot received and decoded.
+    pub frames_received: u64,
+    /// Frames the robot's decoder rejected (CRC, COBS, payload).
+    pub frames_rejected: u64,
+    /// Cycles in which some joint's command missed its deadline.
+    pub deadline_misses: u64,
+    /// Cycles in which the robot applied the safe action to some joint.
+    pub safe_cycles: u64,
+    /// Entries into SafeStop reported by the controller's status frames.
+    pub faults_raised: u64,
+    /// Returns to Running reported by the controller's status frames.
+    pub recoveries: u64,
+    /// The injector, robot → controller.
+    pub injected_out: FaultCounts,
+    /// The injector, controller → robot.
+    pub injected_in: FaultCounts,
+    /// Round trip per complete cycle: sensors sent → last command received, µs (the
+    /// transport's clock).
+    pub round_trip_us: Vec<u64>,
+    /// Every applied action, flattened (if asked for).
+    pub actions: Vec<f32>,
+}
+
+/// Why a run stopped early.
+#[derive(Debug, thiserror::Error)]
+pub enum HilError {
+    /// The link failed; the report so far is kept.
+    #[error("{error} (after {cycles} control cycles)")]
+    Link {
+        /// What failed.
+        error: LinkError,
+        /// Cycles completed.
+        cycles: u64,
+        /// The report up to then.
+        report: Box<HilReport>,
+    },
+    /// The simulator rejected an action (cannot happen with a finite controller).
+    #[error("the simulator rejected an action: {0}")]
+    Action(#[from] crate::env::ActionError),
+    /// The capture file failed.
+    #[error("capture: {0}")]
+    Capture(std::io::Error),
+}
+
+/// The robot's end of the bus: the injector in both directions and the decoder.
+struct Bus<'t, T: Transport> {
+    transport: &'t mut T,
+    out: FaultInjector,
+    inn: FaultInjector,
+    out_queue: VecDeque<(u64, Vec<u8>)>,
+    in_queue: VecDeque<(u64, Vec<u8>)>,
+    raw: Vec<u8>,
+    partial: Vec<u8>,
+    decoder: SerialDecoder,
+    ready: VecDeque<(u64, Message)>,
+    capture: Option<&'t mut Capture>,
+    sent: u64,
+    received: u64,
+    rejected: u64,
+}
+
+impl<'t, T: Transport> Bus<'t, T> {
+    fn send(&mut self, msg: &Message) -> Result<(), HilError> {
+        let now = self.transport.now();
+        if let Some(c) = self.capture.as_deref_mut() {
+            c.log(now, msg).map_err(HilError::Capture)?;
+        }
+        let mut buf = [0u8; MAX_SERIAL_FRAME];
+        let Ok(n) = encode_serial(msg, &mut buf) else {
+            return Ok(());
+        };
+        self.sent += 1;
+        if let Fate::Deliver { frame, due, .. } = self.out.offer(buf[..n].to_vec(), now) {
+            self.out_queue.push_back((due, frame));
+        }
+        self.flush_out()
+    }
+
+    fn flush_out(&mut self) -> Result<(), HilError> {
+        let now = self.transport.now();
+        while self.out_queue.front().is_some_and(|(due, _)| *due <= now) {
+            if let Some((_, frame)) = self.out_queue.pop_front() {
+                self.transport
+                    .send(&frame)
+                    .map_err(|error| self.link_error(error))?;
+            }
+        }
+        Ok(())
+    }
+
+    fn link_error(&self, error: LinkError) -> HilError {
+        HilError::Link {
+            error,
+            cycles: 0,
+            report: Box::default(),
+        }
+    }
+
+    /// The next message received, or `None` once the clock reaches `until`.
+    fn next(&mut self, until: u64) -> Result<Option<(u64, Message)>, HilError> {
+        loop {
+            if let Some(m) = self.ready.pop_front() {
+                return Ok(Some(m));
+            }
+            let now = self.transport.now();
+            // Deliver inbound frames that are due.
+            while self.in_queue.front().is_some_and(|(due, _)| *due <= now) {
+                if let Some((_, frame)) = self.in_queue.pop_front() {
+                    for b in frame {
+                        match self.decoder.feed(b) {
+                            Some(Ok(msg)) => {
+                                self.received += 1;
+                                if let Some(c) = self.capture.as_deref_mut() {
+                                    c.log(now, &msg).map_err(HilError::Capture)?;
+                                }
+                                self.ready.push_back((now, msg));
+                            }
+                            Some(Err(_)) => self.rejected += 1,
+                            None => {}
+                        }
+                    }
+                }
+            }
+            if !self.ready.is_empty() {
+                continue;
+            }
+            self.flush_out()?;
+            if now >= until {
+                return Ok(None);
+            }
+            let mut wake = until;
+            for (due, _) in self
+                .out_queue
+                .front()
+                .into_iter()
+                .chain(self.in_queue.front())
+            {
+                wake = wake.min(*due);
+            }
+            self.transport
+                .wait(wake, &mut self.raw)
+                .map_err(|error| self.link_error(error))?;
+            // Split the byte stream into frames for the injector.
+            let at = self.transport.now();
+            for b in std::mem::take(&mut self.raw) {
+                self.partial.push(b);
+                if b == 0 {
+                    let frame = std::mem::take(&mut self.partial);
+                    if let Fate::Deliver { frame, due, .. } = self.inn.offer(frame, at) {
+                        self.in_queue.push_back((due, frame));
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The sensor frames of the robot's current state: one per joint, then the base.
+pub fn sensor_frames(env: &Env) -> Vec<Message> {
+    let q = &env.state().qpos;
+    let v = &env.state().qvel;
+    let joints = q.len().saturating_sub(3);
+    let mut out = Vec::with_capacity(joints + 3);
+    for k in 0..joints {
+        out.push(Message::JointSensor {
+            joint: k as u8,
+            angle: q[3 + k] as f32,
+            velocity: v[3 + k] as f32,
+        });
+    }
+    out.push(Message::BasePose {
+        z: q[1] as f32,
+        pitch: q[2] as f32,
+    });
+    out.push(Message::BaseVelocity {
+        vx: v[0] as f32,
+        vz: v[1] as f32,
+    });
+    out.push(Message::BaseRate {
+        pitch_rate: v[2] as f32,
+    });
+    out
+}
+
+/// Runs `config.episodes` episodes of `env` against the controller behind `transport`.
+/// `progress` is called after each episode with its index and outcome.
+pub fn run<T: Transport>(
+    env: &mut Env,
+    transport: &mut T,
+    config: &HilConfig,
+    capture: Option<&mut Capture>,
+    mut progress: impl FnMut(usize, &EpisodeReport),
+) -> Result<HilReport, HilError> {
+    let joints = env.action_dim();
+    let mut bus = Bus {
+        transport,
+        out: FaultInjector::new(config.faults, 1),
+        inn: FaultInjector::new(config.faults, 2),
+        out_queue: VecDeque::new(),
+        in_queue: VecDeque::new(),
+        raw: Vec::new(),
+        partial: Vec::new(),
+        decoder: SerialDecoder::new(),
+        ready: VecDeque::new(),
+        capture,
+        sent: 0,
+        received: 0,
+        rejected: 0,
+    };
+    let mut report = HilReport::default();
+    let result = cycles(env, &mut bus, config, joints, &mut report, &mut progress);
+    report.frames_sent = bus.sent;
+    report.frames_received = bus.received;
+    report.frames_rejected = bus.rejected;
+    report.injected_out = bus.out.counts();
+    report.injected_in = bus.inn.counts();
+    match result {
+        Ok(()) => Ok(report),
+        Err(HilError::Link { error, .. }) => Err(HilError::Link {
+            error,
+            cycles: report.cycles,
+            report: Box::new(report),
+        }),
+        Err(e) => Err(e),
+    }
+}
+
+fn cycles<T: Transport>(
+    env: &mut Env,
+    bus: &mut Bus<'_, T>,
+    config: &HilConfig,
+    joints: usize,
+    report: &mut HilReport,
+    progress: &mut impl FnMut(usize, &EpisodeReport),
+) -> Result<(), HilError> {
+    let mut held = vec![0.0f32; joints];
+    let mut controller_safe = false;
+    // Boot-up: wait for the controller's first frame (its heartbeat), as a CANopen master
+    // waits for a node's boot-up message, so the first cycle is not lost to connecting.
+    let boot_deadline = bus.transport.now() + config.startup_timeout_us;
+    match bus.next(boot_deadline)? {
+        Some((_, msg)) => track(&msg, &mut held, &mut controller_safe, report, None),
+        None => {
+            return Err(HilError::Link {
+                error: LinkError::Silent(std::time::Duration::from_micros(
+                    config.startup_timeout_us,
+                )),
+                cycles: 0,
+                report: Box::default(),
+            })
+        }
+    }
+    let start = bus.transport.now();
+    let mut cycle: u64 = 0;
+    for episode in 0..config.episodes {
+        env.seed(config.seed + episode as u64);
+        env.reset();
+        let mut ret = 0.0;
+        loop {
+            let t_k = start + cycle * config.period_us;
+            // Until this cycle starts: late frames, status, heartbeats.
+            while let Some((_, msg)) = bus.next(t_k)? {
+                track(&msg, &mut held, &mut controller_safe, report, None);
+            }
+            // The task at every episode start and every 25 cycles (it is idempotent, so a
+            // lost one costs at most 200 ms of a wrong or missing task).
+            if cycle % 25 == 0 || env.steps() == 0 {
+                bus.send(&Message::TaskSelect {
+                    robot: config.robot_id,
+                    ground: config.ground_id,
+                })?;
+            }
+            bus.send(&Message::Sync {
+                cycle: cycle as u16,
+            })?;
+            for msg in sensor_frames(env) {
+                bus.send(&msg)?;
+            }
+            let sent_at = bus.transport.now();
+            let mut fresh = vec![false; joints];
+            let deadline = sent_at + config.deadline_us;
+            while !fresh.iter().all(|&f| f) {
+                let Some((at, msg)) = bus.next(deadline)? else {
+                    break;
+                };
+                track(
+                    &msg,
+                    &mut held,
+                    &mut controller_safe,
+                    report,
+                    Some(&mut fresh),
+                );
+                if fresh.iter().all(|&f| f) {
+                    report.round_trip_us.push(at - sent_at);
+                }
+            }
+            let mut safe = false;
+            for (h, f) in held.iter_mut().zip(&fresh) {
+                if !f && controller_safe {
+                    *h = 0.0;
+                    safe = true;
+                }
+            }
+            report.deadline_misses += u64::from(!fresh.iter().all(|&f| f));
+            report.safe_cycles += u64::from(safe);
+            if config.record_actions {
+                report.actions.extend_from_slice(&held);
+            }
+            let action: Vec<f64> = held.iter().map(|&a| a as f64).collect();
+            let info = env.step(&action)?;
+            ret += info.reward;
+            cycle += 1;
+            report.cycles = cycle;
+            if let Some(end) = info.end {
+                let e = EpisodeReport {
+                    ret,
+                    length: env.steps(),
+                    end: end.as_str(),
+                };
+                progress(episode, &e);
+                report.episodes.push(e);
+                break;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Applies one received message to the robot's view: commands update the held action
+/// (and mark the joint fresh during a cycle's wait), status frames the controller's state.
+fn track(
+    msg: &Message,
+    held: &mut [f32],
+    controller_safe: &mut bool,
+    report: &mut HilReport,
+    fresh: Option<&mut Vec<bool>>,
+) {
+    match *msg {
+        Message::Command { joint, effort, .. } => {
+            // A non-finite or out-of-range effort is the controller's bug; clamp it.
+            let effort = if effort.is_finite() {
+                effort.clamp(-1.0, 1.0)
+            } else {
+                0.0
+            };
+            if let Some(h) = held.get_mut(joint as usize) {
+                *h = effort;
+                if let Some(f) = fresh.and_then(|f| f.get_mut(joint as usize)) {
+                    *f = true;
+                }
+            }
+        }
+        Message::Status { state, .. } => {
+            let safe = state == NodeState::SafeStop;
+            if safe && !*controller_safe {
+                report.faults_raised += 1;
+            }
+            if !safe && *controller_safe && state == NodeState::Running {
+                report.recoveries += 1;
+            }
+            *controller_safe = safe;
+        }
+        _ => {}
+    }
+}
+
+/// p50, p99 and max of `values` (0 for an empty list).
+pub fn percentiles(values: &[u64]) -> (u64, u64, u64) {
+    if values.is_empty() {
+        return (0, 0, 0);
+    }
+    let mut v = values.to_vec();
+    v.sort_unstable();
+    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+    (at(0.5), at(0.99), v[v.len() - 1])
+}

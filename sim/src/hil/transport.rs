@@ -1,0 +1,229 @@
+//! Transports: how serial frames travel between the robot stand-in and the controller,
+//! after smoltcp's `phy` — one small interface ([`Transport`]), a few wrappers.
+//!
+//! Every transport carries the serial framing of `runtime/PROTOCOL.md` (one message per
+//! COBS frame, CRC-32), so a flipped bit is caught whatever the link. The clock belongs to
+//! the transport: [`Inproc`] runs the controller in this process on virtual time (lock-step,
+//! fully deterministic); [`Tcp`] is a byte stream to another process (a `strider
+//! controller`, or QEMU's serial port) on the wall clock.
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::sync::mpsc::{channel, Receiver, RecvTimeoutError};
+use std::time::{Duration, Instant};
+use strider_runtime::controller::{Controller, Counters};
+use strider_runtime::protocol::{encode_serial, SerialDecoder, MAX_SERIAL_FRAME};
+
+/// A link failure.
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    /// The other side closed the connection or went away.
+    #[error("the controller side closed the link: {0}")]
+    Closed(String),
+    /// Nothing arrived from the other side for too long.
+    #[error("the controller side has been silent for {0:?}")]
+    Silent(Duration),
+    /// Another I/O error.
+    #[error("link I/O error: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// One byte/frame interface: send a frame, wait for bytes, tell the time.
+pub trait Transport {
+    /// The transport's clock, µs.
+    fn now(&self) -> u64;
+    /// Writes one serial frame (with its trailing 0x00).
+    fn send(&mut self, frame: &[u8]) -> Result<(), LinkError>;
+    /// Waits until the clock reaches `until` or bytes arrive, whichever is first, and
+    /// appends what arrived to `rx`.
+    fn wait(&mut self, until: u64, rx: &mut Vec<u8>) -> Result<(), LinkError>;
+}
+
+/// The controller in this process, on virtual time: a frame sent at `t` is decoded and
+/// handed to the controller at `t`; the controller's output is available at once. Time
+/// advances only in [`Transport::wait`], through the controller's own deadlines.
+pub struct Inproc<'a> {
+    controller: Controller<'a>,
+    decoder: SerialDecoder,
+    clock: u64,
+    pending: Vec<u8>,
+    tick_ns: Vec<u64>,
+}
+
+impl<'a> Inproc<'a> {
+    /// Wraps `controller`; the clock starts at 0.
+    pub fn new(controller: Controller<'a>) -> Self {
+        Inproc {
+            controller,
+            decoder: SerialDecoder::new(),
+            clock: 0,
+            pending: Vec::new(),
+            tick_ns: Vec::new(),
+        }
+    }
+
+    /// The controller's counters.
+    pub fn counters(&self) -> Counters {
+        self.controller.counters()
+    }
+
+    /// Host wall time of each controller poll that ran a tick, ns.
+    pub fn tick_ns(&self) -> &[u64] {
+        &self.tick_ns
+    }
+
+    fn drain(&mut self) {
+        loop {
+            let ticks = self.controller.counters().ticks;
+            let t0 = Instant::now();
+            let Some(msg) = self.controller.poll(self.clock) else {
+                break;
+            };
+            if self.controller.counters().ticks != ticks {
+                self.tick_ns.push(t0.elapsed().as_nanos() as u64);
+            }
+            let mut buf = [0u8; MAX_SERIAL_FRAME];
+            if let Ok(n) = encode_serial(&msg, &mut buf) {
+                self.pending.extend_from_slice(&buf[..n]);
+            }
+        }
+    }
+}
+
+impl Transport for Inproc<'_> {
+    fn now(&self) -> u64 {
+        self.clock
+    }
+
+    fn send(&mut self, frame: &[u8]) -> Result<(), LinkError> {
+        for &b in frame {
+            match self.decoder.feed(b) {
+                Some(Ok(msg)) => self.controller.on_message(msg, self.clock),
+                Some(Err(_)) => self.controller.on_rejected_frame(),
+                None => {}
+            }
+        }
+        self.drain();
+        Ok(())
+    }
+
+    fn wait(&mut self, until: u64, rx: &mut Vec<u8>) -> Result<(), LinkError> {
+        loop {
+            if !self.pending.is_empty() {
+                rx.append(&mut self.pending);
+                return Ok(());
+            }
+            if self.clock >= until {
+                return Ok(());
+            }
+            self.clock = self.controller.poll_at().clamp(self.clock, until);
+            self.drain();
+        }
+    }
+}
+
+/// A TCP byte stream on the wall clock (time 0 = when it was made).
+///
+/// A reader thread blocks on the socket and hands chunks over a channel, so waiting is
+/// `recv_timeout` on a futex (microsecond wake-ups) — a socket read timeout would round up
+/// to the kernel's tick (4 ms here), a whole half period.
+pub struct Tcp {
+    stream: TcpStream,
+    start: Instant,
+    silence: Duration,
+    last_rx: Instant,
+    rx: Receiver<std::io::Result<Vec<u8>>>,
+    closed: Option<String>,
+}
+
+impl Tcp {
+    /// Wraps a connected stream. If nothing arrives for `silence`, `wait` fails with
+    /// [`LinkError::Silent`] — a hung peer never hangs this side.
+    pub fn new(stream: TcpStream, silence: Duration) -> std::io::Result<Tcp> {
+        stream.set_nodelay(true)?;
+        stream.set_read_timeout(None)?;
+        let mut reader = stream.try_clone()?;
+        let (tx, rx) = channel();
+        std::thread::spawn(move || {
+            let mut buf = [0u8; 4096];
+            loop {
+                let r = match reader.read(&mut buf) {
+                    Ok(0) => Err(std::io::Error::new(
+                        std::io::ErrorKind::UnexpectedEof,
+                        "end of stream",
+                    )),
+                    Ok(n) => Ok(buf[..n].to_vec()),
+                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                    Err(e) => Err(e),
+                };
+                let end = r.is_err();
+                if tx.send(r).is_err() || end {
+                    return;
+                }
+            }
+        });
+        Ok(Tcp {
+            stream,
+            start: Instant::now(),
+            silence,
+            last_rx: Instant::now(),
+            rx,
+            closed: None,
+        })
+    }
+}
+
+impl Drop for Tcp {
+    fn drop(&mut self) {
+        // Wakes the reader thread, which then ends.
+        let _ = self.stream.shutdown(std::net::Shutdown::Both);
+    }
+}
+
+impl Transport for Tcp {
+    fn now(&self) -> u64 {
+        self.start.elapsed().as_micros() as u64
+    }
+
+    fn send(&mut self, frame: &[u8]) -> Result<(), LinkError> {
+        if let Some(c) = &self.closed {
+            return Err(LinkError::Closed(c.clone()));
+        }
+        self.stream.write_all(frame).map_err(|e| match e.kind() {
+            std::io::ErrorKind::BrokenPipe
+            | std::io::ErrorKind::ConnectionReset
+            | std::io::ErrorKind::ConnectionAborted => LinkError::Closed(e.to_string()),
+            _ => LinkError::Io(e),
+        })
+    }
+
+    fn wait(&mut self, until: u64, rx: &mut Vec<u8>) -> Result<(), LinkError> {
+        if let Some(c) = &self.closed {
+            return Err(LinkError::Closed(c.clone()));
+        }
+        let now = self.now();
+        if now >= until {
+            return Ok(());
+        }
+        if self.last_rx.elapsed() > self.silence {
+            return Err(LinkError::Silent(self.silence));
+        }
+        match self.rx.recv_timeout(Duration::from_micros(until - now)) {
+            Ok(Ok(bytes)) => {
+                self.last_rx = Instant::now();
+                rx.extend_from_slice(&bytes);
+                Ok(())
+            }
+            Ok(Err(e)) => {
+                let why = e.to_string();
+                self.closed = Some(why.clone());
+                Err(LinkError::Closed(why))
+            }
+            Err(RecvTimeoutError::Timeout) => Ok(()),
+            Err(RecvTimeoutError::Disconnected) => {
+                self.closed = Some("reader ended".into());
+                Err(LinkError::Closed("reader ended".into()))
+            }
+        }
+    }
+}
