@@ -336,6 +336,16 @@ impl<'a> Tensor<'a> {
     pub fn bytes(&self) -> &'a [u8] {
         self.bytes
     }
+    /// The values as `f32`s read in place, if the bytes are 4-byte aligned in memory and
+    /// this machine is little-endian (a blob in flash or in an allocated buffer is);
+    /// `None` otherwise — then read them with [`Tensor::get`] or [`Tensor::bytes`].
+    pub fn as_f32s(&self) -> Option<&'a [f32]> {
+        if cfg!(target_endian = "little") {
+            bytemuck::try_cast_slice(self.bytes).ok()
+        } else {
+            None
+        }
+    }
 }
 
 /// The tensors an architecture needs, with their logical shapes, in canonical order

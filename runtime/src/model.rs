@@ -111,13 +111,23 @@ impl core::fmt::Display for ForwardError {
 fn dense(w: &Tensor<'_>, b: &Tensor<'_>, rows: usize, x: &[f32], out: &mut [f32], tanh: bool) {
     let cols = x.len();
     let wb = w.bytes();
+    let wf = w.as_f32s();
     for (block, chunk) in out[..rows].chunks_mut(4).enumerate() {
         let mut acc = [0.0f32; 4];
         for (r, a) in acc.iter_mut().enumerate().take(chunk.len()) {
             *a = b.get(block * 4 + r);
         }
         let base = block * cols * 16;
-        if let Some(ws) = wb.get(base..base + cols * 16) {
+        if let Some(ws) = wf.and_then(|wf| wf.get(base / 4..(base + cols * 16) / 4)) {
+            // The same sums as below, from `f32`s in place: one multi-register load per
+            // block row instead of four byte assemblies.
+            for (wj, &xj) in ws.chunks_exact(4).zip(x) {
+                acc[0] += wj[0] * xj;
+                acc[1] += wj[1] * xj;
+                acc[2] += wj[2] * xj;
+                acc[3] += wj[3] * xj;
+            }
+        } else if let Some(ws) = wb.get(base..base + cols * 16) {
             // Four independent lanes (one per output of the block), each summed in input
             // order: the compiler may run them as one SIMD vector without changing a bit.
             for (wj, &xj) in ws.chunks_exact(16).zip(x) {

@@ -213,12 +213,14 @@ pub fn run(a: HilArgs) -> Result<()> {
                 Some(f) => f.clone(),
                 None => default_firmware()?,
             };
-            let mut q = crate::qemu::Qemu::start(&firmware, &a.policy)?;
-            let stream = q.accept(Duration::from_secs(20))?;
-            let mut t = Tcp::new(stream, Duration::from_secs(5))?;
-            let r = strider_sim::hil::run(&mut env, &mut t, &config, capture.as_mut(), progress);
-            drop(t);
-            let fw = q.finish()?;
+            let (r, fw) = run_qemu(
+                &firmware,
+                &a.policy,
+                &mut env,
+                &config,
+                capture.as_mut(),
+                progress,
+            )?;
             (r, json!({ "firmware": fw }))
         }
     };
@@ -438,7 +440,27 @@ fn connect_retry(addr: &str, within: Duration) -> Result<TcpStream> {
     }
 }
 
-fn default_firmware() -> Result<PathBuf> {
+/// Runs `config.episodes` episodes against the firmware under QEMU; returns the robot's
+/// report and the firmware's (footprints, instructions per step).
+pub fn run_qemu(
+    firmware: &Path,
+    blob: &Path,
+    env: &mut Env,
+    config: &HilConfig,
+    capture: Option<&mut Capture>,
+    progress: impl FnMut(usize, &strider_sim::hil::EpisodeReport),
+) -> Result<(Result<HilReport, HilError>, serde_json::Value)> {
+    let mut q = crate::qemu::Qemu::start(firmware, blob)?;
+    let stream = q.accept(Duration::from_secs(20))?;
+    let mut t = Tcp::new(stream, Duration::from_secs(5))?;
+    let r = strider_sim::hil::run(env, &mut t, config, capture, progress);
+    drop(t);
+    let fw = q.finish()?;
+    Ok((r, fw))
+}
+
+/// The firmware `cargo build --release` in `runtime/firmware` writes.
+pub fn default_firmware() -> Result<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let f = root.join("target/firmware/thumbv7em-none-eabihf/release/strider-firmware");
     if !f.exists() {

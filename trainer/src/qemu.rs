@@ -101,7 +101,9 @@ impl Qemu {
         let _ = self.child.wait();
         let text = std::fs::read_to_string(&self.log)
             .with_context(|| format!("cannot read the firmware log {}", self.log.display()))?;
-        let _ = std::fs::remove_file(&self.log);
+        if std::env::var_os("STRIDER_KEEP_QEMU_LOG").is_none() {
+            let _ = std::fs::remove_file(&self.log);
+        }
         parse_log(&text)
     }
 }

@@ -19,7 +19,7 @@
 //! - `selftest ok|failed systicks=N` — one tick on a synthetic standing pose at boot;
 //! - `tick N systicks=N policy=0|1` — each controller tick's duration (the `poll` that ran
 //!   it) and whether it ran the policy (1) or the safe state (0);
-//! - `stack high_water=N rx_overflow=N` — every 125 ticks: stack painting's high-water
+//! - `stack high_water=N rx_overflow=N` — after ticks 1, 2 and every 125th: stack painting's high-water
 //!   mark, and bus bytes lost to a full receive buffer;
 //! - `error ...` — the blob did not load.
 #![no_std]
@@ -262,11 +262,12 @@ fn main() -> ! {
         strider_runtime::model::macs(&policy),
         policy.manifest.arch.model
     );
-    let n = 500_000;
-    let t0 = systicks();
-    spin(n);
-    let t1 = systicks();
-    let _ = writeln!(log, "calib insns={} systicks={}", 2 * n as u64 + 1, t1 - t0);
+    for n in [500_000u32, 500_000, 2_000_000] {
+        let t0 = systicks();
+        spin(n);
+        let t1 = systicks();
+        let _ = writeln!(log, "calib insns={} systicks={}", 2 * n as u64 + 1, t1 - t0);
+    }
 
     let mut cfg = ControllerConfig::for_period(policy.manifest.control_period_us);
     cfg.tick = TickMode::SensorSet;
@@ -350,7 +351,7 @@ fn main() -> ! {
                 let ran = u8::from(after.policy_ticks != before.policy_ticks);
                 let ticks_now = after.ticks;
                 let _ = writeln!(log, "tick {ticks_now} systicks={dt} policy={ran}");
-                if ticks_now % 125 == 0 {
+                if ticks_now <= 2 || ticks_now % 125 == 0 {
                     let _ = writeln!(
                         log,
                         "stack high_water={} rx_overflow={}",

@@ -434,6 +434,10 @@ fn track(
             }
             *controller_safe = safe;
         }
+        // Heartbeats repeat the state, so a lost status frame is corrected within 100 ms.
+        Message::Heartbeat { state, .. } if state != NodeState::Ready => {
+            *controller_safe = state == NodeState::SafeStop;
+        }
         _ => {}
     }
 }

@@ -1,0 +1,418 @@
+//! Hardware in the loop, end to end: the real simulator as the robot, the real runtime as
+//! the controller — in process, in a second process over TCP, and as firmware under QEMU.
+
+use serde_json::Value;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_strider")
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn strider(args: &[&str]) -> Output {
+    Command::new(exe())
+        .args(args)
+        .current_dir(root())
+        .output()
+        .expect("runs")
+}
+
+fn json(o: &Output) -> Value {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_str(&String::from_utf8_lossy(&o.stdout)).expect("json")
+}
+
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("strider-hil-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("dir");
+    d
+}
+
+/// A policy that hops a little: a short MLP run on the reference Hopper (trained once).
+fn mlp_blob() -> &'static Path {
+    static BLOB: OnceLock<PathBuf> = OnceLock::new();
+    BLOB.get_or_init(|| {
+        let out = dir("mlp");
+        let o = strider(&[
+            "train",
+            "--method",
+            "mlp",
+            "--tasks",
+            "hopper-00:concrete",
+            "--steps",
+            "16384",
+            "--seed",
+            "2",
+            "--out",
+            out.to_str().expect("utf8"),
+            "--quiet",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out.join("policy.blob")
+    })
+}
+
+/// A compact GNN-embedding over the training split (a few iterations: the point is the
+/// forward pass, not the skill).
+fn gnn_blob() -> &'static Path {
+    static BLOB: OnceLock<PathBuf> = OnceLock::new();
+    BLOB.get_or_init(|| {
+        let out = dir("gnn");
+        let o = strider(&[
+            "train",
+            "--config",
+            "configs/gnn-compact.toml",
+            "--steps",
+            "4096",
+            "--out",
+            out.to_str().expect("utf8"),
+            "--quiet",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out.join("policy.blob")
+    })
+}
+
+fn hil(blob: &Path, extra: &[&str]) -> Value {
+    let mut args = vec![
+        "hil",
+        "--policy",
+        blob.to_str().expect("utf8"),
+        "--task",
+        "hopper-00:concrete",
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    json(&strider(&args))
+}
+
+fn u(v: &Value, path: &[&str]) -> u64 {
+    let mut x = v;
+    for p in path {
+        x = &x[*p];
+    }
+    x.as_u64()
+        .unwrap_or_else(|| panic!("{path:?} is not a count in {v}"))
+}
+
+#[test]
+fn inproc_hil_gives_exactly_the_returns_of_eval() {
+    let blob = mlp_blob();
+    let eval = json(&strider(&[
+        "eval",
+        "--policy",
+        blob.to_str().expect("utf8"),
+        "--tasks",
+        "hopper-00:concrete",
+        "--episodes",
+        "3",
+        "--json",
+    ]));
+    let h = hil(blob, &["--episodes", "3"]);
+    for key in ["mean_return", "mean_length"] {
+        let (a, b) = (eval[0][key].as_f64(), h[key].as_f64());
+        assert_eq!(
+            a.map(f64::to_bits),
+            b.map(f64::to_bits),
+            "{key}: eval {a:?} vs hil {b:?}"
+        );
+    }
+    assert_eq!(u(&h, &["deadline_misses"]), 0);
+    assert_eq!(u(&h, &["faults_raised"]), 0);
+    assert_eq!(u(&h, &["frames_rejected"]), 0);
+    assert_eq!(
+        u(&h, &["controller", "policy_ticks"]),
+        u(&h, &["cycles"]),
+        "one policy tick per cycle"
+    );
+}
+
+#[test]
+fn injected_faults_are_survived_counted_and_every_corrupted_frame_rejected() {
+    let blob = mlp_blob();
+    let clean = hil(blob, &["--episodes", "3"]);
+    let args = ["--episodes", "3", "--drop-pct", "5", "--corrupt-pct", "1"];
+    let h = hil(blob, &args);
+    let to_ctrl = &h["injected"]["to_controller"];
+    let to_robot = &h["injected"]["to_robot"];
+    assert!(
+        u(to_ctrl, &["corrupted"]) > 0 && u(to_robot, &["dropped"]) > 0,
+        "{h}"
+    );
+    // Every corrupted frame is rejected (a flip that makes a 0x00 splits one into two) …
+    assert!(u(&h, &["controller", "rejected_frames"]) >= u(to_ctrl, &["corrupted"]));
+    assert!(u(&h, &["frames_rejected"]) >= u(to_robot, &["corrupted"]));
+    // … and none gets through: exactly the intact frames are accepted.
+    assert_eq!(
+        u(&h, &["controller", "messages"]),
+        u(to_ctrl, &["frames"]) - u(to_ctrl, &["dropped"]) - u(to_ctrl, &["corrupted"])
+    );
+    assert_eq!(
+        u(&h, &["frames_received"]),
+        u(to_robot, &["frames"]) - u(to_robot, &["dropped"]) - u(to_robot, &["corrupted"])
+    );
+    assert_eq!(u(&h, &["frames_sent"]), u(to_ctrl, &["frames"]));
+    // The safe state is entered and left as specified: every fault the robot saw ended in
+    // a return to Running (or the run ended while safe).
+    // (The robot sees them through status frames, which the injector may drop too.)
+    let (faults, recovered) = (u(&h, &["faults_raised"]), u(&h, &["recoveries"]));
+    assert!(faults >= 1 && recovered >= 1, "{h}");
+    assert!(u(&h, &["controller", "faults"]) >= faults, "{h}");
+    assert!(
+        u(&h, &["safe_cycles"]) >= 1,
+        "the robot applied the safe action: {h}"
+    );
+    assert!(u(&h, &["deadline_misses"]) > 0);
+    assert!(h["mean_return"].as_f64().expect("return").is_finite());
+    assert!(clean["mean_return"].as_f64().expect("return").is_finite());
+    // Seeded: the same faults again give the same run.
+    let again = hil(blob, &args);
+    assert_eq!(again["mean_return"], h["mean_return"]);
+    assert_eq!(again["injected"], h["injected"]);
+}
+
+#[test]
+fn capture_is_a_candump_log_of_every_frame() {
+    let d = dir("capture");
+    let log = d.join("bus.log");
+    let h = hil(
+        mlp_blob(),
+        &["--episodes", "1", "--capture", log.to_str().expect("utf8")],
+    );
+    let text = std::fs::read_to_string(&log).expect("capture written");
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(
+        lines.len() as u64,
+        u(&h, &["frames_sent"]) + u(&h, &["frames_received"])
+    );
+    for l in &lines {
+        // (seconds.micros) can0 ID#HEX
+        let (t, rest) = l.split_once(") can0 ").expect("candump line");
+        assert!(t.starts_with('(') && t.contains('.'), "{l}");
+        let (id, data) = rest.split_once('#').expect("id#data");
+        assert_eq!(id.len(), 3, "{l}");
+        assert!(
+            u16::from_str_radix(id, 16).is_ok() && data.len() % 2 == 0,
+            "{l}"
+        );
+    }
+    assert!(
+        lines.iter().any(|l| l.contains(" 190#")),
+        "base pose frames"
+    );
+    assert!(lines.iter().any(|l| l.contains(" 200#")), "command frames");
+}
+
+fn spawn_controller(blob: &Path) -> (Child, String) {
+    let mut c = Command::new(exe())
+        .args([
+            "controller",
+            "--listen",
+            "127.0.0.1:0",
+            "--json",
+            "--policy",
+        ])
+        .arg(blob)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("controller starts");
+    let mut err = BufReader::new(c.stderr.take().expect("stderr"));
+    let mut line = String::new();
+    err.read_line(&mut line).expect("first line");
+    let addr = line
+        .trim()
+        .strip_prefix("listening on ")
+        .unwrap_or_else(|| panic!("unexpected: {line}"))
+        .to_string();
+    std::thread::spawn(move || {
+        let _ = std::io::copy(&mut err, &mut std::io::sink());
+    });
+    (c, addr)
+}
+
+fn wait_exit(c: &mut Child, within: Duration) -> std::process::ExitStatus {
+    let deadline = Instant::now() + within;
+    loop {
+        if let Some(s) = c.try_wait().expect("wait") {
+            return s;
+        }
+        if Instant::now() > deadline {
+            let _ = c.kill();
+            panic!("did not exit within {within:?}: something hangs");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn tcp_runs_across_two_processes() {
+    let h = hil(mlp_blob(), &["--transport", "tcp", "--episodes", "1"]);
+    assert_eq!(u(&h, &["cycles"]), u(&h["episodes"][0], &["length"]));
+    let ctrl = &h["controller"];
+    assert!(
+        ctrl["ended"].as_str().expect("ended").contains("closed"),
+        "{ctrl}"
+    );
+    // Every cycle's sensors reached the other process and were answered.
+    assert!(
+        u(ctrl, &["counters", "policy_ticks"]) >= u(&h, &["cycles"]) - u(&h, &["deadline_misses"])
+    );
+    assert!(u(&h, &["round_trip_us", "samples"]) > 0);
+}
+
+#[test]
+fn killing_the_controller_ends_the_robot_cleanly() {
+    let (mut c, addr) = spawn_controller(mlp_blob());
+    let mut robot = Command::new(exe())
+        .args(["hil", "--transport", "tcp", "--episodes", "50", "--json"])
+        .args([
+            "--task",
+            "hopper-00:concrete",
+            "--connect",
+            &addr,
+            "--policy",
+        ])
+        .arg(mlp_blob())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("robot starts");
+    std::thread::sleep(Duration::from_millis(800));
+    c.kill().expect("kill controller");
+    let _ = c.wait();
+    let status = wait_exit(&mut robot, Duration::from_secs(10));
+    let out = robot.wait_with_output().expect("output");
+    assert!(!status.success(), "the robot reports the lost controller");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("closed the link") || err.contains("silent"),
+        "{err}"
+    );
+    // The partial report is still printed.
+    let v: Value = serde_json::from_str(&String::from_utf8_lossy(&out.stdout)).expect("json");
+    assert!(u(&v, &["cycles"]) > 0);
+    assert!(v["error"].is_string());
+}
+
+#[test]
+fn killing_the_robot_ends_the_controller_cleanly() {
+    let (mut c, addr) = spawn_controller(mlp_blob());
+    let mut robot = Command::new(exe())
+        .args(["hil", "--transport", "tcp", "--episodes", "50"])
+        .args([
+            "--task",
+            "hopper-00:concrete",
+            "--connect",
+            &addr,
+            "--policy",
+        ])
+        .arg(mlp_blob())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("robot starts");
+    std::thread::sleep(Duration::from_millis(800));
+    robot.kill().expect("kill robot");
+    let _ = robot.wait();
+    let status = wait_exit(&mut c, Duration::from_secs(10));
+    assert!(status.success());
+    let mut out = String::new();
+    std::io::Read::read_to_string(&mut c.stdout.take().expect("stdout"), &mut out).expect("read");
+    let v: Value = serde_json::from_str(&out).expect("json");
+    assert!(v["ended"].as_str().expect("ended").contains("robot"), "{v}");
+    assert!(u(&v, &["counters", "policy_ticks"]) > 10);
+}
+
+/// Builds the firmware (a no-op when it is fresh) and returns the ELF.
+fn firmware() -> PathBuf {
+    static ELF: OnceLock<PathBuf> = OnceLock::new();
+    ELF.get_or_init(|| {
+        let fw = root().join("runtime/firmware");
+        let o = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+            .args(["build", "--release"])
+            .current_dir(&fw)
+            .output()
+            .expect("cargo runs");
+        assert!(
+            o.status.success(),
+            "cannot build the firmware (needs `rustup target add thumbv7em-none-eabihf`): {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        root().join("target/firmware/thumbv7em-none-eabihf/release/strider-firmware")
+    })
+    .clone()
+}
+
+/// Command frames (id and data, no time) of a capture, in order.
+fn commands(log: &Path) -> Vec<String> {
+    std::fs::read_to_string(log)
+        .expect("capture")
+        .lines()
+        .filter_map(|l| l.split_once(") can0 ").map(|(_, f)| f.to_string()))
+        .filter(|f| f.starts_with("20"))
+        .collect()
+}
+
+#[test]
+fn qemu_firmware_acts_bit_identically_to_the_host_runtime() {
+    let elf = firmware();
+    let d = dir("qemu");
+    for (name, blob) in [("gnn", gnn_blob()), ("mlp", mlp_blob())] {
+        let host_log = d.join(format!("{name}-host.log"));
+        let fw_log = d.join(format!("{name}-qemu.log"));
+        let host = hil(
+            blob,
+            &[
+                "--episodes",
+                "1",
+                "--capture",
+                host_log.to_str().expect("utf8"),
+            ],
+        );
+        let fw = hil(
+            blob,
+            &[
+                "--episodes",
+                "1",
+                "--transport",
+                "qemu",
+                "--firmware",
+                elf.to_str().expect("utf8"),
+                "--capture",
+                fw_log.to_str().expect("utf8"),
+            ],
+        );
+        // The full episode ran, and every action the firmware computed is the host's, bit
+        // for bit (the capture holds the f32 bytes of every command).
+        assert_eq!(fw["episodes"], host["episodes"], "{name}");
+        assert_eq!(u(&fw, &["deadline_misses"]), 0, "{name}");
+        let (a, b) = (commands(&host_log), commands(&fw_log));
+        assert!(!a.is_empty());
+        assert_eq!(a, b, "{name}: command frames differ");
+        let f = &fw["firmware"];
+        let per_tick = f["instructions_per_systick"].as_f64().expect("calibration");
+        assert!(
+            (per_tick - 40.0).abs() < 0.5,
+            "25 MHz SysTick under icount: {f}"
+        );
+        assert!(
+            u(f, &["instructions_per_step", "p50"]) > u(f, &["macs_per_step"]),
+            "{f}"
+        );
+        assert!(u(f, &["stack_high_water_bytes"]) > 256, "{f}");
+        assert!(u(f, &["static_ram_bytes"]) < 128 * 1024, "{f}");
+        assert_eq!(
+            u(f, &["blob_flash_bytes"]),
+            std::fs::metadata(blob).expect("blob").len()
+        );
+    }
+}
