@@ -5,10 +5,12 @@
 //! - [`graph`]: the robot graph and the per-node observation layout;
 //! - [`blob`]: the policy blob (format in `runtime/FORMAT.md`): encoder and in-place decoder;
 //! - [`model`]: the forward pass of GNN-embedding and the MLP baselines;
+//! - [`math`]: its scalar functions (tanh), shared with the trainer;
 //! - [`protocol`]: the bus messages, as CAN frames and as serial frames (`runtime/PROTOCOL.md`);
 //! - [`controller`]: the sans-IO control loop with its fault handling.
 #![no_std]
-#![forbid(unsafe_code)]
+// No unsafe code, but for the one assembly kernel on hard-float ARM (`kernel.rs`).
+#![deny(unsafe_code)]
 #![deny(missing_docs)]
 #![cfg_attr(
     not(test),
@@ -23,6 +25,8 @@
 pub mod blob;
 pub mod controller;
 pub mod graph;
+mod kernel;
 mod le;
+pub mod math;
 pub mod model;
 pub mod protocol;

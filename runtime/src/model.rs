@@ -1,7 +1,7 @@
 //! The forward pass of every model kind: GNN-embedding (the paper's equations 2–6) and the
 //! three MLP baselines. Deterministic: fixed summation order, f32 without fused operations,
-//! libm's `tanhf` and `sqrtf`, so the same blob and inputs give the same bits on x86-64 and
-//! ARM. Allocation-free: all activations live in a caller-owned [`Workspace`].
+//! [`crate::math::tanh`] and libm's `sqrtf`, so the same blob and inputs give the same bits
+//! on x86-64 and ARM. Allocation-free: all activations live in a caller-owned [`Workspace`].
 //!
 //! GNN-embedding, with `o` the normalised flat observation split per node
 //! ([`crate::graph`]):
@@ -110,36 +110,41 @@ impl core::fmt::Display for ForwardError {
 #[inline]
 fn dense(w: &Tensor<'_>, b: &Tensor<'_>, rows: usize, x: &[f32], out: &mut [f32], tanh: bool) {
     let cols = x.len();
-    let wb = w.bytes();
-    let wf = w.as_f32s();
-    for (block, chunk) in out[..rows].chunks_mut(4).enumerate() {
-        let mut acc = [0.0f32; 4];
-        for (r, a) in acc.iter_mut().enumerate().take(chunk.len()) {
-            *a = b.get(block * 4 + r);
-        }
-        let base = block * cols * 16;
-        if let Some(ws) = wf.and_then(|wf| wf.get(base / 4..(base + cols * 16) / 4)) {
-            // The same sums as below, from `f32`s in place: one multi-register load per
-            // block row instead of four byte assemblies.
-            for (wj, &xj) in ws.chunks_exact(4).zip(x) {
-                acc[0] += wj[0] * xj;
-                acc[1] += wj[1] * xj;
-                acc[2] += wj[2] * xj;
-                acc[3] += wj[3] * xj;
-            }
-        } else if let Some(ws) = wb.get(base..base + cols * 16) {
-            // Four independent lanes (one per output of the block), each summed in input
-            // order: the compiler may run them as one SIMD vector without changing a bit.
-            for (wj, &xj) in ws.chunks_exact(16).zip(x) {
-                acc[0] += f32::from_le_bytes([wj[0], wj[1], wj[2], wj[3]]) * xj;
-                acc[1] += f32::from_le_bytes([wj[4], wj[5], wj[6], wj[7]]) * xj;
-                acc[2] += f32::from_le_bytes([wj[8], wj[9], wj[10], wj[11]]) * xj;
-                acc[3] += f32::from_le_bytes([wj[12], wj[13], wj[14], wj[15]]) * xj;
+    let blocks = rows.div_ceil(4);
+    // Rows ≤ MAX_HIDDEN (validated at load), padded to whole blocks.
+    let mut acc = [0.0f32; MAX_HIDDEN];
+    let acc = &mut acc[..4 * blocks];
+    match b.as_f32s().and_then(|bf| bf.get(..rows)) {
+        Some(bf) => acc[..rows].copy_from_slice(bf),
+        None => {
+            for (r, a) in acc.iter_mut().enumerate().take(rows) {
+                *a = b.get(r);
             }
         }
-        for (o, a) in chunk.iter_mut().zip(acc) {
-            *o = if tanh { libm::tanhf(a) } else { a };
+    }
+    match w.as_f32s().and_then(|wf| wf.get(..blocks * cols * 4)) {
+        Some(wf) => crate::kernel::dense4(wf, x, acc),
+        None => {
+            // Unaligned blob: the same sums from the little-endian bytes.
+            let wb = w.bytes();
+            for (block, a) in acc.chunks_exact_mut(4).enumerate() {
+                let base = block * cols * 16;
+                if let Some(ws) = wb.get(base..base + cols * 16) {
+                    for (wj, &xj) in ws.chunks_exact(16).zip(x) {
+                        a[0] += f32::from_le_bytes([wj[0], wj[1], wj[2], wj[3]]) * xj;
+                        a[1] += f32::from_le_bytes([wj[4], wj[5], wj[6], wj[7]]) * xj;
+                        a[2] += f32::from_le_bytes([wj[8], wj[9], wj[10], wj[11]]) * xj;
+                        a[3] += f32::from_le_bytes([wj[12], wj[13], wj[14], wj[15]]) * xj;
+                    }
+                }
+            }
         }
+    }
+    let (out, acc) = (&mut out[..rows], &acc[..rows]);
+    if tanh {
+        crate::math::tanh_into(acc, out);
+    } else {
+        out.copy_from_slice(acc);
     }
 }
 
@@ -282,7 +287,8 @@ pub fn forward(
                         }
                         count += 1;
                     }
-                    if count > 0 {
+                    // (A division by one is exact: skipped.)
+                    if count > 1 {
                         let c = count as f32;
                         agg.iter_mut().for_each(|g| *g /= c);
                     }

@@ -68,32 +68,9 @@ fn extent(rows: usize, cols: usize, rs: usize, cs: usize) -> usize {
     }
 }
 
-/// A branch-light rational tanh for f32 (Eigen's `ptanh_float` coefficients: a degree-13/6
-/// odd Padé form on `[−7.9988, 7.9988]`, max error ~1e-7). libm's `tanhf` costs ~2,000 calls
-/// per GNN sample and dominated the update; the runtime keeps libm (its result differs from
-/// this one by far less than the 1e-5 parity tolerance).
-#[inline]
-#[allow(clippy::excessive_precision)] // the published coefficients, as given
-pub fn fast_tanh(x: f32) -> f32 {
-    const CLAMP: f32 = 7.998_811_7;
-    let x = x.clamp(-CLAMP, CLAMP);
-    if x.abs() < 4e-4 {
-        return x;
-    }
-    let x2 = x * x;
-    let mut p = -2.760_768_5e-16f32;
-    p = p * x2 + 2.000_187_9e-13;
-    p = p * x2 - 8.604_671_5e-11;
-    p = p * x2 + 5.122_297e-8;
-    p = p * x2 + 1.485_722_4e-5;
-    p = p * x2 + 6.372_619_3e-4;
-    p = p * x2 + 4.893_524_6e-3;
-    let mut q = 1.198_258_4e-6f32;
-    q = q * x2 + 1.185_347_1e-4;
-    q = q * x2 + 2.268_434_6e-3;
-    q = q * x2 + 4.893_525_2e-3;
-    x * p / q
-}
+/// The f32 tanh: the runtime's (`strider_runtime::math::tanh`, a rational form with max
+/// error ~1e-7), so the trainer's f32 forward and the deployed policy use one function.
+pub use strider_runtime::math::tanh as fast_tanh;
 
 fn exact_tanh(x: f64) -> f64 {
     x.tanh()
@@ -608,18 +585,6 @@ mod tests {
             - 0.2f64.ln()
             - 0.5 * (2.0 * std::f64::consts::PI).ln();
         assert!((o[0] - want).abs() < 1e-12);
-    }
-
-    #[test]
-    fn fast_tanh_is_accurate() {
-        let mut worst = 0.0f64;
-        for i in -200_000..=200_000 {
-            let x = i as f32 * 1e-4;
-            worst = worst.max((fast_tanh(x) as f64 - (x as f64).tanh()).abs());
-        }
-        assert!(worst < 5e-7, "max |fast_tanh − tanh| = {worst}");
-        assert_eq!(fast_tanh(50.0), fast_tanh(8.0));
-        assert!((fast_tanh(50.0) - 1.0).abs() < 1e-6);
     }
 
     #[test]

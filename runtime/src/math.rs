@@ -1,0 +1,59 @@
+//! The scalar functions of the forward pass, defined once for the runtime and the trainer.
+//!
+//! Everything here is plain IEEE-754 f32 arithmetic (multiply, add, divide, compare) in a
+//! fixed order, so it gives the same bits on every platform — no libm variant, no fused
+//! multiply-add.
+
+/// tanh as a branch-free rational function: Eigen's `ptanh_float` coefficients, an odd
+/// degree-13/6 Padé form on `[−7.9988, 7.9988]`, clamped outside (max error ~1e-7 against
+/// the exact tanh; Eigen's shortcut `tanh(x) = x` for `|x| < 4e-4` is left out, the form is
+/// as accurate there). About a third the cost of libm's `tanhf` on a Cortex-M4F, and the
+/// trainer's f32 forward uses the same function, so trained and deployed policies agree.
+#[inline]
+#[allow(clippy::excessive_precision)] // the published coefficients, as given
+pub fn tanh(x: f32) -> f32 {
+    const CLAMP: f32 = 7.998_811_7;
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    let mut p = -2.760_768_5e-16f32;
+    p = p * x2 + 2.000_187_9e-13;
+    p = p * x2 - 8.604_671_5e-11;
+    p = p * x2 + 5.122_297e-8;
+    p = p * x2 + 1.485_722_4e-5;
+    p = p * x2 + 6.372_619_3e-4;
+    p = p * x2 + 4.893_524_6e-3;
+    let mut q = 1.198_258_4e-6f32;
+    q = q * x2 + 1.185_347_1e-4;
+    q = q * x2 + 2.268_434_6e-3;
+    q = q * x2 + 4.893_525_2e-3;
+    x * p / q
+}
+
+/// `out[i] = tanh(x[i])` (one loop, so the coefficients stay in registers).
+#[inline]
+pub fn tanh_into(x: &[f32], out: &mut [f32]) {
+    for (o, &v) in out.iter_mut().zip(x) {
+        *o = tanh(v);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tanh_is_accurate_and_saturates() {
+        let mut worst = 0.0f64;
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 1e-4;
+            worst = worst.max((tanh(x) as f64 - libm::tanh(x as f64)).abs());
+        }
+        assert!(worst < 5e-7, "max |tanh − exact| = {worst}");
+        assert_eq!(tanh(50.0), tanh(8.0));
+        assert!((tanh(50.0) - 1.0).abs() < 1e-6);
+        assert_eq!(tanh(-3.0), -tanh(3.0));
+        assert_eq!(tanh(0.0), 0.0);
+        assert!((tanh(1e-5) - 1e-5).abs() < 1e-11);
+        assert!(tanh(f32::NAN).is_nan());
+    }
+}
