@@ -63,16 +63,31 @@ pub fn episode(
     }
 }
 
-/// Runs `eval`.
-pub fn run(a: EvalArgs) -> Result<()> {
-    let bytes =
-        std::fs::read(&a.policy).with_context(|| format!("cannot read {}", a.policy.display()))?;
-    let policy = Policy::from_bytes(&bytes)
-        .map_err(|e| anyhow::anyhow!("{}: invalid policy blob: {e}", a.policy.display()))?;
-    let pool = load_pool(a.pool.as_deref())?;
-    let tasks = crate::train::resolve_tasks(&pool, std::slice::from_ref(&a.tasks))?;
+/// One task's evaluation.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct TaskEval {
+    /// `ROBOT:GROUND`.
+    pub task: String,
+    /// Mean undiscounted return.
+    pub mean_return: f64,
+    /// Its standard deviation over the episodes.
+    pub std_return: f64,
+    /// Mean episode length.
+    pub mean_length: f64,
+    /// Episodes run.
+    pub episodes: usize,
+}
+
+/// Evaluates `policy` on `tasks`, `episodes` each (episode `k` seeded `seed + k`), on all
+/// cores; results in task order.
+pub fn evaluate(
+    policy: &Policy<'_>,
+    tasks: &[strider_sim::family::Task],
+    episodes: usize,
+    seed: u64,
+) -> Result<Vec<TaskEval>> {
     let jobs: Vec<(usize, usize)> = (0..tasks.len())
-        .flat_map(|t| (0..a.episodes).map(move |e| (t, e)))
+        .flat_map(|t| (0..episodes).map(move |e| (t, e)))
         .collect();
     let results: Vec<Result<(usize, f64, usize)>> = jobs
         .par_iter()
@@ -88,9 +103,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
                 &task.robot,
                 &task.ground,
                 EnvConfig::default(),
-                a.seed + e as u64,
+                seed + e as u64,
             );
-            let (r, l) = episode(&policy, &mut env, robot, ground)?;
+            let (r, l) = episode(policy, &mut env, robot, ground)?;
             Ok((t, r, l))
         })
         .collect();
@@ -99,7 +114,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         let (t, ret, len) = r?;
         per[t].push((ret, len));
     }
-    let rows: Vec<serde_json::Value> = tasks
+    Ok(tasks
         .iter()
         .zip(&per)
         .map(|(t, eps)| {
@@ -107,8 +122,28 @@ pub fn run(a: EvalArgs) -> Result<()> {
             let mean = eps.iter().map(|e| e.0).sum::<f64>() / n;
             let std = (eps.iter().map(|e| (e.0 - mean).powi(2)).sum::<f64>() / n).sqrt();
             let len = eps.iter().map(|e| e.1 as f64).sum::<f64>() / n;
-            json!({"task": t.name, "mean_return": mean, "std_return": std, "mean_length": len, "episodes": eps.len()})
+            TaskEval {
+                task: t.name.clone(),
+                mean_return: mean,
+                std_return: std,
+                mean_length: len,
+                episodes: eps.len(),
+            }
         })
+        .collect())
+}
+
+/// Runs `eval`.
+pub fn run(a: EvalArgs) -> Result<()> {
+    let bytes =
+        std::fs::read(&a.policy).with_context(|| format!("cannot read {}", a.policy.display()))?;
+    let policy = Policy::from_bytes(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: invalid policy blob: {e}", a.policy.display()))?;
+    let pool = load_pool(a.pool.as_deref())?;
+    let tasks = crate::train::resolve_tasks(&pool, std::slice::from_ref(&a.tasks))?;
+    let rows: Vec<serde_json::Value> = evaluate(&policy, &tasks, a.episodes, a.seed)?
+        .into_iter()
+        .map(|e| json!({"task": e.task, "mean_return": e.mean_return, "std_return": e.std_return, "mean_length": e.mean_length, "episodes": e.episodes}))
         .collect();
     if a.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);

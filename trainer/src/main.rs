@@ -6,6 +6,7 @@ mod bench;
 mod blobgen;
 mod demo;
 mod eval;
+mod experiment;
 mod hil;
 mod inspect;
 mod model;
@@ -49,6 +50,11 @@ enum Command {
     Train(train::TrainArgs),
     /// Evaluate a policy blob with the runtime's forward pass in the simulator, per task.
     Eval(eval::EvalArgs),
+    /// The paper's experiments: Table I and the learning curves, Table II (resumable).
+    Experiment {
+        #[command(subcommand)]
+        command: experiment::ExperimentCommand,
+    },
     /// Export a run's checkpoint into a policy blob.
     Export(train::ExportArgs),
     /// Show what a policy blob holds, its sizes and RAM needs, and whether it is intact.
@@ -71,6 +77,7 @@ fn main() -> ExitCode {
         Command::Inspect(args) => inspect::run(args),
         Command::Train(args) => train::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Experiment { command } => experiment::run(command),
         Command::Export(args) => train::export(args),
         Command::Hil(args) => hil::run(args),
         Command::Controller(args) => hil::controller(args),

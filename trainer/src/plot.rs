@@ -120,3 +120,89 @@ fn draw(c: &Curves, title: &str, path: &Path) -> Result<()> {
     root.present().map_err(|e| anyhow!("plot: {e}"))?;
     Ok(())
 }
+
+/// One named line: (x, y) points.
+pub type Line = (String, Vec<(f64, f64)>);
+
+/// Writes a PNG with one chart per panel (`cols` across), each panel a title and lines;
+/// lines with the same index share a colour across panels and the first panel carries the
+/// legend. Written atomically.
+pub fn write_panels(
+    path: &Path,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    panels: &[(String, Vec<Line>)],
+    cols: usize,
+    panel_size: (u32, u32),
+) -> Result<()> {
+    let cols = cols.max(1);
+    let rows = panels.len().div_ceil(cols).max(1);
+    let size = (panel_size.0 * cols as u32, panel_size.1 * rows as u32 + 40);
+    let tmp = path.with_extension(format!("{}.tmp.png", std::process::id()));
+    {
+        let root = BitMapBackend::new(&tmp, size).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow!("plot: {e}"))?;
+        let root = root
+            .titled(title, ("sans-serif", 24))
+            .map_err(|e| anyhow!("plot: {e}"))?;
+        let areas = root.split_evenly((rows, cols));
+        for (k, ((name, lines), area)) in panels.iter().zip(areas.iter()).enumerate() {
+            let pts = || lines.iter().flat_map(|l| l.1.iter());
+            let max_x = pts()
+                .map(|p| p.0)
+                .filter(|v| v.is_finite())
+                .fold(1.0, f64::max);
+            let (lo, hi) = pts()
+                .map(|p| p.1)
+                .filter(|v| v.is_finite())
+                .fold((0.0f64, 1.0f64), |(a, b), v| (a.min(v), b.max(v)));
+            let small = panels.len() > 1;
+            let mut chart = ChartBuilder::on(area)
+                .caption(name, ("sans-serif", if small { 14 } else { 20 }))
+                .margin(6)
+                .x_label_area_size(if small { 22 } else { 40 })
+                .y_label_area_size(if small { 40 } else { 60 })
+                .build_cartesian_2d(0.0..max_x, lo..hi * 1.05)
+                .map_err(|e| anyhow!("plot: {e}"))?;
+            chart
+                .configure_mesh()
+                .x_desc(if small { "" } else { x_desc })
+                .y_desc(if small { "" } else { y_desc })
+                .x_labels(4)
+                .y_labels(4)
+                .label_style(("sans-serif", if small { 10 } else { 14 }))
+                .draw()
+                .map_err(|e| anyhow!("plot: {e}"))?;
+            for (i, (label, points)) in lines.iter().enumerate() {
+                let color = Palette99::pick(i);
+                let pts: Vec<(f64, f64)> = points
+                    .iter()
+                    .copied()
+                    .filter(|(x, y)| x.is_finite() && y.is_finite())
+                    .collect();
+                let s = chart
+                    .draw_series(LineSeries::new(pts, color.stroke_width(2)))
+                    .map_err(|e| anyhow!("plot: {e}"))?;
+                if k == 0 {
+                    s.label(label.as_str()).legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 16, y)], color.stroke_width(2))
+                    });
+                }
+            }
+            if k == 0 {
+                chart
+                    .configure_series_labels()
+                    .position(SeriesLabelPosition::UpperLeft)
+                    .label_font(("sans-serif", if small { 10 } else { 14 }))
+                    .background_style(WHITE.mix(0.8))
+                    .border_style(BLACK)
+                    .draw()
+                    .map_err(|e| anyhow!("plot: {e}"))?;
+            }
+        }
+        root.present().map_err(|e| anyhow!("plot: {e}"))?;
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
+    Ok(())
+}

@@ -343,7 +343,7 @@ fn save(
 /// Runs `train`.
 pub fn run(a: TrainArgs) -> Result<()> {
     let resume = a.resume;
-    let mut cfg = if resume {
+    let cfg = if resume {
         if a.config.is_some()
             || a.method.is_some()
             || a.steps.is_some()
@@ -381,6 +381,18 @@ pub fn run(a: TrainArgs) -> Result<()> {
         }
         cfg
     };
+    train(cfg, &a.out, resume, a.stop_after_iterations, a.quiet)
+}
+
+/// Trains `cfg` into the run directory `out` (or continues it from its checkpoint, bit for
+/// bit, with `resume`), stopping early after `stop_after_iterations` if given.
+pub fn train(
+    mut cfg: TrainConfig,
+    out: &std::path::Path,
+    resume: bool,
+    stop_after_iterations: Option<u64>,
+    quiet: bool,
+) -> Result<()> {
     if cfg.ppo.num_envs == 0 || cfg.ppo.num_steps == 0 || cfg.ppo.num_minibatches == 0 {
         bail!("ppo.num_envs, ppo.num_steps and ppo.num_minibatches must be positive");
     }
@@ -403,12 +415,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
             cfg.ppo.num_steps
         );
     }
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     if !resume {
-        write_atomic(
-            &a.out.join("config.toml"),
-            toml::to_string(&cfg)?.as_bytes(),
-        )?;
+        write_atomic(&out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
     }
     let (batch, world_tasks) = worlds(&tasks, &cfg);
     let mut ppo = Ppo::new(
@@ -421,14 +430,14 @@ pub fn run(a: TrainArgs) -> Result<()> {
     );
     let mut last_returns = vec![f64::NAN; ppo.task_names.len()];
 
-    let metrics_path = a.out.join("metrics.csv");
+    let metrics_path = out.join("metrics.csv");
     let mut header = String::from("iteration,env_steps,wall_s,mean_return,policy_loss,value_loss,entropy,approx_kl,clipfrac,explained_variance,learning_rate,rollout_s,update_s");
     for t in &ppo.task_names {
         header.push_str(&format!(",return:{t}"));
     }
     let mut kept = vec![header.clone()];
     if resume {
-        let p = a.out.join("checkpoint.json");
+        let p = out.join("checkpoint.json");
         let bytes =
             std::fs::read(&p).with_context(|| format!("--resume: cannot read {}", p.display()))?;
         let ck: Checkpoint = serde_json::from_slice(&bytes)
@@ -454,7 +463,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         }
         eprintln!(
             "resuming {} at iteration {} ({} env steps)",
-            a.out.display(),
+            out.display(),
             ppo.learner.iteration,
             ppo.learner.env_steps
         );
@@ -472,7 +481,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         let _ = ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst));
     }
     let total = ppo.total_iterations();
-    let bar = if a.quiet {
+    let bar = if quiet {
         indicatif::ProgressBar::hidden()
     } else {
         indicatif::ProgressBar::new(cfg.steps)
@@ -492,7 +501,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
             || !m.value_loss.is_finite()
             || ppo.learner.params.iter().any(|p| !p.is_finite())
         {
-            bail!("iteration {}: non-finite loss or parameters; the last good checkpoint in {} is kept", m.iteration, a.out.display());
+            bail!("iteration {}: non-finite loss or parameters; the last good checkpoint in {} is kept", m.iteration, out.display());
         }
         for (k, e) in m.episodes.iter().enumerate() {
             if e.1 > 0 {
@@ -532,17 +541,17 @@ pub fn run(a: TrainArgs) -> Result<()> {
         csv.flush()?;
         bar.set_position(m.env_steps.min(cfg.steps));
         bar.set_message(format!("return {mean_ret:.1}"));
-        let stop = a.stop_after_iterations.is_some_and(|k| run_iterations >= k);
+        let stop = stop_after_iterations.is_some_and(|k| run_iterations >= k);
         let interrupt = interrupted.load(std::sync::atomic::Ordering::SeqCst);
         if m.iteration % 10 == 0 || m.iteration == total || stop || interrupt {
-            save(&a.out, &ppo, &last_returns, &cfg, &robots, &grounds)?;
+            save(out, &ppo, &last_returns, &cfg, &robots, &grounds)?;
         }
         if interrupt {
             bar.finish_and_clear();
             eprintln!(
                 "interrupted: checkpoint at iteration {} written to {}; continue with --resume",
                 m.iteration,
-                a.out.display()
+                out.display()
             );
             std::process::exit(130);
         }
@@ -555,7 +564,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let done = ppo.learner.env_steps - steps_at_start;
     eprintln!(
         "trained {:?} for {} env steps in {:.1} s ({:.0} env-steps/s), now at iteration {}/{}; wrote {}",
-        cfg.method, done, secs, done as f64 / secs.max(1e-9), ppo.learner.iteration, total, a.out.display()
+        cfg.method, done, secs, done as f64 / secs.max(1e-9), ppo.learner.iteration, total, out.display()
     );
     Ok(())
 }

@@ -1,0 +1,574 @@
+//! `strider experiment multitask|transfer`: the paper's experiments (section IV), one command
+//! each, resumable. Every (method, seed) is an ordinary training run under `DIR/runs/`
+//! (what `strider train` writes), continued from its checkpoint when the command is run
+//! again; evaluations are cached next to each run; the tables and figures are rebuilt from
+//! them at the end.
+//!
+//! - multitask: Table I — per method, the mean over seeds of Avg.Bottom5, Avg.Top5 and
+//!   Ratio.Avg = Bottom5 / Top5 of the per-task returns on the training tasks, each from the
+//!   final checkpoint (the same iteration for every method: the same env-step budget and
+//!   samples per iteration), evaluated with the runtime's deterministic forward pass; and
+//!   the learning curves (Fig. 4: mean return against iteration per method; Fig. 5: one
+//!   panel per task).
+//! - transfer: Table II — zero-shot return and episode length on the unseen robot × ground
+//!   combinations against the training ones, from the exported blobs.
+
+use crate::eval::{evaluate, TaskEval, EVAL_SEED};
+use crate::ppo::PpoConfig;
+use crate::train::{resolve_tasks, train, Method, NetConfig, TrainConfig};
+use crate::util::{load_pool, write_atomic};
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use strider_runtime::blob::Policy;
+
+/// The experiments.
+#[derive(Subcommand)]
+pub enum ExperimentCommand {
+    /// Table I and the learning curves: every method on the training tasks, several seeds.
+    Multitask(ExperimentArgs),
+    /// Table II: zero-shot transfer to the unseen robot × ground combinations.
+    Transfer(ExperimentArgs),
+}
+
+/// Options of both experiments.
+#[derive(Args)]
+pub struct ExperimentArgs {
+    /// The experiment's configuration (TOML; see configs/paper-*.toml).
+    #[arg(long)]
+    config: PathBuf,
+    /// Output directory; running again continues what is there.
+    #[arg(long)]
+    out: PathBuf,
+    /// The small variant of the config's `[quick]` section (for CI: minutes, not hours).
+    #[arg(long)]
+    quick: bool,
+    /// Reuse the runs of another experiment's output (e.g. transfer from multitask's
+    /// `DIR`): a run there with the same configuration is used instead of training anew.
+    #[arg(long)]
+    runs_from: Option<PathBuf>,
+    /// No progress bars.
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// The `[quick]` overrides.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct QuickConfig {
+    /// Env steps per method and seed.
+    pub steps: u64,
+    /// Seeds.
+    pub seeds: Vec<u64>,
+    /// Evaluation episodes per task.
+    pub eval_episodes: usize,
+}
+
+impl Default for QuickConfig {
+    fn default() -> Self {
+        QuickConfig {
+            steps: 8192,
+            seeds: vec![1, 2],
+            eval_episodes: 1,
+        }
+    }
+}
+
+/// An experiment's configuration file.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExperimentConfig {
+    /// Methods compared.
+    pub methods: Vec<Method>,
+    /// Seeds per method.
+    pub seeds: Vec<u64>,
+    /// Env-step budget per method and seed.
+    pub steps: u64,
+    /// Training tasks (selectors as `strider train --tasks`).
+    pub tasks: Vec<String>,
+    /// Evaluation episodes per task.
+    pub eval_episodes: usize,
+    /// Pool file (default: the shipped pool).
+    pub pool: Option<PathBuf>,
+    /// Network sizes.
+    pub net: NetConfig,
+    /// PPO hyper-parameters.
+    pub ppo: PpoConfig,
+    /// The `--quick` variant.
+    pub quick: QuickConfig,
+}
+
+impl Default for ExperimentConfig {
+    fn default() -> Self {
+        ExperimentConfig {
+            methods: vec![
+                Method::GnnEmbedding,
+                Method::MlpEmbedding,
+                Method::Mlp,
+                Method::HcpI,
+            ],
+            seeds: vec![1, 2, 3],
+            steps: 5_000_000,
+            tasks: vec!["train".into()],
+            eval_episodes: 5,
+            pool: None,
+            net: NetConfig::default(),
+            ppo: PpoConfig::default(),
+            quick: QuickConfig::default(),
+        }
+    }
+}
+
+/// A method's name as in configs and on the command line.
+fn method_name(m: Method) -> String {
+    serde_json::to_value(m)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_owned))
+        .unwrap_or_else(|| format!("{m:?}"))
+}
+
+/// Runs an experiment subcommand.
+pub fn run(cmd: ExperimentCommand) -> Result<()> {
+    match cmd {
+        ExperimentCommand::Multitask(a) => multitask(a),
+        ExperimentCommand::Transfer(a) => transfer(a),
+    }
+}
+
+/// What a configuration resolves to, with `--quick` applied.
+fn load(a: &ExperimentArgs) -> Result<ExperimentConfig> {
+    let text = std::fs::read_to_string(&a.config)
+        .with_context(|| format!("cannot read {}", a.config.display()))?;
+    let mut cfg: ExperimentConfig = toml::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}: {}", a.config.display(), e.to_string().trim_end()))?;
+    if a.quick {
+        cfg.steps = cfg.quick.steps;
+        cfg.seeds = cfg.quick.seeds.clone();
+        cfg.eval_episodes = cfg.quick.eval_episodes;
+    }
+    if cfg.methods.is_empty() || cfg.seeds.is_empty() || cfg.steps == 0 {
+        bail!(
+            "{}: needs at least one method, one seed and a positive step budget",
+            a.config.display()
+        );
+    }
+    if cfg.eval_episodes == 0 {
+        bail!("{}: eval_episodes must be at least 1", a.config.display());
+    }
+    Ok(cfg)
+}
+
+/// The training configuration of one (method, seed).
+fn run_config(cfg: &ExperimentConfig, method: Method, seed: u64) -> TrainConfig {
+    TrainConfig {
+        method,
+        steps: cfg.steps,
+        seed,
+        tasks: cfg.tasks.clone(),
+        pool: cfg.pool.clone(),
+        net: cfg.net.clone(),
+        ppo: cfg.ppo.clone(),
+    }
+}
+
+/// Progress of an experiment, kept in `DIR/progress.json`: wall time spent per run.
+#[derive(Default, serde::Serialize, serde::Deserialize)]
+struct Progress {
+    /// Seconds of training per run directory name, summed over invocations.
+    wall_s: std::collections::BTreeMap<String, f64>,
+}
+
+/// Trains (or continues, or reuses) every (method, seed); returns the run directories.
+fn train_all(
+    a: &ExperimentArgs,
+    cfg: &ExperimentConfig,
+    methods: &[Method],
+) -> Result<Vec<(Method, u64, PathBuf)>> {
+    let runs = a.out.join("runs");
+    std::fs::create_dir_all(&runs).with_context(|| format!("creating {}", runs.display()))?;
+    write_atomic(
+        &a.out.join("experiment.toml"),
+        toml::to_string(cfg)?.as_bytes(),
+    )?;
+    let progress_path = a.out.join("progress.json");
+    let mut progress: Progress = std::fs::read(&progress_path)
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or_default();
+    let total = methods.len() * cfg.seeds.len();
+    let mut out = Vec::new();
+    for (k, &method) in methods.iter().enumerate() {
+        for (s, &seed) in cfg.seeds.iter().enumerate() {
+            let name = format!("{}-s{seed}", method_name(method));
+            let tc = run_config(cfg, method, seed);
+            let reused = a
+                .runs_from
+                .as_ref()
+                .map(|d| d.join("runs").join(&name))
+                .filter(|d| same_run(d, &tc));
+            let dir = reused.unwrap_or_else(|| runs.join(&name));
+            let index = k * cfg.seeds.len() + s + 1;
+            eprintln!("[{index}/{total}] {name}: {}", dir.display());
+            if let Some(existing) = read_run_config(&dir)? {
+                if !same_config(&existing, &tc) {
+                    bail!(
+                        "{} holds a run with another configuration; use another --out (nothing was changed)",
+                        dir.display()
+                    );
+                }
+            }
+            let resume = dir.join("checkpoint.json").exists();
+            let t = std::time::Instant::now();
+            train(tc, &dir, resume, None, a.quiet)?;
+            *progress.wall_s.entry(name).or_default() += t.elapsed().as_secs_f64();
+            write_atomic(&progress_path, &serde_json::to_vec_pretty(&progress)?)?;
+            out.push((method, seed, dir));
+        }
+    }
+    Ok(out)
+}
+
+fn read_run_config(dir: &Path) -> Result<Option<TrainConfig>> {
+    let p = dir.join("config.toml");
+    match std::fs::read_to_string(&p) {
+        Ok(text) => Ok(Some(toml::from_str(&text).map_err(|e| {
+            anyhow::anyhow!("{}: {}", p.display(), e.to_string().trim_end())
+        })?)),
+        Err(_) => Ok(None),
+    }
+}
+
+/// Whether a run's stored config is `tc` (up to the world count `train` may raise to one
+/// world per task, which it writes back).
+fn same_config(stored: &TrainConfig, tc: &TrainConfig) -> bool {
+    let mut a = stored.clone();
+    let mut b = tc.clone();
+    a.ppo.num_envs = 0;
+    a.ppo.num_steps = 0;
+    b.ppo.num_envs = 0;
+    b.ppo.num_steps = 0;
+    a == b
+}
+
+fn same_run(dir: &Path, tc: &TrainConfig) -> bool {
+    matches!(read_run_config(dir), Ok(Some(c)) if same_config(&c, tc))
+        && dir.join("policy.blob").exists()
+}
+
+/// Evaluates a run's final blob on `split`, cached in the run directory.
+fn eval_run(
+    dir: &Path,
+    split: &str,
+    cfg: &ExperimentConfig,
+    pool: &strider_sim::family::Pool,
+) -> Result<Vec<TaskEval>> {
+    let blob_path = dir.join("policy.blob");
+    let bytes = std::fs::read(&blob_path)
+        .with_context(|| format!("cannot read {}", blob_path.display()))?;
+    let crc = bytes
+        .get(bytes.len().saturating_sub(4)..)
+        .unwrap_or(&[])
+        .to_vec();
+    let cache = dir.join(format!("eval-{split}.json"));
+    let key = json!({"episodes": cfg.eval_episodes, "seed": EVAL_SEED, "blob_crc": crc});
+    if let Ok(b) = std::fs::read(&cache) {
+        if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&b) {
+            if v["key"] == key {
+                if let Ok(r) = serde_json::from_value(v["tasks"].clone()) {
+                    return Ok(r);
+                }
+            }
+        }
+    }
+    let policy = Policy::from_bytes(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: invalid policy blob: {e}", blob_path.display()))?;
+    let tasks = resolve_tasks(pool, &[split.to_string()])?;
+    let r = evaluate(&policy, &tasks, cfg.eval_episodes, EVAL_SEED)?;
+    write_atomic(
+        &cache,
+        &serde_json::to_vec_pretty(&json!({"key": key, "tasks": r}))?,
+    )?;
+    Ok(r)
+}
+
+/// Mean and sample standard deviation.
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let s = if v.len() > 1 {
+        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+    } else {
+        0.0
+    };
+    (m, s)
+}
+
+/// The paper's statistics of per-task returns: mean of the 5 lowest, of the 5 highest, and
+/// their ratio (fewer than 10 tasks: the lower and upper halves).
+pub fn bottom_top(returns: &[f64]) -> (f64, f64, f64) {
+    let mut r = returns.to_vec();
+    r.sort_by(f64::total_cmp);
+    let k = 5.min(r.len() / 2).max(1).min(r.len());
+    let mean = |s: &[f64]| s.iter().sum::<f64>() / s.len().max(1) as f64;
+    let bottom = mean(&r[..k]);
+    let top = mean(&r[r.len() - k..]);
+    (bottom, top, bottom / top)
+}
+
+fn pm(m: f64, s: f64, digits: usize) -> String {
+    format!("{m:.digits$} ± {s:.digits$}")
+}
+
+fn multitask(a: ExperimentArgs) -> Result<()> {
+    let cfg = load(&a)?;
+    let pool = load_pool(cfg.pool.as_deref())?;
+    let started = std::time::Instant::now();
+    let runs = train_all(&a, &cfg, &cfg.methods)?;
+    let split = cfg.tasks.join(",");
+    let mut rows = Vec::new();
+    let mut md = String::from(
+        "| method | Avg.Bottom5 | Avg.Top5 | Ratio.Avg | mean return |\n|---|---|---|---|---|\n",
+    );
+    for &method in &cfg.methods {
+        let mut b5 = Vec::new();
+        let mut t5 = Vec::new();
+        let mut ratio = Vec::new();
+        let mut mean = Vec::new();
+        let mut per_seed = Vec::new();
+        for (_, seed, dir) in runs.iter().filter(|r| r.0 == method) {
+            let ev = eval_run(dir, &split, &cfg, &pool)?;
+            let rets: Vec<f64> = ev.iter().map(|e| e.mean_return).collect();
+            let (b, t, r) = bottom_top(&rets);
+            b5.push(b);
+            t5.push(t);
+            ratio.push(r);
+            mean.push(rets.iter().sum::<f64>() / rets.len().max(1) as f64);
+            per_seed.push(
+                json!({"seed": seed, "avg_bottom5": b, "avg_top5": t, "ratio_avg": r, "tasks": ev}),
+            );
+        }
+        let (bm, bs) = mean_std(&b5);
+        let (tm, ts) = mean_std(&t5);
+        let (rm, rs) = mean_std(&ratio);
+        let (mm, ms) = mean_std(&mean);
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} |\n",
+            method_name(method),
+            pm(bm, bs, 1),
+            pm(tm, ts, 1),
+            pm(rm, rs, 3),
+            pm(mm, ms, 1)
+        ));
+        rows.push(json!({
+            "method": method_name(method),
+            "avg_bottom5": {"mean": bm, "std": bs},
+            "avg_top5": {"mean": tm, "std": ts},
+            "ratio_avg": {"mean": rm, "std": rs},
+            "mean_return": {"mean": mm, "std": ms},
+            "seeds": per_seed,
+        }));
+    }
+    let meta = json!({
+        "experiment": "multitask",
+        "steps_per_method_and_seed": cfg.steps,
+        "seeds": cfg.seeds,
+        "tasks": split,
+        "eval_episodes": cfg.eval_episodes,
+        "eval_seed": EVAL_SEED,
+        "quick": a.quick,
+    });
+    let table = json!({"meta": meta, "methods": rows});
+    write_atomic(
+        &a.out.join("table1.json"),
+        &serde_json::to_vec_pretty(&table)?,
+    )?;
+    let header = format!(
+        "Table I — multi-task training on `{split}`: {} env steps per method and seed, seeds {:?}; \
+         per-task returns of the final checkpoint's blob, {} deterministic episode(s) each; mean ± std over seeds.\n\n",
+        cfg.steps, cfg.seeds, cfg.eval_episodes
+    );
+    write_atomic(&a.out.join("table1.md"), (header.clone() + &md).as_bytes())?;
+    curves(&a.out, &cfg, &runs)?;
+    println!("{header}{md}");
+    eprintln!(
+        "wrote {}/table1.md, table1.json, fig4.png, fig5.png ({:.0} s this invocation)",
+        a.out.display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// Mean over seeds of a metrics column, per iteration.
+fn seed_mean(runs: &[&PathBuf], column: &str) -> Result<Vec<(f64, f64)>> {
+    let mut per: Vec<Vec<f64>> = Vec::new();
+    for dir in runs {
+        let c = crate::plot::read_metrics(&dir.join("metrics.csv"))?;
+        let v = if column == "mean" {
+            c.mean
+        } else {
+            c.tasks
+                .into_iter()
+                .find(|t| t.0 == column)
+                .map(|t| t.1)
+                .unwrap_or_default()
+        };
+        per.push(v);
+    }
+    let n = per.iter().map(Vec::len).min().unwrap_or(0);
+    Ok((0..n)
+        .map(|i| {
+            let vals: Vec<f64> = per.iter().map(|v| v[i]).filter(|x| x.is_finite()).collect();
+            let m = if vals.is_empty() {
+                f64::NAN
+            } else {
+                vals.iter().sum::<f64>() / vals.len() as f64
+            };
+            ((i + 1) as f64, m)
+        })
+        .collect())
+}
+
+/// Fig. 4 (mean return per method against iteration) and Fig. 5 (one panel per task).
+fn curves(out: &Path, cfg: &ExperimentConfig, runs: &[(Method, u64, PathBuf)]) -> Result<()> {
+    let by_method =
+        |m: Method| -> Vec<&PathBuf> { runs.iter().filter(|r| r.0 == m).map(|r| &r.2).collect() };
+    let mut lines = Vec::new();
+    for &m in &cfg.methods {
+        lines.push((method_name(m), seed_mean(&by_method(m), "mean")?));
+    }
+    crate::plot::write_panels(
+        &out.join("fig4.png"),
+        &format!(
+            "Mean return over the training tasks (mean of {} seeds)",
+            cfg.seeds.len()
+        ),
+        "iteration",
+        "episode return",
+        &[("all tasks".into(), lines)],
+        1,
+        (960, 560),
+    )?;
+    let first = runs.first().map(|r| r.2.join("metrics.csv"));
+    let tasks: Vec<String> = match first {
+        Some(p) => crate::plot::read_metrics(&p)?
+            .tasks
+            .into_iter()
+            .map(|t| t.0)
+            .collect(),
+        None => Vec::new(),
+    };
+    let mut panels = Vec::new();
+    for t in &tasks {
+        let mut lines = Vec::new();
+        for &m in &cfg.methods {
+            lines.push((method_name(m), seed_mean(&by_method(m), t)?));
+        }
+        panels.push((t.clone(), lines));
+    }
+    crate::plot::write_panels(
+        &out.join("fig5.png"),
+        "Return per training task against iteration (mean over seeds)",
+        "iteration",
+        "return",
+        &panels,
+        5,
+        (300, 220),
+    )
+}
+
+fn transfer(a: ExperimentArgs) -> Result<()> {
+    let cfg = load(&a)?;
+    let pool = load_pool(cfg.pool.as_deref())?;
+    let runs = train_all(&a, &cfg, &cfg.methods)?;
+    let seen = cfg.tasks.join(",");
+    let mut rows = Vec::new();
+    let mut md = String::from(
+        "| method | seen return | seen length | unseen return | unseen length |\n|---|---|---|---|---|\n",
+    );
+    for &method in &cfg.methods {
+        let mut cells = Vec::new();
+        let mut js = serde_json::Map::new();
+        for split in [seen.as_str(), "unseen"] {
+            let mut rets = Vec::new();
+            let mut lens = Vec::new();
+            let mut per_seed = Vec::new();
+            for (_, seed, dir) in runs.iter().filter(|r| r.0 == method) {
+                let ev = eval_run(dir, split, &cfg, &pool)?;
+                let n = ev.len().max(1) as f64;
+                let r = ev.iter().map(|e| e.mean_return).sum::<f64>() / n;
+                let l = ev.iter().map(|e| e.mean_length).sum::<f64>() / n;
+                rets.push(r);
+                lens.push(l);
+                per_seed
+                    .push(json!({"seed": seed, "mean_return": r, "mean_length": l, "tasks": ev}));
+            }
+            let (rm, rs) = mean_std(&rets);
+            let (lm, ls) = mean_std(&lens);
+            cells.push(pm(rm, rs, 1));
+            cells.push(pm(lm, ls, 1));
+            let key = if split == "unseen" { "unseen" } else { "seen" };
+            js.insert(
+                key.into(),
+                json!({"tasks": split, "mean_return": {"mean": rm, "std": rs}, "mean_length": {"mean": lm, "std": ls}, "seeds": per_seed}),
+            );
+        }
+        md.push_str(&format!(
+            "| {} | {} |\n",
+            method_name(method),
+            cells.join(" | ")
+        ));
+        js.insert("method".into(), json!(method_name(method)));
+        rows.push(serde_json::Value::Object(js));
+    }
+    let meta = json!({
+        "experiment": "transfer",
+        "trained_on": seen,
+        "steps_per_method_and_seed": cfg.steps,
+        "seeds": cfg.seeds,
+        "eval_episodes": cfg.eval_episodes,
+        "eval_seed": EVAL_SEED,
+        "quick": a.quick,
+    });
+    write_atomic(
+        &a.out.join("table2.json"),
+        &serde_json::to_vec_pretty(&json!({"meta": meta, "methods": rows}))?,
+    )?;
+    let header = format!(
+        "Table II — zero-shot transfer: trained on `{seen}` ({} env steps per method and seed, seeds {:?}), \
+         evaluated on the seen and the unseen robot × ground combinations with the exported blobs, {} deterministic \
+         episode(s) per task; mean ± std over seeds of the mean over tasks.\n\n",
+        cfg.steps, cfg.seeds, cfg.eval_episodes
+    );
+    write_atomic(&a.out.join("table2.md"), (header.clone() + &md).as_bytes())?;
+    println!("{header}{md}");
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bottom_top_follows_the_paper() {
+        let r: Vec<f64> = (1..=20).map(|i| i as f64 * 100.0).collect();
+        let (b, t, ratio) = bottom_top(&r);
+        assert_eq!(b, 300.0); // mean of 100…500
+        assert_eq!(t, 1800.0); // mean of 1600…2000
+        assert!((ratio - 300.0 / 1800.0).abs() < 1e-12);
+        let (b, t, _) = bottom_top(&[5.0, 1.0, 3.0, 7.0]);
+        assert_eq!((b, t), (2.0, 6.0));
+    }
+
+    #[test]
+    fn shipped_configs_parse() {
+        for f in ["paper-multitask.toml", "paper-transfer.toml"] {
+            let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../configs")
+                .join(f);
+            let text = std::fs::read_to_string(&p).expect("config");
+            let c: ExperimentConfig = toml::from_str(&text).expect("parses");
+            assert!(c.seeds.len() >= 3 && !c.methods.is_empty(), "{f}");
+        }
+    }
+}

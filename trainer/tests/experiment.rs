@@ -1,0 +1,177 @@
+//! `strider experiment … --quick`: the paper's two experiments end to end (training, blobs,
+//! evaluation, tables, figures), and resuming them.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn strider(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_strider"))
+        .args(args)
+        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
+        .output()
+        .expect("runs")
+}
+
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("strider-exp-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn ok(o: &Output) -> String {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn json(p: &Path) -> Value {
+    serde_json::from_slice(&std::fs::read(p).expect("written")).expect("json")
+}
+
+#[test]
+fn multitask_and_transfer_quick_write_the_tables_and_figures_and_resume() {
+    let mt = dir("multitask");
+    let mts = mt.to_str().expect("utf8");
+    let args = [
+        "experiment",
+        "multitask",
+        "--config",
+        "configs/paper-multitask.toml",
+        "--out",
+        mts,
+        "--quick",
+        "--quiet",
+    ];
+    let table = ok(&strider(&args));
+    assert!(table.contains("Ratio.Avg"), "{table}");
+    let t1 = json(&mt.join("table1.json"));
+    let methods = t1["methods"].as_array().expect("methods");
+    assert_eq!(methods.len(), 4);
+    for m in methods {
+        let r = m["ratio_avg"]["mean"].as_f64().expect("ratio");
+        assert!(r > 0.0 && r <= 1.0, "{m}");
+        assert_eq!(m["seeds"].as_array().expect("seeds").len(), 3);
+        let b = m["avg_bottom5"]["mean"].as_f64().expect("b5");
+        let t = m["avg_top5"]["mean"].as_f64().expect("t5");
+        assert!(b <= t, "{m}");
+    }
+    for f in [
+        "table1.md",
+        "fig4.png",
+        "fig5.png",
+        "experiment.toml",
+        "progress.json",
+    ] {
+        assert!(mt.join(f).exists(), "{f}");
+    }
+    for run in ["gnn-embedding-s1", "mlp-s3", "hcp-i-s2", "mlp-embedding-s1"] {
+        assert!(
+            mt.join("runs").join(run).join("policy.blob").exists(),
+            "{run}"
+        );
+    }
+    // Again: everything is there, nothing retrains, the same table comes out.
+    let again = strider(&args);
+    let err = String::from_utf8_lossy(&again.stderr).into_owned();
+    assert_eq!(ok(&again), table);
+    assert!(
+        err.contains("resuming") && !err.contains("trained GnnEmbedding for 1"),
+        "{err}"
+    );
+
+    // Transfer, reusing those runs: seen and unseen per method.
+    let tr = dir("transfer");
+    let out = ok(&strider(&[
+        "experiment",
+        "transfer",
+        "--config",
+        "configs/paper-transfer.toml",
+        "--out",
+        tr.to_str().expect("utf8"),
+        "--runs-from",
+        mts,
+        "--quick",
+        "--quiet",
+    ]));
+    assert!(out.contains("unseen"), "{out}");
+    let t2 = json(&tr.join("table2.json"));
+    let rows = t2["methods"].as_array().expect("methods");
+    assert_eq!(rows.len(), 2);
+    for r in rows {
+        for split in ["seen", "unseen"] {
+            assert!(r[split]["mean_return"]["mean"]
+                .as_f64()
+                .expect("return")
+                .is_finite());
+            assert!(r[split]["mean_length"]["mean"].as_f64().expect("length") >= 1.0);
+        }
+        assert_eq!(
+            r["unseen"]["seeds"][0]["tasks"]
+                .as_array()
+                .expect("tasks")
+                .len(),
+            20
+        );
+    }
+    assert!(!tr.join("runs/mlp-s1").exists(), "reused, not retrained");
+    assert!(tr.join("table2.md").exists());
+    let _ = std::fs::remove_dir_all(mt);
+    let _ = std::fs::remove_dir_all(tr);
+}
+
+#[test]
+fn a_foreign_run_directory_is_refused_untouched() {
+    let d = dir("foreign");
+    let ds = d.to_str().expect("utf8");
+    ok(&strider(&[
+        "experiment",
+        "multitask",
+        "--config",
+        "configs/paper-multitask.toml",
+        "--out",
+        ds,
+        "--quick",
+        "--quiet",
+    ]));
+    let before = std::fs::read(d.join("runs/gnn-embedding-s1/config.toml")).expect("config");
+    // The same output with another budget: refused, nothing touched.
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/paper-multitask.toml"),
+    )
+    .expect("config");
+    let other = d.with_extension("toml");
+    std::fs::write(&other, text.replace("steps = 8192", "steps = 4096")).expect("write");
+    let o = strider(&[
+        "experiment",
+        "multitask",
+        "--config",
+        other.to_str().expect("utf8"),
+        "--out",
+        ds,
+        "--quick",
+        "--quiet",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("another configuration"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert_eq!(
+        std::fs::read(d.join("runs/gnn-embedding-s1/config.toml")).expect("config"),
+        before
+    );
+    // A training config is not an experiment config: a clear error.
+    let o = strider(&[
+        "experiment",
+        "transfer",
+        "--config",
+        "configs/hopper-mlp.toml",
+        "--out",
+        ds,
+        "--quiet",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let _ = std::fs::remove_file(other);
+    let _ = std::fs::remove_dir_all(d);
+}
