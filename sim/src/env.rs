@@ -184,6 +184,11 @@ impl Env {
         self.episodes = k;
     }
 
+    /// The noise-free reset pose (`qpos` of the model's reference configuration).
+    pub fn init_qpos(&self) -> &[f64] {
+        &self.init_qpos
+    }
+
     /// Number of actuated joints.
     pub fn action_dim(&self) -> usize {
         self.world.nq() - 3

@@ -173,21 +173,14 @@ pub fn run(a: HilArgs) -> Result<()> {
     };
     let started = Instant::now();
     let (result, extra) = match a.transport {
-        TransportKind::Inproc => {
-            let mut cc = ControllerConfig::for_period(period_us as u32);
-            cc.tick = a.tick.into();
-            let mut t = Inproc::new(Controller::new(policy, cc, 0));
-            let r = strider_sim::hil::run(&mut env, &mut t, &config, capture.as_mut(), progress);
-            let c = t.counters();
-            let (p50, p99, max) = percentiles(t.tick_ns());
-            (
-                r,
-                json!({
-                    "controller": counters_json(&c),
-                    "step_ns": {"p50": p50, "p99": p99, "max": max, "clock": "host wall time of the controller's tick"},
-                }),
-            )
-        }
+        TransportKind::Inproc => run_inproc(
+            policy,
+            a.tick.into(),
+            &mut env,
+            &config,
+            capture.as_mut(),
+            progress,
+        ),
         TransportKind::Tcp => {
             let mut child = None;
             let addr = match &a.connect {
@@ -438,6 +431,56 @@ fn connect_retry(addr: &str, within: Duration) -> Result<TcpStream> {
             Err(_) => std::thread::sleep(Duration::from_millis(20)),
         }
     }
+}
+
+/// Runs `config.episodes` episodes against the runtime's controller in this process, on
+/// virtual time; returns the robot's report and the controller's counters and tick times.
+pub fn run_inproc(
+    policy: Policy<'_>,
+    tick: TickMode,
+    env: &mut Env,
+    config: &HilConfig,
+    capture: Option<&mut Capture>,
+    progress: impl FnMut(usize, &strider_sim::hil::EpisodeReport),
+) -> (Result<HilReport, HilError>, serde_json::Value) {
+    let mut cc = ControllerConfig::for_period(config.period_us as u32);
+    cc.tick = tick;
+    let mut t = Inproc::new(Controller::new(policy, cc, 0));
+    let r = strider_sim::hil::run(env, &mut t, config, capture, progress);
+    let c = t.counters();
+    let (p50, p99, max) = percentiles(t.tick_ns());
+    (
+        r,
+        json!({
+            "controller": counters_json(&c),
+            "step_ns": {"p50": p50, "p99": p99, "max": max, "clock": "host wall time of the controller's tick"},
+        }),
+    )
+}
+
+/// A robot stand-in configuration for `policy` on `task`: perfect link, default deadline.
+pub fn hil_config(
+    policy: &Policy<'_>,
+    task: &strider_sim::family::Task,
+    episodes: usize,
+    seed: u64,
+) -> Result<HilConfig> {
+    let period_us = policy.manifest.control_period_us as u64;
+    Ok(HilConfig {
+        period_us,
+        deadline_us: period_us * 3 / 4,
+        episodes,
+        seed,
+        robot_id: policy
+            .robot_id(&task.robot.name)
+            .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?,
+        ground_id: policy
+            .ground_id(&task.ground.name)
+            .with_context(|| format!("the blob has no ground `{}`", task.ground.name))?,
+        faults: FaultConfig::default(),
+        record_actions: false,
+        startup_timeout_us: 10_000_000,
+    })
 }
 
 /// Runs `config.episodes` episodes against the firmware under QEMU; returns the robot's

@@ -14,6 +14,7 @@ mod nn;
 mod plot;
 mod ppo;
 mod qemu;
+mod render;
 mod sim_cmd;
 mod train;
 mod util;
@@ -64,6 +65,8 @@ enum Command {
     Hil(hil::HilArgs),
     /// Host the runtime as a controller on a TCP port at the blob's control rate.
     Controller(hil::ControllerArgs),
+    /// Draw a policy's episode: links, joints, ground per segment, time (`.gif` or `.svg`).
+    Render(render::RenderArgs),
     /// The newcomer's tour: a short simulated episode of each ground of the pool.
     Demo(demo::DemoArgs),
 }
@@ -80,6 +83,7 @@ fn main() -> ExitCode {
         Command::Experiment { command } => experiment::run(command),
         Command::Export(args) => train::export(args),
         Command::Hil(args) => hil::run(args),
+        Command::Render(args) => render::run(args),
         Command::Controller(args) => hil::controller(args),
     };
     match result {

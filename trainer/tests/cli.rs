@@ -135,14 +135,113 @@ fn bad_input_exits_non_zero_with_a_clear_message() {
     let _ = std::fs::remove_file(bad);
 }
 
+/// The demo end to end on a tiny budget (its skill is measured by hand: README and notes).
 #[test]
-fn demo_runs_an_episode_on_each_ground() {
-    let o = strider(&["demo"]);
+fn demo_trains_exports_runs_hil_evaluates_and_renders() {
+    let out = run_dir("demo");
+    let o = strider(&[
+        "demo",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--steps",
+        "4096",
+        "--quiet",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let s = stdout(&o);
-    for g in ["ice", "snow", "grass", "concrete"] {
-        assert!(s.lines().any(|l| l.starts_with(g)), "{g} missing:\n{s}");
+    for want in [
+        "1. training",
+        "2. exported",
+        "3. hardware in the loop",
+        "hopper-00:concrete   seen",
+        "hopper-00:grass      unseen",
+        "4. evaluation",
+        "hopper-03:concrete",
+        "5. wrote",
+    ] {
+        assert!(s.contains(want), "`{want}` missing:\n{s}");
     }
+    for f in ["policy.blob", "rollout.gif", "curves.png", "metrics.csv"] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    let gif = std::fs::read(out.join("rollout.gif")).expect("gif");
+    assert_eq!(&gif[..6], b"GIF89a");
+    // Again: the finished run is reused, not retrained.
+    let o = strider(&[
+        "demo",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--steps",
+        "4096",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("resuming"), "{}", stderr(&o));
+    // Another budget in the same directory is refused.
+    let o = strider(&[
+        "demo",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--steps",
+        "8192",
+        "--quiet",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let _ = std::fs::remove_dir_all(out);
+}
+
+#[test]
+fn render_draws_gif_and_svg_and_refuses_other_formats() {
+    let out = run_dir("render");
+    let o = strider(&[
+        "train",
+        "--method",
+        "mlp",
+        "--tasks",
+        "hopper-00:ice",
+        "--steps",
+        "2048",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let blob = out.join("policy.blob");
+    for ext in ["gif", "svg"] {
+        let f = out.join(format!("run.{ext}"));
+        let o = strider(&[
+            "render",
+            "--policy",
+            blob.to_str().expect("utf8"),
+            "--task",
+            "hopper-00:ice",
+            "--out",
+            f.to_str().expect("utf8"),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let bytes = std::fs::read(&f).expect("written");
+        if ext == "gif" {
+            assert_eq!(&bytes[..6], b"GIF89a");
+        } else {
+            let text = String::from_utf8(bytes).expect("svg text");
+            assert!(
+                text.contains("<svg") && text.contains("hopper-00:ice"),
+                "{text}"
+            );
+        }
+    }
+    let o = strider(&[
+        "render",
+        "--policy",
+        blob.to_str().expect("utf8"),
+        "--task",
+        "hopper-00:ice",
+        "--out",
+        out.join("run.mp4").to_str().expect("utf8"),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains(".gif or .svg"), "{}", stderr(&o));
+    let _ = std::fs::remove_dir_all(out);
 }
 
 #[test]
