@@ -668,6 +668,7 @@ fn bench_firmware(a: FirmwareBenchArgs) -> Result<()> {
             faults: Default::default(),
             record_actions: false,
             startup_timeout_us: 10_000_000,
+            ground_schedule: Vec::new(),
         };
         let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), 1);
         let (report, fw) =

@@ -95,6 +95,13 @@ pub struct HilArgs {
     /// qemu: the firmware ELF (default: the one `cargo build` puts under target/firmware).
     #[arg(long)]
     firmware: Option<PathBuf>,
+    /// Terrain course: switch the ground embedding at each segment boundary (a TaskSelect
+    /// with the segment's ground as the robot crosses it).
+    #[arg(long)]
+    switch_env: bool,
+    /// Select this ground's embedding throughout, whatever the ground is.
+    #[arg(long)]
+    env_ground: Option<String>,
     /// Write every frame to this file in candump log format.
     #[arg(long)]
     capture: Option<PathBuf>,
@@ -117,9 +124,26 @@ pub fn run(a: HilArgs) -> Result<()> {
     let robot_id = policy
         .robot_id(&task.robot.name)
         .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
-    let ground_id = policy
-        .ground_id(&task.ground.name)
-        .with_context(|| format!("the blob has no ground `{}`", task.ground.name))?;
+    let schedule = if a.switch_env {
+        if a.env_ground.is_some() {
+            bail!("--switch-env and --env-ground exclude each other");
+        }
+        env_schedule(&policy, &pool, &task.ground)?
+    } else {
+        Vec::new()
+    };
+    let ground_id = match (&a.env_ground, schedule.first()) {
+        (_, Some(first)) => first.1,
+        (Some(name), None) => policy
+            .ground_id(name)
+            .with_context(|| format!("--env-ground: the blob has no ground `{name}`"))?,
+        (None, None) => policy.ground_id(&task.ground.name).with_context(|| {
+            format!(
+                "the blob has no ground `{}` (for a terrain course, pass --switch-env or --env-ground NAME)",
+                task.ground.name
+            )
+        })?,
+    };
     let period_us = policy.manifest.control_period_us as u64;
     let ms = |v: f64, name: &str| -> Result<u64> {
         if !(v.is_finite() && v >= 0.0) {
@@ -154,6 +178,7 @@ pub fn run(a: HilArgs) -> Result<()> {
         faults,
         record_actions: false,
         startup_timeout_us: 10_000_000,
+        ground_schedule: schedule,
     };
     let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), a.seed);
     let mut capture = match &a.capture {
@@ -279,6 +304,7 @@ fn report_json(
         "safe_cycles": r.safe_cycles,
         "faults_raised": r.faults_raised,
         "recoveries": r.recoveries,
+        "task_switches": r.task_switches,
         "injected": {"to_controller": r.injected_out, "to_robot": r.injected_in},
         "round_trip_us": {"p50": p50, "p99": p99, "max": max, "samples": r.round_trip_us.len()},
         "wall_s": wall_s,
@@ -458,6 +484,41 @@ pub fn run_inproc(
     )
 }
 
+/// The embedding schedule of a terrain course: each segment's ground row from its start
+/// (the course's own surface before the first segment is the pool ground it equals).
+pub fn env_schedule(
+    policy: &Policy<'_>,
+    pool: &strider_sim::family::Pool,
+    ground: &strider_sim::ground::GroundDesc,
+) -> Result<Vec<(f64, u16)>> {
+    if ground.segments.is_empty() {
+        bail!(
+            "--switch-env: ground `{}` has no terrain segments",
+            ground.name
+        );
+    }
+    let id = |name: &str| {
+        policy
+            .ground_id(name)
+            .with_context(|| format!("the blob has no ground `{name}`"))
+    };
+    let base = pool
+        .grounds
+        .iter()
+        .find(|g| g.segments.is_empty() && g.surface == ground.surface)
+        .with_context(|| {
+            format!(
+                "the surface of `{}` before its first segment is no pool ground's; give it a segment from x = -1000",
+                ground.name
+            )
+        })?;
+    let mut v = vec![(f64::NEG_INFINITY, id(&base.name)?)];
+    for s in &ground.segments {
+        v.push((s.x_start, id(&s.ground)?));
+    }
+    Ok(v)
+}
+
 /// A robot stand-in configuration for `policy` on `task`: perfect link, default deadline.
 pub fn hil_config(
     policy: &Policy<'_>,
@@ -465,22 +526,36 @@ pub fn hil_config(
     episodes: usize,
     seed: u64,
 ) -> Result<HilConfig> {
+    let robot = policy
+        .robot_id(&task.robot.name)
+        .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
+    let ground = policy
+        .ground_id(&task.ground.name)
+        .with_context(|| format!("the blob has no ground `{}`", task.ground.name))?;
+    Ok(hil_config_ids(policy, robot, ground, episodes, seed))
+}
+
+/// [`hil_config`] from embedding rows.
+pub fn hil_config_ids(
+    policy: &Policy<'_>,
+    robot_id: u16,
+    ground_id: u16,
+    episodes: usize,
+    seed: u64,
+) -> HilConfig {
     let period_us = policy.manifest.control_period_us as u64;
-    Ok(HilConfig {
+    HilConfig {
         period_us,
         deadline_us: period_us * 3 / 4,
         episodes,
         seed,
-        robot_id: policy
-            .robot_id(&task.robot.name)
-            .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?,
-        ground_id: policy
-            .ground_id(&task.ground.name)
-            .with_context(|| format!("the blob has no ground `{}`", task.ground.name))?,
+        robot_id,
+        ground_id,
         faults: FaultConfig::default(),
         record_actions: false,
         startup_timeout_us: 10_000_000,
-    })
+        ground_schedule: Vec::new(),
+    }
 }
 
 /// Runs `config.episodes` episodes against the firmware under QEMU; returns the robot's

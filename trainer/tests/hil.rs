@@ -416,3 +416,44 @@ fn qemu_firmware_acts_bit_identically_to_the_host_runtime() {
         );
     }
 }
+
+#[test]
+fn terrain_course_switches_the_embedding_on_request_or_refuses_clearly() {
+    let blob = gnn_blob();
+    let b = blob.to_str().expect("utf8");
+    let base = [
+        "hil",
+        "--policy",
+        b,
+        "--task",
+        "hopper-00:ice-grass-concrete",
+        "--json",
+    ];
+    // Plainly, the course's own (never trained) embedding row, unswitched.
+    assert_eq!(u(&json(&strider(&base)), &["task_switches"]), 0);
+    let mut args = base.to_vec();
+    args.push("--switch-env");
+    let v = json(&strider(&args));
+    assert!(v["task_switches"].is_u64(), "{v}");
+    let mut args = base.to_vec();
+    args.extend(["--env-ground", "grass"]);
+    let v = json(&strider(&args));
+    assert_eq!(u(&v, &["task_switches"]), 0);
+    args.push("--switch-env");
+    assert_eq!(
+        strider(&args).status.code(),
+        Some(1),
+        "the two exclude each other"
+    );
+    // A ground without segments has nothing to switch.
+    let o = strider(&[
+        "hil",
+        "--policy",
+        b,
+        "--task",
+        "hopper-00:ice",
+        "--switch-env",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no terrain segments"));
+}

@@ -50,6 +50,24 @@ pub struct HilConfig {
     pub record_actions: bool,
     /// How long to wait for the controller's first frame before the first cycle, µs.
     pub startup_timeout_us: u64,
+    /// Terrain transitions: `(x_start, ground row)` in increasing `x_start`. When not empty,
+    /// the ground selected is that of the last entry with `x_start ≤` the torso's x (the
+    /// first entry's below every x), and a TaskSelect goes out as soon as it changes — the
+    /// embedding switched at each segment boundary. Empty: always `ground_id`.
+    pub ground_schedule: Vec<(f64, u16)>,
+}
+
+impl HilConfig {
+    /// The ground row to select with the torso at `x`.
+    pub fn ground_at(&self, x: f64) -> u16 {
+        let mut g = self.ground_schedule.first().map_or(self.ground_id, |s| s.1);
+        for &(start, id) in &self.ground_schedule {
+            if x >= start {
+                g = id;
+            }
+        }
+        g
+    }
 }
 
 /// One episode's outcome.
@@ -93,6 +111,8 @@ pub struct HilReport {
     pub round_trip_us: Vec<u64>,
     /// Every applied action, flattened (if asked for).
     pub actions: Vec<f32>,
+    /// TaskSelect frames sent because the ground under the robot changed.
+    pub task_switches: u64,
 }
 
 /// Why a run stopped early.
@@ -326,6 +346,7 @@ fn cycles<T: Transport>(
     }
     let start = bus.transport.now();
     let mut cycle: u64 = 0;
+    let mut selected: Option<u16> = None;
     for episode in 0..config.episodes {
         env.seed(config.seed + episode as u64);
         env.reset();
@@ -336,13 +357,18 @@ fn cycles<T: Transport>(
             while let Some((_, msg)) = bus.next(t_k)? {
                 track(&msg, &mut held, &mut controller_safe, report, None);
             }
-            // The task at every episode start and every 25 cycles (it is idempotent, so a
-            // lost one costs at most 200 ms of a wrong or missing task).
-            if cycle % 25 == 0 || env.steps() == 0 {
+            // The task at every episode start, every 25 cycles (it is idempotent, so a lost
+            // one costs at most 200 ms of a wrong or missing task), and when the ground under
+            // the robot changes.
+            let ground = config.ground_at(env.state().qpos[0]);
+            let switched = env.steps() > 0 && Some(ground) != selected;
+            if cycle % 25 == 0 || env.steps() == 0 || switched {
                 bus.send(&Message::TaskSelect {
                     robot: config.robot_id,
-                    ground: config.ground_id,
+                    ground,
                 })?;
+                report.task_switches += u64::from(switched);
+                selected = Some(ground);
             }
             bus.send(&Message::Sync {
                 cycle: cycle as u16,
@@ -451,4 +477,39 @@ pub fn percentiles(values: &[u64]) -> (u64, u64, u64) {
     v.sort_unstable();
     let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
     (at(0.5), at(0.99), v[v.len() - 1])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ground_at_follows_the_schedule() {
+        let mut c = HilConfig {
+            period_us: 8000,
+            deadline_us: 6000,
+            episodes: 1,
+            seed: 0,
+            robot_id: 0,
+            ground_id: 7,
+            faults: FaultConfig::default(),
+            record_actions: false,
+            startup_timeout_us: 1,
+            ground_schedule: Vec::new(),
+        };
+        assert_eq!(c.ground_at(100.0), 7, "no schedule: the fixed ground");
+        c.ground_schedule = vec![(f64::NEG_INFINITY, 0), (2.0, 3), (4.0, 1)];
+        assert_eq!(c.ground_at(-5.0), 0);
+        assert_eq!(c.ground_at(1.99), 0);
+        assert_eq!(c.ground_at(2.0), 3);
+        assert_eq!(c.ground_at(3.5), 3);
+        assert_eq!(c.ground_at(40.0), 1);
+    }
+
+    #[test]
+    fn percentiles_of_a_list() {
+        assert_eq!(percentiles(&[]), (0, 0, 0));
+        let v: Vec<u64> = (1..=100).collect();
+        assert_eq!(percentiles(&v), (51, 99, 100));
+    }
 }
