@@ -14,7 +14,6 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
 use std::time::Instant;
-use strider_runtime::blob::Policy;
 use strider_runtime::controller::TickMode;
 use strider_sim::env::{Env, EnvConfig};
 
@@ -112,10 +111,8 @@ pub fn run(a: DemoArgs) -> Result<()> {
 
     // 2. The exported blob.
     let blob_path = a.out.join("policy.blob");
-    let bytes = std::fs::read(&blob_path)
-        .with_context(|| format!("cannot read {}", blob_path.display()))?;
-    let policy = Policy::from_bytes(&bytes)
-        .map_err(|e| anyhow::anyhow!("{}: invalid policy blob: {e}", blob_path.display()))?;
+    let bytes = crate::util::read_blob(&blob_path)?;
+    let policy = crate::util::policy_of(&blob_path, &bytes)?;
     println!(
         "2. exported {} ({} bytes, {} multiply-accumulates per control step)",
         blob_path.display(),

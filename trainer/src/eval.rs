@@ -2,7 +2,7 @@
 //! (deterministic actions: the Gaussian mean, clamped) in the simulator, per task.
 
 use crate::util::load_pool;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
 use rayon::prelude::*;
 use serde_json::json;
@@ -93,12 +93,7 @@ pub fn evaluate(
         .par_iter()
         .map(|&(t, e)| {
             let task = &tasks[t];
-            let robot = policy
-                .robot_id(&task.robot.name)
-                .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
-            let ground = policy
-                .ground_id(&task.ground.name)
-                .with_context(|| format!("the blob has no ground `{}`", task.ground.name))?;
+            let (robot, ground) = crate::util::task_ids(policy, task)?;
             let mut env = Env::new(
                 &task.robot,
                 &task.ground,
@@ -135,10 +130,8 @@ pub fn evaluate(
 
 /// Runs `eval`.
 pub fn run(a: EvalArgs) -> Result<()> {
-    let bytes =
-        std::fs::read(&a.policy).with_context(|| format!("cannot read {}", a.policy.display()))?;
-    let policy = Policy::from_bytes(&bytes)
-        .map_err(|e| anyhow::anyhow!("{}: invalid policy blob: {e}", a.policy.display()))?;
+    let bytes = crate::util::read_blob(&a.policy)?;
+    let policy = crate::util::policy_of(&a.policy, &bytes)?;
     let pool = load_pool(a.pool.as_deref())?;
     let tasks = crate::train::resolve_tasks(&pool, std::slice::from_ref(&a.tasks))?;
     let rows: Vec<serde_json::Value> = evaluate(&policy, &tasks, a.episodes, a.seed)?

@@ -21,7 +21,6 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use serde_json::json;
 use std::path::{Path, PathBuf};
-use strider_runtime::blob::Policy;
 
 /// The experiments.
 #[derive(Subcommand)]
@@ -292,8 +291,7 @@ fn eval_run(
     pool: &strider_sim::family::Pool,
 ) -> Result<Vec<TaskEval>> {
     let blob_path = dir.join("policy.blob");
-    let bytes = std::fs::read(&blob_path)
-        .with_context(|| format!("cannot read {}", blob_path.display()))?;
+    let bytes = crate::util::read_blob(&blob_path)?;
     let crc = bytes
         .get(bytes.len().saturating_sub(4)..)
         .unwrap_or(&[])
@@ -309,8 +307,7 @@ fn eval_run(
             }
         }
     }
-    let policy = Policy::from_bytes(&bytes)
-        .map_err(|e| anyhow::anyhow!("{}: invalid policy blob: {e}", blob_path.display()))?;
+    let policy = crate::util::policy_of(&blob_path, &bytes)?;
     let tasks = resolve_tasks(pool, &[split.to_string()])?;
     let r = evaluate(&policy, &tasks, cfg.eval_episodes, EVAL_SEED)?;
     write_atomic(
@@ -575,10 +572,8 @@ fn transfer(a: ExperimentArgs) -> Result<()> {
 
 fn terrain(a: TerrainArgs) -> Result<()> {
     let pool = load_pool(a.pool.as_deref())?;
-    let bytes =
-        std::fs::read(&a.policy).with_context(|| format!("cannot read {}", a.policy.display()))?;
-    let policy = Policy::from_bytes(&bytes)
-        .map_err(|e| anyhow::anyhow!("{}: invalid policy blob: {e}", a.policy.display()))?;
+    let bytes = crate::util::read_blob(&a.policy)?;
+    let policy = crate::util::policy_of(&a.policy, &bytes)?;
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }

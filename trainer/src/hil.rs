@@ -115,10 +115,8 @@ pub struct HilArgs {
 
 /// Runs `hil`.
 pub fn run(a: HilArgs) -> Result<()> {
-    let bytes =
-        std::fs::read(&a.policy).with_context(|| format!("cannot read {}", a.policy.display()))?;
-    let policy = Policy::from_bytes(&bytes)
-        .map_err(|e| anyhow::anyhow!("{}: invalid policy blob: {e}", a.policy.display()))?;
+    let bytes = crate::util::read_blob(&a.policy)?;
+    let policy = crate::util::policy_of(&a.policy, &bytes)?;
     let pool = load_pool(a.pool.as_deref())?;
     let task = pool.task(&a.task).map_err(anyhow::Error::msg)?;
     let robot_id = policy
@@ -526,12 +524,7 @@ pub fn hil_config(
     episodes: usize,
     seed: u64,
 ) -> Result<HilConfig> {
-    let robot = policy
-        .robot_id(&task.robot.name)
-        .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
-    let ground = policy
-        .ground_id(&task.ground.name)
-        .with_context(|| format!("the blob has no ground `{}`", task.ground.name))?;
+    let (robot, ground) = crate::util::task_ids(policy, task)?;
     Ok(hil_config_ids(policy, robot, ground, episodes, seed))
 }
 
@@ -617,10 +610,8 @@ pub struct ControllerArgs {
 /// Runs `controller`: serves one robot connection at the blob's control rate on the wall
 /// clock, then prints its counters.
 pub fn controller(a: ControllerArgs) -> Result<()> {
-    let bytes =
-        std::fs::read(&a.policy).with_context(|| format!("cannot read {}", a.policy.display()))?;
-    let policy = Policy::from_bytes(&bytes)
-        .map_err(|e| anyhow::anyhow!("{}: invalid policy blob: {e}", a.policy.display()))?;
+    let bytes = crate::util::read_blob(&a.policy)?;
+    let policy = crate::util::policy_of(&a.policy, &bytes)?;
     if !(a.idle_timeout_s.is_finite() && a.idle_timeout_s > 0.0) {
         bail!("--idle-timeout-s must be positive");
     }

@@ -59,10 +59,8 @@ pub struct Rendered {
 
 /// Runs `render`.
 pub fn run(a: RenderArgs) -> Result<()> {
-    let bytes =
-        std::fs::read(&a.policy).with_context(|| format!("cannot read {}", a.policy.display()))?;
-    let policy = Policy::from_bytes(&bytes)
-        .map_err(|e| anyhow!("{}: invalid policy blob: {e}", a.policy.display()))?;
+    let bytes = crate::util::read_blob(&a.policy)?;
+    let policy = crate::util::policy_of(&a.policy, &bytes)?;
     let pool = crate::util::load_pool(a.pool.as_deref())?;
     let task = pool.task(&a.task).map_err(anyhow::Error::msg)?;
     let r = render(&policy, &task, a.seed, a.steps, &a.out)?;
@@ -88,12 +86,7 @@ pub fn render(
     if ext != "gif" && ext != "svg" {
         bail!("--out must end in .gif or .svg, got {}", out.display());
     }
-    let robot = policy
-        .robot_id(&task.robot.name)
-        .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
-    let ground = policy
-        .ground_id(&task.ground.name)
-        .with_context(|| format!("the blob has no ground `{}`", task.ground.name))?;
+    let (robot, ground) = crate::util::task_ids(policy, task)?;
     let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), seed);
     // Body poses at the reference configuration: the frame the geoms are given in.
     let mut reference = World::new(&task.robot, &task.ground);

@@ -269,23 +269,28 @@ fn tcp_runs_across_two_processes() {
     assert!(u(&h, &["round_trip_us", "samples"]) > 0);
 }
 
-#[test]
-fn killing_the_controller_ends_the_robot_cleanly() {
-    let (mut c, addr) = spawn_controller(mlp_blob());
-    let mut robot = Command::new(exe())
+/// `strider hil` over TCP to a controller at `addr`, for long enough to be killed.
+fn spawn_robot(addr: &str) -> Child {
+    Command::new(exe())
         .args(["hil", "--transport", "tcp", "--episodes", "50", "--json"])
         .args([
             "--task",
             "hopper-00:concrete",
             "--connect",
-            &addr,
+            addr,
             "--policy",
         ])
         .arg(mlp_blob())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .expect("robot starts");
+        .expect("robot starts")
+}
+
+#[test]
+fn killing_the_controller_ends_the_robot_cleanly() {
+    let (mut c, addr) = spawn_controller(mlp_blob());
+    let mut robot = spawn_robot(&addr);
     std::thread::sleep(Duration::from_millis(800));
     c.kill().expect("kill controller");
     let _ = c.wait();
@@ -306,20 +311,7 @@ fn killing_the_controller_ends_the_robot_cleanly() {
 #[test]
 fn killing_the_robot_ends_the_controller_cleanly() {
     let (mut c, addr) = spawn_controller(mlp_blob());
-    let mut robot = Command::new(exe())
-        .args(["hil", "--transport", "tcp", "--episodes", "50"])
-        .args([
-            "--task",
-            "hopper-00:concrete",
-            "--connect",
-            &addr,
-            "--policy",
-        ])
-        .arg(mlp_blob())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("robot starts");
+    let mut robot = spawn_robot(&addr);
     std::thread::sleep(Duration::from_millis(800));
     robot.kill().expect("kill robot");
     let _ = robot.wait();
