@@ -2,6 +2,7 @@
 //! export and run GNN-embedding policies. Every subcommand is documented in `--help` and in
 //! the README; `--json` outputs are part of the interface.
 
+mod adapt;
 mod bench;
 mod blobgen;
 mod demo;
@@ -56,6 +57,8 @@ enum Command {
         #[command(subcommand)]
         command: experiment::ExperimentCommand,
     },
+    /// Few-shot adaptation to a new robot: learn only its embedding, the network frozen.
+    Adapt(adapt::AdaptArgs),
     /// Export a run's checkpoint into a policy blob.
     Export(train::ExportArgs),
     /// Show what a policy blob holds, its sizes and RAM needs, and whether it is intact.
@@ -80,6 +83,7 @@ fn main() -> ExitCode {
         Command::Inspect(args) => inspect::run(args),
         Command::Train(args) => train::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Adapt(args) => adapt::run(args),
         Command::Experiment { command } => experiment::run(command),
         Command::Export(args) => train::export(args),
         Command::Hil(args) => hil::run(args),

@@ -9,7 +9,7 @@
 //! gradient (the paper's eq. 7).
 
 use crate::nn::{self, Dense, Neighbours, Real};
-use strider_runtime::blob::ModelKind;
+use strider_runtime::blob::{ModelKind, Policy};
 use strider_runtime::graph::NODE_OBS_DIM;
 
 /// A network's shape and the task pool it embeds.
@@ -232,6 +232,104 @@ impl Model {
     /// Offset of the log-std parameters in the flat vector.
     pub fn layout_log_std(&self) -> usize {
         self.layout.log_std
+    }
+
+    /// Loads a blob's policy network into `p` (the inverse of [`Model::export`]): the
+    /// embedding rows it has (this model may have more robots: those rows are left), the
+    /// policy trunk's weights and biases. The value trunk and `log σ` are not in a blob.
+    pub fn import_policy(&self, p: &mut [f32], policy: &Policy<'_>) -> anyhow::Result<()> {
+        use strider_runtime::blob::Role;
+        let s = &self.spec;
+        let a = &policy.manifest.arch;
+        anyhow::ensure!(
+            a.model == s.kind
+                && (s.kind != ModelKind::GnnEmbedding
+                    || (a.hidden as usize == s.hidden && a.rounds as usize == s.rounds))
+                && a.layers.iter().map(|&l| l as usize).eq(s.layers.iter().copied())
+                && a.action_dim as usize == s.joints
+                && (!s.kind.uses_robot() || a.robot_embed as usize == s.robot_embed)
+                && (!s.kind.uses_env() || a.env_embed as usize == s.env_embed),
+            "the blob's network ({:?}, hidden {}, rounds {}, layers {:?}) is not this model's ({:?}, hidden {}, rounds {}, layers {:?})",
+            a.model, a.hidden, a.rounds, a.layers, s.kind, s.hidden, s.rounds, s.layers
+        );
+        let tensor = |role: Role| {
+            policy
+                .tensor(role)
+                .ok_or_else(|| anyhow::anyhow!("the blob has no {role:?} tensor"))
+        };
+        let (re, ee) = (s.re(), s.ee());
+        if s.kind.uses_robot() {
+            let t = tensor(Role::RobotEmbedding)?;
+            let n = (policy.manifest.robots.len() * re).min(s.robots * re);
+            for i in 0..n {
+                p[self.layout.robot_emb + i] = t.get(i);
+            }
+        }
+        if s.kind.uses_env() {
+            let t = tensor(Role::EnvEmbedding)?;
+            let n = (policy.manifest.grounds.len() * ee).min(s.grounds * ee);
+            for i in 0..n {
+                p[self.layout.env_emb + i] = t.get(i);
+            }
+        }
+        let layers = self
+            .layout
+            .policy
+            .rounds
+            .iter()
+            .enumerate()
+            .map(|(r, d)| (Role::RoundWeight(r as u8), Role::RoundBias(r as u8), d))
+            .chain(
+                self.layout
+                    .policy
+                    .head
+                    .iter()
+                    .enumerate()
+                    .map(|(l, d)| (Role::LayerWeight(l as u8), Role::LayerBias(l as u8), d)),
+            );
+        for (wr, br, d) in layers {
+            let (w, b) = (tensor(wr)?, tensor(br)?);
+            let (rows, cols) = (d.outputs, d.inputs);
+            anyhow::ensure!(
+                w.len() == rows.div_ceil(4) * 4 * cols && b.len() == rows,
+                "{wr:?}: shape differs from the model's [{rows} × {cols}]"
+            );
+            // Blocked by four outputs: W[r][c] sits at ((r / 4) · cols + c) · 4 + r % 4.
+            for r in 0..rows {
+                for c in 0..cols {
+                    p[d.w + r * cols + c] = w.get(((r / 4) * cols + c) * 4 + r % 4);
+                }
+                p[d.b + r] = b.get(r);
+            }
+        }
+        Ok(())
+    }
+
+    /// Which parameters a blob holds (the policy network and every embedding): `true` at
+    /// those indices. The value trunk and `log σ` are `false`.
+    pub fn policy_mask(&self) -> Vec<bool> {
+        let s = &self.spec;
+        let mut m = vec![false; self.layout.len];
+        let mut set = |from: usize, n: usize| m[from..from + n].iter_mut().for_each(|v| *v = true);
+        set(self.layout.robot_emb, s.robots * s.re());
+        set(self.layout.env_emb, s.grounds * s.ee());
+        for d in self
+            .layout
+            .policy
+            .rounds
+            .iter()
+            .chain(&self.layout.policy.head)
+        {
+            set(d.w, d.inputs * d.outputs);
+            set(d.b, d.outputs);
+        }
+        m
+    }
+
+    /// The parameter indices of robot `k`'s embedding row.
+    pub fn robot_row(&self, k: usize) -> std::ops::Range<usize> {
+        let re = self.spec.re();
+        self.layout.robot_emb + k * re..self.layout.robot_emb + (k + 1) * re
     }
 
     /// The log-std slice.
@@ -687,6 +785,65 @@ pub(crate) mod tests {
                 .map(|n| strider_runtime::graph::node_slots(joints, n).expect("slots"))
                 .collect(),
         }
+    }
+
+    #[test]
+    fn import_inverts_export_for_every_kind() {
+        for kind in [
+            ModelKind::GnnEmbedding,
+            ModelKind::Mlp,
+            ModelKind::MlpRobotEmbedding,
+            ModelKind::MlpEmbedding,
+        ] {
+            let m = Model::new(spec(kind));
+            let p = m.init::<f32>(3);
+            let norm = ObsNorm {
+                mean: vec![0.0; 11],
+                var: vec![1.0; 11],
+                clip: 10.0,
+                eps: 1e-8,
+            };
+            let robots: Vec<String> = (0..4).map(|i| format!("r{i}")).collect();
+            let grounds: Vec<String> = (0..3).map(|i| format!("g{i}")).collect();
+            let blob = m
+                .export(&p, &norm, &robots, &grounds, 8000, "import")
+                .expect("export");
+            let policy = Policy::from_bytes(&blob).expect("valid blob");
+            let fresh = m.init::<f32>(4);
+            let mut q = fresh.clone();
+            m.import_policy(&mut q, &policy).expect("import");
+            let mask = m.policy_mask();
+            assert!(
+                mask.iter().any(|&f| f) && mask.iter().any(|&f| !f),
+                "{kind:?}"
+            );
+            for (i, &f) in mask.iter().enumerate() {
+                let want = if f { p[i] } else { fresh[i] };
+                assert_eq!(q[i].to_bits(), want.to_bits(), "{kind:?} parameter {i}");
+            }
+        }
+        // Another shape is refused.
+        let m = Model::new(spec(ModelKind::GnnEmbedding));
+        let mut other = spec(ModelKind::GnnEmbedding);
+        other.hidden = 7;
+        let o = Model::new(other);
+        let blob = o
+            .export(
+                &o.init::<f32>(1),
+                &ObsNorm {
+                    mean: vec![0.0; 11],
+                    var: vec![1.0; 11],
+                    clip: 10.0,
+                    eps: 1e-8,
+                },
+                &(0..4).map(|i| format!("r{i}")).collect::<Vec<_>>(),
+                &(0..3).map(|i| format!("g{i}")).collect::<Vec<_>>(),
+                8000,
+                "other",
+            )
+            .expect("export");
+        let policy = Policy::from_bytes(&blob).expect("valid");
+        assert!(m.import_policy(&mut m.init::<f32>(1), &policy).is_err());
     }
 
     #[test]

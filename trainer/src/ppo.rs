@@ -223,6 +223,11 @@ pub struct Ppo {
     pub tasks: Vec<WorldTask>,
     /// Distinct task names, in first-seen order (metrics columns).
     pub task_names: Vec<String>,
+    /// Parameters kept fixed (`true`): their gradient is zeroed before the clip and Adam
+    /// (few-shot adaptation trains only a new embedding row and the critic).
+    pub frozen: Option<Vec<bool>>,
+    /// Keep the observation normaliser as it is (an imported policy's).
+    pub freeze_obs_norm: bool,
     total_iterations: u64,
 }
 
@@ -272,6 +277,8 @@ impl Ppo {
                 seed,
             },
             total_iterations: total_steps.div_ceil(per_iter).max(1),
+            frozen: None,
+            freeze_obs_norm: false,
             model,
             config,
             batch,
@@ -409,7 +416,9 @@ impl Ppo {
             .iter()
             .flat_map(|t| t.raw_obs.iter().cloned())
             .collect();
-        self.learner.obs_stat.update(&rows);
+        if !self.freeze_obs_norm {
+            self.learner.obs_stat.update(&rows);
+        }
 
         // 2. GAE(λ) per world.
         let mut adv = vec![0.0f32; worlds * steps];
@@ -610,6 +619,13 @@ impl Ppo {
         let ls = model.layout_log_std();
         for gi in &mut grad[ls..ls + a_dim] {
             *gi -= cfg.ent_coef as f32;
+        }
+        if let Some(frozen) = &self.frozen {
+            for (g, &f) in grad.iter_mut().zip(frozen) {
+                if f {
+                    *g = 0.0;
+                }
+            }
         }
         // Global gradient-norm clip, then Adam (ε 1e-5 as CleanRL's).
         let norm = grad.iter().map(|&g| (g as f64).powi(2)).sum::<f64>().sqrt();

@@ -1,0 +1,344 @@
+//! `strider adapt`: few-shot adaptation to a brand-new robot. The blob's network is loaded
+//! and frozen — every weight, every existing embedding row, the observation normaliser —
+//! and PPO learns only the new robot's embedding row (initialised at the mean of the
+//! others) together with a fresh critic and the exploration noise, neither of which a blob
+//! holds. The result is the same network with one more robot row, written as a new blob.
+//!
+//! With `--compare-scratch` the same network is also trained from scratch on the same tasks
+//! with the same budget, and both are evaluated (deterministic, the runtime's forward pass)
+//! at the same env-step counts.
+
+use crate::eval::{evaluate, EVAL_SEED};
+use crate::model::{Model, Spec};
+use crate::ppo::{Ppo, PpoConfig};
+use crate::train::TrainConfig;
+use crate::util::{load_pool, policy_of, read_blob, write_atomic};
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde_json::json;
+use std::path::PathBuf;
+use strider_runtime::blob::{ModelKind, Policy};
+use strider_sim::family::{RobotFamily, Task};
+
+/// Options of `adapt`.
+#[derive(Args)]
+pub struct AdaptArgs {
+    /// The trained policy blob.
+    #[arg(long)]
+    policy: PathBuf,
+    /// The new robot: a robot family file (sim/FORMATS.md); its only robot, or `--name`.
+    #[arg(long)]
+    robot: PathBuf,
+    /// Which robot of the file, if it has several.
+    #[arg(long)]
+    name: Option<String>,
+    /// Env-step budget.
+    #[arg(long, default_value_t = 100_000)]
+    steps: u64,
+    /// The blob to write (the network with the new robot's row).
+    #[arg(long)]
+    out: PathBuf,
+    /// Grounds to adapt on, comma-separated (default: the pool's).
+    #[arg(long)]
+    grounds: Option<String>,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Evaluate after these many env steps (comma-separated; the end is always evaluated).
+    #[arg(long, default_value = "25000,50000,100000")]
+    eval_at: String,
+    /// Evaluation episodes per ground.
+    #[arg(long, default_value_t = 3)]
+    eval_episodes: usize,
+    /// Exploration noise σ of the adapted policy at the start (a blob has none).
+    #[arg(long, default_value_t = 0.3)]
+    init_std: f64,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    learning_rate: f64,
+    /// Also train the same network from scratch on the same tasks, for comparison.
+    #[arg(long)]
+    compare_scratch: bool,
+    /// Pool file (default: the shipped pool).
+    #[arg(long)]
+    pool: Option<PathBuf>,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Mean return over the tasks of `ppo`'s current policy, exported as a blob.
+fn eval_now(
+    ppo: &Ppo,
+    robots: &[String],
+    grounds: &[String],
+    tasks: &[Task],
+    episodes: usize,
+) -> Result<(f64, Vec<u8>)> {
+    let blob = ppo.model.export(
+        &ppo.learner.params,
+        &ppo.obs_norm(),
+        robots,
+        grounds,
+        8000,
+        &format!("strider adapt, {} env steps", ppo.learner.env_steps),
+    )?;
+    let mean = {
+        let policy = Policy::from_bytes(&blob).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let ev = evaluate(&policy, tasks, episodes, EVAL_SEED)?;
+        ev.iter().map(|e| e.mean_return).sum::<f64>() / ev.len().max(1) as f64
+    };
+    Ok((mean, blob))
+}
+
+/// Trains `ppo` to its budget, evaluating at `marks`; returns (env steps, mean return) and
+/// the final blob.
+fn run_marks(
+    ppo: &mut Ppo,
+    marks: &[u64],
+    robots: &[String],
+    grounds: &[String],
+    tasks: &[Task],
+    episodes: usize,
+    label: &str,
+) -> Result<(Vec<(u64, f64)>, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut next = 0;
+    let (r0, _) = eval_now(ppo, robots, grounds, tasks, episodes)?;
+    out.push((0, r0));
+    eprintln!("{label}: 0 env steps, mean return {r0:.1}");
+    let mut blob = Vec::new();
+    while ppo.learner.iteration < ppo.total_iterations() {
+        let m = ppo.iterate();
+        if !m.policy_loss.is_finite() {
+            bail!("{label}: non-finite loss at iteration {}", m.iteration);
+        }
+        let last = ppo.learner.iteration == ppo.total_iterations();
+        if next < marks.len() && m.env_steps >= marks[next] || last {
+            while next < marks.len() && m.env_steps >= marks[next] {
+                next += 1;
+            }
+            let (r, b) = eval_now(ppo, robots, grounds, tasks, episodes)?;
+            eprintln!("{label}: {} env steps, mean return {r:.1}", m.env_steps);
+            out.push((m.env_steps, r));
+            blob = b;
+        }
+    }
+    Ok((out, blob))
+}
+
+/// Runs `adapt`.
+pub fn run(a: AdaptArgs) -> Result<()> {
+    let bytes = read_blob(&a.policy)?;
+    let policy = policy_of(&a.policy, &bytes)?;
+    let pool = load_pool(a.pool.as_deref())?;
+    let family =
+        RobotFamily::load(&a.robot).map_err(|e| anyhow::anyhow!("{}: {e}", a.robot.display()))?;
+    let robot = match &a.name {
+        Some(n) => family
+            .robots
+            .iter()
+            .find(|(_, r)| &r.name == n)
+            .map(|(_, r)| r.clone())
+            .with_context(|| format!("{}: no robot `{n}`", a.robot.display()))?,
+        None => match family.robots.as_slice() {
+            [(_, r)] => r.clone(),
+            _ => bail!(
+                "{}: {} robots; choose one with --name",
+                a.robot.display(),
+                family.robots.len()
+            ),
+        },
+    };
+    let m = &policy.manifest;
+    if !m.arch.model.uses_robot() {
+        bail!("{:?} has no robot embedding to adapt", m.arch.model);
+    }
+    if robot.num_joints() != m.arch.action_dim as usize {
+        bail!(
+            "`{}` has {} joints, the policy drives {}",
+            robot.name,
+            robot.num_joints(),
+            m.arch.action_dim
+        );
+    }
+    if policy.robot_id(&robot.name).is_some() {
+        bail!(
+            "the blob already has a robot `{}`; the new one needs a new name",
+            robot.name
+        );
+    }
+    let mut robots: Vec<String> = m.robots.iter().map(|r| r.name.to_string()).collect();
+    let grounds: Vec<String> = m.grounds.iter().map(|g| g.name.to_string()).collect();
+    let new_row = robots.len();
+    robots.push(robot.name.clone());
+    let ground_names: Vec<String> = match &a.grounds {
+        Some(s) => s.split(',').map(str::to_owned).collect(),
+        None => pool.file.pool_grounds.clone(),
+    };
+    let mut tasks = Vec::new();
+    for g in &ground_names {
+        let ground = pool
+            .grounds
+            .iter()
+            .find(|x| &x.name == g)
+            .cloned()
+            .with_context(|| format!("unknown ground `{g}`"))?;
+        let ground_id = policy
+            .ground_id(g)
+            .with_context(|| format!("the blob has no ground `{g}`"))?;
+        tasks.push(Task {
+            name: format!("{}:{g}", robot.name),
+            robot_id: new_row as u32,
+            ground_id: ground_id as u32,
+            robot: robot.clone(),
+            ground,
+        });
+    }
+    let marks: Vec<u64> = a
+        .eval_at
+        .split(',')
+        .map(|v| v.trim().parse::<u64>())
+        .collect::<Result<_, _>>()
+        .context("--eval-at: comma-separated env-step counts")?;
+    let graph = robot.graph();
+    let spec = Spec {
+        kind: m.arch.model,
+        joints: robot.num_joints(),
+        hidden: m.arch.hidden as usize,
+        rounds: m.arch.rounds as usize,
+        layers: m.arch.layers.iter().map(|&l| l as usize).collect(),
+        robot_embed: m.arch.robot_embed as usize,
+        env_embed: m.arch.env_embed as usize,
+        robots: robots.len(),
+        grounds: grounds.len(),
+        edges: graph.edges.clone(),
+        slots: graph.slots.clone(),
+    };
+    let mut tc = TrainConfig {
+        method: crate::train::Method::GnnEmbedding,
+        steps: a.steps,
+        seed: a.seed,
+        ..TrainConfig::default()
+    };
+    tc.ppo = PpoConfig {
+        num_envs: 2 * tasks.len(),
+        num_steps: 1024 / tasks.len().max(1),
+        learning_rate: a.learning_rate,
+        obs_clip: m.obs_clip as f64,
+        ..PpoConfig::default()
+    };
+
+    // The adapted learner: imported, frozen but for the new row, the critic and σ.
+    let (batch, world_tasks) = crate::train::worlds(&tasks, &tc);
+    let model = Model::new(spec.clone());
+    let mut ppo = Ppo::new(
+        model,
+        tc.ppo.clone(),
+        batch,
+        world_tasks.clone(),
+        a.seed,
+        a.steps,
+    );
+    let p = &mut ppo.learner.params;
+    ppo.model.import_policy(p, &policy)?;
+    let re = m.arch.robot_embed as usize;
+    let old = ppo.model.robot_row(0).start;
+    for k in 0..re {
+        let mean = (0..new_row).map(|r| p[old + r * re + k]).sum::<f32>() / new_row.max(1) as f32;
+        p[ppo.model.robot_row(new_row).start + k] = mean;
+    }
+    let ls = ppo.model.layout_log_std();
+    for v in &mut p[ls..ls + spec.joints] {
+        *v = (a.init_std as f32).ln();
+    }
+    let (mean, var) = (
+        policy.tensor(strider_runtime::blob::Role::ObsMean),
+        policy.tensor(strider_runtime::blob::Role::ObsVar),
+    );
+    let (Some(mean), Some(var)) = (mean, var) else {
+        bail!("the blob has no observation normaliser");
+    };
+    let od = spec.obs_dim();
+    ppo.learner.obs_stat.mean = (0..od).map(|i| mean.get(i) as f64).collect();
+    ppo.learner.obs_stat.var = (0..od).map(|i| var.get(i) as f64).collect();
+    ppo.learner.obs_stat.count = 1e6;
+    ppo.freeze_obs_norm = true;
+    let mut frozen = ppo.model.policy_mask();
+    for i in ppo.model.robot_row(new_row) {
+        frozen[i] = false;
+    }
+    ppo.frozen = Some(frozen);
+    let (adapted, blob) = run_marks(
+        &mut ppo,
+        &marks,
+        &robots,
+        &grounds,
+        &tasks,
+        a.eval_episodes,
+        "adapt",
+    )?;
+    write_atomic(&a.out, &blob)?;
+
+    let scratch = if a.compare_scratch {
+        let (batch, world_tasks) = crate::train::worlds(&tasks, &tc);
+        let mut s = tc.ppo.clone();
+        s.learning_rate = PpoConfig::default().learning_rate;
+        let mut ppo = Ppo::new(
+            Model::new(spec.clone()),
+            s,
+            batch,
+            world_tasks,
+            a.seed,
+            a.steps,
+        );
+        let (curve, _) = run_marks(
+            &mut ppo,
+            &marks,
+            &robots,
+            &grounds,
+            &tasks,
+            a.eval_episodes,
+            "scratch",
+        )?;
+        Some(curve)
+    } else {
+        None
+    };
+    let kind = match m.arch.model {
+        ModelKind::GnnEmbedding => "gnn-embedding",
+        ModelKind::MlpRobotEmbedding => "hcp-i",
+        ModelKind::MlpEmbedding => "mlp-embedding",
+        ModelKind::Mlp => "mlp",
+    };
+    let report = json!({
+        "policy": a.policy, "robot": robot.name, "method": kind, "grounds": ground_names,
+        "steps": a.steps, "seed": a.seed, "eval_episodes": a.eval_episodes,
+        "adapted": adapted.iter().map(|(s, r)| json!({"env_steps": s, "mean_return": r})).collect::<Vec<_>>(),
+        "scratch": scratch.as_ref().map(|c| c.iter().map(|(s, r)| json!({"env_steps": s, "mean_return": r})).collect::<Vec<_>>()),
+        "out": a.out,
+    });
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "adapting `{}` ({kind}) to `{}` on {}: only its embedding row learns",
+            a.policy.display(),
+            robot.name,
+            ground_names.join(", ")
+        );
+        println!(
+            "{:>10} {:>14} {:>14}",
+            "env steps", "adapted", "from scratch"
+        );
+        for (k, (s, r)) in adapted.iter().enumerate() {
+            let sc = scratch
+                .as_ref()
+                .and_then(|c| c.get(k))
+                .map_or("-".to_string(), |(_, v)| format!("{v:.1}"));
+            println!("{s:>10} {r:>14.1} {sc:>14}");
+        }
+        println!("wrote {} ({} robots)", a.out.display(), robots.len());
+    }
+    Ok(())
+}

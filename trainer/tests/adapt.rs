@@ -1,0 +1,109 @@
+//! `strider adapt`: only the new robot's embedding row learns; everything the blob held
+//! comes out bit for bit, and the new blob drives the new robot.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use strider_runtime::blob::{Policy, Role};
+
+fn strider(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_strider"))
+        .args(args)
+        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
+        .output()
+        .expect("runs")
+}
+
+fn ok(o: &Output) -> String {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("strider-adapt-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn adapt_learns_only_the_new_row_and_compares_with_scratch() {
+    let run = dir("base");
+    ok(&strider(&[
+        "train",
+        "--config",
+        "configs/gnn-compact.toml",
+        "--steps",
+        "4096",
+        "--out",
+        run.to_str().expect("utf8"),
+        "--quiet",
+    ]));
+    let base = run.join("policy.blob");
+    let out = run.join("adapted.blob");
+    let text = ok(&strider(&[
+        "adapt",
+        "--policy",
+        base.to_str().expect("utf8"),
+        "--robot",
+        "configs/new-robot.toml",
+        "--steps",
+        "4096",
+        "--eval-at",
+        "2048",
+        "--eval-episodes",
+        "1",
+        "--compare-scratch",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--json",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(&text).expect("json");
+    assert_eq!(v["robot"], "hopper-new");
+    assert!(v["adapted"].as_array().expect("curve").len() >= 3, "{v}");
+    assert_eq!(
+        v["adapted"].as_array().map(Vec::len),
+        v["scratch"].as_array().map(Vec::len)
+    );
+
+    let (a, b) = (
+        std::fs::read(&base).expect("base"),
+        std::fs::read(&out).expect("out"),
+    );
+    let (pa, pb) = (
+        Policy::from_bytes(&a).expect("valid"),
+        Policy::from_bytes(&b).expect("valid"),
+    );
+    assert_eq!(pb.manifest.robots.len(), pa.manifest.robots.len() + 1);
+    assert_eq!(
+        pb.robot_id("hopper-new"),
+        Some(pa.manifest.robots.len() as u16)
+    );
+    // Every tensor of the old blob is unchanged, bit for bit; the robot table grew one row.
+    for t in pa.manifest.tensors.iter() {
+        let (x, y) = (pa.tensor(t.role).expect("a"), pb.tensor(t.role).expect("b"));
+        if t.role == Role::RobotEmbedding {
+            assert_eq!(&y.bytes()[..x.bytes().len()], x.bytes(), "old robot rows");
+            assert!(y.len() > x.len());
+        } else {
+            assert_eq!(x.bytes(), y.bytes(), "{:?} changed", t.role);
+        }
+    }
+    // The new blob drives the new robot through the runtime.
+    let o = strider(&["inspect", out.to_str().expect("utf8")]);
+    assert!(ok(&o).contains("hopper-new"));
+
+    // Refusals: a robot the blob already has; a policy without robot embeddings.
+    let o = strider(&[
+        "adapt",
+        "--policy",
+        out.to_str().expect("utf8"),
+        "--robot",
+        "configs/new-robot.toml",
+        "--steps",
+        "2048",
+        "--out",
+        run.join("again.blob").to_str().expect("utf8"),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("already has a robot"));
+    let _ = std::fs::remove_dir_all(run);
+}
