@@ -67,6 +67,9 @@ pub struct AdaptArgs {
     json: bool,
 }
 
+/// Mean return against env steps.
+type Curve = Vec<(u64, f64)>;
+
 /// Mean return over the tasks of `ppo`'s current policy, exported as a blob.
 fn eval_now(
     ppo: &Ppo,
@@ -101,7 +104,7 @@ fn run_marks(
     tasks: &[Task],
     episodes: usize,
     label: &str,
-) -> Result<(Vec<(u64, f64)>, Vec<u8>)> {
+) -> Result<(Curve, Vec<u8>)> {
     let mut out = Vec::new();
     let mut next = 0;
     let (r0, _) = eval_now(ppo, robots, grounds, tasks, episodes)?;
