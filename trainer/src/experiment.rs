@@ -454,18 +454,41 @@ fn seed_mean(runs: &[&PathBuf], column: &str) -> Result<Vec<(f64, f64)>> {
         .collect())
 }
 
+/// A trailing moving average over `window` points (the curves are per-iteration and noisy).
+fn smooth(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
+    let mut out = Vec::with_capacity(points.len());
+    for i in 0..points.len() {
+        let from = (i + 1).saturating_sub(window.max(1));
+        let vals: Vec<f64> = points[from..=i]
+            .iter()
+            .map(|p| p.1)
+            .filter(|v| v.is_finite())
+            .collect();
+        if !vals.is_empty() {
+            out.push((points[i].0, vals.iter().sum::<f64>() / vals.len() as f64));
+        }
+    }
+    out
+}
+
+/// Iterations averaged in the figures.
+const SMOOTH: usize = 25;
+
 /// Fig. 4 (mean return per method against iteration) and Fig. 5 (one panel per task).
 fn curves(out: &Path, cfg: &ExperimentConfig, runs: &[(Method, u64, PathBuf)]) -> Result<()> {
     let by_method =
         |m: Method| -> Vec<&PathBuf> { runs.iter().filter(|r| r.0 == m).map(|r| &r.2).collect() };
     let mut lines = Vec::new();
     for &m in &cfg.methods {
-        lines.push((method_name(m), seed_mean(&by_method(m), "mean")?));
+        lines.push((
+            method_name(m),
+            smooth(&seed_mean(&by_method(m), "mean")?, SMOOTH),
+        ));
     }
     crate::plot::write_panels(
         &out.join("fig4.png"),
         &format!(
-            "Mean return over the training tasks (mean of {} seeds)",
+            "Mean return over the training tasks (mean of {} seeds, {SMOOTH}-iteration moving average)",
             cfg.seeds.len()
         ),
         "iteration",
@@ -487,13 +510,16 @@ fn curves(out: &Path, cfg: &ExperimentConfig, runs: &[(Method, u64, PathBuf)]) -
     for t in &tasks {
         let mut lines = Vec::new();
         for &m in &cfg.methods {
-            lines.push((method_name(m), seed_mean(&by_method(m), t)?));
+            lines.push((
+                method_name(m),
+                smooth(&seed_mean(&by_method(m), t)?, SMOOTH),
+            ));
         }
         panels.push((t.clone(), lines));
     }
     crate::plot::write_panels(
         &out.join("fig5.png"),
-        "Return per training task against iteration (mean over seeds)",
+        "Return per training task against iteration (mean over seeds, moving average)",
         "iteration",
         "return",
         &panels,
@@ -688,6 +714,15 @@ fn terrain(a: TerrainArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn smoothing_is_a_trailing_mean() {
+        let p = [(1.0, 2.0), (2.0, f64::NAN), (3.0, 4.0), (4.0, 6.0)];
+        assert_eq!(
+            smooth(&p, 2),
+            vec![(1.0, 2.0), (2.0, 2.0), (3.0, 4.0), (4.0, 5.0)]
+        );
+    }
 
     #[test]
     fn bottom_top_follows_the_paper() {
