@@ -1,32 +1,14 @@
 //! `strider adapt`: only the new robot's embedding row learns; everything the blob held
 //! comes out bit for bit, and the new blob drives the new robot.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
+
+use common::{ok, strider, temp_dir};
 use strider_runtime::blob::{Policy, Role};
-
-fn strider(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_strider"))
-        .args(args)
-        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
-        .output()
-        .expect("runs")
-}
-
-fn ok(o: &Output) -> String {
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("strider-adapt-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
 
 #[test]
 fn adapt_learns_only_the_new_row_and_compares_with_scratch() {
-    let run = dir("base");
+    let run = temp_dir("adapt");
     ok(&strider(&[
         "train",
         "--config",

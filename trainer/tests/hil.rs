@@ -1,6 +1,9 @@
 //! Hardware in the loop, end to end: the real simulator as the robot, the real runtime as
 //! the controller — in process, in a second process over TCP, and as firmware under QEMU.
 
+mod common;
+
+use common::{exe, ok, root, strider, temp_dir};
 use serde_json::Value;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -8,30 +11,12 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-fn exe() -> &'static str {
-    env!("CARGO_BIN_EXE_strider")
-}
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn strider(args: &[&str]) -> Output {
-    Command::new(exe())
-        .args(args)
-        .current_dir(root())
-        .output()
-        .expect("runs")
-}
-
 fn json(o: &Output) -> Value {
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    serde_json::from_str(&String::from_utf8_lossy(&o.stdout)).expect("json")
+    serde_json::from_str(&ok(o)).expect("json")
 }
 
 fn dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("strider-hil-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
+    let d = temp_dir(&format!("hil-{name}"));
     std::fs::create_dir_all(&d).expect("dir");
     d
 }
