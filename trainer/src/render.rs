@@ -158,6 +158,15 @@ pub fn render(
     })
 }
 
+/// Where a point given at the reference pose (`q`, body `r` there) is with the body at `p`.
+fn place(q: [f64; 2], r: [f64; 3], p: [f64; 3]) -> (f64, f64) {
+    let (dx, dz) = (q[0] - r[0], q[1] - r[1]);
+    // MuJoCo's angle: positive pitches the +x axis down (about −y).
+    let th = -(p[2] - r[2]);
+    let (s, c) = th.sin_cos();
+    (p[0] + c * dx - s * dz, p[1] + s * dx + c * dz)
+}
+
 /// The colour of a ground by its name.
 fn ground_colour(name: &str) -> RGBColor {
     let n = name.to_ascii_lowercase();
@@ -264,13 +273,7 @@ impl Scene<'_> {
                 let (Some(p), Some(r)) = (frame.poses.get(b), self.ref_poses.get(b)) else {
                     continue;
                 };
-                let place = |q: [f64; 2]| -> (f64, f64) {
-                    let (dx, dz) = (q[0] - r[0], q[1] - r[1]);
-                    // MuJoCo's angle: positive pitches the +x axis down (about −y).
-                    let th = -(p[2] - r[2]);
-                    let (s, c) = th.sin_cos();
-                    (p[0] + c * dx - s * dz, p[1] + s * dx + c * dz)
-                };
+                let place = |q: [f64; 2]| place(q, *r, *p);
                 for geom in &body.geoms {
                     let px = (geom.radius * 2.0 * w as f64 / (x_hi - x_lo)).max(2.0) as u32;
                     chart
@@ -299,5 +302,63 @@ impl Scene<'_> {
         root.draw(&Text::new(label, (10, 10), ("sans-serif", 18).into_font()))
             .map_err(e)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The drawn robot touches the drawn ground exactly when the simulator has contacts: the
+    /// lowest capsule point is at the surface then (soft contacts sink a little), and never
+    /// below it without contact. (The opposite rotation sign fails this within 5 steps.)
+    #[test]
+    fn drawn_geoms_sit_on_the_ground_in_contact() {
+        let pool = strider_sim::family::Pool::load_default().expect("pool");
+        let task = pool.task("hopper-03:concrete").expect("task");
+        let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), 5);
+        let mut reference = World::new(&task.robot, &task.ground);
+        reference.reset_to(env.init_qpos(), &vec![0.0; env.init_qpos().len()]);
+        let refs = reference.body_poses();
+        env.reset();
+        let mut checked = 0;
+        let mut depth = 0.0;
+        for t in 0..120 {
+            let a: Vec<f64> = (0..3)
+                .map(|k| 0.8 * ((t as f64) * 0.15 + k as f64).sin())
+                .collect();
+            if env.step(&a).expect("step").end.is_some() {
+                break;
+            }
+            let poses = env.world().body_poses();
+            let mut lowest = f64::INFINITY;
+            for (b, body) in task.robot.bodies.iter().enumerate() {
+                for g in &body.geoms {
+                    for q in [g.from, g.to] {
+                        lowest = lowest.min(place(q, refs[b], poses[b]).1 - g.radius);
+                    }
+                }
+            }
+            if env.world().num_contacts() > 0 {
+                // Soft contacts sink at impact: a few centimetres at most.
+                assert!(
+                    lowest.abs() < 0.05,
+                    "step {t}: lowest point {lowest} in contact"
+                );
+                depth += lowest.abs();
+                checked += 1;
+            } else {
+                assert!(
+                    lowest > -0.005,
+                    "step {t}: {lowest} below ground without contact"
+                );
+            }
+        }
+        assert!(checked > 5, "contacts seen: {checked}");
+        assert!(
+            depth / (checked as f64) < 0.025,
+            "mean depth {}",
+            depth / checked as f64
+        );
     }
 }
