@@ -1,6 +1,7 @@
-//! The `strider` command line: simulate, benchmark and (in later issues) train, evaluate,
-//! export and run GNN-embedding policies. Every subcommand is documented in `--help` and in
-//! the README; `--json` outputs are part of the interface.
+//! The `strider` command line: simulate, benchmark, train, evaluate, export, adapt and run
+//! GNN-embedding policies — in the simulator, hardware-in-the-loop over the bus, or on the
+//! firmware under QEMU — and the paper's experiments. Every subcommand is documented in
+//! `--help` and in the README; `--json` outputs are part of the interface.
 
 mod adapt;
 mod bench;
