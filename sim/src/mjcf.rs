@@ -387,7 +387,7 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
                             if a.value().split_whitespace().collect::<Vec<_>>()
                                 == ["0", "0", "-9.81"] => {}
                         "integrator" => ctx.notes.push(format!(
-                            "integrator {}: rapier integrates semi-implicitly instead",
+                            "integrator {}: strider integrates its own way (second order, close to RK4)",
                             a.value()
                         )),
                         k => {

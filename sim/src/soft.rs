@@ -84,8 +84,9 @@ impl SoftConstraint {
     /// One RK4 step, of length `dt`, of a single one-sided constraint's dynamics in
     /// constraint space (`r`, `u`), with unconstrained acceleration `a0`, inverse inertia
     /// `a` and `diagApprox` `w`; the constraint acts at the stages where `r < 0`, as MuJoCo's
-    /// RK4 integrator re-evaluates it. Returns the rate at the end of the step.
-    pub fn rk4_rate(&self, r: f64, u: f64, a0: f64, a: f64, w: f64, dt: f64) -> f64 {
+    /// RK4 integrator re-evaluates it. Returns the rate and the distance at the end of the
+    /// step: a stiff limit is not crossed at constant speed, so the distance is RK4's too.
+    pub fn rk4_step(&self, r: f64, u: f64, a0: f64, a: f64, w: f64, dt: f64) -> (f64, f64) {
         let acc = |r: f64, u: f64| -> f64 {
             if r >= 0.0 {
                 return a0;
@@ -98,8 +99,12 @@ impl SoftConstraint {
         let k2r = u + 0.5 * dt * k1u;
         let k3u = acc(r + 0.5 * dt * k2r, u + 0.5 * dt * k2u);
         let k3r = u + 0.5 * dt * k2u;
-        let k4u = acc(r + dt * k3r, u + dt * k3u);
-        u + dt / 6.0 * (k1u + 2.0 * k2u + 2.0 * k3u + k4u)
+        let k4r = u + dt * k3u;
+        let k4u = acc(r + dt * k3r, k4r);
+        (
+            u + dt / 6.0 * (k1u + 2.0 * k2u + 2.0 * k3u + k4u),
+            r + dt / 6.0 * (k1r + 2.0 * k2r + 2.0 * k3r + k4r),
+        )
     }
 }
 
@@ -129,15 +134,19 @@ mod tests {
     #[test]
     fn rk4_free_motion_when_never_violated() {
         let s = SoftConstraint::LIMIT_DEFAULT;
-        let u = s.rk4_rate(1.0, 0.5, 2.0, 1.0, 1.0, 0.002);
+        let (u, r) = s.rk4_step(1.0, 0.5, 2.0, 1.0, 1.0, 0.002);
         assert!((u - (0.5 + 2.0 * 0.002)).abs() < 1e-12);
+        // Constant acceleration: RK4's distance is exact.
+        assert!((r - (1.0 + 0.5 * 0.002 + 0.5 * 2.0 * 0.002 * 0.002)).abs() < 1e-12);
     }
 
     #[test]
     fn rk4_stops_penetration() {
         let s = SoftConstraint::LIMIT_DEFAULT;
         // Moving into a violated limit with a large push: the rate is driven back up.
-        let u = s.rk4_rate(-0.002, -0.5, -50.0, 1.0, 1.0, 0.002);
+        let (u, r) = s.rk4_step(-0.002, -0.5, -50.0, 1.0, 1.0, 0.002);
         assert!(u > -0.5);
+        // ... and it sinks in less than it would at its starting rate.
+        assert!(r > -0.002 - 0.5 * 0.002);
     }
 }

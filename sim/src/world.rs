@@ -20,10 +20,17 @@
 //! - reset restores a cloned snapshot of all sets, then writes the state through the
 //!   multibody's generalized coordinates: bit-identical whatever happened before.
 //!
-//! The constraint forces need the unconstrained acceleration `a₀`, which rapier computes only
-//! inside its step: it is taken from the previous step's generalized acceleration, corrected
-//! for the change in the forces applied since (exact up to the state change over one 2 ms
-//! substep).
+//! The integration is MuJoCo's RK4 where it matters, not rapier's semi-implicit Euler, which
+//! missed MuJoCo's velocities by 3.2e-3 within the Hopper's first 28 substeps (the fidelity
+//! bar is 1e-3). rapier folds the velocity-product (Coriolis, centripetal) forces
+//! semi-implicitly into the mass matrix it inverts and its update is first order. So each
+//! step computes the acceleration itself, `a = M⁻¹ (Q − c(q, q̇) + Jᵀf)` with `M` from
+//! rapier's multibody at the current pose and `c` by the recursion of [`World::free_force`];
+//! after rapier's pass (which still resolves self-collisions) the velocity is moved by
+//! `dt·(a − a_rapier)`, made second order by Heun's end-of-step acceleration, and an active
+//! joint limit ends the step at the rate and distance of its own RK4 (MuJoCo's limit is
+//! stiff: its penetration within one substep is not linear). Measured against MuJoCo before
+//! the first contact: velocities within 3e-5, positions within 3e-6.
 
 use crate::ground::GroundDesc;
 use crate::robot::RobotDesc;
@@ -55,10 +62,6 @@ struct Sets {
     impulse_joints: ImpulseJointSet,
     multibody_joints: MultibodyJointSet,
     soft_bodies: SoftBodySet,
-    /// Generalized forces of the constraints applied in the last step.
-    last_constraint_force: Vec<f64>,
-    /// Generalized motor forces applied in the last step.
-    last_action_force: Vec<f64>,
 }
 
 /// Generalized state in MuJoCo's layout: `qpos = [x, z, pitch, joint angles…]`,
@@ -142,6 +145,11 @@ pub struct World {
     gear: Vec<f64>,
     /// Viscous damping of each hinge.
     damping: Vec<f64>,
+    /// Spring stiffness of each hinge (towards angle 0), applied explicitly as MuJoCo does.
+    stiffness: Vec<f64>,
+    /// Whether the multibody's mass-matrix factorisation is at the current pose (the end
+    /// of a step computes it for the next one; a reset moves the robot).
+    mass_fresh: bool,
     /// Ctrl ranges of each hinge.
     ctrl_range: Vec<[f64; 2]>,
     /// Per hinge, in rapier's angle convention: `(low, high, softness)`.
@@ -154,6 +162,9 @@ pub struct World {
     rows: Vec<Row>,
     point_forces: Vec<(usize, [f64; 2], [f64; 2])>,
     constraint_force: [f64; MAX_DOFS],
+    /// Generalized displacement that moves each active limit to the distance MuJoCo's RK4
+    /// reaches this step, beyond the trapezoidal update.
+    limit_disp: [f64; MAX_DOFS],
     solve_scratch: DVector,
     /// MuJoCo's `dof_invweight0`: diagonal of `M⁻¹` at the reset pose, per DOF.
     dof_invweight0: Vec<f64>,
@@ -198,6 +209,7 @@ impl World {
         let mut joint_sign = Vec::new();
         let mut gear = Vec::new();
         let mut damping = Vec::new();
+        let mut stiffness = Vec::new();
         let mut ctrl_range = Vec::new();
         let mut joint_handles = Vec::new();
         let mut limits = Vec::new();
@@ -272,6 +284,7 @@ impl World {
                 joint_sign.push(sign);
                 gear.push(j.gear);
                 damping.push(j.damping);
+                stiffness.push(j.stiffness);
                 ctrl_range.push(j.ctrl_range);
                 parent_of_joint.push(p);
             }
@@ -299,18 +312,6 @@ impl World {
                 link_ids[i] = l.id;
             }
         }
-        if let Some(&first) = joint_handles.first() {
-            let (mb, _) = multibody_joints.get_mut(first).expect("just inserted");
-            for (k, j) in robot.joints().enumerate() {
-                if j.stiffness > 0.0 {
-                    if let Some(link) = mb.link_mut(link_ids[k + 1]) {
-                        // Spatial axis 2 is the planar rotation; the spring pulls to angle 0.
-                        link.joint.set_spring(2, j.stiffness as f32, 0.0);
-                    }
-                }
-            }
-        }
-
         let params = IntegrationParameters {
             dt: PHYSICS_DT as f32,
             // One solver pass per step: the soft constraints are solved here, rapier only
@@ -332,8 +333,6 @@ impl World {
             impulse_joints: ImpulseJointSet::new(),
             multibody_joints,
             soft_bodies: SoftBodySet::new(),
-            last_constraint_force: vec![0.0; ndofs],
-            last_action_force: vec![0.0; ndofs],
         };
         let mut world = World {
             reset_snapshot: sets.clone(),
@@ -348,6 +347,8 @@ impl World {
             joint_sign,
             gear,
             damping,
+            stiffness,
+            mass_fresh: false,
             ctrl_range,
             limits,
             spheres,
@@ -358,6 +359,7 @@ impl World {
             rows: Vec::new(),
             point_forces: Vec::new(),
             constraint_force: [0.0; MAX_DOFS],
+            limit_disp: [0.0; MAX_DOFS],
             solve_scratch: DVector::zeros(0),
             dof_invweight0: vec![0.0; ndofs],
             body_invweight0: vec![0.0; ndofs - 2],
@@ -366,9 +368,9 @@ impl World {
         world
     }
 
-    /// Makes the reset snapshot hold the multibody's mass-matrix factorisation and its
-    /// gravity-only acceleration at the reset pose, which the soft constraints need from the
-    /// very first step: one zero-torque step, then the pose and velocities are put back.
+    /// Makes the reset snapshot hold the multibody's mass-matrix factorisation at the reset
+    /// pose, which [`World::compute_invweights`] reads: one zero-torque step, then the pose
+    /// and velocities are put back.
     fn prime_reset_snapshot(&mut self) {
         let nq = self.nq();
         self.step(&vec![0.0; nq - 3]);
@@ -377,14 +379,6 @@ impl World {
         qpos[1] = self.root_ref[1];
         self.reset_snapshot = self.sets.clone();
         self.reset_to(&qpos, &vec![0.0; nq]);
-        self.sets
-            .last_constraint_force
-            .iter_mut()
-            .for_each(|f| *f = 0.0);
-        self.sets
-            .last_action_force
-            .iter_mut()
-            .for_each(|f| *f = 0.0);
         self.reset_snapshot = self.sets.clone();
         self.compute_invweights();
     }
@@ -451,6 +445,7 @@ impl World {
     /// Restores the reset pose, then sets `qpos`/`qvel` (MuJoCo layout, absolute values).
     pub fn reset_to(&mut self, qpos: &[f64], qvel: &[f64]) {
         self.sets = self.reset_snapshot.clone();
+        self.mass_fresh = false;
         self.pipeline = PhysicsPipeline::new();
         self.ccd = CCDSolver::new();
         self.ground_contacts = 0;
@@ -496,25 +491,36 @@ impl World {
     /// advances one physics step. `action` is already clamped to the ctrl range by the caller.
     pub fn step(&mut self, action: &[f64]) {
         let n = self.nq();
-        let mut applied = [0.0f64; MAX_DOFS];
-        let mut v_before = [0.0f32; MAX_DOFS];
-        if let Some(mb) = self.multibody() {
-            let v = mb.generalized_velocity();
-            for (k, &a) in action.iter().enumerate().take(self.gear.len()) {
-                applied[3 + k] =
-                    self.gear[k] * a * self.joint_sign[k] - self.damping[k] * v[3 + k] as f64;
-            }
-            for (dst, src) in v_before.iter_mut().zip(v.iter()) {
-                *dst = *src;
-            }
+        let mut v_before = [0.0f64; MAX_DOFS];
+        let Some(mb) = multibody_mut(&mut self.sets.multibody_joints, self.body_handles[0]) else {
+            return;
+        };
+        if mb.ndofs() != n {
+            return;
         }
-        let limit_torque = self.solve_constraints(&applied[..n]);
-        let Sets {
-            bodies,
-            last_constraint_force,
-            last_action_force,
-            ..
-        } = &mut self.sets;
+        if !self.mass_fresh {
+            // M at this pose (the end of the last step computed it unless a reset moved
+            // the robot since); also refreshes the body Jacobians.
+            mb.dof_inverse_inertia(&self.sets.bodies);
+        }
+        for (dst, src) in v_before.iter_mut().zip(mb.generalized_velocity().iter()) {
+            *dst = *src as f64;
+        }
+        let mut applied = [0.0f64; MAX_DOFS];
+        let mut free = [0.0f64; MAX_DOFS];
+        self.free_force(action, &mut applied, &mut free);
+        let mut a0 = [0.0f64; MAX_DOFS];
+        self.solve_mass(&free, &mut a0);
+        let limit_torque = self.solve_constraints(&a0, &v_before);
+        // The acceleration this step should have: free plus constraint forces.
+        let mut total = free;
+        for (t, c) in total[..n].iter_mut().zip(&self.constraint_force[..n]) {
+            *t += c;
+        }
+        let mut acc = [0.0f64; MAX_DOFS];
+        self.solve_mass(&total, &mut acc);
+
+        let bodies = &mut self.sets.bodies;
         for h in &self.body_handles {
             if let Some(b) = bodies.get_mut(*h) {
                 b.reset_torques(false);
@@ -536,8 +542,6 @@ impl World {
                 b.add_force_at_point(v2(*force), v2(*point), false);
             }
         }
-        last_constraint_force.copy_from_slice(&self.constraint_force[..n]);
-        last_action_force.copy_from_slice(&applied[..n]);
         self.pipeline.step(
             self.gravity,
             &self.params,
@@ -553,32 +557,188 @@ impl World {
             &(),
             &(),
         );
-        self.trapezoid_correction(&v_before[..n]);
+        self.correct_integration(&v_before[..n], &acc[..n]);
+        self.heun_correction(action, &acc);
     }
 
-    /// rapier moves positions with the end-of-step velocity (`q += dt·v₊`); MuJoCo's RK4 is
-    /// exact for constant accelerations. Moving back by `dt/2·(v₊ − v₋)` makes the position
-    /// update trapezoidal, `q += dt·(v₋ + v₊)/2`, which removes the O(dt) drift in free flight.
-    fn trapezoid_correction(&mut self, v_before: &[f32]) {
+    /// Makes the velocity update second order (Heun's method), as MuJoCo's RK4 is for the
+    /// Hopper's smooth free dynamics: the first-order update misses `dt/2·(a₊ − a₋)` per
+    /// step — damping, velocity-product forces and the changing pose — which adds up to
+    /// 5e-4 rad/s per control step on the Hopper's foot. `a₊` is the acceleration at the end
+    /// of the step with the same action and constraint forces; its mass matrix is the one
+    /// the next step starts from.
+    fn heun_correction(&mut self, action: &[f64], acc_start: &[f64; MAX_DOFS]) {
+        let n = self.nq();
+        let Some(mb) = multibody_mut(&mut self.sets.multibody_joints, self.body_handles[0]) else {
+            return;
+        };
+        // Forward kinematics and M at the new pose.
+        mb.dof_inverse_inertia(&self.sets.bodies);
+        mb.update_rigid_bodies(&mut self.sets.bodies, false);
+        self.mass_fresh = true;
+        let mut applied = [0.0f64; MAX_DOFS];
+        let mut total = [0.0f64; MAX_DOFS];
+        self.free_force(action, &mut applied, &mut total);
+        for (t, c) in total[..n].iter_mut().zip(&self.constraint_force[..n]) {
+            *t += c;
+        }
+        let mut acc_end = [0.0f64; MAX_DOFS];
+        self.solve_mass(&total, &mut acc_end);
+        let mut dv = [0.0f64; MAX_DOFS];
+        for i in 0..n {
+            dv[i] = 0.5 * PHYSICS_DT * (acc_end[i] - acc_start[i]);
+        }
+        // An active limit holds its rate at the one its own RK4 gave (see
+        // `solve_constraints`): its force takes up the change along its row, in the metric of
+        // M (a few Gauss–Seidel sweeps when limits couple).
+        for _ in 0..4 {
+            for row in &self.rows {
+                if row.force > 0.0 && matches!(row.kind, RowKind::Limit { .. }) {
+                    let along: f64 = (0..n).map(|d| row.jac[d] * dv[d]).sum::<f64>() / row.a_ii;
+                    for (x, m) in dv[..n].iter_mut().zip(&row.minv_jt[..n]) {
+                        *x -= m * along;
+                    }
+                }
+            }
+        }
+        let Some(mb) = multibody_mut(&mut self.sets.multibody_joints, self.body_handles[0]) else {
+            return;
+        };
+        let mut v = mb.generalized_velocity_mut();
+        for i in 0..n {
+            v[i] += dv[i] as f32;
+        }
+    }
+
+    /// Replaces rapier's integration of this step by MuJoCo's exact-acceleration one while
+    /// keeping the impulses of rapier's self-collisions: `v₊ = v_rapier + dt·(a − a_rapier)`,
+    /// and the trapezoidal position update `q₊ = q₋ + dt·(v₋ + v₊)/2` (rapier moves with
+    /// `dt·v_rapier`; MuJoCo's RK4 is exact for constant accelerations, which removes the
+    /// O(dt) drift in free flight).
+    fn correct_integration(&mut self, v_before: &[f64], acc: &[f64]) {
         let Some(mb) = multibody_mut(&mut self.sets.multibody_joints, self.body_handles[0]) else {
             return;
         };
         let n = mb.ndofs();
-        if v_before.len() != n {
+        if v_before.len() != n || acc.len() != n {
             return;
         }
-        let h = -0.5 * PHYSICS_DT as f32;
-        let mut disp = [0.0f32; MAX_DOFS];
-        for ((d, a), b) in disp
-            .iter_mut()
-            .zip(mb.generalized_velocity().iter())
-            .zip(v_before)
-        {
-            *d = h * (a - b);
+        let dt = PHYSICS_DT;
+        let mut v_rapier = [0.0f64; MAX_DOFS];
+        let mut v_new = [0.0f64; MAX_DOFS];
+        for i in 0..n {
+            v_rapier[i] = mb.generalized_velocity()[i] as f64;
+            let a_rapier = mb.generalized_acceleration()[i] as f64;
+            v_new[i] = v_rapier[i] + dt * (acc[i] - a_rapier);
         }
+        let mut disp = [0.0f32; MAX_DOFS];
+        for i in 0..n {
+            disp[i] = (0.5 * dt * (v_before[i] + v_new[i]) - dt * v_rapier[i] + self.limit_disp[i])
+                as f32;
+        }
+        let mut v = mb.generalized_velocity_mut();
+        for i in 0..n {
+            v[i] = v_new[i] as f32;
+        }
+        // The poses follow in `heun_correction`.
         mb.apply_displacements(&disp[..n]);
-        mb.forward_kinematics(&self.sets.bodies, false);
-        mb.update_rigid_bodies(&mut self.sets.bodies, false);
+    }
+
+    /// `x = M⁻¹ rhs`, with rapier's factorisation of the multibody's mass matrix (zero if it
+    /// is singular or missing).
+    fn solve_mass(&mut self, rhs: &[f64; MAX_DOFS], x: &mut [f64; MAX_DOFS]) {
+        let n = self.nq();
+        *x = [0.0; MAX_DOFS];
+        let Some(mb) = multibody(&self.sets.multibody_joints, self.body_handles[0]) else {
+            return;
+        };
+        let lu = mb.inv_augmented_mass();
+        if lu.lu_internal().ncols() != n {
+            return;
+        }
+        let scratch = &mut self.solve_scratch;
+        if scratch.len() != n {
+            *scratch = DVector::zeros(n);
+        }
+        for (s, r) in scratch.iter_mut().zip(rhs) {
+            *s = *r as f32;
+        }
+        if lu.solve_mut(scratch) {
+            for (xi, s) in x.iter_mut().zip(scratch.iter()) {
+                *xi = *s as f64;
+            }
+        }
+    }
+
+    /// The generalized force `Q − c(q, q̇)` without constraints: the applied hinge forces,
+    /// the joint springs and gravity, minus the velocity-product forces, at the current
+    /// state. `c = Σᵢ Jᵢᵀ mᵢ bᵢ`, where `bᵢ = J̇ᵢ q̇` is the acceleration body `i`'s centre
+    /// of mass `cᵢ` would have with `q̈ = 0`; in the plane it has no angular part, and down
+    /// the tree (child `i` of `p` hinged at `aᵢ`, angular velocities `ω`)
+    /// `bᵢ = b_p − ω_p²·(aᵢ − c_p) − ωᵢ²·(cᵢ − aᵢ)`, the root's `b₀ = −ω₀²·(c₀ − o₀)` about
+    /// its frame origin — the terms rapier's own recursion has, taken explicitly.
+    ///
+    /// `applied` receives the hinge forces alone, `gear × action − damping × q̇`.
+    fn free_force(&self, action: &[f64], applied: &mut [f64; MAX_DOFS], out: &mut [f64; MAX_DOFS]) {
+        let n = self.nq();
+        *applied = [0.0; MAX_DOFS];
+        *out = [0.0; MAX_DOFS];
+        let Some(mb) = self.multibody() else { return };
+        let v = mb.generalized_velocity();
+        for (k, &a) in action.iter().enumerate().take(self.gear.len()) {
+            applied[3 + k] =
+                self.gear[k] * a * self.joint_sign[k] - self.damping[k] * v[3 + k] as f64;
+        }
+        *out = *applied;
+        for (k, &stiffness) in self.stiffness.iter().enumerate() {
+            out[3 + k] -= stiffness * self.hinge_angle(k);
+        }
+        let g = [self.gravity.x as f64, self.gravity.y as f64];
+        // Per link (parents come first): centre of mass, angular velocity, bias acceleration.
+        let mut com = [[0.0f64; 2]; MAX_DOFS];
+        let mut omega = [0.0f64; MAX_DOFS];
+        let mut bias = [[0.0f64; 2]; MAX_DOFS];
+        for link in mb.links() {
+            let i = link.link_id();
+            let Some(rb) = self.sets.bodies.get(link.rigid_body_handle()) else {
+                continue;
+            };
+            if i >= MAX_DOFS {
+                return;
+            }
+            let pose = link.local_to_world();
+            let c = *pose * rb.mass_properties().local_mprops.local_com;
+            let origin = pose.translation;
+            com[i] = [c.x as f64, c.y as f64];
+            let j = mb.body_jacobian(i);
+            omega[i] = (0..n).map(|d| j[(2, d)] as f64 * v[d] as f64).sum();
+            let w2 = omega[i] * omega[i];
+            // The frame origin is the hinge (local anchor 2 is zero, see `World::new`).
+            let hinge = [origin.x as f64, origin.y as f64];
+            bias[i] = match link.parent_id() {
+                Some(p) => {
+                    let wp2 = omega[p] * omega[p];
+                    [
+                        bias[p][0] - wp2 * (hinge[0] - com[p][0]) - w2 * (com[i][0] - hinge[0]),
+                        bias[p][1] - wp2 * (hinge[1] - com[p][1]) - w2 * (com[i][1] - hinge[1]),
+                    ]
+                }
+                None => [-w2 * (com[i][0] - hinge[0]), -w2 * (com[i][1] - hinge[1])],
+            };
+            let m = rb.mass() as f64;
+            let f = [m * (g[0] - bias[i][0]), m * (g[1] - bias[i][1])];
+            for (d, o) in out[..n].iter_mut().enumerate() {
+                *o += j[(0, d)] as f64 * f[0] + j[(1, d)] as f64 * f[1];
+            }
+        }
+    }
+
+    /// Hinge `k`'s angle in rapier's convention.
+    fn hinge_angle(&self, k: usize) -> f64 {
+        self.multibody()
+            .and_then(|mb| mb.link(self.link_ids[k + 1]))
+            .map(|l| l.joint().coords()[2] as f64)
+            .unwrap_or(0.0)
     }
 
     /// The soft ground contacts and joint limits of this substep (see the module doc and
@@ -590,11 +750,16 @@ impl World {
     ///
     /// Returns the limit torques per DOF; leaves the contact forces in `self.point_forces`
     /// and all constraint forces, as generalized forces, in `self.constraint_force`.
-    fn solve_constraints(&mut self, applied: &[f64]) -> [f64; MAX_DOFS] {
+    fn solve_constraints(
+        &mut self,
+        a0: &[f64; MAX_DOFS],
+        vel: &[f64; MAX_DOFS],
+    ) -> [f64; MAX_DOFS] {
         let n = self.nq();
         let dt = PHYSICS_DT;
         let mut limit_torque = [0.0f64; MAX_DOFS];
         self.point_forces.clear();
+        self.limit_disp = [0.0; MAX_DOFS];
         self.constraint_force = [0.0; MAX_DOFS];
         self.rows.clear();
         let Some(mb) = multibody(&self.sets.multibody_joints, self.body_handles[0]) else {
@@ -618,23 +783,6 @@ impl World {
                 *xi = if ok { *s as f64 } else { 0.0 };
             }
         };
-        let acc = mb.generalized_acceleration();
-        let mut vel = [0.0f64; MAX_DOFS];
-        for (v, s) in vel.iter_mut().zip(mb.generalized_velocity().iter()) {
-            *v = *s as f64;
-        }
-        // a₀ now = last acceleration − effect of the last constraint forces + effect of the
-        // change in applied forces since then.
-        let mut delta = [0.0f64; MAX_DOFS];
-        for i in 0..n {
-            delta[i] =
-                applied[i] - self.sets.last_action_force[i] - self.sets.last_constraint_force[i];
-        }
-        let mut a0 = [0.0f64; MAX_DOFS];
-        solve(&delta, &mut a0);
-        for i in 0..n {
-            a0[i] += acc[i] as f64;
-        }
 
         // Ground contacts.
         let mut ground_contacts = 0;
@@ -738,8 +886,8 @@ impl World {
         // for contacts the reference acceleration and A_ii + R.
         for row in self.rows.iter_mut() {
             row.a_ii = dot(&row.jac, &row.minv_jt).max(1e-12);
-            row.j_a0 = dot(&row.jac, &a0);
-            row.u = dot(&row.jac, &vel);
+            row.j_a0 = dot(&row.jac, a0);
+            row.u = dot(&row.jac, vel);
             row.aref = row.soft.reference(row.r, row.u, dt);
             row.a_plus_r = row.a_ii + row.soft.regulariser(row.r, row.weight);
         }
@@ -751,9 +899,9 @@ impl World {
                 let new = match &row.kind {
                     RowKind::Edge { .. } => ((row.aref - a_other) / row.a_plus_r).max(0.0),
                     RowKind::Limit { .. } => {
-                        let u1 = row
+                        let (u1, _) = row
                             .soft
-                            .rk4_rate(row.r, row.u, a_other, row.a_ii, row.weight, dt);
+                            .rk4_step(row.r, row.u, a_other, row.a_ii, row.weight, dt);
                         (((u1 - row.u) / dt - a_other) / row.a_ii).max(0.0)
                     }
                 };
@@ -764,6 +912,20 @@ impl World {
                     }
                 }
                 row.force = new;
+            }
+        }
+
+        // Limits: the distance RK4 reaches, where the trapezoidal update would leave it.
+        for row in &self.rows {
+            if let RowKind::Limit { .. } = row.kind {
+                let a_other = row.j_a0 + dot(&row.jac, &extra) - row.a_ii * row.force;
+                let (u1, r1) = row
+                    .soft
+                    .rk4_step(row.r, row.u, a_other, row.a_ii, row.weight, dt);
+                let dr = r1 - (row.r + 0.5 * dt * (row.u + u1));
+                for (d, m) in self.limit_disp[..n].iter_mut().zip(&row.minv_jt[..n]) {
+                    *d += m * dr / row.a_ii;
+                }
             }
         }
 

@@ -107,9 +107,11 @@ fn sine_rollout_matches_mujoco_until_contact_and_terminates_with_it() {
     for (t, row) in rows.iter().enumerate().take(contact_ref) {
         let dq = max_abs_diff(&row.qpos, &reference.qpos[t]);
         let dv = max_abs_diff(&row.qvel, &reference.qvel[t]);
-        assert!(dq < 1e-3, "step {t}: qpos differs by {dq}");
-        // Velocities: MuJoCo's own Euler integrator differs from its RK4 by 2.5e-2 here.
-        assert!(dv < 5e-3, "step {t}: qvel differs by {dv}");
+        // The bar is 1e-3 for the whole state; measured: 2.1e-6 and 2.6e-5. Held
+        // at 1e-4: rapier's own integration (3.1e-3), a first-order update with exact
+        // accelerations (3.2e-3) and Heun's without the limits' RK4 distance (9.4e-4) fail it.
+        assert!(dq < 1e-4, "step {t}: qpos differs by {dq}");
+        assert!(dv < 1e-4, "step {t}: qvel differs by {dv}");
     }
     let term_ref = first(reference.terminated.iter().copied()).expect("terminates");
     let term_ours = first(rows.iter().map(|r| r.terminated)).expect("terminates");
@@ -137,7 +139,9 @@ fn passive_drop_lands_on_the_foot_stands_and_topples_in_time() {
     // Free fall until contact matches closely.
     for (t, row) in rows.iter().enumerate().take(contact_ref) {
         let dq = max_abs_diff(&row.qpos, &reference.qpos[t]);
+        let dv = max_abs_diff(&row.qvel, &reference.qvel[t]);
         assert!(dq < 1e-4, "step {t}: qpos differs by {dq}");
+        assert!(dv < 1e-4, "step {t}: qvel differs by {dv}");
     }
     // Lands on the foot: only the foot's two end spheres touch, and it stands (torso high,
     // nearly upright) for the next 50 steps.
