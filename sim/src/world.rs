@@ -35,6 +35,7 @@
 use crate::ground::GroundDesc;
 use crate::robot::RobotDesc;
 use crate::soft::SoftConstraint;
+use rapier2d::na;
 use rapier2d::prelude::*;
 
 /// Physics time step in seconds (Hopper-v5's `opt.timestep`).
@@ -165,11 +166,38 @@ pub struct World {
     /// Generalized displacement that moves each active limit to the distance MuJoCo's RK4
     /// reaches this step, beyond the trapezoidal update.
     limit_disp: [f64; MAX_DOFS],
-    solve_scratch: DVector,
+    /// The joint-space mass matrix at the current pose, factorised (see
+    /// [`World::factor_mass`]); `None` if it is not positive definite.
+    mass: Option<na::Cholesky<f64, na::Dyn>>,
+    /// Right-hand side and solution of the solves with `mass`.
+    mass_scratch: na::DVector<f64>,
     /// MuJoCo's `dof_invweight0`: diagonal of `M⁻¹` at the reset pose, per DOF.
     dof_invweight0: Vec<f64>,
     /// MuJoCo's translational `body_invweight0` per body, at the reset pose.
     body_invweight0: Vec<f64>,
+}
+
+/// `x = M⁻¹ rhs` for the first `n` entries, with `mass` the Cholesky factor of `M` (zero
+/// without one).
+fn solve_with(
+    mass: Option<&na::Cholesky<f64, na::Dyn>>,
+    n: usize,
+    scratch: &mut na::DVector<f64>,
+    rhs: &[f64; MAX_DOFS],
+    x: &mut [f64; MAX_DOFS],
+) {
+    *x = [0.0; MAX_DOFS];
+    let Some(chol) = mass else { return };
+    if scratch.len() != n {
+        *scratch = na::DVector::zeros(n);
+    }
+    for (s, r) in scratch.iter_mut().zip(rhs) {
+        *s = *r;
+    }
+    chol.solve_mut(scratch);
+    for (xi, s) in x.iter_mut().zip(scratch.iter()) {
+        *xi = *s;
+    }
 }
 
 /// The multibody whose root is `root`.
@@ -360,7 +388,8 @@ impl World {
             point_forces: Vec::new(),
             constraint_force: [0.0; MAX_DOFS],
             limit_disp: [0.0; MAX_DOFS],
-            solve_scratch: DVector::zeros(0),
+            mass: None,
+            mass_scratch: na::DVector::zeros(0),
             dof_invweight0: vec![0.0; ndofs],
             body_invweight0: vec![0.0; ndofs - 2],
         };
@@ -389,33 +418,26 @@ impl World {
     /// regularisers scale with them.
     fn compute_invweights(&mut self) {
         let n = self.nq();
-        let Some(mb) = self.multibody() else { return };
-        let lu = mb.inv_augmented_mass();
-        if lu.lu_internal().ncols() != n {
-            return;
-        }
-        let solve = |rhs: &[f64]| -> Vec<f64> {
-            let mut v = DVector::from_iterator(n, rhs.iter().map(|&x| x as f32));
-            if lu.solve_mut(&mut v) {
-                v.iter().map(|&x| x as f64).collect()
-            } else {
-                vec![0.0; n]
-            }
-        };
+        self.factor_mass();
         let mut dof = vec![0.0; n];
+        let (mut e, mut x) = ([0.0; MAX_DOFS], [0.0; MAX_DOFS]);
         for (i, w) in dof.iter_mut().enumerate() {
-            let mut e = vec![0.0; n];
+            e = [0.0; MAX_DOFS];
             e[i] = 1.0;
-            *w = solve(&e)[i];
+            self.solve_mass(&e, &mut x);
+            *w = x[i];
         }
         let mut body = vec![0.0; self.body_handles.len()];
         for (b, w) in body.iter_mut().enumerate() {
-            let j = mb.body_jacobian(self.link_ids[b]);
             let mut sum = 0.0;
             for axis in 0..2 {
-                let row: Vec<f64> = (0..n).map(|d| j[(axis, d)] as f64).collect();
-                let x = solve(&row);
-                sum += row.iter().zip(&x).map(|(a, b)| a * b).sum::<f64>();
+                let Some(mb) = self.multibody() else { return };
+                let j = mb.body_jacobian(self.link_ids[b]);
+                for (d, ed) in e[..n].iter_mut().enumerate() {
+                    *ed = j[(axis, d)] as f64;
+                }
+                self.solve_mass(&e, &mut x);
+                sum += e[..n].iter().zip(&x[..n]).map(|(a, b)| a * b).sum::<f64>();
             }
             *w = sum / 3.0;
         }
@@ -498,13 +520,14 @@ impl World {
         if mb.ndofs() != n {
             return;
         }
-        if !self.mass_fresh {
-            // M at this pose (the end of the last step computed it unless a reset moved
-            // the robot since); also refreshes the body Jacobians.
-            mb.dof_inverse_inertia(&self.sets.bodies);
-        }
         for (dst, src) in v_before.iter_mut().zip(mb.generalized_velocity().iter()) {
             *dst = *src as f64;
+        }
+        if !self.mass_fresh {
+            // The end of the last step factorised M at this pose, unless the world is new
+            // or a reset moved the robot since.
+            mb.forward_kinematics(&self.sets.bodies, false);
+            self.factor_mass();
         }
         let mut applied = [0.0f64; MAX_DOFS];
         let mut free = [0.0f64; MAX_DOFS];
@@ -572,10 +595,9 @@ impl World {
         let Some(mb) = multibody_mut(&mut self.sets.multibody_joints, self.body_handles[0]) else {
             return;
         };
-        // Forward kinematics and M at the new pose.
-        mb.dof_inverse_inertia(&self.sets.bodies);
+        mb.forward_kinematics(&self.sets.bodies, false);
         mb.update_rigid_bodies(&mut self.sets.bodies, false);
-        self.mass_fresh = true;
+        self.factor_mass();
         let mut applied = [0.0f64; MAX_DOFS];
         let mut total = [0.0f64; MAX_DOFS];
         self.free_force(action, &mut applied, &mut total);
@@ -644,30 +666,54 @@ impl World {
         mb.apply_displacements(&disp[..n]);
     }
 
-    /// `x = M⁻¹ rhs`, with rapier's factorisation of the multibody's mass matrix (zero if it
-    /// is singular or missing).
+    /// `x = M⁻¹ rhs` with the factorisation of [`World::factor_mass`] (zero without one).
     fn solve_mass(&mut self, rhs: &[f64; MAX_DOFS], x: &mut [f64; MAX_DOFS]) {
         let n = self.nq();
-        *x = [0.0; MAX_DOFS];
-        let Some(mb) = multibody(&self.sets.multibody_joints, self.body_handles[0]) else {
+        solve_with(self.mass.as_ref(), n, &mut self.mass_scratch, rhs, x);
+    }
+
+    /// Assembles and factorises the joint-space mass matrix at the current pose from the
+    /// multibody's body Jacobians (forward kinematics must be current):
+    /// `M = Σᵢ Jᵢᵀ diag(mᵢ, mᵢ, Iᵢ) Jᵢ + diag(armature)`, the matrix rapier's own
+    /// assembly makes, without its semi-implicit velocity terms, in f64.
+    fn factor_mass(&mut self) {
+        let n = self.nq();
+        self.mass = None;
+        let Some(mb) = self.multibody() else { return };
+        if mb.ndofs() != n {
             return;
-        };
-        let lu = mb.inv_augmented_mass();
-        if lu.lu_internal().ncols() != n {
-            return;
         }
-        let scratch = &mut self.solve_scratch;
-        if scratch.len() != n {
-            *scratch = DVector::zeros(n);
-        }
-        for (s, r) in scratch.iter_mut().zip(rhs) {
-            *s = *r as f32;
-        }
-        if lu.solve_mut(scratch) {
-            for (xi, s) in x.iter_mut().zip(scratch.iter()) {
-                *xi = *s as f64;
+        let mut m = na::DMatrix::<f64>::zeros(n, n);
+        for link in mb.links() {
+            let Some(rb) = self.sets.bodies.get(link.rigid_body_handle()) else {
+                continue;
+            };
+            let j = mb.body_jacobian(link.link_id());
+            if j.ncols() != n || j.nrows() != 3 {
+                return;
+            }
+            let weights = [
+                rb.mass() as f64,
+                rb.mass() as f64,
+                rb.mass_properties().local_mprops.principal_inertia() as f64,
+            ];
+            for r in 0..n {
+                for c in 0..=r {
+                    let v: f64 = (0..3)
+                        .map(|a| weights[a] * j[(a, r)] as f64 * j[(a, c)] as f64)
+                        .sum();
+                    m[(r, c)] += v;
+                    if r != c {
+                        m[(c, r)] += v;
+                    }
+                }
             }
         }
+        for (d, a) in mb.armature().iter().enumerate().take(n) {
+            m[(d, d)] += *a as f64;
+        }
+        self.mass = m.cholesky();
+        self.mass_fresh = true;
     }
 
     /// The generalized force `Q − c(q, q̇)` without constraints: the applied hinge forces,
@@ -765,23 +811,12 @@ impl World {
         let Some(mb) = multibody(&self.sets.multibody_joints, self.body_handles[0]) else {
             return limit_torque;
         };
-        let lu = mb.inv_augmented_mass();
-        if mb.ndofs() != n || lu.lu_internal().ncols() != n {
+        if mb.ndofs() != n {
             return limit_torque;
         }
-        let scratch = &mut self.solve_scratch;
-        if scratch.len() != n {
-            *scratch = DVector::zeros(n);
-        }
-        // x = M⁻¹ rhs (rapier's factorisation of the multibody's mass matrix).
+        let (mass, scratch) = (self.mass.as_ref(), &mut self.mass_scratch);
         let mut solve = |rhs: &[f64; MAX_DOFS], x: &mut [f64; MAX_DOFS]| {
-            for (s, r) in scratch.iter_mut().zip(rhs) {
-                *s = *r as f32;
-            }
-            let ok = lu.solve_mut(scratch);
-            for (xi, s) in x.iter_mut().zip(scratch.iter()) {
-                *xi = if ok { *s as f64 } else { 0.0 };
-            }
+            solve_with(mass, n, scratch, rhs, x);
         };
 
         // Ground contacts.
