@@ -546,11 +546,15 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
     // 4 nodes, k = 2H = 128, n = H = 64), as anchors.md's "at the model's shape".
     let model_shape = sgemm_shape(128, 128, 64, cores);
     let mut out = serde_json::Map::new();
-    for (key, method, compact) in [
-        ("mlp", Method::Mlp, false),
-        ("gnn_paper", Method::GnnEmbedding, false),
-        ("gnn_compact", Method::GnnEmbedding, true),
+    // Each model's own largest product in its update, on a minibatch chunk of 32 samples
+    // (`Ppo::minibatch`): the MLP's 64 × 64 hidden layer; a GNN round's update on 32 × 4
+    // node rows, `[h ; mean] (2H) → H`.
+    for (key, method, compact, shape) in [
+        ("mlp", Method::Mlp, false, (32, 64, 64)),
+        ("gnn_paper", Method::GnnEmbedding, false, (128, 128, 64)),
+        ("gnn_compact", Method::GnnEmbedding, true, (128, 64, 32)),
     ] {
+        let own_shape = sgemm_shape(shape.0, shape.1, shape.2, cores);
         let (mut ones, mut alls) = (Vec::new(), Vec::new());
         for _ in 0..a.repeats.max(1) {
             ones.push(train_config(method, compact, a.iterations, 1)?);
@@ -589,16 +593,26 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
                 "update_fraction_of_sgemm_at_model_shape".into(),
                 json!(all["update_gflops"].as_f64().unwrap_or(0.0) / model_shape),
             );
+            o.insert("sgemm_gflops_at_own_shape".into(), json!(own_shape));
+            o.insert("sgemm_own_shape".into(), json!([shape.0, shape.1, shape.2]));
+            o.insert(
+                "update_fraction_of_sgemm_at_own_shape".into(),
+                json!(all["update_gflops"].as_f64().unwrap_or(0.0) / own_shape),
+            );
             o.insert("runs_env_steps_per_s".into(), json!(runs_all));
             o.insert("runs_env_steps_per_s_1thread".into(), json!(runs_one));
         }
         if !a.json {
             eprintln!(
-                "{key:<12} {:>8.0} env-steps/s on {cores} threads ({:.0} on 1), update {:.1} GFLOP/s ({:.0} % of sgemm peak)",
+                "{key:<12} {:>8.0} env-steps/s on {cores} threads ({:.0} on 1), update {:.1} GFLOP/s ({:.0} % of sgemm peak, {:.0} % of sgemm at its own {}×{}×{})",
                 all["env_steps_per_s"].as_f64().unwrap_or(0.0),
                 one["env_steps_per_s"].as_f64().unwrap_or(0.0),
                 all["update_gflops"].as_f64().unwrap_or(0.0),
-                100.0 * all["update_gflops"].as_f64().unwrap_or(0.0) / peak_all
+                100.0 * all["update_gflops"].as_f64().unwrap_or(0.0) / peak_all,
+                100.0 * all["update_gflops"].as_f64().unwrap_or(0.0) / own_shape,
+                shape.0,
+                shape.1,
+                shape.2
             );
         }
         out.insert(key.into(), v);
