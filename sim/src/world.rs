@@ -342,9 +342,9 @@ impl World {
         }
         let params = IntegrationParameters {
             dt: PHYSICS_DT as f32,
-            // One solver pass per step: the soft constraints are solved here, rapier only
-            // integrates the multibody and resolves the rare self-collisions; extra substeps
-            // would recompute the multibody's mass matrix for nothing.
+            // One solver pass per step: the soft constraints and the integration are
+            // strider's, rapier only moves the multibody and resolves the rare
+            // self-collisions; extra substeps would recompute its mass matrix for nothing.
             num_solver_iterations: 1,
             ..IntegrationParameters::default()
         };
