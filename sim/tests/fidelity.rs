@@ -182,3 +182,52 @@ fn csv_has_the_reference_columns() {
     let text = std::fs::read_to_string(data("hopper_passive_drop.csv")).expect("reference");
     assert_eq!(ours_header, text.lines().next().expect("header"));
 }
+
+/// The free articulated dynamics at speed, against MuJoCo: hopper.xml with its joint limits
+/// and damping off (so only masses, armature, gravity and the velocity-product forces act),
+/// from a moving pose in mid-air, one control step (4 × 2 ms). The reference numbers are
+/// MuJoCo 4.1.0's (`mujoco` from PyPI, the same modified XML, RK4, `mj_step` × 4); its
+/// acceleration at the start, which strider's `free_force` reproduces to f32 precision, is
+/// `qacc = [-3.3536, -16.7214, 1.1004, 1.8640, 3.2045, -1.6820]`.
+#[test]
+fn free_dynamics_at_speed_match_mujoco() {
+    let text = std::fs::read_to_string(hopper_xml())
+        .expect("hopper.xml")
+        .replace("limited=\"true\"", "limited=\"false\"")
+        .replace("damping=\"1\"", "damping=\"0\"");
+    let robot = mjcf::import_str(&text, "hopper-free.xml", "hopper-free")
+        .expect("import")
+        .robot;
+    let mut world = strider_sim::world::World::new(&robot, &GroundDesc::mujoco_default());
+    world.reset_to(
+        &[0.0, 1.25, 0.1, -0.3, -0.5, 0.2],
+        &[0.5, -0.3, 2.0, -3.0, 4.0, 5.0],
+    );
+    for _ in 0..4 {
+        world.step(&[0.0, 0.0, 0.0]);
+    }
+    let s = world.state();
+    let qpos = [
+        0.0038907686248724482,
+        1.2470660995099319,
+        0.1160362688773471,
+        -0.323939838052931,
+        -0.46789917866941416,
+        0.23994636553075066,
+    ];
+    let qvel = [
+        0.47245400110714886,
+        -0.4333255009273785,
+        2.009199536528509,
+        -2.9848959367773196,
+        4.024989405581651,
+        4.986616258907036,
+    ];
+    let dq = max_abs_diff(&s.qpos, &qpos);
+    let dv = max_abs_diff(&s.qvel, &qvel);
+    eprintln!("free dynamics: max |Δqpos| {dq:.2e}, max |Δqvel| {dv:.2e}");
+    // Measured 1.2e-7 and 4.8e-7; rapier's own integration (before strider's, 3b1aa0e)
+    // missed by 6.8e-7 and 1.8e-4.
+    assert!(dq < 1e-6, "qpos differs by {dq}");
+    assert!(dv < 1e-5, "qvel differs by {dv}");
+}
