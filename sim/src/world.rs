@@ -30,7 +30,7 @@
 //! `dt·(a − a_rapier)`, made second order by Heun's end-of-step acceleration, and an active
 //! joint limit ends the step at the rate and distance of its own RK4 (MuJoCo's limit is
 //! stiff: its penetration within one substep is not linear). Measured against MuJoCo before
-//! the first contact: velocities within 3e-5, positions within 3e-6.
+//! the first contact: velocities within 3.2e-5, positions within 2.1e-6.
 
 use crate::ground::GroundDesc;
 use crate::robot::RobotDesc;
@@ -397,16 +397,13 @@ impl World {
         world
     }
 
-    /// Makes the reset snapshot hold the multibody's mass-matrix factorisation at the reset
-    /// pose, which [`World::compute_invweights`] reads: one zero-torque step, then the pose
-    /// and velocities are put back.
+    /// Makes the reset snapshot the robot at its reference pose, at rest, with its forward
+    /// kinematics done, and computes the constraint weights there.
     fn prime_reset_snapshot(&mut self) {
         let nq = self.nq();
-        self.step(&vec![0.0; nq - 3]);
         let mut qpos = vec![0.0; nq];
         qpos[0] = self.root_ref[0];
         qpos[1] = self.root_ref[1];
-        self.reset_snapshot = self.sets.clone();
         self.reset_to(&qpos, &vec![0.0; nq]);
         self.reset_snapshot = self.sets.clone();
         self.compute_invweights();
@@ -737,7 +734,10 @@ impl World {
         }
         *out = *applied;
         for (k, &stiffness) in self.stiffness.iter().enumerate() {
-            out[3 + k] -= stiffness * self.hinge_angle(k);
+            // Most joints have none: spare the hot path the link lookup.
+            if stiffness != 0.0 {
+                out[3 + k] -= stiffness * self.hinge_angle(k);
+            }
         }
         let g = [self.gravity.x as f64, self.gravity.y as f64];
         // Per link (parents come first): centre of mass, angular velocity, bias acceleration.

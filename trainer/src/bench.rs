@@ -554,7 +554,12 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
         ("gnn_paper", Method::GnnEmbedding, false, (128, 128, 64)),
         ("gnn_compact", Method::GnnEmbedding, true, (128, 64, 32)),
     ] {
-        let own_shape = sgemm_shape(shape.0, shape.1, shape.2, cores);
+        // The paper-size GNN's is the shape measured above: reuse it.
+        let own_shape = if shape == (128, 128, 64) {
+            model_shape
+        } else {
+            sgemm_shape(shape.0, shape.1, shape.2, cores)
+        };
         let (mut ones, mut alls) = (Vec::new(), Vec::new());
         for _ in 0..a.repeats.max(1) {
             ones.push(train_config(method, compact, a.iterations, 1)?);
