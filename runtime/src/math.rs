@@ -10,24 +10,44 @@
 /// as accurate there). About a third the cost of libm's `tanhf` on a Cortex-M4F, and the
 /// trainer's f32 forward uses the same function, so trained and deployed policies agree.
 #[inline]
-#[allow(clippy::excessive_precision)] // the published coefficients, as given
 pub fn tanh(x: f32) -> f32 {
-    const CLAMP: f32 = 7.998_811_7;
-    let x = x.clamp(-CLAMP, CLAMP);
+    let x = x.clamp(-TANH_CLAMP, TANH_CLAMP);
     let x2 = x * x;
-    let mut p = -2.760_768_5e-16f32;
-    p = p * x2 + 2.000_187_9e-13;
-    p = p * x2 - 8.604_671_5e-11;
-    p = p * x2 + 5.122_297e-8;
-    p = p * x2 + 1.485_722_4e-5;
-    p = p * x2 + 6.372_619_3e-4;
-    p = p * x2 + 4.893_524_6e-3;
-    let mut q = 1.198_258_4e-6f32;
-    q = q * x2 + 1.185_347_1e-4;
-    q = q * x2 + 2.268_434_6e-3;
-    q = q * x2 + 4.893_525_2e-3;
+    let mut p = TANH_P[0];
+    for &c in &TANH_P[1..] {
+        p = p * x2 + c;
+    }
+    let mut q = TANH_Q[0];
+    for &c in &TANH_Q[1..] {
+        q = q * x2 + c;
+    }
     x * p / q
 }
+
+/// Where [`tanh`] clamps its argument.
+#[allow(clippy::excessive_precision)] // the published coefficients, as given
+pub(crate) const TANH_CLAMP: f32 = 7.998_811_7;
+
+/// [`tanh`]'s numerator in `x²`, highest power first (times `x`).
+#[allow(clippy::excessive_precision)]
+pub(crate) const TANH_P: [f32; 7] = [
+    -2.760_768_5e-16,
+    2.000_187_9e-13,
+    -8.604_671_5e-11,
+    5.122_297e-8,
+    1.485_722_4e-5,
+    6.372_619_3e-4,
+    4.893_524_6e-3,
+];
+
+/// [`tanh`]'s denominator in `x²`, highest power first.
+#[allow(clippy::excessive_precision)]
+pub(crate) const TANH_Q: [f32; 4] = [
+    1.198_258_4e-6,
+    1.185_347_1e-4,
+    2.268_434_6e-3,
+    4.893_525_2e-3,
+];
 
 /// `out[i] = tanh(x[i])` (one loop, so the coefficients stay in registers).
 #[inline]

@@ -20,9 +20,7 @@
 //! caller's slices first); the property tests drive it with random valid blobs and inputs.
 #![allow(clippy::indexing_slicing)]
 
-use crate::blob::{
-    ModelKind, Policy, Role, Tensor, MAX_ACTIONS, MAX_HIDDEN, MAX_INPUT, MAX_LAYERS, MAX_OBS,
-};
+use crate::blob::{ModelKind, Policy, Role, Tensor, MAX_EMBED, MAX_HIDDEN, MAX_LAYERS, MAX_OBS};
 use crate::graph::{MAX_NODES, NODE_OBS_DIM};
 
 /// Activations of one forward pass. Large (tens of kB): keep it in a `static` or on a
@@ -30,9 +28,12 @@ use crate::graph::{MAX_NODES, NODE_OBS_DIM};
 #[derive(Clone)]
 pub struct Workspace {
     norm: [f32; MAX_OBS],
-    h: [[f32; MAX_HIDDEN]; MAX_NODES],
-    h_next: [[f32; MAX_HIDDEN]; MAX_NODES],
-    input: [f32; MAX_INPUT],
+    /// Node features: round `t` reads `h[(t − 1) % 2]` and writes `h[t % 2]`.
+    h: [[[f32; MAX_HIDDEN]; MAX_NODES]; 2],
+    /// The neighbour mean of the node being updated.
+    agg: [f32; MAX_HIDDEN],
+    /// Embedding rows, copied here only when the blob is not 4-byte aligned in memory.
+    emb: [[f32; MAX_EMBED]; 2],
     layer_a: [f32; MAX_HIDDEN],
     layer_b: [f32; MAX_HIDDEN],
 }
@@ -42,9 +43,9 @@ impl Workspace {
     pub const fn new() -> Self {
         Workspace {
             norm: [0.0; MAX_OBS],
-            h: [[0.0; MAX_HIDDEN]; MAX_NODES],
-            h_next: [[0.0; MAX_HIDDEN]; MAX_NODES],
-            input: [0.0; MAX_INPUT],
+            h: [[[0.0; MAX_HIDDEN]; MAX_NODES]; 2],
+            agg: [0.0; MAX_HIDDEN],
+            emb: [[0.0; MAX_EMBED]; 2],
             layer_a: [0.0; MAX_HIDDEN],
             layer_b: [0.0; MAX_HIDDEN],
         }
@@ -105,47 +106,122 @@ impl core::fmt::Display for ForwardError {
     }
 }
 
-/// `out = act(W x + b)`, W blocked by four outputs (see FORMAT.md). Sums in input order,
-/// starting from the bias.
+/// A dense layer's weight (blocked by four outputs, see FORMAT.md) and bias.
+#[derive(Clone, Copy)]
+struct Layer<'a> {
+    w: Tensor<'a>,
+    b: Tensor<'a>,
+}
+
+impl Layer<'static> {
+    const EMPTY: Layer<'static> = Layer {
+        w: Tensor::EMPTY,
+        b: Tensor::EMPTY,
+    };
+}
+
+/// `out[..rows] = act(W x + b)` for `x` the concatenation of `segs`: sums in input order,
+/// starting from the bias ([`crate::kernel::dense4`]).
 #[inline]
-fn dense(w: &Tensor<'_>, b: &Tensor<'_>, rows: usize, x: &[f32], out: &mut [f32], tanh: bool) {
-    let cols = x.len();
+fn dense(l: &Layer<'_>, rows: usize, segs: &[&[f32]], out: &mut [f32], tanh: bool) {
+    let out = &mut out[..rows];
+    let cols: usize = segs.iter().map(|s| s.len()).sum();
     let blocks = rows.div_ceil(4);
-    // Rows ≤ MAX_HIDDEN (validated at load), padded to whole blocks.
-    let mut acc = [0.0f32; MAX_HIDDEN];
-    let acc = &mut acc[..4 * blocks];
-    match b.as_f32s().and_then(|bf| bf.get(..rows)) {
-        Some(bf) => acc[..rows].copy_from_slice(bf),
-        None => {
-            for (r, a) in acc.iter_mut().enumerate().take(rows) {
-                *a = b.get(r);
+    let in_place = match (l.w.as_f32s(), l.b.as_f32s()) {
+        (Some(w), Some(b)) => match (w.get(..blocks * 4 * cols), b.get(..rows)) {
+            (Some(w), Some(b)) => crate::kernel::dense4(w, segs, b, out, tanh),
+            _ => false,
+        },
+        _ => false,
+    };
+    if !in_place {
+        // Unaligned blob: the same sums from the little-endian bytes.
+        let wb = l.w.bytes();
+        for block in 0..blocks {
+            let mut a = [0.0f32; 4];
+            for (r, a) in a.iter_mut().enumerate().take(rows - 4 * block) {
+                *a = l.b.get(4 * block + r);
             }
-        }
-    }
-    match w.as_f32s().and_then(|wf| wf.get(..blocks * cols * 4)) {
-        Some(wf) => crate::kernel::dense4(wf, x, acc),
-        None => {
-            // Unaligned blob: the same sums from the little-endian bytes.
-            let wb = w.bytes();
-            for (block, a) in acc.chunks_exact_mut(4).enumerate() {
-                let base = block * cols * 16;
-                if let Some(ws) = wb.get(base..base + cols * 16) {
-                    for (wj, &xj) in ws.chunks_exact(16).zip(x) {
-                        a[0] += f32::from_le_bytes([wj[0], wj[1], wj[2], wj[3]]) * xj;
-                        a[1] += f32::from_le_bytes([wj[4], wj[5], wj[6], wj[7]]) * xj;
-                        a[2] += f32::from_le_bytes([wj[8], wj[9], wj[10], wj[11]]) * xj;
-                        a[3] += f32::from_le_bytes([wj[12], wj[13], wj[14], wj[15]]) * xj;
-                    }
+            let base = block * cols * 16;
+            if let Some(ws) = wb.get(base..base + cols * 16) {
+                let x = segs.iter().flat_map(|s| s.iter());
+                for (wj, &xj) in ws.chunks_exact(16).zip(x) {
+                    a[0] += f32::from_le_bytes([wj[0], wj[1], wj[2], wj[3]]) * xj;
+                    a[1] += f32::from_le_bytes([wj[4], wj[5], wj[6], wj[7]]) * xj;
+                    a[2] += f32::from_le_bytes([wj[8], wj[9], wj[10], wj[11]]) * xj;
+                    a[3] += f32::from_le_bytes([wj[12], wj[13], wj[14], wj[15]]) * xj;
                 }
             }
+            for (o, &v) in out.iter_mut().skip(4 * block).zip(&a) {
+                *o = v;
+            }
+        }
+        if tanh {
+            out.iter_mut().for_each(|v| *v = crate::math::tanh(*v));
         }
     }
-    let (out, acc) = (&mut out[..rows], &acc[..rows]);
-    if tanh {
-        crate::math::tanh_into(acc, out);
-    } else {
-        out.copy_from_slice(acc);
+}
+
+/// `h_N(i)`: the mean of node `i`'s neighbours' features (`h[j][..d]`, summed from zero in
+/// edge-list order; a division by one is exact, so it is skipped).
+fn aggregate(
+    h: &[[f32; MAX_HIDDEN]; MAX_NODES],
+    d: usize,
+    i: usize,
+    edges: &[u8],
+    agg: &mut [f32],
+) {
+    let agg = &mut agg[..d];
+    let mut nb = [0usize; MAX_NODES];
+    let mut count = 0usize;
+    for e in edges.chunks_exact(2) {
+        let j = if e[0] as usize == i {
+            e[1]
+        } else if e[1] as usize == i {
+            e[0]
+        } else {
+            continue;
+        } as usize;
+        if count < MAX_NODES {
+            nb[count] = j;
+            count += 1;
+        }
     }
+    match count {
+        0 => agg.fill(0.0),
+        1 => {
+            for (g, &a) in agg.iter_mut().zip(&h[nb[0]][..d]) {
+                *g = 0.0 + a;
+            }
+        }
+        2 => {
+            for ((g, &a), &b) in agg.iter_mut().zip(&h[nb[0]][..d]).zip(&h[nb[1]][..d]) {
+                *g = ((0.0 + a) + b) / 2.0;
+            }
+        }
+        _ => {
+            let c = count as f32;
+            for (k, g) in agg.iter_mut().enumerate() {
+                let mut s = 0.0f32;
+                for &j in &nb[..count] {
+                    s += h[j][k];
+                }
+                *g = s / c;
+            }
+        }
+    }
+}
+
+/// Row `row` of an embedding table, in place when the blob is aligned, else copied to `buf`.
+fn embedding<'t>(e: Tensor<'t>, row: u16, dim: u16, buf: &'t mut [f32; MAX_EMBED]) -> &'t [f32] {
+    let (start, dim) = (row as usize * dim as usize, dim as usize);
+    if let Some(r) = e.as_f32s().and_then(|f| f.get(start..start + dim)) {
+        return r;
+    }
+    for (k, o) in buf[..dim].iter_mut().enumerate() {
+        *o = e.get(start + k);
+    }
+    &buf[..dim]
 }
 
 /// Multiply-accumulates of one forward pass of `policy` (weights × inputs actually used).
@@ -235,21 +311,34 @@ pub fn forward(
     // Normalise.
     let (mean, var) = (t(Role::ObsMean), t(Role::ObsVar));
     for (i, n) in ws.norm[..od].iter_mut().enumerate() {
-        let z = (obs[i] - mean.get(i)) / libm::sqrtf(var.get(i) + m.obs_eps);
+        let z = (obs[i] - mean.get(i)) / crate::kernel::sqrt(var.get(i) + m.obs_eps);
         *n = z.clamp(-m.obs_clip, m.obs_clip);
     }
-    let emb = |role: Role, row: u16, dim: u16, out: &mut [f32]| {
-        let e = t(role);
-        for (k, o) in out[..dim as usize].iter_mut().enumerate() {
-            *o = e.get(row as usize * dim as usize + k);
-        }
+    // The MLP (or the per-joint head): resolved once, shared by every head.
+    let mut mlp = [Layer::EMPTY; MAX_LAYERS + 1];
+    for (li, l) in mlp.iter_mut().enumerate().take(a.layers.len() + 1) {
+        *l = Layer {
+            w: t(Role::LayerWeight(li as u8)),
+            b: t(Role::LayerBias(li as u8)),
+        };
+    }
+    let [robot_buf, env_buf] = &mut ws.emb;
+    let e_robot: &[f32] = if a.model.uses_robot() {
+        embedding(t(Role::RobotEmbedding), robot, a.robot_embed, robot_buf)
+    } else {
+        &[]
     };
-    let layers = a.layers.len();
+    let e_env: &[f32] = if a.model.uses_env() {
+        embedding(t(Role::EnvEmbedding), ground, a.env_embed, env_buf)
+    } else {
+        &[]
+    };
+    let (layer_a, layer_b) = (&mut ws.layer_a, &mut ws.layer_b);
     match a.model {
         ModelKind::GnnEmbedding => {
             let nodes = m.graph.kinds.len();
             let h_dim = a.hidden as usize;
-            // h⁰ from the node's slots.
+            // h⁰ from the node's slots, in h[0]; round t reads h[(t − 1) % 2].
             for n in 0..nodes {
                 for s in 0..NODE_OBS_DIM {
                     let idx = m
@@ -258,7 +347,7 @@ pub fn forward(
                         .get(n * NODE_OBS_DIM + s)
                         .copied()
                         .unwrap_or(255);
-                    ws.h[n][s] = if idx == 255 {
+                    ws.h[0][n][s] = if idx == 255 {
                         0.0
                     } else {
                         ws.norm[idx as usize]
@@ -266,88 +355,40 @@ pub fn forward(
                 }
             }
             let mut d = NODE_OBS_DIM;
+            let mut cur = 0;
             for round in 0..a.rounds {
-                let (w, b) = (t(Role::RoundWeight(round)), t(Role::RoundBias(round)));
+                let layer = Layer {
+                    w: t(Role::RoundWeight(round)),
+                    b: t(Role::RoundBias(round)),
+                };
+                let (first, second) = ws.h.split_at_mut(1);
+                let (src, dst) = if cur == 0 {
+                    (&first[0], &mut second[0])
+                } else {
+                    (&second[0], &mut first[0])
+                };
                 for i in 0..nodes {
-                    // [h_i ; mean of neighbours], neighbours in edge-list order.
-                    let (own, agg) = ws.input[..2 * d].split_at_mut(d);
-                    own.copy_from_slice(&ws.h[i][..d]);
-                    agg.fill(0.0);
-                    let mut count = 0u32;
-                    for e in m.graph.edges.chunks_exact(2) {
-                        let j = if e[0] as usize == i {
-                            e[1]
-                        } else if e[1] as usize == i {
-                            e[0]
-                        } else {
-                            continue;
-                        } as usize;
-                        for (g, v) in agg.iter_mut().zip(&ws.h[j][..d]) {
-                            *g += *v;
-                        }
-                        count += 1;
-                    }
-                    // (A division by one is exact: skipped.)
-                    if count > 1 {
-                        let c = count as f32;
-                        agg.iter_mut().for_each(|g| *g /= c);
-                    }
-                    dense(
-                        &w,
-                        &b,
-                        h_dim,
-                        &ws.input[..2 * d],
-                        &mut ws.h_next[i][..h_dim],
-                        true,
-                    );
-                    // L2 normalisation.
-                    let norm2: f32 = ws.h_next[i][..h_dim].iter().fold(0.0, |s, v| s + v * v);
-                    let norm = libm::sqrtf(norm2).max(1e-12);
-                    ws.h_next[i][..h_dim].iter_mut().for_each(|v| *v /= norm);
+                    // [h_i ; mean of neighbours] (eq. 2–3), then L2 normalisation (eq. 4).
+                    aggregate(src, d, i, m.graph.edges, &mut ws.agg);
+                    let x: [&[f32]; 2] = [&src[i][..d], &ws.agg[..d]];
+                    dense(&layer, h_dim, &x, &mut dst[i], true);
+                    crate::kernel::l2_normalise(&mut dst[i][..h_dim]);
                 }
-                for i in 0..nodes {
-                    let (src, dst) = (&ws.h_next[i][..h_dim], &mut ws.h[i]);
-                    dst[..h_dim].copy_from_slice(src);
-                }
+                cur = 1 - cur;
                 d = h_dim;
             }
             // Per joint head on [h_i ; h_torso ; e_robot ; e_env].
-            let (re, ee) = (a.robot_embed as usize, a.env_embed as usize);
+            let h = &ws.h[cur];
             for (k, slot) in action[..ad].iter_mut().enumerate() {
-                let x = &mut ws.input;
-                x[..h_dim].copy_from_slice(&ws.h[k + 1][..h_dim]);
-                x[h_dim..2 * h_dim].copy_from_slice(&ws.h[0][..h_dim]);
-                emb(
-                    Role::RobotEmbedding,
-                    robot,
-                    a.robot_embed,
-                    &mut x[2 * h_dim..],
-                );
-                emb(
-                    Role::EnvEmbedding,
-                    ground,
-                    a.env_embed,
-                    &mut x[2 * h_dim + re..],
-                );
-                let width = 2 * h_dim + re + ee;
-                *slot = run_mlp(policy, ws_layers(ws, width), width, &a.layers, 1)[0];
+                let x: [&[f32]; 4] = [&h[k + 1][..h_dim], &h[0][..h_dim], e_robot, e_env];
+                let mut out = [0.0f32; 1];
+                run_mlp(&mlp, &a.layers, &x, layer_a, layer_b, &mut out);
+                *slot = out[0];
             }
-            let _ = layers;
         }
-        kind => {
-            let x = &mut ws.input;
-            x[..od].copy_from_slice(&ws.norm[..od]);
-            let mut width = od;
-            if kind.uses_robot() {
-                emb(Role::RobotEmbedding, robot, a.robot_embed, &mut x[width..]);
-                width += a.robot_embed as usize;
-            }
-            if kind.uses_env() {
-                emb(Role::EnvEmbedding, ground, a.env_embed, &mut x[width..]);
-                width += a.env_embed as usize;
-            }
-            let out = run_mlp(policy, ws_layers(ws, width), width, &a.layers, ad);
-            action[..ad].copy_from_slice(&out[..ad]);
+        _ => {
+            let x: [&[f32]; 3] = [&ws.norm[..od], e_robot, e_env];
+            run_mlp(&mlp, &a.layers, &x, layer_a, layer_b, &mut action[..ad]);
         }
     }
     let (lo, hi) = (t(Role::ActionLow), t(Role::ActionHigh));
@@ -357,71 +398,33 @@ pub fn forward(
     Ok(ad)
 }
 
-/// The buffers an MLP pass uses: the input and two ping-pong layers.
-struct Layers<'w> {
-    input: &'w [f32],
-    a: &'w mut [f32; MAX_HIDDEN],
-    b: &'w mut [f32; MAX_HIDDEN],
-}
-
-fn ws_layers(ws: &mut Workspace, width: usize) -> Layers<'_> {
-    Layers {
-        input: &ws.input[..width],
-        a: &mut ws.layer_a,
-        b: &mut ws.layer_b,
-    }
-}
-
-/// Tanh hidden layers then a linear output layer of `outputs` units; returns the outputs.
-fn run_mlp<'w>(
-    policy: &Policy<'_>,
-    l: Layers<'w>,
-    width: usize,
+/// Tanh hidden layers of widths `hidden`, then a linear output layer into `out`, on the
+/// input `x` (segments, concatenated); `a` and `b` hold the hidden activations.
+fn run_mlp(
+    layers: &[Layer<'_>; MAX_LAYERS + 1],
     hidden: &heapless::Vec<u16, MAX_LAYERS>,
-    outputs: usize,
-) -> [f32; MAX_ACTIONS] {
-    let t = |r: Role| policy.tensor(r).unwrap_or(Tensor::EMPTY);
-    let mut out = [0.0f32; MAX_ACTIONS];
-    let (mut cur, mut nxt) = (l.a, l.b);
-    let mut w_in = width;
+    x: &[&[f32]],
+    a: &mut [f32; MAX_HIDDEN],
+    b: &mut [f32; MAX_HIDDEN],
+    out: &mut [f32],
+) {
+    let (mut cur, mut prev) = (a, b);
+    let mut w_in = 0;
     for (i, &h) in hidden.iter().enumerate() {
         let h = h as usize;
-        let li = i as u8;
         if i == 0 {
-            dense(
-                &t(Role::LayerWeight(li)),
-                &t(Role::LayerBias(li)),
-                h,
-                l.input,
-                &mut cur[..h],
-                true,
-            );
+            dense(&layers[i], h, x, &mut cur[..], true);
         } else {
-            dense(
-                &t(Role::LayerWeight(li)),
-                &t(Role::LayerBias(li)),
-                h,
-                &nxt[..w_in],
-                &mut cur[..h],
-                true,
-            );
+            dense(&layers[i], h, &[&prev[..w_in]], &mut cur[..], true);
         }
-        core::mem::swap(&mut cur, &mut nxt);
+        core::mem::swap(&mut cur, &mut prev);
         w_in = h;
     }
-    let li = hidden.len() as u8;
-    let input: &[f32] = if hidden.is_empty() {
-        l.input
+    let last = &layers[hidden.len()];
+    let rows = out.len();
+    if hidden.is_empty() {
+        dense(last, rows, x, out, false);
     } else {
-        &nxt[..w_in]
-    };
-    dense(
-        &t(Role::LayerWeight(li)),
-        &t(Role::LayerBias(li)),
-        outputs,
-        input,
-        &mut out[..outputs],
-        false,
-    );
-    out
+        dense(last, rows, &[&prev[..w_in]], out, false);
+    }
 }
