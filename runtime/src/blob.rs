@@ -654,6 +654,16 @@ impl<'a> Policy<'a> {
         Some(Tensor { bytes })
     }
 
+    /// Every tensor with its role, in the blob's (canonical) order: one pass, for a caller
+    /// that needs them all (the forward pass), where [`Policy::tensor`] searches per role.
+    pub fn tensors(&self) -> impl Iterator<Item = (Role, Tensor<'a>)> + '_ {
+        self.manifest.tensors.iter().filter_map(|t| {
+            let start = t.offset as usize;
+            let bytes = self.bytes.get(start..start + 4 * t.stored_len())?;
+            Some((t.role, Tensor { bytes }))
+        })
+    }
+
     /// The blob's CRC-32.
     pub fn crc(&self) -> u32 {
         self.crc

@@ -94,6 +94,29 @@ pub(crate) fn l2_normalise(v: &mut [f32]) {
     }
 }
 
+/// A node's neighbour mean for one or two neighbours, summed from zero as the general mean
+/// is: `out = 0 + a`, or `out = ((0 + a) + b) / 2` (halving is exact, so it is `· 0.5`).
+/// Does nothing unless `a` (and `b`) are as long as `out`.
+#[inline]
+pub(crate) fn mean_of(out: &mut [f32], a: &[f32], b: Option<&[f32]>) {
+    if a.len() != out.len() || b.is_some_and(|b| b.len() != out.len()) {
+        return;
+    }
+    #[cfg(all(target_arch = "arm", target_abi = "eabihf"))]
+    {
+        arm::mean_of(out, a, b)
+    }
+    #[cfg(not(all(target_arch = "arm", target_abi = "eabihf")))]
+    match b {
+        None => out.iter_mut().zip(a).for_each(|(o, &a)| *o = 0.0 + a),
+        Some(b) => {
+            for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
+                *o = ((0.0 + a) + b) * 0.5;
+            }
+        }
+    }
+}
+
 /// The IEEE-754 square root of `x` (correctly rounded, so the same bits everywhere).
 #[inline]
 pub(crate) fn sqrt(x: f32) -> f32 {
@@ -139,10 +162,14 @@ mod arm {
 
     /// [`crate::math::tanh`]'s constants as the assembly reads them: the clamp, its negation,
     /// the leading coefficients of numerator and denominator, then every further
-    /// coefficient four times (one per lane of a block), numerator first.
+    /// coefficient four times (one per lane of a block), numerator first; last, the
+    /// clamp's bits for the check that skips clamping when no lane needs it.
     #[allow(clippy::indexing_slicing)] // evaluated at compile time: out of bounds fails the build
-    static TANH_TABLE: [f32; 40] = {
-        let mut t = [0.0f32; 40];
+    static TANH_TABLE: [f32; 41] = {
+        let mut t = [0.0f32; 41];
+        // Not a number to compute with: the clamp's bits shifted left by one, for an
+        // unsigned comparison of magnitudes (the same order as the floats', NaN above all).
+        t[40] = f32::from_bits(TANH_CLAMP.to_bits() << 1);
         t[0] = TANH_CLAMP;
         t[1] = -TANH_CLAMP;
         t[2] = TANH_P[0];
@@ -170,6 +197,8 @@ mod arm {
 
     extern "C" {
         fn strider_dense4(call: *const Call);
+        /// `out[..n] = 0 + a`, or `((0 + a) + b) · 0.5` when `b` is not null.
+        fn strider_mean(out: *mut f32, a: *const f32, b: *const f32, n: usize);
         /// `v[..n] /= max(‖v‖₂, 1e-12)`.
         fn strider_l2_normalise(v: *mut f32, n: usize);
         /// `VSQRT.F32`.
@@ -179,6 +208,13 @@ mod arm {
     pub(super) fn sqrt(x: f32) -> f32 {
         // SAFETY: a leaf function of registers only (AAPCS-VFP: argument and result in s0).
         unsafe { strider_sqrtf(x) }
+    }
+
+    pub(super) fn mean_of(out: &mut [f32], a: &[f32], b: Option<&[f32]>) {
+        let b = b.map_or(core::ptr::null(), |b| b.as_ptr());
+        // SAFETY: `a` (and `b`, if not null) hold `out.len()` floats (checked by the caller);
+        // uses only caller-saved registers.
+        unsafe { strider_mean(out.as_mut_ptr(), a.as_ptr(), b, out.len()) }
     }
 
     pub(super) fn l2_normalise(v: &mut [f32]) {
@@ -270,7 +306,8 @@ mod arm {
     // length, lr counts groups of inputs.
     //
     // Its tanh (the local subroutine at 90), on s0–s3: the clamp (`mi` for "<": false when
-    // unordered, so a NaN stays NaN, as in `f32::clamp`), x² in s12–s15, then Horner's steps
+    // unordered, so a NaN stays NaN, as in `f32::clamp`) — skipped when the four lanes'
+    // magnitudes, compared as integers, are all within it —, x² in s12–s15, then Horner's steps
     // `p ← p·x² + c` as `VMLA` into registers just loaded with four copies of `c` (one `VLDM`
     // serves two steps of four lanes), numerator into s20–s23, denominator into s16–s19,
     // and `x · p / q` — the operations and roundings of `crate::math::tanh`.
@@ -304,7 +341,7 @@ mod arm {
         "cmp r5, #2",
         "blt 40f",
         "vldmia r3!, {{s0-s7}}", // biases of two blocks
-        "add r10, r0, r11",      // the second block's weights
+        "add r10, r0, r11", // the second block's weights
         "mov r6, r1",
         "mov r12, r2",
         "21:",
@@ -551,8 +588,19 @@ mod arm {
         "add sp, sp, #4",
         "pop {{r4-r11, pc}}",
         "90:", // tanh of s0–s3; keeps s4–s7; r7 walks the table
+        "vmov r6, r8, s0, s1",
+        "vmov r10, r12, s2, s3",
+        "ldr r7, [r9, #160]", // the clamp's bits, shifted left: |x| ≤ clamp ⟺ bits(x) << 1 ≤ this
+        "cmp r7, r6, lsl #1",
+        "it hs",
+        "cmphs r7, r8, lsl #1",
+        "it hs",
+        "cmphs r7, r10, lsl #1",
+        "it hs",
+        "cmphs r7, r12, lsl #1",
         "mov r7, r9",
         "vldmia r7!, {{s8-s11}}", // clamp, −clamp, p₀, q₀
+        "bhs 91f", // every lane within the clamp (a NaN is not): nothing to clamp
         "vcmp.f32 s0, s8",
         "vmrs APSR_nzcv, fpscr",
         "it gt",
@@ -585,6 +633,7 @@ mod arm {
         "vmrs APSR_nzcv, fpscr",
         "it mi",
         "vmovmi.f32 s3, s9",
+        "91:",
         "vmul.f32 s12, s0, s0",
         "vmul.f32 s13, s1, s1",
         "vmul.f32 s14, s2, s2",
@@ -640,6 +689,78 @@ mod arm {
         "vdiv.f32 s3, s3, s19",
         "bx lr",
         ".size strider_dense4, . - strider_dense4",
+        "",
+        // strider_mean: r0 = out, r1 = a, r2 = b or 0, r3 = n; s0 = +0.0, s1 = 0.5.
+        ".section .text.strider_mean,\"ax\",%progbits",
+        ".global strider_mean",
+        ".type strider_mean,%function",
+        ".thumb",
+        ".thumb_func",
+        ".p2align 2",
+        "strider_mean:",
+        "movs r12, #0",
+        "vmov s0, r12", // +0.0
+        "mov r12, #0x3f000000",
+        "vmov s1, r12", // 0.5
+        "cmp r2, #0",
+        "beq 5f",
+        "lsrs r12, r3, #2",
+        "beq 2f",
+        "1:",
+        "vldmia r1!, {{s4-s7}}",
+        "vldmia r2!, {{s8-s11}}",
+        "vadd.f32 s4, s0, s4",
+        "vadd.f32 s5, s0, s5",
+        "vadd.f32 s6, s0, s6",
+        "vadd.f32 s7, s0, s7",
+        "vadd.f32 s4, s4, s8",
+        "vadd.f32 s5, s5, s9",
+        "vadd.f32 s6, s6, s10",
+        "vadd.f32 s7, s7, s11",
+        "vmul.f32 s4, s4, s1",
+        "vmul.f32 s5, s5, s1",
+        "vmul.f32 s6, s6, s1",
+        "vmul.f32 s7, s7, s1",
+        "vstmia r0!, {{s4-s7}}",
+        "subs r12, r12, #1",
+        "bne 1b",
+        "2:",
+        "ands r12, r3, #3",
+        "beq 9f",
+        "3:",
+        "vldmia r1!, {{s4}}",
+        "vldmia r2!, {{s8}}",
+        "vadd.f32 s4, s0, s4",
+        "vadd.f32 s4, s4, s8",
+        "vmul.f32 s4, s4, s1",
+        "vstmia r0!, {{s4}}",
+        "subs r12, r12, #1",
+        "bne 3b",
+        "b 9f",
+        "5:",
+        "lsrs r12, r3, #2",
+        "beq 7f",
+        "6:",
+        "vldmia r1!, {{s4-s7}}",
+        "vadd.f32 s4, s0, s4",
+        "vadd.f32 s5, s0, s5",
+        "vadd.f32 s6, s0, s6",
+        "vadd.f32 s7, s0, s7",
+        "vstmia r0!, {{s4-s7}}",
+        "subs r12, r12, #1",
+        "bne 6b",
+        "7:",
+        "ands r12, r3, #3",
+        "beq 9f",
+        "8:",
+        "vldmia r1!, {{s4}}",
+        "vadd.f32 s4, s0, s4",
+        "vstmia r0!, {{s4}}",
+        "subs r12, r12, #1",
+        "bne 8b",
+        "9:",
+        "bx lr",
+        ".size strider_mean, . - strider_mean",
         "",
         // strider_l2_normalise: r0 = v, r1 = n; s0 = Σ v², in order, then the norm.
         ".section .text.strider_l2_normalise,\"ax\",%progbits",

@@ -20,7 +20,9 @@
 //! caller's slices first); the property tests drive it with random valid blobs and inputs.
 #![allow(clippy::indexing_slicing)]
 
-use crate::blob::{ModelKind, Policy, Role, Tensor, MAX_EMBED, MAX_HIDDEN, MAX_LAYERS, MAX_OBS};
+use crate::blob::{
+    ModelKind, Policy, Role, Tensor, MAX_EMBED, MAX_HIDDEN, MAX_LAYERS, MAX_OBS, MAX_ROUNDS,
+};
 use crate::graph::{MAX_NODES, NODE_OBS_DIM};
 
 /// Activations of one forward pass. Large (tens of kB): keep it in a `static` or on a
@@ -120,6 +122,38 @@ impl Layer<'static> {
     };
 }
 
+/// The tensors of one forward pass, by role.
+struct Params<'a> {
+    mean: Tensor<'a>,
+    var: Tensor<'a>,
+    robot: Tensor<'a>,
+    env: Tensor<'a>,
+    rounds: [Layer<'a>; MAX_ROUNDS],
+    mlp: [Layer<'a>; MAX_LAYERS + 1],
+    low: Tensor<'a>,
+    high: Tensor<'a>,
+}
+
+impl Params<'static> {
+    const EMPTY: Params<'static> = Params {
+        mean: Tensor::EMPTY,
+        var: Tensor::EMPTY,
+        robot: Tensor::EMPTY,
+        env: Tensor::EMPTY,
+        rounds: [Layer::EMPTY; MAX_ROUNDS],
+        mlp: [Layer::EMPTY; MAX_LAYERS + 1],
+        low: Tensor::EMPTY,
+        high: Tensor::EMPTY,
+    };
+}
+
+/// Applies `f` to layer `i` of `layers`, if there is one (validated blobs always have it).
+fn set<'a>(layers: &mut [Layer<'a>], i: u8, f: impl FnOnce(&mut Layer<'a>)) {
+    if let Some(l) = layers.get_mut(i as usize) {
+        f(l);
+    }
+}
+
 /// `out[..rows] = act(W x + b)` for `x` the concatenation of `segs`: sums in input order,
 /// starting from the bias ([`crate::kernel::dense4`]).
 #[inline]
@@ -172,7 +206,7 @@ fn aggregate(
     agg: &mut [f32],
 ) {
     let agg = &mut agg[..d];
-    let mut nb = [0usize; MAX_NODES];
+    let mut nb = [0u8; MAX_NODES];
     let mut count = 0usize;
     for e in edges.chunks_exact(2) {
         let j = if e[0] as usize == i {
@@ -181,7 +215,7 @@ fn aggregate(
             e[0]
         } else {
             continue;
-        } as usize;
+        };
         if count < MAX_NODES {
             nb[count] = j;
             count += 1;
@@ -189,22 +223,18 @@ fn aggregate(
     }
     match count {
         0 => agg.fill(0.0),
-        1 => {
-            for (g, &a) in agg.iter_mut().zip(&h[nb[0]][..d]) {
-                *g = 0.0 + a;
-            }
-        }
-        2 => {
-            for ((g, &a), &b) in agg.iter_mut().zip(&h[nb[0]][..d]).zip(&h[nb[1]][..d]) {
-                *g = ((0.0 + a) + b) / 2.0;
-            }
-        }
+        1 => crate::kernel::mean_of(agg, &h[nb[0] as usize][..d], None),
+        2 => crate::kernel::mean_of(
+            agg,
+            &h[nb[0] as usize][..d],
+            Some(&h[nb[1] as usize][..d]),
+        ),
         _ => {
             let c = count as f32;
             for (k, g) in agg.iter_mut().enumerate() {
                 let mut s = 0.0f32;
                 for &j in &nb[..count] {
-                    s += h[j][k];
+                    s += h[j as usize][k];
                 }
                 *g = s / c;
             }
@@ -306,30 +336,37 @@ pub fn forward(
     if a.model.uses_env() && ground as usize >= m.grounds.len() {
         return Err(ForwardError::UnknownGround(ground));
     }
-    let t = |r: Role| policy.tensor(r).unwrap_or(Tensor::EMPTY);
+    // Every tensor, in one pass over the table.
+    let mut p = Params::EMPTY;
+    for (role, t) in policy.tensors() {
+        match role {
+            Role::ObsMean => p.mean = t,
+            Role::ObsVar => p.var = t,
+            Role::RobotEmbedding => p.robot = t,
+            Role::EnvEmbedding => p.env = t,
+            Role::RoundWeight(r) => set(&mut p.rounds, r, |l| l.w = t),
+            Role::RoundBias(r) => set(&mut p.rounds, r, |l| l.b = t),
+            Role::LayerWeight(l) => set(&mut p.mlp, l, |x| x.w = t),
+            Role::LayerBias(l) => set(&mut p.mlp, l, |x| x.b = t),
+            Role::ActionLow => p.low = t,
+            Role::ActionHigh => p.high = t,
+        }
+    }
 
     // Normalise.
-    let (mean, var) = (t(Role::ObsMean), t(Role::ObsVar));
     for (i, n) in ws.norm[..od].iter_mut().enumerate() {
-        let z = (obs[i] - mean.get(i)) / crate::kernel::sqrt(var.get(i) + m.obs_eps);
+        let z = (obs[i] - p.mean.get(i)) / crate::kernel::sqrt(p.var.get(i) + m.obs_eps);
         *n = z.clamp(-m.obs_clip, m.obs_clip);
     }
-    // The MLP (or the per-joint head): resolved once, shared by every head.
-    let mut mlp = [Layer::EMPTY; MAX_LAYERS + 1];
-    for (li, l) in mlp.iter_mut().enumerate().take(a.layers.len() + 1) {
-        *l = Layer {
-            w: t(Role::LayerWeight(li as u8)),
-            b: t(Role::LayerBias(li as u8)),
-        };
-    }
+    let mlp = &p.mlp;
     let [robot_buf, env_buf] = &mut ws.emb;
     let e_robot: &[f32] = if a.model.uses_robot() {
-        embedding(t(Role::RobotEmbedding), robot, a.robot_embed, robot_buf)
+        embedding(p.robot, robot, a.robot_embed, robot_buf)
     } else {
         &[]
     };
     let e_env: &[f32] = if a.model.uses_env() {
-        embedding(t(Role::EnvEmbedding), ground, a.env_embed, env_buf)
+        embedding(p.env, ground, a.env_embed, env_buf)
     } else {
         &[]
     };
@@ -357,10 +394,7 @@ pub fn forward(
             let mut d = NODE_OBS_DIM;
             let mut cur = 0;
             for round in 0..a.rounds {
-                let layer = Layer {
-                    w: t(Role::RoundWeight(round)),
-                    b: t(Role::RoundBias(round)),
-                };
+                let layer = p.rounds[round as usize];
                 let (first, second) = ws.h.split_at_mut(1);
                 let (src, dst) = if cur == 0 {
                     (&first[0], &mut second[0])
@@ -382,18 +416,17 @@ pub fn forward(
             for (k, slot) in action[..ad].iter_mut().enumerate() {
                 let x: [&[f32]; 4] = [&h[k + 1][..h_dim], &h[0][..h_dim], e_robot, e_env];
                 let mut out = [0.0f32; 1];
-                run_mlp(&mlp, &a.layers, &x, layer_a, layer_b, &mut out);
+                run_mlp(mlp, &a.layers, &x, layer_a, layer_b, &mut out);
                 *slot = out[0];
             }
         }
         _ => {
             let x: [&[f32]; 3] = [&ws.norm[..od], e_robot, e_env];
-            run_mlp(&mlp, &a.layers, &x, layer_a, layer_b, &mut action[..ad]);
+            run_mlp(mlp, &a.layers, &x, layer_a, layer_b, &mut action[..ad]);
         }
     }
-    let (lo, hi) = (t(Role::ActionLow), t(Role::ActionHigh));
     for (k, v) in action[..ad].iter_mut().enumerate() {
-        *v = v.clamp(lo.get(k), hi.get(k));
+        *v = v.clamp(p.low.get(k), p.high.get(k));
     }
     Ok(ad)
 }
