@@ -235,6 +235,19 @@ impl<'a> Controller<'a> {
         self.fault
     }
 
+    /// Runs the policy once on a raw flat observation, outside the control loop and with the
+    /// controller's own workspace (no second one in RAM): for self-tests such as the
+    /// firmware's probe vectors ([`crate::model::probe_input`]). Changes no state.
+    pub fn evaluate(
+        &mut self,
+        obs: &[f32],
+        robot: u16,
+        ground: u16,
+        action: &mut [f32],
+    ) -> Result<usize, crate::model::ForwardError> {
+        forward(&self.policy, &mut self.ws, obs, robot, ground, action)
+    }
+
     /// The counters.
     pub fn counters(&self) -> Counters {
         self.counters

@@ -341,7 +341,7 @@ mod arm {
         "cmp r5, #2",
         "blt 40f",
         "vldmia r3!, {{s0-s7}}", // biases of two blocks
-        "add r10, r0, r11", // the second block's weights
+        "add r10, r0, r11",      // the second block's weights
         "mov r6, r1",
         "mov r12, r2",
         "21:",
@@ -600,7 +600,7 @@ mod arm {
         "cmphs r7, r12, lsl #1",
         "mov r7, r9",
         "vldmia r7!, {{s8-s11}}", // clamp, −clamp, p₀, q₀
-        "bhs 91f", // every lane within the clamp (a NaN is not): nothing to clamp
+        "bhs 91f",                // every lane within the clamp (a NaN is not): nothing to clamp
         "vcmp.f32 s0, s8",
         "vmrs APSR_nzcv, fpscr",
         "it gt",

@@ -224,11 +224,7 @@ fn aggregate(
     match count {
         0 => agg.fill(0.0),
         1 => crate::kernel::mean_of(agg, &h[nb[0] as usize][..d], None),
-        2 => crate::kernel::mean_of(
-            agg,
-            &h[nb[0] as usize][..d],
-            Some(&h[nb[1] as usize][..d]),
-        ),
+        2 => crate::kernel::mean_of(agg, &h[nb[0] as usize][..d], Some(&h[nb[1] as usize][..d])),
         _ => {
             let c = count as f32;
             for (k, g) in agg.iter_mut().enumerate() {
@@ -252,6 +248,29 @@ fn embedding<'t>(e: Tensor<'t>, row: u16, dim: u16, buf: &'t mut [f32; MAX_EMBED
         *o = e.get(start + k);
     }
     &buf[..dim]
+}
+
+/// Number of probe cases [`probe_input`] defines.
+pub const PROBE_CASES: usize = 32;
+
+/// Probe case `case` (`< PROBE_CASES`): a raw flat observation written into `obs` (every
+/// value, no RNG, so any machine makes the same) and the robot and ground rows to use
+/// (`case` modulo the tables' sizes, which the caller takes from the policy). Cases 16 and
+/// up are scaled by 4–64 so that normalisation clips and pre-activations reach tanh's clamp:
+/// the firmware runs them all at boot and the host checks the bits (`trainer/tests/hil.rs`).
+pub fn probe_input(case: usize, obs: &mut [f32], robots: usize, grounds: usize) -> (u16, u16) {
+    let scale = if case < 16 {
+        1.0
+    } else {
+        4.0 * (case - 15) as f32
+    };
+    for (k, o) in obs.iter_mut().enumerate() {
+        *o = (((case * 31 + k * 7) % 23) as f32 * 0.173 - 1.9) * scale;
+    }
+    (
+        (case % robots.max(1)) as u16,
+        ((case / 2) % grounds.max(1)) as u16,
+    )
 }
 
 /// Multiply-accumulates of one forward pass of `policy` (weights × inputs actually used).

@@ -394,6 +394,80 @@ fn qemu_firmware_acts_bit_identically_to_the_host_runtime() {
     }
 }
 
+/// The firmware's boot-time probe vectors (`probe` lines of its log) for `blob`.
+fn firmware_probes(elf: &Path, blob: &Path, log: &Path) -> Vec<String> {
+    let _ = std::fs::remove_file(log);
+    let mut qemu = Command::new("qemu-system-arm")
+        .args(["-machine", "mps2-an386", "-cpu", "cortex-m4"])
+        .args(["-nographic", "-monitor", "none", "-icount", "shift=0"])
+        .arg("-kernel")
+        .arg(elf)
+        .arg("-device")
+        .arg(format!(
+            "loader,file={},addr=0x00100000,force-raw=on",
+            blob.display()
+        ))
+        .args(["-serial", "null", "-serial"])
+        .arg(format!("file:{}", log.display()))
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("qemu-system-arm runs");
+    let start = Instant::now();
+    let text = loop {
+        let text = std::fs::read_to_string(log).unwrap_or_default();
+        if text.contains("probe done") || start.elapsed() > Duration::from_secs(60) {
+            break text;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let _ = qemu.kill();
+    let _ = qemu.wait();
+    assert!(text.contains("probe done"), "no probe vectors: {text}");
+    text.lines()
+        .filter(|l| l.starts_with("probe ") && *l != "probe done")
+        .map(str::to_string)
+        .collect()
+}
+
+#[test]
+fn qemu_firmware_probe_vectors_are_the_host_runtimes_bits() {
+    use strider_runtime::blob::Policy;
+    use strider_runtime::model::{forward, probe_input, Workspace, PROBE_CASES};
+    let elf = firmware();
+    let d = dir("probe");
+    // Random policies of the three shapes (the golden blobs): half the probe cases drive
+    // pre-activations past tanh's clamp, the assembly's rarer path.
+    for name in ["gnn-compact", "gnn-paper", "mlp"] {
+        let blob = root().join(format!("runtime/tests/data/golden-{name}.blob"));
+        let got = firmware_probes(&elf, &blob, &d.join(format!("{name}.log")));
+        let bytes = std::fs::read(&blob).expect("blob");
+        let p = Policy::from_bytes(&bytes).expect("valid blob");
+        let mut ws = Box::new(Workspace::new());
+        let obs_dim = p.manifest.arch.obs_dim as usize;
+        let want: Vec<String> = (0..PROBE_CASES)
+            .map(|case| {
+                let mut obs = vec![0.0f32; obs_dim];
+                let (r, g) = probe_input(
+                    case,
+                    &mut obs,
+                    p.manifest.robots.len(),
+                    p.manifest.grounds.len(),
+                );
+                let mut a = [0.0f32; 16];
+                let n = forward(&p, &mut ws, &obs, r, g, &mut a).expect("forward");
+                let bits: String = a[..n]
+                    .iter()
+                    .map(|x| format!(" {:08x}", x.to_bits()))
+                    .collect();
+                format!("probe {case} {r} {g}{bits}")
+            })
+            .collect();
+        assert_eq!(got, want, "{name}: firmware and host actions differ");
+    }
+}
+
 #[test]
 fn terrain_course_switches_the_embedding_on_request_or_refuses_clearly() {
     let blob = gnn_blob();

@@ -17,6 +17,8 @@
 //! - `calib insns=N systicks=N` — a loop of known instruction count, timed by SysTick, so
 //!   the host turns SysTick counts into instructions under `qemu -icount`;
 //! - `selftest ok|failed systicks=N` — one tick on a synthetic standing pose at boot;
+//! - `probe CASE ROBOT GROUND BITS…` — the policy's actions (f32 bits, hex) on each of the
+//!   runtime's probe observations (`model::probe_input`), then `probe done`;
 //! - `tick N systicks=N policy=0|1` — each controller tick's duration (the `poll` that ran
 //!   it) and whether it ran the policy (1) or the safe state (0);
 //! - `stack high_water=N rx_overflow=N` — after ticks 1, 2 and every 125th: stack painting's high-water
@@ -34,8 +36,9 @@ use cortex_m::interrupt::{self, Mutex};
 use cortex_m::peripheral::syst::SystClkSource;
 use cortex_m_rt::{entry, exception};
 use heapless::Deque;
-use strider_runtime::blob::Policy;
+use strider_runtime::blob::{Policy, MAX_ACTIONS, MAX_OBS};
 use strider_runtime::controller::{Controller, ControllerConfig, TickMode};
+use strider_runtime::model::{probe_input, PROBE_CASES};
 use strider_runtime::protocol::{encode_serial, Message, SerialDecoder, MAX_SERIAL_FRAME};
 
 /// Where the policy blob sits in flash.
@@ -323,6 +326,29 @@ fn main() -> ! {
     if !passed {
         halt(&mut log, "self-test failed");
     }
+    // Probe vectors: the policy on fixed observations, every action's bits to the log, for
+    // the host to check against its own forward pass (`trainer/tests/hil.rs`).
+    let (robots, grounds) = (policy.manifest.robots.len(), policy.manifest.grounds.len());
+    let obs_dim = policy.manifest.arch.obs_dim as usize;
+    for case in 0..PROBE_CASES {
+        let mut obs = [0.0f32; MAX_OBS];
+        let obs = obs.get_mut(..obs_dim).unwrap_or(&mut []);
+        let (robot, ground) = probe_input(case, obs, robots, grounds);
+        let mut action = [0.0f32; MAX_ACTIONS];
+        let _ = write!(log, "probe {case} {robot} {ground}");
+        match ctrl.evaluate(obs, robot, ground, &mut action) {
+            Ok(n) => {
+                for a in action.get(..n).unwrap_or(&[]) {
+                    let _ = write!(log, " {:08x}", a.to_bits());
+                }
+                let _ = writeln!(log);
+            }
+            Err(e) => {
+                let _ = writeln!(log, " error {e}");
+            }
+        }
+    }
+    let _ = writeln!(log, "probe done");
     // Start clean, with heartbeats (the first one tells the robot we are up).
     cfg.heartbeat_us = ControllerConfig::for_period(policy.manifest.control_period_us).heartbeat_us;
     *ctrl = Controller::new(policy, cfg, now_us());
