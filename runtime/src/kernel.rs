@@ -7,14 +7,17 @@
 //!   bias, with the weights stored four outputs per input, block after block (see FORMAT.md),
 //!   and the input `x` given as the concatenation of up to [`MAX_SEGMENTS`] slices — so the
 //!   forward pass never copies `[h_i ; h_N(i)]` or `[h_i ; h_torso ; e_robot ; e_env]`
-//!   together. On ARM, per eight inputs of a block of four outputs: one `VLDM` of the inputs,
-//!   two of the weights and 32 `VMLA.F32` — 1.16 instructions per multiply-accumulate.
-//!   `VMLA.F32` is the chained multiply-accumulate (the product is rounded before the
-//!   addition), so the bits are those of the portable version on any machine.
+//!   together. On ARM, two blocks of four outputs at once: per eight inputs one `VLDM` of the
+//!   inputs, four of 16 weights and 64 `VMLA.F32` — 1.11 instructions per multiply-accumulate
+//!   — with [`crate::math::tanh`] fused in (four lanes at a time). `VMLA.F32` is the chained
+//!   multiply-accumulate (the product is rounded before the addition), so the bits are those
+//!   of the portable version on any machine.
+//! - [`l2_normalise`] and [`mean_of`]: eq. 4 and the one- or two-neighbour mean of eq. 2.
 //! - [`sqrt`]: IEEE-754 square root (correctly rounded everywhere: libm's `sqrtf`, or the
 //!   M4F's `VSQRT.F32`, one instruction against libm's fifty).
 //!
-//! The firmware test under QEMU checks the assembly against the host end to end.
+//! Two firmware tests under QEMU check the assembly against the host: HIL episodes frame for
+//! frame, and the boot-time probe vectors (half of them past tanh's clamp) bit for bit.
 #![cfg_attr(all(target_arch = "arm", target_abi = "eabihf"), allow(unsafe_code))]
 
 /// Most input segments a dense layer takes (a GNN-embedding head has four).

@@ -1,6 +1,7 @@
 //! Golden vectors: fixed blobs and inputs whose action bits are recorded in
-//! `tests/data/golden-*.txt`. The same files are checked on the Cortex-M4F firmware (under
-//! QEMU), so x86-64 and ARM must give identical bits. Regenerate (only after an intended
+//! `tests/data/golden-*.txt`, so a change of the forward pass's bits on the host shows. The
+//! same blobs run on the Cortex-M4F firmware under QEMU, whose boot-time probe vectors
+//! (`model::probe_input`) `trainer/tests/hil.rs` checks bit for bit against the host. Regenerate (only after an intended
 //! change of the forward pass) with `STRIDER_REGEN_GOLDEN=1 cargo test -p strider-runtime --test golden`.
 
 mod common;

@@ -26,11 +26,15 @@ fn ram(p: &Policy<'_>) -> (usize, usize) {
     let a = &p.manifest.arch;
     let nodes = p.manifest.graph.kinds.len();
     let widest = a.layers.iter().copied().max().unwrap_or(0).max(a.hidden) as usize;
+    // The workspace's parts this architecture touches: the normalised observation, two
+    // rounds of node features, the neighbour mean, the embedding rows (copied only from an
+    // unaligned blob, counted anyway) and the MLP's two layers.
     let used = 4
         * (a.obs_dim as usize
             + 2 * nodes * (a.hidden as usize).max(strider_runtime::graph::NODE_OBS_DIM)
-            + (2 * a.hidden as usize + a.robot_embed as usize + a.env_embed as usize)
-                .max(a.obs_dim as usize + a.robot_embed as usize + a.env_embed as usize)
+            + a.hidden as usize
+            + a.robot_embed as usize
+            + a.env_embed as usize
             + 2 * widest);
     (std::mem::size_of::<Controller<'static>>(), used)
 }
