@@ -37,17 +37,6 @@ pub const MAX_OBS: usize = 2 * (MAX_NODES - 1) + 5;
 pub const MAX_ACTIONS: usize = MAX_NODES - 1;
 /// Most tensors in a blob.
 pub const MAX_TENSORS: usize = 32;
-/// Widest layer input: an MLP over the observation and both embeddings, or a GNN head over
-/// two node features and both embeddings.
-pub const MAX_INPUT: usize = {
-    let a = MAX_OBS + 2 * MAX_EMBED;
-    let b = 2 * MAX_HIDDEN + 2 * MAX_EMBED;
-    if a > b {
-        a
-    } else {
-        b
-    }
-};
 
 const CRC: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
 
@@ -308,7 +297,7 @@ impl core::fmt::Display for BlobError {
 }
 
 /// A tensor's f32 values, read little-endian from the blob in place.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Default)]
 pub struct Tensor<'a> {
     bytes: &'a [u8],
 }

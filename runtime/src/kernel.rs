@@ -39,25 +39,29 @@ pub(crate) fn dense4(
     if bias.len() != rows || segs.len() > MAX_SEGMENTS || w.len() != rows.div_ceil(4) * 4 * cols {
         return false;
     }
-    #[cfg(all(target_arch = "arm", target_abi = "eabihf"))]
-    {
-        arm::dense4(w, segs, cols, bias, out, tanh);
-        true
+    if cols == 0 {
+        out.copy_from_slice(bias);
+        if tanh {
+            crate::math::tanh_in_place(out);
+        }
+        return true;
     }
+    #[cfg(all(target_arch = "arm", target_abi = "eabihf"))]
+    arm::dense4(w, segs, cols, bias, out, tanh);
     #[cfg(not(all(target_arch = "arm", target_abi = "eabihf")))]
     {
         portable_dense4(w, segs, cols, bias, out);
         if tanh {
-            out.iter_mut().for_each(|v| *v = crate::math::tanh(*v));
+            crate::math::tanh_in_place(out);
         }
-        true
     }
+    true
 }
 
-/// The definition of [`dense4`] (shapes checked by the caller).
+/// The definition of [`dense4`] (shapes checked by the caller, `cols ≥ 1`).
 #[cfg_attr(all(target_arch = "arm", target_abi = "eabihf"), allow(dead_code))]
 fn portable_dense4(w: &[f32], segs: &[&[f32]], cols: usize, bias: &[f32], out: &mut [f32]) {
-    for (b, wb) in w.chunks_exact(4 * cols.max(1)).enumerate() {
+    for (b, wb) in w.chunks_exact(4 * cols).enumerate() {
         let mut a = [0.0f32; 4];
         for (r, a) in a.iter_mut().enumerate() {
             *a = bias.get(4 * b + r).copied().unwrap_or(0.0);
@@ -74,9 +78,6 @@ fn portable_dense4(w: &[f32], segs: &[&[f32]], cols: usize, bias: &[f32], out: &
         for (o, &v) in out.iter_mut().skip(4 * b).zip(&a) {
             *o = v;
         }
-    }
-    if cols == 0 {
-        out.copy_from_slice(bias);
     }
 }
 
@@ -226,8 +227,8 @@ mod arm {
         unsafe { strider_l2_normalise(v.as_mut_ptr(), v.len()) }
     }
 
-    /// [`super::dense4`] with its shapes checked: whole blocks straight into `out`, a last
-    /// partial block through four-wide scratch.
+    /// [`super::dense4`] with its shapes checked and `cols ≥ 1`: whole blocks straight into
+    /// `out`, a last partial block through four-wide scratch.
     #[allow(clippy::indexing_slicing)] // the shapes were checked by `super::dense4`
     pub(super) fn dense4(
         w: &[f32],
@@ -237,13 +238,6 @@ mod arm {
         out: &mut [f32],
         tanh: bool,
     ) {
-        if cols == 0 {
-            out.copy_from_slice(bias);
-            if tanh {
-                out.iter_mut().for_each(|v| *v = crate::math::tanh(*v));
-            }
-            return;
-        }
         let mut table = [Segment {
             ptr: core::ptr::null(),
             len: 0,

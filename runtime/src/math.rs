@@ -49,12 +49,10 @@ pub(crate) const TANH_Q: [f32; 4] = [
     4.893_525_2e-3,
 ];
 
-/// `out[i] = tanh(x[i])` (one loop, so the coefficients stay in registers).
+/// `v[i] = tanh(v[i])` (one loop, so the coefficients stay in registers).
 #[inline]
-pub fn tanh_into(x: &[f32], out: &mut [f32]) {
-    for (o, &v) in out.iter_mut().zip(x) {
-        *o = tanh(v);
-    }
+pub fn tanh_in_place(v: &mut [f32]) {
+    v.iter_mut().for_each(|x| *x = tanh(*x));
 }
 
 #[cfg(test)]

@@ -109,20 +109,14 @@ impl core::fmt::Display for ForwardError {
 }
 
 /// A dense layer's weight (blocked by four outputs, see FORMAT.md) and bias.
-#[derive(Clone, Copy)]
+#[derive(Clone, Copy, Default)]
 struct Layer<'a> {
     w: Tensor<'a>,
     b: Tensor<'a>,
 }
 
-impl Layer<'static> {
-    const EMPTY: Layer<'static> = Layer {
-        w: Tensor::EMPTY,
-        b: Tensor::EMPTY,
-    };
-}
-
-/// The tensors of one forward pass, by role.
+/// The tensors of one forward pass, by role (empty where the blob has none).
+#[derive(Default)]
 struct Params<'a> {
     mean: Tensor<'a>,
     var: Tensor<'a>,
@@ -132,19 +126,6 @@ struct Params<'a> {
     mlp: [Layer<'a>; MAX_LAYERS + 1],
     low: Tensor<'a>,
     high: Tensor<'a>,
-}
-
-impl Params<'static> {
-    const EMPTY: Params<'static> = Params {
-        mean: Tensor::EMPTY,
-        var: Tensor::EMPTY,
-        robot: Tensor::EMPTY,
-        env: Tensor::EMPTY,
-        rounds: [Layer::EMPTY; MAX_ROUNDS],
-        mlp: [Layer::EMPTY; MAX_LAYERS + 1],
-        low: Tensor::EMPTY,
-        high: Tensor::EMPTY,
-    };
 }
 
 /// Applies `f` to layer `i` of `layers`, if there is one (validated blobs always have it).
@@ -191,7 +172,7 @@ fn dense(l: &Layer<'_>, rows: usize, segs: &[&[f32]], out: &mut [f32], tanh: boo
             }
         }
         if tanh {
-            out.iter_mut().for_each(|v| *v = crate::math::tanh(*v));
+            crate::math::tanh_in_place(out);
         }
     }
 }
@@ -356,7 +337,7 @@ pub fn forward(
         return Err(ForwardError::UnknownGround(ground));
     }
     // Every tensor, in one pass over the table.
-    let mut p = Params::EMPTY;
+    let mut p = Params::default();
     for (role, t) in policy.tensors() {
         match role {
             Role::ObsMean => p.mean = t,
