@@ -425,9 +425,34 @@ fn bench_runtime(a: RuntimeBenchArgs) -> Result<()> {
     Ok(())
 }
 
+/// `C = A·B`, row-major `m × k` by `k × n`, by `matrixmultiply` itself: the comparator the
+/// update is measured against, whatever the trainer's own products run on.
+fn reference_sgemm(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
+    // SAFETY: the three slices hold the row-major matrices (asserted above); C is a `&mut`
+    // borrow, so it cannot alias A or B.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            k as isize,
+            1,
+            b.as_ptr(),
+            n as isize,
+            1,
+            0.0,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        )
+    }
+}
+
 /// sgemm GFLOP/s at `n × n × n` on `threads` threads (each thread its own product).
 fn sgemm_peak(n: usize, threads: usize) -> f64 {
-    use crate::nn::Real;
     let a = vec![0.5f32; n * n];
     let b = vec![0.25f32; n * n];
     let run = || {
@@ -435,7 +460,7 @@ fn sgemm_peak(n: usize, threads: usize) -> f64 {
         let t = Instant::now();
         let reps = 3;
         for _ in 0..reps {
-            f32::gemm(n, n, n, 1.0, &a, n, 1, &b, n, 1, 0.0, &mut c, n, 1);
+            reference_sgemm(n, n, n, &a, &b, &mut c);
         }
         std::hint::black_box(&c);
         (2.0 * (n * n * n) as f64 * reps as f64) / t.elapsed().as_secs_f64() / 1e9
@@ -449,7 +474,6 @@ fn sgemm_peak(n: usize, threads: usize) -> f64 {
 
 /// sgemm GFLOP/s for `m × k × n` products on `threads` threads, many repetitions.
 fn sgemm_shape(m: usize, k: usize, n: usize, threads: usize) -> f64 {
-    use crate::nn::Real;
     let a = vec![0.5f32; m * k];
     let b = vec![0.25f32; k * n];
     let run = || {
@@ -457,7 +481,7 @@ fn sgemm_shape(m: usize, k: usize, n: usize, threads: usize) -> f64 {
         let reps = 2000;
         let t = Instant::now();
         for _ in 0..reps {
-            f32::gemm(m, k, n, 1.0, &a, k, 1, &b, n, 1, 0.0, &mut c, n, 1);
+            reference_sgemm(m, k, n, &a, &b, &mut c);
         }
         std::hint::black_box(&c);
         (2.0 * (m * k * n) as f64 * reps as f64) / t.elapsed().as_secs_f64() / 1e9

@@ -9,6 +9,7 @@ mod blobgen;
 mod demo;
 mod eval;
 mod experiment;
+mod gemm;
 mod hil;
 mod inspect;
 mod model;

@@ -77,7 +77,7 @@ fn exact_tanh(x: f64) -> f64 {
 }
 
 macro_rules! real_impl {
-    ($t:ty, $gemm:path, $tanh:path) => {
+    ($t:ty, $gemm:path, $fast:path, $tanh:path) => {
         impl Real for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -120,6 +120,21 @@ macro_rules! real_impl {
                 if m == 0 || n == 0 {
                     return;
                 }
+                if $fast(
+                    m,
+                    k,
+                    n,
+                    alpha,
+                    a,
+                    (rsa, csa),
+                    b,
+                    (rsb, csb),
+                    beta,
+                    c,
+                    (rsc, csc),
+                ) {
+                    return;
+                }
                 // SAFETY: every index the kernel uses, i·rs + j·cs for i < rows and j < cols,
                 // lies inside its slice (asserted above); C does not alias A or B (a
                 // `&mut` and two `&` borrows cannot overlap).
@@ -146,8 +161,27 @@ macro_rules! real_impl {
     };
 }
 
-real_impl!(f32, matrixmultiply::sgemm, fast_tanh);
-real_impl!(f64, matrixmultiply::dgemm, exact_tanh);
+/// f64 has no fast path: it runs only in the gradient checks.
+#[allow(clippy::too_many_arguments)]
+fn no_fast_path(
+    _: usize,
+    _: usize,
+    _: usize,
+    _: f64,
+    _: &[f64],
+    _: (usize, usize),
+    _: &[f64],
+    _: (usize, usize),
+    _: f64,
+    _: &mut [f64],
+    _: (usize, usize),
+) -> bool {
+    false
+}
+
+// f32 products take `gemm::sgemm` (bit-identical, no packing) where it applies.
+real_impl!(f32, matrixmultiply::sgemm, crate::gemm::sgemm, fast_tanh);
+real_impl!(f64, matrixmultiply::dgemm, no_fast_path, exact_tanh);
 
 /// A dense layer's shape and where its parameters sit in a flat parameter vector.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

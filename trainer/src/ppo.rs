@@ -12,7 +12,6 @@
 use crate::model::{Cache, Model, ObsNorm};
 use crate::nn;
 use rand::{Rng, SeedableRng};
-use rayon::prelude::*;
 use strider_sim::batch::{env_seed, Batch, Slot};
 
 /// PPO hyper-parameters (defaults: CleanRL's).
@@ -481,23 +480,36 @@ impl Ppo {
         let mut rng = rand::rngs::SmallRng::seed_from_u64(
             self.learner.seed ^ 0x5EED ^ self.learner.iteration,
         );
-        let mut sums = [0.0f64; 5];
-        let mut count = 0.0;
-        for _epoch in 0..cfg.update_epochs {
-            let mut perm: Vec<usize> = (0..total).collect();
-            for i in (1..total).rev() {
-                perm.swap(i, rng.random_range(0..=i));
-            }
-            for idx in perm.chunks(mb) {
-                let stats = self.minibatch(
-                    idx, &obs, &act, &logp, &vals, &adv, &target, &robot, &ground, lr,
-                );
-                for (s, v) in sums.iter_mut().zip(stats) {
-                    *s += v;
+        // Every epoch's permutation first (the generator serves nothing else here), then
+        // the minibatches in order.
+        let perms: Vec<Vec<usize>> = (0..cfg.update_epochs)
+            .map(|_| {
+                let mut perm: Vec<usize> = (0..total).collect();
+                for i in (1..total).rev() {
+                    perm.swap(i, rng.random_range(0..=i));
                 }
-                count += 1.0;
+                perm
+            })
+            .collect();
+        let minibatches: Vec<&[usize]> = perms.iter().flat_map(|p| p.chunks(mb)).collect();
+        let samples = Flat {
+            obs: &obs,
+            act: &act,
+            logp: &logp,
+            vals: &vals,
+            adv: &adv,
+            target: &target,
+            robot: &robot,
+            ground: &ground,
+        };
+        let stats = self.minibatches(&minibatches, &samples, lr);
+        let mut sums = [0.0f64; 5];
+        for st in &stats {
+            for (s, v) in sums.iter_mut().zip(st) {
+                *s += v;
             }
         }
+        let count = stats.len() as f64;
         let (var_y, var_res) = {
             let mean_t = target.iter().map(|&v| v as f64).sum::<f64>() / total.max(1) as f64;
             let vy = target
@@ -546,68 +558,105 @@ impl Ppo {
         }
     }
 
-    /// Losses and one Adam step on the samples `idx`; returns (policy loss, value loss, 0,
-    /// approx KL, clip fraction). The gradient is computed in parallel over fixed chunks of
-    /// the minibatch and summed in chunk order (deterministic for any thread count).
-    #[allow(clippy::too_many_arguments)]
-    fn minibatch(
-        &mut self,
-        idx: &[usize],
-        obs: &[f32],
-        act: &[f32],
-        logp: &[f32],
-        vals: &[f32],
-        adv: &[f32],
-        target: &[f32],
-        robot: &[usize],
-        ground: &[usize],
+    /// Losses and one Adam step per minibatch, in order; returns each one's (policy loss,
+    /// value loss, 0, approx KL, clip fraction).
+    ///
+    /// A minibatch's gradient is the sum, in chunk order, of its fixed chunks'
+    /// ([`chunks`]: at most two), so the numbers are the same on any thread count. With
+    /// two or more threads a helper thread computes every second chunk in lockstep with
+    /// this one (two spin-waited counters, no sleeping between minibatches: a
+    /// minibatch is 30–600 µs of work, and waking a parked worker costs tens of µs).
+    fn minibatches(&mut self, minibatches: &[&[usize]], s: &Flat<'_>, lr: f64) -> Vec<[f64; 5]> {
+        let mut stats = Vec::with_capacity(minibatches.len());
+        if rayon::current_num_threads() < 2 {
+            for idx in minibatches {
+                let parts: Vec<_> = chunks(idx)
+                    .map(|ids| {
+                        chunk_gradient(&self.model, &self.learner.params, &self.config, idx, ids, s)
+                    })
+                    .collect();
+                stats.push(Self::adam_step(
+                    &mut self.learner,
+                    &self.model,
+                    &self.config,
+                    self.frozen.as_deref(),
+                    &parts,
+                    lr,
+                ));
+            }
+            return stats;
+        }
+        let params = std::sync::RwLock::new(std::mem::take(&mut self.learner.params));
+        let go = Flag::default();
+        let done = Flag::default();
+        let slot = std::sync::Mutex::new(None);
+        std::thread::scope(|scope| {
+            let (model, config) = (&self.model, &self.config);
+            let (params, go, done, slot) = (&params, &go, &done, &slot);
+            scope.spawn(move || {
+                // Wakes this thread's partner whatever happens here, a panic included.
+                let _finish = done.on_drop();
+                for (i, idx) in minibatches.iter().enumerate() {
+                    if !go.wait_past(i) {
+                        return; // the partner stopped
+                    }
+                    if let Some(ids) = chunks(idx).nth(1) {
+                        let p = params.read().unwrap_or_else(|e| e.into_inner());
+                        let part = chunk_gradient(model, &p, config, idx, ids, s);
+                        drop(p);
+                        *slot.lock().unwrap_or_else(|e| e.into_inner()) = Some(part);
+                    }
+                    done.set(i + 1);
+                }
+            });
+            let _finish = go.on_drop();
+            for (i, idx) in minibatches.iter().enumerate() {
+                go.set(i + 1);
+                let first = {
+                    let p = params.read().unwrap_or_else(|e| e.into_inner());
+                    let ids = chunks(idx).next().unwrap_or(&[]);
+                    chunk_gradient(&self.model, &p, &self.config, idx, ids, s)
+                };
+                let mut parts = vec![first];
+                let alive = done.wait_past(i);
+                if chunks(idx).nth(1).is_some() {
+                    match slot.lock().unwrap_or_else(|e| e.into_inner()).take() {
+                        Some(second) if alive => parts.push(second),
+                        _ => break, // the helper failed: its panic surfaces at the scope's end
+                    }
+                }
+                let mut p = params.write().unwrap_or_else(|e| e.into_inner());
+                std::mem::swap(&mut self.learner.params, &mut p);
+                stats.push(Self::adam_step(
+                    &mut self.learner,
+                    &self.model,
+                    &self.config,
+                    self.frozen.as_deref(),
+                    &parts,
+                    lr,
+                ));
+                std::mem::swap(&mut self.learner.params, &mut p);
+            }
+        });
+        self.learner.params = params.into_inner().unwrap_or_else(|e| e.into_inner());
+        stats
+    }
+
+    /// Sums the chunks' gradients (in order), adds the entropy bonus, zeroes frozen
+    /// parameters' gradients, clips the global norm and takes one Adam step. Returns the
+    /// minibatch's summed statistics.
+    fn adam_step(
+        l: &mut Learner,
+        model: &Model,
+        cfg: &PpoConfig,
+        frozen: Option<&[bool]>,
+        parts: &[(Vec<f32>, [f64; 5])],
         lr: f64,
     ) -> [f64; 5] {
-        let cfg = &self.config;
-        let model = &self.model;
-        let p = &self.learner.params;
-        let od = model.spec.obs_dim();
         let a_dim = model.spec.joints;
-        // Advantage normalisation over the minibatch.
-        let (am, asd) = if cfg.norm_adv && idx.len() > 1 {
-            let m = idx.iter().map(|&i| adv[i] as f64).sum::<f64>() / idx.len() as f64;
-            let v = idx
-                .iter()
-                .map(|&i| (adv[i] as f64 - m).powi(2))
-                .sum::<f64>()
-                / (idx.len() - 1) as f64;
-            (m as f32, (v.sqrt() + 1e-8) as f32)
-        } else {
-            (0.0, 1.0)
-        };
-        let consts = LossConsts {
-            clip: cfg.clip_coef,
-            vf_coef: cfg.vf_coef,
-            clip_vloss: cfg.clip_vloss,
-            n: idx.len(),
-        };
-        // Fixed chunks (not one per thread), so the sum is the same on any thread count.
-        let parts: Vec<(Vec<f32>, [f64; 5])> = idx
-            .par_chunks(idx.len().div_ceil(2).max(32))
-            .map(|ids| {
-                let mut smp = Samples::default();
-                for &i in ids {
-                    smp.obs.extend_from_slice(&obs[i * od..(i + 1) * od]);
-                    smp.act.extend_from_slice(&act[i * a_dim..(i + 1) * a_dim]);
-                    smp.robot.push(robot[i]);
-                    smp.ground.push(ground[i]);
-                    smp.old_logp.push(logp[i]);
-                    smp.adv.push((adv[i] - am) / asd);
-                    smp.target.push(target[i]);
-                    smp.old_value.push(vals[i]);
-                }
-                let (_, st, grad) = ppo_loss(model, p, &smp, &consts, 0.0);
-                (grad, st)
-            })
-            .collect();
-        let mut grad = vec![0.0f32; p.len()];
+        let mut grad = vec![0.0f32; l.params.len()];
         let mut st = [0.0f64; 5];
-        for (g, s) in &parts {
+        for (g, s) in parts {
             for (a, b) in grad.iter_mut().zip(g) {
                 *a += *b;
             }
@@ -620,7 +669,7 @@ impl Ppo {
         for gi in &mut grad[ls..ls + a_dim] {
             *gi -= cfg.ent_coef as f32;
         }
-        if let Some(frozen) = &self.frozen {
+        if let Some(frozen) = frozen {
             for (g, &f) in grad.iter_mut().zip(frozen) {
                 if f {
                     *g = 0.0;
@@ -633,7 +682,6 @@ impl Ppo {
             let s = (cfg.max_grad_norm / norm) as f32;
             grad.iter_mut().for_each(|g| *g *= s);
         }
-        let l = &mut self.learner;
         l.t += 1;
         let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-5f64);
         let bc1 = 1.0 - b1.powi(l.t as i32);
@@ -645,6 +693,119 @@ impl Ppo {
             *p -= step * *m / (v.sqrt() + eps as f32);
         }
         st
+    }
+}
+
+/// The flattened rollout the minibatches index into.
+pub struct Flat<'a> {
+    /// Raw observations `[n × obs]` (normalised at collection).
+    pub obs: &'a [f32],
+    /// Actions `[n × joints]`.
+    pub act: &'a [f32],
+    /// Log-probabilities at collection.
+    pub logp: &'a [f32],
+    /// Values at collection.
+    pub vals: &'a [f32],
+    /// GAE advantages.
+    pub adv: &'a [f32],
+    /// Value targets.
+    pub target: &'a [f32],
+    /// Robot row per sample.
+    pub robot: &'a [usize],
+    /// Ground row per sample.
+    pub ground: &'a [usize],
+}
+
+/// A minibatch's fixed chunks (not one per thread, so that the summed gradient is the same
+/// on any thread count): two halves of at least 32 samples, or one.
+fn chunks(idx: &[usize]) -> std::slice::Chunks<'_, usize> {
+    idx.chunks(idx.len().div_ceil(2).max(32))
+}
+
+/// The loss statistics and gradient of one chunk `ids` of the minibatch `idx` (whose
+/// advantages are normalised over the whole minibatch).
+fn chunk_gradient(
+    model: &Model,
+    p: &[f32],
+    cfg: &PpoConfig,
+    idx: &[usize],
+    ids: &[usize],
+    s: &Flat<'_>,
+) -> (Vec<f32>, [f64; 5]) {
+    let od = model.spec.obs_dim();
+    let a_dim = model.spec.joints;
+    // Advantage normalisation over the minibatch.
+    let (am, asd) = if cfg.norm_adv && idx.len() > 1 {
+        let m = idx.iter().map(|&i| s.adv[i] as f64).sum::<f64>() / idx.len() as f64;
+        let v = idx
+            .iter()
+            .map(|&i| (s.adv[i] as f64 - m).powi(2))
+            .sum::<f64>()
+            / (idx.len() - 1) as f64;
+        (m as f32, (v.sqrt() + 1e-8) as f32)
+    } else {
+        (0.0, 1.0)
+    };
+    let consts = LossConsts {
+        clip: cfg.clip_coef,
+        vf_coef: cfg.vf_coef,
+        clip_vloss: cfg.clip_vloss,
+        n: idx.len(),
+    };
+    let mut smp = Samples::default();
+    for &i in ids {
+        smp.obs.extend_from_slice(&s.obs[i * od..(i + 1) * od]);
+        smp.act
+            .extend_from_slice(&s.act[i * a_dim..(i + 1) * a_dim]);
+        smp.robot.push(s.robot[i]);
+        smp.ground.push(s.ground[i]);
+        smp.old_logp.push(s.logp[i]);
+        smp.adv.push((s.adv[i] - am) / asd);
+        smp.target.push(s.target[i]);
+        smp.old_value.push(s.vals[i]);
+    }
+    let (_, st, grad) = ppo_loss(model, p, &smp, &consts, 0.0);
+    (grad, st)
+}
+
+/// A counter one thread raises and the other spin-waits on.
+#[derive(Default)]
+struct Flag(std::sync::atomic::AtomicUsize);
+
+impl Flag {
+    /// Raises the counter to `v` (publishing everything written before).
+    fn set(&self, v: usize) {
+        self.0.store(v, std::sync::atomic::Ordering::Release);
+    }
+
+    /// Waits until the counter passes `i`; `false` if it was raised by [`Flag::on_drop`]
+    /// (the other side stopped).
+    fn wait_past(&self, i: usize) -> bool {
+        let mut spins = 0u32;
+        loop {
+            let v = self.0.load(std::sync::atomic::Ordering::Acquire);
+            if v > i {
+                return v != usize::MAX;
+            }
+            // Spin for ~a millisecond, then give the core away (an oversubscribed machine).
+            if spins < 1 << 14 {
+                spins += 1;
+                std::hint::spin_loop();
+            } else {
+                std::thread::yield_now();
+            }
+        }
+    }
+
+    /// A guard that raises the counter to "stopped" when dropped.
+    fn on_drop(&self) -> impl Drop + '_ {
+        struct Guard<'f>(&'f Flag);
+        impl Drop for Guard<'_> {
+            fn drop(&mut self) {
+                self.0.set(usize::MAX);
+            }
+        }
+        Guard(self)
     }
 }
 

@@ -543,7 +543,7 @@ pub fn train(
         bar.set_message(format!("return {mean_ret:.1}"));
         let stop = stop_after_iterations.is_some_and(|k| run_iterations >= k);
         let interrupt = interrupted.load(std::sync::atomic::Ordering::SeqCst);
-        if m.iteration % 10 == 0 || m.iteration == total || stop || interrupt {
+        if m.iteration.is_multiple_of(10) || m.iteration == total || stop || interrupt {
             save(out, &ppo, &last_returns, &cfg, &robots, &grounds)?;
         }
         if interrupt {

@@ -1,0 +1,502 @@
+//! The update's f32 matrix products, for its small shapes (a minibatch chunk of 32 samples:
+//! 32–128 rows, 1–160 columns, k ≤ 160), without `matrixmultiply`'s packing.
+//!
+//! Why it exists: at these shapes `matrixmultiply` spends as long copying its operands into
+//! packed panels (and allocating them, per call) as multiplying. Here the output tile is
+//! held in AVX-512 registers and both operands are read where they lie: `B`'s rows must be
+//! contiguous (a weight `W [o × i]` used as `Wᵀ` is transposed once, into a per-thread
+//! scratch buffer), `A`'s elements are broadcast from any strides.
+//!
+//! **Bit-identical to `matrixmultiply::sgemm`** for α = 1 and β ∈ {0, 1} (the only values
+//! the trainer uses), so every trained result stays what it was. That crate computes each
+//! element of C, for every block of [`KC`] along k, as a fused multiply-add chain started
+//! from zero in k order; the first block is stored (β = 0) or added to C (β = 1: its
+//! epilogue `fma(α, ab, β·c)` is one rounding of `ab + c`), later blocks are added. This
+//! module performs the same operations on every element, in the same order; the tests
+//! compare the two bit for bit over ragged shapes, strides and k past one block.
+//!
+//! Every other case (no AVX-512F, other α or β, C with a column stride) returns `false` and
+//! the caller falls back to `matrixmultiply`.
+
+/// matrixmultiply's k-block for sgemm (`archparam_defaults::S_KC`): each block's chain is
+/// rounded into C before the next starts.
+pub const KC: usize = 256;
+
+/// `C ← A·B` (β = 0) or `C ← C + A·B` (β = 1), row-major C with row stride `rsc`; A's
+/// element (i, k) at `a[i·rsa + k·csa]`, B's at `b[k·rsb + j·csb]`. Returns `false`, having
+/// done nothing, when this case is not handled here. The caller has checked that every
+/// index lies inside its slice.
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &[f32],
+    (rsb, csb): (usize, usize),
+    beta: f32,
+    c: &mut [f32],
+    (rsc, csc): (usize, usize),
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if alpha != 1.0 || !(beta == 0.0 || beta == 1.0) || csc != 1 || (csb != 1 && rsb != 1) {
+            return false;
+        }
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            return false;
+        }
+        if m == 0 || n == 0 {
+            return true;
+        }
+        if k == 0 {
+            if beta == 0.0 {
+                for row in 0..m {
+                    c[row * rsc..row * rsc + n].fill(0.0);
+                }
+            }
+            return true;
+        }
+        let run = |b: &[f32], ldb: usize, c: &mut [f32]| {
+            // SAFETY: AVX-512F was detected above; the caller checked that A's (m × k), B's
+            // (k × n, rows `ldb` apart, unit column stride) and C's (m × n, rows `rsc`
+            // apart) elements lie inside their slices.
+            unsafe {
+                avx512::gemm(
+                    m,
+                    k,
+                    n,
+                    a.as_ptr(),
+                    rsa,
+                    csa,
+                    b.as_ptr(),
+                    ldb,
+                    beta == 1.0,
+                    c.as_mut_ptr(),
+                    rsc,
+                )
+            }
+        };
+        if csb == 1 {
+            run(b, rsb, c);
+        } else {
+            // B is a transposed row-major matrix (rsb = 1): lay its rows out contiguously.
+            SCRATCH.with(|s| {
+                let mut s = s.borrow_mut();
+                s.resize(k * n, 0.0);
+                // SAFETY: AVX was detected (AVX-512F implies it); B's n rows of k elements,
+                // `csb` apart, lie inside `b` (checked by the caller), `s` holds k × n.
+                unsafe { avx::transpose(b, csb, n, k, &mut s) };
+                run(&s, n, c);
+            });
+        }
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc);
+        false
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+thread_local! {
+    /// Per-thread buffer for a transposed B.
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    use std::arch::x86_64::*;
+
+    /// `out[c·rows + r] = src[r·stride + c]` for an `rows × cols` source: 8 × 8 blocks
+    /// through registers (24 shuffles a block), the ragged edges element by element.
+    ///
+    /// # Safety
+    /// AVX must be available.
+    #[target_feature(enable = "avx")]
+    pub(super) unsafe fn transpose(
+        src: &[f32],
+        stride: usize,
+        rows: usize,
+        cols: usize,
+        out: &mut [f32],
+    ) {
+        assert!(rows == 0 || cols == 0 || (rows - 1) * stride + cols <= src.len());
+        assert!(out.len() >= rows * cols);
+        let (r8, c8) = (rows - rows % 8, cols - cols % 8);
+        for r0 in (0..r8).step_by(8) {
+            for c0 in (0..c8).step_by(8) {
+                // SAFETY: rows r0..r0+8 and columns c0..c0+8 are inside both matrices
+                // (asserted above).
+                unsafe {
+                    let ld = |i: usize| _mm256_loadu_ps(src.as_ptr().add((r0 + i) * stride + c0));
+                    let (a0, a1, a2, a3) = (ld(0), ld(1), ld(2), ld(3));
+                    let (a4, a5, a6, a7) = (ld(4), ld(5), ld(6), ld(7));
+                    let t0 = _mm256_unpacklo_ps(a0, a1);
+                    let t1 = _mm256_unpackhi_ps(a0, a1);
+                    let t2 = _mm256_unpacklo_ps(a2, a3);
+                    let t3 = _mm256_unpackhi_ps(a2, a3);
+                    let t4 = _mm256_unpacklo_ps(a4, a5);
+                    let t5 = _mm256_unpackhi_ps(a4, a5);
+                    let t6 = _mm256_unpacklo_ps(a6, a7);
+                    let t7 = _mm256_unpackhi_ps(a6, a7);
+                    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+                    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+                    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+                    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+                    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+                    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+                    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+                    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+                    let o = out.as_mut_ptr();
+                    let st = |i: usize, v| _mm256_storeu_ps(o.add((c0 + i) * rows + r0), v);
+                    st(0, _mm256_permute2f128_ps::<0x20>(u0, u4));
+                    st(1, _mm256_permute2f128_ps::<0x20>(u1, u5));
+                    st(2, _mm256_permute2f128_ps::<0x20>(u2, u6));
+                    st(3, _mm256_permute2f128_ps::<0x20>(u3, u7));
+                    st(4, _mm256_permute2f128_ps::<0x31>(u0, u4));
+                    st(5, _mm256_permute2f128_ps::<0x31>(u1, u5));
+                    st(6, _mm256_permute2f128_ps::<0x31>(u2, u6));
+                    st(7, _mm256_permute2f128_ps::<0x31>(u3, u7));
+                }
+            }
+        }
+        for r in 0..rows {
+            let from = if r < r8 { c8 } else { 0 };
+            for c in from..cols {
+                out[c * rows + r] = src[r * stride + c];
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    /// Rows per tile for four and for fewer column vectors: 6 × 4 and 12 × 2 (or × 1)
+    /// accumulators, under the 32 registers with B's vectors and a broadcast.
+    const MR4: usize = 6;
+    const MR2: usize = 12;
+
+    /// The whole product, tile by tile: columns in blocks of 64 (a last, narrower block of
+    /// 1–2 vectors when it fits), rows in blocks of the tile's height, k in blocks of `KC`.
+    ///
+    /// # Safety
+    /// AVX-512F must be available; A's, B's (rows `ldb` apart, contiguous) and C's (rows
+    /// `ldc` apart, contiguous) elements must be valid for the shape.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn gemm(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: *const f32,
+        rsa: usize,
+        csa: usize,
+        b: *const f32,
+        ldb: usize,
+        beta_one: bool,
+        c: *mut f32,
+        ldc: usize,
+    ) {
+        let mut k0 = 0;
+        while k0 < k {
+            let kc = (k - k0).min(super::KC);
+            let add = beta_one || k0 > 0;
+            let mut j0 = 0;
+            while j0 < n {
+                let cols = (n - j0).min(64);
+                let vecs = cols.div_ceil(16);
+                let mut masks = [0u16; 4];
+                for (v, mk) in masks.iter_mut().enumerate().take(vecs) {
+                    let lanes = (cols - 16 * v).min(16);
+                    *mk = if lanes == 16 {
+                        u16::MAX
+                    } else {
+                        (1u16 << lanes) - 1
+                    };
+                }
+                let mut i0 = 0;
+                while i0 < m {
+                    // SAFETY (for every call below): the tile's rows i0.., columns j0.. and
+                    // k-range k0.. lie inside the product's shape; lanes past n are masked.
+                    let ap = unsafe { a.add(i0 * rsa + k0 * csa) };
+                    let bp = unsafe { b.add(k0 * ldb + j0) };
+                    let cp = unsafe { c.add(i0 * ldc + j0) };
+                    let t = Tile {
+                        kc,
+                        a: ap,
+                        rsa,
+                        csa,
+                        b: bp,
+                        ldb,
+                        c: cp,
+                        ldc,
+                        add,
+                    };
+                    let rows;
+                    if vecs > 2 {
+                        rows = (m - i0).min(MR4);
+                        unsafe { dispatch4(rows, &t, masks) };
+                    } else if vecs == 2 {
+                        rows = (m - i0).min(MR2);
+                        unsafe { dispatch2(rows, &t, [masks[0], masks[1]]) };
+                    } else {
+                        rows = (m - i0).min(MR2);
+                        unsafe { dispatch1(rows, &t, [masks[0]]) };
+                    }
+                    i0 += rows;
+                }
+                j0 += cols;
+            }
+            k0 += kc;
+        }
+    }
+
+    /// One tile's operands.
+    struct Tile {
+        kc: usize,
+        a: *const f32,
+        rsa: usize,
+        csa: usize,
+        b: *const f32,
+        ldb: usize,
+        c: *mut f32,
+        ldc: usize,
+        add: bool,
+    }
+
+    macro_rules! dispatch {
+        ($name:ident, $nv:literal, $($r:literal)+) => {
+            /// Calls the tile kernel instantiated for `rows`.
+            ///
+            /// # Safety
+            /// As [`tile`].
+            #[target_feature(enable = "avx512f")]
+            unsafe fn $name(rows: usize, t: &Tile, masks: [u16; $nv]) {
+                match rows {
+                    $($r => unsafe { tile::<$r, $nv>(t, masks) },)+
+                    _ => unreachable!("tile height {rows}"),
+                }
+            }
+        };
+    }
+    dispatch!(dispatch4, 4, 1 2 3 4 5 6);
+    dispatch!(dispatch2, 2, 1 2 3 4 5 6 7 8 9 10 11 12);
+    dispatch!(dispatch1, 1, 1 2 3 4 5 6 7 8 9 10 11 12);
+
+    /// `MR` rows × `NV` vectors of C: a chain of fused multiply-adds from zero over the
+    /// tile's k-range, then stored or added to C (one rounding), as matrixmultiply's kernel.
+    ///
+    /// # Safety
+    /// AVX-512F; the tile's `MR` rows of A over `kc`, `kc` rows of B and `MR` rows of C
+    /// (lanes enabled by `masks`) must be valid.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile<const MR: usize, const NV: usize>(t: &Tile, masks: [u16; NV]) {
+        let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+        for kk in 0..t.kc {
+            let mut bv = [_mm512_setzero_ps(); NV];
+            for v in 0..NV {
+                // SAFETY: row kk of B; lanes past the matrix are masked (and not read).
+                bv[v] = unsafe { _mm512_maskz_loadu_ps(masks[v], t.b.add(kk * t.ldb + 16 * v)) };
+            }
+            for (r, row) in acc.iter_mut().enumerate() {
+                // SAFETY: A's element (r, kk) of the tile.
+                let av = _mm512_set1_ps(unsafe { *t.a.add(r * t.rsa + kk * t.csa) });
+                for v in 0..NV {
+                    row[v] = _mm512_fmadd_ps(av, bv[v], row[v]);
+                }
+            }
+        }
+        for (r, row) in acc.iter().enumerate() {
+            for v in 0..NV {
+                // SAFETY: C's row r of the tile; lanes past the matrix are masked.
+                unsafe {
+                    let cp = t.c.add(r * t.ldc + 16 * v);
+                    let out = if t.add {
+                        _mm512_add_ps(_mm512_maskz_loadu_ps(masks[v], cp), row[v])
+                    } else {
+                        row[v]
+                    };
+                    _mm512_mask_storeu_ps(cp, masks[v], out);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// matrixmultiply's product for the same call.
+    #[allow(clippy::too_many_arguments)]
+    fn reference(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[f32],
+        (rsa, csa): (usize, usize),
+        b: &[f32],
+        (rsb, csb): (usize, usize),
+        beta: f32,
+        c: &mut [f32],
+        rsc: usize,
+    ) {
+        // SAFETY: the test sizes every slice for its strides.
+        unsafe {
+            matrixmultiply::sgemm(
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr(),
+                rsa as isize,
+                csa as isize,
+                b.as_ptr(),
+                rsb as isize,
+                csb as isize,
+                beta,
+                c.as_mut_ptr(),
+                rsc as isize,
+                1,
+            )
+        }
+    }
+
+    #[test]
+    fn bit_identical_to_matrixmultiply() {
+        if !cfg!(target_arch = "x86_64") || !std::arch::is_x86_feature_detected!("avx512f") {
+            eprintln!("no AVX-512F here: the fast path is not taken, nothing to compare");
+            return;
+        }
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(7);
+        let shapes = [
+            (32, 64, 64),
+            (128, 128, 64),
+            (96, 160, 1),
+            (3, 32, 64),
+            (64, 128, 12),
+            (7, 300, 33),
+            (13, 5, 161),
+            (1, 1, 1),
+            (25, 600, 97),
+            (40, 0, 9),
+        ];
+        for (case, &(m, k, n)) in shapes.iter().enumerate() {
+            for layout in 0..4 {
+                // A row- or column-major; B row-major or a transposed row-major matrix.
+                let (rsa, csa) = if layout & 1 == 0 {
+                    (k + 3, 1)
+                } else {
+                    (1, m + 2)
+                };
+                let (rsb, csb) = if layout & 2 == 0 {
+                    (n + 1, 1)
+                } else {
+                    (1, k + 5)
+                };
+                let la = (m.max(1) - 1) * rsa + (k.max(1) - 1) * csa + 1;
+                let lb = (k.max(1) - 1) * rsb + (n.max(1) - 1) * csb + 1;
+                // Wide-range values, so that rounding order shows.
+                let mut val =
+                    || rng.random_range(-1.0f32..1.0) * 2f32.powi(rng.random_range(-8..8));
+                let a: Vec<f32> = (0..la).map(|_| val()).collect();
+                let b: Vec<f32> = (0..lb).map(|_| val()).collect();
+                let rsc = n + 2;
+                let c0: Vec<f32> = (0..m * rsc).map(|_| val()).collect();
+                for beta in [0.0f32, 1.0] {
+                    let mut want = c0.clone();
+                    let mut got = c0.clone();
+                    reference(
+                        m,
+                        k,
+                        n,
+                        &a,
+                        (rsa, csa),
+                        &b,
+                        (rsb, csb),
+                        beta,
+                        &mut want,
+                        rsc,
+                    );
+                    let done = sgemm(
+                        m,
+                        k,
+                        n,
+                        1.0,
+                        &a,
+                        (rsa, csa),
+                        &b,
+                        (rsb, csb),
+                        beta,
+                        &mut got,
+                        (rsc, 1),
+                    );
+                    assert!(done, "case {case}: fast path not taken");
+                    let same = want
+                        .iter()
+                        .zip(&got)
+                        .all(|(x, y)| x.to_bits() == y.to_bits());
+                    assert!(
+                        same,
+                        "case {case} {m}×{k}×{n} layout {layout} β {beta}: bits differ"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn declines_what_it_does_not_do() {
+        let a = [1.0f32; 4];
+        let b = [1.0f32; 4];
+        let mut c = [0.0f32; 4];
+        assert!(!sgemm(
+            2,
+            2,
+            2,
+            0.5,
+            &a,
+            (2, 1),
+            &b,
+            (2, 1),
+            0.0,
+            &mut c,
+            (2, 1)
+        ));
+        assert!(!sgemm(
+            2,
+            2,
+            2,
+            1.0,
+            &a,
+            (2, 1),
+            &b,
+            (2, 1),
+            2.0,
+            &mut c,
+            (2, 1)
+        ));
+        assert!(!sgemm(
+            2,
+            2,
+            2,
+            1.0,
+            &a,
+            (2, 1),
+            &b,
+            (2, 1),
+            0.0,
+            &mut c,
+            (1, 2)
+        ));
+        assert_eq!(c, [0.0; 4]);
+    }
+}
