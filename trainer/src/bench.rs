@@ -53,6 +53,10 @@ pub struct TrainBenchArgs {
     /// speed drifts between runs).
     #[arg(long, default_value_t = 3)]
     repeats: usize,
+    /// Measure only these configurations (`mlp`, `gnn_paper`, `gnn_compact`; repeatable);
+    /// all three by default.
+    #[arg(long = "only", value_parser = ["mlp", "gnn_paper", "gnn_compact"])]
+    only: Vec<String>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -451,8 +455,19 @@ fn reference_sgemm(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [
     }
 }
 
-/// sgemm GFLOP/s at `n × n × n` on `threads` threads (each thread its own product).
+/// The best of five trials of `f` (a peak is the best the machine does; one short trial
+/// on a shared machine can land on a busy moment).
+fn best_of_five(f: impl Fn() -> f64) -> f64 {
+    (0..5).map(|_| f()).fold(0.0, f64::max)
+}
+
+/// sgemm GFLOP/s at `n × n × n` on `threads` threads (each thread its own product), best
+/// of five trials.
 fn sgemm_peak(n: usize, threads: usize) -> f64 {
+    best_of_five(|| sgemm_peak_once(n, threads))
+}
+
+fn sgemm_peak_once(n: usize, threads: usize) -> f64 {
     let a = vec![0.5f32; n * n];
     let b = vec![0.25f32; n * n];
     let run = || {
@@ -472,13 +487,18 @@ fn sgemm_peak(n: usize, threads: usize) -> f64 {
     })
 }
 
-/// sgemm GFLOP/s for `m × k × n` products on `threads` threads, many repetitions.
+/// sgemm GFLOP/s for `m × k × n` products on `threads` threads, many repetitions, best of
+/// five trials.
 fn sgemm_shape(m: usize, k: usize, n: usize, threads: usize) -> f64 {
+    best_of_five(|| sgemm_shape_once(m, k, n, threads))
+}
+
+fn sgemm_shape_once(m: usize, k: usize, n: usize, threads: usize) -> f64 {
     let a = vec![0.5f32; m * k];
     let b = vec![0.25f32; k * n];
     let run = || {
         let mut c = vec![0.0f32; m * n];
-        let reps = 2000;
+        let reps = 1000;
         let t = Instant::now();
         for _ in 0..reps {
             reference_sgemm(m, k, n, &a, &b, &mut c);
@@ -578,6 +598,9 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
         ("gnn_paper", Method::GnnEmbedding, false, (128, 128, 64)),
         ("gnn_compact", Method::GnnEmbedding, true, (128, 64, 32)),
     ] {
+        if !a.only.is_empty() && !a.only.iter().any(|k| k == key) {
+            continue;
+        }
         // The paper-size GNN's is the shape measured above: reuse it.
         let own_shape = if shape == (128, 128, 64) {
             model_shape

@@ -21,6 +21,7 @@ mod render;
 mod sim_cmd;
 mod train;
 mod util;
+mod wide;
 
 use clap::{Parser, Subcommand};
 

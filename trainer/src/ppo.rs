@@ -11,6 +11,7 @@
 
 use crate::model::{Cache, Model, ObsNorm};
 use crate::nn;
+use crate::wide;
 use rand::{Rng, SeedableRng};
 use strider_sim::batch::{env_seed, Batch, Slot};
 
@@ -656,10 +657,13 @@ impl Ppo {
         let a_dim = model.spec.joints;
         let mut grad = vec![0.0f32; l.params.len()];
         let mut st = [0.0f64; 5];
-        for (g, s) in parts {
-            for (a, b) in grad.iter_mut().zip(g) {
-                *a += *b;
-            }
+        let (first, second) = match parts {
+            [a] => (&a.0[..], &[][..]),
+            [a, b] => (&a.0[..], &b.0[..]),
+            _ => unreachable!("a minibatch has one or two chunks"),
+        };
+        wide::sum_parts(first, second, &mut grad);
+        for (_, s) in parts {
             for (a, b) in st.iter_mut().zip(s) {
                 *a += *b;
             }
@@ -676,22 +680,25 @@ impl Ppo {
                 }
             }
         }
-        // Global gradient-norm clip, then Adam (ε 1e-5 as CleanRL's).
-        let norm = grad.iter().map(|&g| (g as f64).powi(2)).sum::<f64>().sqrt();
-        if norm > cfg.max_grad_norm {
-            let s = (cfg.max_grad_norm / norm) as f32;
-            grad.iter_mut().for_each(|g| *g *= s);
-        }
+        // Global gradient-norm clip (the factor scales the gradient as Adam reads it), then
+        // Adam (ε 1e-5 as CleanRL's).
+        let scale = wide::clip_factor(&grad, cfg.max_grad_norm);
         l.t += 1;
         let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-5f64);
         let bc1 = 1.0 - b1.powi(l.t as i32);
         let bc2 = 1.0 - b2.powi(l.t as i32);
         let step = (lr * bc2.sqrt() / bc1) as f32;
-        for (((p, m), v), g) in l.params.iter_mut().zip(&mut l.m).zip(&mut l.v).zip(&grad) {
-            *m = b1 as f32 * *m + (1.0 - b1 as f32) * g;
-            *v = b2 as f32 * *v + (1.0 - b2 as f32) * g * g;
-            *p -= step * *m / (v.sqrt() + eps as f32);
-        }
+        wide::adam(
+            &mut l.params,
+            &mut l.m,
+            &mut l.v,
+            &grad,
+            scale,
+            b1 as f32,
+            b2 as f32,
+            step,
+            eps as f32,
+        );
         st
     }
 }

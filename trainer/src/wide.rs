@@ -1,0 +1,234 @@
+//! The optimiser's per-parameter loops, compiled for AVX-512F when the CPU has it, and the
+//! gradient norm without its 4-cycle-per-element dependency chain.
+//!
+//! The rest of the crate is built for baseline x86-64 (SSE2), so its loops run four lanes
+//! wide. Each loop here is written once, as plain Rust, and compiled twice: as is, and
+//! inside a `#[target_feature(enable = "avx512f")]` function chosen at run time. Both
+//! versions perform the same IEEE operations on every element (LLVM neither fuses nor
+//! reorders floating-point arithmetic without fast-math, whatever the vector width), so
+//! they give the same bits.
+
+/// Runs `body` compiled for AVX-512F when the CPU has it.
+macro_rules! with_avx512 {
+    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+        $(#[$doc])*
+        #[allow(clippy::too_many_arguments)]
+        pub fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
+            fn body($($arg: $ty),*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn wide($($arg: $ty),*) $(-> $ret)? {
+                    body($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has AVX-512F (checked on the line above).
+                    return unsafe { wide($($arg),*) };
+                }
+            }
+            body($($arg),*)
+        }
+    };
+}
+
+with_avx512! {
+    /// `g = (0 + a) + b` element by element (the chunks' gradients summed in chunk order,
+    /// as a zeroed accumulator would; `b` may be empty: one chunk).
+    fn sum_parts(a: &[f32], b: &[f32], g: &mut [f32]) {
+        if b.is_empty() {
+            for (o, &x) in g.iter_mut().zip(a) {
+                *o = 0.0 + x;
+            }
+        } else {
+            for ((o, &x), &y) in g.iter_mut().zip(a).zip(b) {
+                *o = (0.0 + x) + y;
+            }
+        }
+    }
+}
+
+with_avx512! {
+    /// Eight interleaved f64 sums of `g²` (lane `i % 8` takes element `i`), summed in lane
+    /// order: [`clip_factor`]'s fast estimate of `Σ g²`.
+    fn sum_squares_8(g: &[f32]) -> f64 {
+        let mut acc = [0.0f64; 8];
+        let mut it = g.chunks_exact(8);
+        for c in &mut it {
+            for (a, &x) in acc.iter_mut().zip(c) {
+                *a += (x as f64) * (x as f64);
+            }
+        }
+        for (a, &x) in acc.iter_mut().zip(it.remainder()) {
+            *a += (x as f64) * (x as f64);
+        }
+        acc.iter().fold(0.0, |s, &a| s + a)
+    }
+}
+
+with_avx512! {
+    /// One Adam step (bias-corrected step size `step`), the gradient first scaled by
+    /// `scale` when the norm clip applies, exactly as written in the PPO loop.
+    fn adam(
+        p: &mut [f32],
+        m: &mut [f32],
+        v: &mut [f32],
+        g: &[f32],
+        scale: Option<f32>,
+        b1: f32,
+        b2: f32,
+        step: f32,
+        eps: f32,
+    ) {
+        let one_minus_b1 = 1.0 - b1;
+        let one_minus_b2 = 1.0 - b2;
+        let update = |p: &mut f32, m: &mut f32, v: &mut f32, g: f32| {
+            *m = b1 * *m + one_minus_b1 * g;
+            *v = b2 * *v + one_minus_b2 * g * g;
+            *p -= step * *m / (v.sqrt() + eps);
+        };
+        match scale {
+            Some(s) => {
+                for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+                    update(p, m, v, g * s);
+                }
+            }
+            None => {
+                for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+                    update(p, m, v, g);
+                }
+            }
+        }
+    }
+}
+
+/// The global-norm clip's factor for gradient `g` and bound `max`: `None` when
+/// `‖g‖ ≤ max`, else `Some((max / ‖g‖) as f32)` — with `‖g‖` exactly as the sequential f64
+/// sum `g.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt()` computes it.
+///
+/// That sum is a chain of dependent additions (4 cycles each: 0.2 ms on the paper-size
+/// net's 55k parameters, per minibatch). Instead the sum is estimated eight lanes wide, and
+/// the estimate is used only when it *certifies* the answer: every square is exact in f64,
+/// so both the sequential sum and the estimate lie within `γ_n · Σ g²` of the exact sum
+/// (recursive summation of non-negative terms, Higham, *Accuracy and Stability of
+/// Numerical Algorithms*, §4.2; γ_n = nu/(1 − nu), u = 2⁻⁵³). If the clip decision and
+/// the f32 factor are the same at both ends of that interval (`sqrt`, the division and
+/// the f32 conversion are monotone), they are what the sequential chain gives. Otherwise —
+/// about one minibatch in 10⁴, or a non-finite gradient — the chain itself runs.
+pub fn clip_factor(g: &[f32], max: f64) -> Option<f32> {
+    let exact = |g: &[f32]| {
+        let norm = g.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt();
+        (norm > max).then(|| (max / norm) as f32)
+    };
+    let estimate = sum_squares_8(g);
+    let n = g.len() as f64 + 16.0;
+    // Twice γ_n (the two sums' bounds), with room for the roundings of this very check.
+    let delta = 4.0 * n * f64::EPSILON / 2.0 + 8.0 * f64::EPSILON;
+    if !estimate.is_finite() || n * f64::EPSILON >= 0.01 {
+        return exact(g);
+    }
+    let (lo, hi) = (estimate * (1.0 - delta), estimate * (1.0 + delta));
+    let (norm_lo, norm_hi) = (lo.sqrt(), hi.sqrt());
+    match (norm_lo > max, norm_hi > max) {
+        (false, false) => None,
+        (true, true) => {
+            let (s_hi, s_lo) = ((max / norm_lo) as f32, (max / norm_hi) as f32);
+            if s_hi.to_bits() == s_lo.to_bits() {
+                Some(s_hi)
+            } else {
+                exact(g)
+            }
+        }
+        _ => exact(g),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn sequential(g: &[f32], max: f64) -> Option<f32> {
+        let norm = g.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt();
+        (norm > max).then(|| (max / norm) as f32)
+    }
+
+    #[test]
+    fn clip_factor_is_the_sequential_chains() {
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(11);
+        for case in 0..3000 {
+            let n = [1, 7, 8, 9, 100, 10_119, 55_573][case % 7];
+            let scale = 2f32.powi(rng.random_range(-30..10));
+            let g: Vec<f32> = (0..n)
+                .map(|_| {
+                    rng.random_range(-1.0f32..1.0) * scale * 2f32.powi(rng.random_range(-6..1))
+                })
+                .collect();
+            // Bounds around the norm itself, so that both branches and near-ties are taken.
+            let exact_norm = g.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt();
+            for max in [
+                0.5,
+                exact_norm,
+                exact_norm * (1.0 + 1e-15),
+                exact_norm * 0.7,
+            ] {
+                assert_eq!(
+                    clip_factor(&g, max).map(f32::to_bits),
+                    sequential(&g, max).map(f32::to_bits),
+                    "case {case}: n {n}, max {max}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn non_finite_gradients_take_the_chain() {
+        let g = [1.0, f32::NAN, 2.0];
+        assert_eq!(
+            clip_factor(&g, 0.5).map(f32::to_bits),
+            sequential(&g, 0.5).map(f32::to_bits)
+        );
+        let g = [1.0, f32::INFINITY];
+        assert_eq!(
+            clip_factor(&g, 0.5).map(f32::to_bits),
+            sequential(&g, 0.5).map(f32::to_bits)
+        );
+    }
+
+    #[test]
+    fn wide_loops_match_their_scalar_forms() {
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
+        let n = 1001;
+        let a: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        let b: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        let mut g = vec![0.0; n];
+        sum_parts(&a, &b, &mut g);
+        for i in 0..n {
+            assert_eq!(g[i].to_bits(), ((0.0 + a[i]) + b[i]).to_bits());
+        }
+        let (mut p, mut m, mut v) = (a.clone(), b.clone(), vec![0.25f32; n]);
+        let (mut p2, mut m2, mut v2) = (p.clone(), m.clone(), v.clone());
+        adam(
+            &mut p,
+            &mut m,
+            &mut v,
+            &g,
+            Some(0.3),
+            0.9,
+            0.999,
+            1e-3,
+            1e-5,
+        );
+        for i in 0..n {
+            let gi = g[i] * 0.3;
+            m2[i] = 0.9 * m2[i] + (1.0 - 0.9f32) * gi;
+            v2[i] = 0.999 * v2[i] + (1.0 - 0.999f32) * gi * gi;
+            p2[i] -= 1e-3 * m2[i] / (v2[i].sqrt() + 1e-5);
+        }
+        assert!(p.iter().zip(&p2).all(|(x, y)| x.to_bits() == y.to_bits()));
+        assert!(m.iter().zip(&m2).all(|(x, y)| x.to_bits() == y.to_bits()));
+        assert!(v.iter().zip(&v2).all(|(x, y)| x.to_bits() == y.to_bits()));
+    }
+}
