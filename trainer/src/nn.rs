@@ -57,6 +57,32 @@ pub trait Real:
         rsc: usize,
         csc: usize,
     );
+
+    /// [`tanh_inplace`] (f32: compiled for AVX-512F where present, [`crate::wide`]).
+    fn tanh_slice(x: &mut [Self]) {
+        tanh_inplace_body(x)
+    }
+
+    /// [`tanh_backward`] (f32: compiled for AVX-512F where present).
+    fn tanh_backward_slice(y: &[Self], dy: &mut [Self]) {
+        tanh_backward_body(y, dy)
+    }
+
+    /// [`l2norm_forward`] (f32: compiled for AVX-512F where present).
+    fn l2norm_forward_rows(x: &[Self], width: usize, y: &mut [Self], norms: &mut [Self]) {
+        l2norm_forward_body(x, width, y, norms)
+    }
+
+    /// [`l2norm_backward`] (f32: compiled for AVX-512F where present).
+    fn l2norm_backward_rows(
+        y: &[Self],
+        norms: &[Self],
+        width: usize,
+        dy: &[Self],
+        dx: &mut [Self],
+    ) {
+        l2norm_backward_body(y, norms, width, dy, dx)
+    }
 }
 
 /// The largest index a strided `rows × cols` matrix touches, plus one.
@@ -77,7 +103,7 @@ fn exact_tanh(x: f64) -> f64 {
 }
 
 macro_rules! real_impl {
-    ($t:ty, $gemm:path, $fast:path, $tanh:path) => {
+    ($t:ty, $gemm:path, $fast:path, $tanh:path, { $($wide:item)* }) => {
         impl Real for $t {
             const ZERO: Self = 0.0;
             const ONE: Self = 1.0;
@@ -157,6 +183,7 @@ macro_rules! real_impl {
                     )
                 }
             }
+            $($wide)*
         }
     };
 }
@@ -180,8 +207,21 @@ fn no_fast_path(
 }
 
 // f32 products take `gemm::sgemm` (bit-identical, no packing) where it applies.
-real_impl!(f32, matrixmultiply::sgemm, crate::gemm::sgemm, fast_tanh);
-real_impl!(f64, matrixmultiply::dgemm, no_fast_path, exact_tanh);
+real_impl!(f32, matrixmultiply::sgemm, crate::gemm::sgemm, fast_tanh, {
+    fn tanh_slice(x: &mut [f32]) {
+        crate::wide::tanh(x)
+    }
+    fn tanh_backward_slice(y: &[f32], dy: &mut [f32]) {
+        crate::wide::tanh_backward(y, dy)
+    }
+    fn l2norm_forward_rows(x: &[f32], width: usize, y: &mut [f32], norms: &mut [f32]) {
+        crate::wide::l2norm_forward(x, width, y, norms)
+    }
+    fn l2norm_backward_rows(y: &[f32], norms: &[f32], width: usize, dy: &[f32], dx: &mut [f32]) {
+        crate::wide::l2norm_backward(y, norms, width, dy, dx)
+    }
+});
+real_impl!(f64, matrixmultiply::dgemm, no_fast_path, exact_tanh, {});
 
 /// A dense layer's shape and where its parameters sit in a flat parameter vector.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -291,11 +331,23 @@ impl Dense {
 
 /// `y = tanh(x)` in place.
 pub fn tanh_inplace<R: Real>(x: &mut [R]) {
+    R::tanh_slice(x)
+}
+
+/// [`tanh_inplace`]'s one definition, compiled per vector width.
+#[inline(always)]
+pub(crate) fn tanh_inplace_body<R: Real>(x: &mut [R]) {
     x.iter_mut().for_each(|v| *v = v.tanh());
 }
 
 /// Backward of tanh given its output `y`: `dx = dy · (1 − y²)`, in place on `dy`.
 pub fn tanh_backward<R: Real>(y: &[R], dy: &mut [R]) {
+    R::tanh_backward_slice(y, dy)
+}
+
+/// [`tanh_backward`]'s one definition, compiled per vector width.
+#[inline(always)]
+pub(crate) fn tanh_backward_body<R: Real>(y: &[R], dy: &mut [R]) {
     for (d, &v) in dy.iter_mut().zip(y) {
         *d *= R::ONE - v * v;
     }
@@ -306,6 +358,12 @@ pub const L2_EPS: f64 = 1e-12;
 
 /// Row-wise `y = x / max(‖x‖, ε)`; writes the norms into `norms`.
 pub fn l2norm_forward<R: Real>(x: &[R], width: usize, y: &mut [R], norms: &mut [R]) {
+    R::l2norm_forward_rows(x, width, y, norms)
+}
+
+/// [`l2norm_forward`]'s one definition, compiled per vector width.
+#[inline(always)]
+pub(crate) fn l2norm_forward_body<R: Real>(x: &[R], width: usize, y: &mut [R], norms: &mut [R]) {
     for ((xr, yr), n) in x
         .chunks_exact(width)
         .zip(y.chunks_exact_mut(width))
@@ -322,6 +380,18 @@ pub fn l2norm_forward<R: Real>(x: &[R], width: usize, y: &mut [R], norms: &mut [
 
 /// Backward of L2 normalisation: `dx = (dy − y (y·dy)) / ‖x‖` (or `dy / ε` when clamped).
 pub fn l2norm_backward<R: Real>(y: &[R], norms: &[R], width: usize, dy: &[R], dx: &mut [R]) {
+    R::l2norm_backward_rows(y, norms, width, dy, dx)
+}
+
+/// [`l2norm_backward`]'s one definition, compiled per vector width.
+#[inline(always)]
+pub(crate) fn l2norm_backward_body<R: Real>(
+    y: &[R],
+    norms: &[R],
+    width: usize,
+    dy: &[R],
+    dx: &mut [R],
+) {
     for (((yr, dyr), dxr), &n) in y
         .chunks_exact(width)
         .zip(dy.chunks_exact(width))

@@ -564,110 +564,105 @@ impl Ppo {
     ///
     /// A minibatch's gradient is the sum, in chunk order, of its fixed chunks'
     /// ([`chunks`]: at most two), so the numbers are the same on any thread count. With
-    /// two or more threads a helper thread computes every second chunk in lockstep with
-    /// this one (two spin-waited counters, no sleeping between minibatches: a
-    /// minibatch is 30–600 µs of work, and waking a parked worker costs tens of µs).
+    /// two or more threads, a helper thread computes every second chunk in lockstep with
+    /// this one, and both then take the same Adam step, each on its own copy of the
+    /// parameters and moments: no sleeping between minibatches (a minibatch is 30–600 µs of
+    /// work, waking a parked worker costs tens of µs), and no parameter cache line written
+    /// by one core while the other reads it (one core writing parameters the other had read
+    /// made the step several times slower). Same code, same inputs: the copies stay equal.
     fn minibatches(&mut self, minibatches: &[&[usize]], s: &Flat<'_>, lr: f64) -> Vec<[f64; 5]> {
         let mut stats = Vec::with_capacity(minibatches.len());
+        let (model, config, frozen) = (&self.model, &self.config, self.frozen.as_deref());
         if rayon::current_num_threads() < 2 {
+            let mut grad = Vec::new();
             for idx in minibatches {
                 let parts: Vec<_> = chunks(idx)
-                    .map(|ids| {
-                        chunk_gradient(&self.model, &self.learner.params, &self.config, idx, ids, s)
-                    })
+                    .map(|ids| chunk_gradient(model, &self.learner.params, config, idx, ids, s))
                     .collect();
-                stats.push(Self::adam_step(
+                let second = parts.get(1).map_or(&[][..], |p| &p.0[..]);
+                stats.push(chunk_stats(&parts[0].1, parts.get(1).map(|p| &p.1)));
+                Self::adam_step(
                     &mut self.learner,
-                    &self.model,
-                    &self.config,
-                    self.frozen.as_deref(),
-                    &parts,
+                    model,
+                    config,
+                    frozen,
+                    (&parts[0].0, second),
                     lr,
-                ));
+                    &mut grad,
+                );
             }
             return stats;
         }
-        let params = std::sync::RwLock::new(std::mem::take(&mut self.learner.params));
-        let go = Flag::default();
-        let done = Flag::default();
-        let slot = std::sync::Mutex::new(None);
-        std::thread::scope(|scope| {
-            let (model, config) = (&self.model, &self.config);
-            let (params, go, done, slot) = (&params, &go, &done, &slot);
-            scope.spawn(move || {
-                // Wakes this thread's partner whatever happens here, a panic included.
-                let _finish = done.on_drop();
-                for (i, idx) in minibatches.iter().enumerate() {
-                    if !go.wait_past(i) {
-                        return; // the partner stopped
-                    }
-                    if let Some(ids) = chunks(idx).nth(1) {
-                        let p = params.read().unwrap_or_else(|e| e.into_inner());
-                        let part = chunk_gradient(model, &p, config, idx, ids, s);
-                        drop(p);
-                        *slot.lock().unwrap_or_else(|e| e.into_inner()) = Some(part);
-                    }
-                    done.set(i + 1);
-                }
-            });
-            let _finish = go.on_drop();
+        type Slot = std::sync::RwLock<Option<(Vec<f32>, [f64; 5])>>;
+        // slots[side][minibatch parity]: a side overwrites its slot of parity i % 2 only
+        // after the partner has published minibatch i − 1, i.e. finished reading i − 2.
+        let slots: [[Slot; 2]; 2] = Default::default();
+        let ready = [Flag::default(), Flag::default()];
+        let mut mirror = self.learner.clone();
+        let run = |side: usize, l: &mut Learner, mut stats: Option<&mut Vec<[f64; 5]>>| {
+            // Releases the partner whatever happens here, a panic included.
+            let _finish = ready[side].on_drop();
+            let mut grad = Vec::new();
             for (i, idx) in minibatches.iter().enumerate() {
-                go.set(i + 1);
-                let first = {
-                    let p = params.read().unwrap_or_else(|e| e.into_inner());
-                    let ids = chunks(idx).next().unwrap_or(&[]);
-                    chunk_gradient(&self.model, &p, &self.config, idx, ids, s)
-                };
-                let mut parts = vec![first];
-                let alive = done.wait_past(i);
-                if chunks(idx).nth(1).is_some() {
-                    match slot.lock().unwrap_or_else(|e| e.into_inner()).take() {
-                        Some(second) if alive => parts.push(second),
-                        _ => break, // the helper failed: its panic surfaces at the scope's end
-                    }
+                let part = chunks(idx)
+                    .nth(side)
+                    .map(|ids| chunk_gradient(model, &l.params, config, idx, ids, s));
+                *slots[side][i % 2]
+                    .write()
+                    .unwrap_or_else(|e| e.into_inner()) = part;
+                ready[side].set(i + 1);
+                if !ready[1 - side].wait_past(i) {
+                    return; // the partner stopped; its panic surfaces at the scope's end
                 }
-                let mut p = params.write().unwrap_or_else(|e| e.into_inner());
-                std::mem::swap(&mut self.learner.params, &mut p);
-                stats.push(Self::adam_step(
-                    &mut self.learner,
-                    &self.model,
-                    &self.config,
-                    self.frozen.as_deref(),
-                    &parts,
-                    lr,
-                ));
-                std::mem::swap(&mut self.learner.params, &mut p);
+                let first = slots[0][i % 2].read().unwrap_or_else(|e| e.into_inner());
+                let second = slots[1][i % 2].read().unwrap_or_else(|e| e.into_inner());
+                let Some(first) = first.as_ref() else {
+                    return; // the partner failed before its chunk
+                };
+                if let Some(stats) = stats.as_deref_mut() {
+                    stats.push(chunk_stats(&first.1, second.as_ref().map(|p| &p.1)));
+                }
+                let second = second.as_ref().map_or(&[][..], |p| &p.0[..]);
+                Self::adam_step(l, model, config, frozen, (&first.0, second), lr, &mut grad);
             }
+        };
+        std::thread::scope(|scope| {
+            scope.spawn(|| run(1, &mut mirror, None));
+            run(0, &mut self.learner, Some(&mut stats));
         });
-        self.learner.params = params.into_inner().unwrap_or_else(|e| e.into_inner());
+        assert_eq!(
+            stats.len(),
+            minibatches.len(),
+            "the update's helper thread stopped early"
+        );
+        debug_assert!(
+            mirror
+                .params
+                .iter()
+                .zip(&self.learner.params)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "the two threads' parameter copies diverged"
+        );
         stats
     }
 
-    /// Sums the chunks' gradients (in order), adds the entropy bonus, zeroes frozen
-    /// parameters' gradients, clips the global norm and takes one Adam step. Returns the
-    /// minibatch's summed statistics.
+    /// Sums the chunks' gradients (in order; `second` is empty for a one-chunk minibatch)
+    /// into `grad`, adds the entropy bonus, zeroes frozen parameters' gradients, clips the
+    /// global norm and takes one Adam step.
+    #[allow(clippy::too_many_arguments)]
     fn adam_step(
         l: &mut Learner,
         model: &Model,
         cfg: &PpoConfig,
         frozen: Option<&[bool]>,
-        parts: &[(Vec<f32>, [f64; 5])],
+        (first, second): (&[f32], &[f32]),
         lr: f64,
-    ) -> [f64; 5] {
+        grad: &mut Vec<f32>,
+    ) {
         let a_dim = model.spec.joints;
-        let mut grad = vec![0.0f32; l.params.len()];
-        let mut st = [0.0f64; 5];
-        let (first, second) = match parts {
-            [a] => (&a.0[..], &[][..]),
-            [a, b] => (&a.0[..], &b.0[..]),
-            _ => unreachable!("a minibatch has one or two chunks"),
-        };
-        wide::sum_parts(first, second, &mut grad);
-        for (_, s) in parts {
-            for (a, b) in st.iter_mut().zip(s) {
-                *a += *b;
-            }
-        }
+        // Every element is written by the sum: no zeroing.
+        grad.resize(l.params.len(), 0.0);
+        wide::sum_parts(first, second, grad);
         // Entropy bonus: −ent_coef · Σ (const + log σ) ⇒ −ent_coef per log σ.
         let ls = model.layout_log_std();
         for gi in &mut grad[ls..ls + a_dim] {
@@ -682,7 +677,7 @@ impl Ppo {
         }
         // Global gradient-norm clip (the factor scales the gradient as Adam reads it), then
         // Adam (ε 1e-5 as CleanRL's).
-        let scale = wide::clip_factor(&grad, cfg.max_grad_norm);
+        let scale = wide::clip_factor(grad, cfg.max_grad_norm);
         l.t += 1;
         let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-5f64);
         let bc1 = 1.0 - b1.powi(l.t as i32);
@@ -692,14 +687,13 @@ impl Ppo {
             &mut l.params,
             &mut l.m,
             &mut l.v,
-            &grad,
+            grad,
             scale,
             b1 as f32,
             b2 as f32,
             step,
             eps as f32,
         );
-        st
     }
 }
 
@@ -773,6 +767,17 @@ fn chunk_gradient(
     }
     let (_, st, grad) = ppo_loss(model, p, &smp, &consts, 0.0);
     (grad, st)
+}
+
+/// A minibatch's statistics: its chunks', summed in chunk order.
+fn chunk_stats(first: &[f64; 5], second: Option<&[f64; 5]>) -> [f64; 5] {
+    let mut st = [0.0f64; 5];
+    for part in std::iter::once(first).chain(second) {
+        for (a, b) in st.iter_mut().zip(part) {
+            *a += *b;
+        }
+    }
+    st
 }
 
 /// A counter one thread raises and the other spin-waits on.
@@ -939,6 +944,57 @@ fn standard_normal(rng: &mut rand::rngs::SmallRng) -> f32 {
 mod tests {
     use super::*;
     use strider_runtime::blob::ModelKind;
+
+    /// One PPO iteration (rollout and 320 minibatch steps) from the same start, on one
+    /// thread (sequential path) and on two (the lockstep helper, both Adam copies): the
+    /// same parameters, Adam moments and losses, bit for bit. A minibatch count that leaves
+    /// a last one-chunk minibatch (2040 = 31 × 64 + 56, 56 = 32 + 24) is part of it.
+    #[test]
+    fn update_is_the_same_on_one_and_two_threads() {
+        use crate::train::{setup, Method, TrainConfig};
+        let mut cfg = TrainConfig {
+            method: Method::GnnEmbedding,
+            seed: 4,
+            ..TrainConfig::default()
+        };
+        cfg.ppo.num_envs = 20;
+        cfg.ppo.num_steps = 102;
+        cfg.net.hidden = 16;
+        cfg.net.rounds = 2;
+        cfg.net.head = vec![16];
+        cfg.steps = 2040 * 2;
+        let s = setup(&cfg).unwrap();
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let (batch, world_tasks) = crate::train::worlds(&s.tasks, &cfg);
+                let mut ppo = Ppo::new(
+                    s.model.clone(),
+                    cfg.ppo.clone(),
+                    batch,
+                    world_tasks,
+                    cfg.seed,
+                    cfg.steps,
+                );
+                let m = ppo.iterate();
+                (ppo.learner, m.policy_loss, m.value_loss, m.approx_kl)
+            })
+        };
+        let (one, two) = (run(1), run(2));
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&one.0.params), bits(&two.0.params), "parameters");
+        assert_eq!(bits(&one.0.m), bits(&two.0.m), "Adam first moments");
+        assert_eq!(bits(&one.0.v), bits(&two.0.v), "Adam second moments");
+        assert_eq!(one.0.t, two.0.t);
+        assert_eq!(
+            (one.1.to_bits(), one.2.to_bits(), one.3.to_bits()),
+            (two.1.to_bits(), two.2.to_bits(), two.3.to_bits()),
+            "losses"
+        );
+    }
 
     /// The whole PPO loss of GNN-embedding (clipped surrogate, clipped value loss, entropy)
     /// against central differences, in f64, away from the clip kinks.

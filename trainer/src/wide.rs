@@ -1,5 +1,6 @@
-//! The optimiser's per-parameter loops, compiled for AVX-512F when the CPU has it, and the
-//! gradient norm without its 4-cycle-per-element dependency chain.
+//! The update's elementwise loops (the layers' tanh and L2 normalisation, the optimiser's
+//! per-parameter loops) compiled for AVX-512F when the CPU has it, and the gradient norm
+//! without its 4-cycle-per-element dependency chain.
 //!
 //! The rest of the crate is built for baseline x86-64 (SSE2), so its loops run four lanes
 //! wide. Each loop here is written once, as plain Rust, and compiled twice: as is, and
@@ -101,6 +102,34 @@ with_avx512! {
                 }
             }
         }
+    }
+}
+
+with_avx512! {
+    /// [`crate::nn::tanh_inplace`] for f32.
+    fn tanh(x: &mut [f32]) {
+        crate::nn::tanh_inplace_body(x)
+    }
+}
+
+with_avx512! {
+    /// [`crate::nn::tanh_backward`] for f32.
+    fn tanh_backward(y: &[f32], dy: &mut [f32]) {
+        crate::nn::tanh_backward_body(y, dy)
+    }
+}
+
+with_avx512! {
+    /// [`crate::nn::l2norm_forward`] for f32.
+    fn l2norm_forward(x: &[f32], width: usize, y: &mut [f32], norms: &mut [f32]) {
+        crate::nn::l2norm_forward_body(x, width, y, norms)
+    }
+}
+
+with_avx512! {
+    /// [`crate::nn::l2norm_backward`] for f32.
+    fn l2norm_backward(y: &[f32], norms: &[f32], width: usize, dy: &[f32], dx: &mut [f32]) {
+        crate::nn::l2norm_backward_body(y, norms, width, dy, dx)
     }
 }
 
