@@ -124,6 +124,81 @@ pub struct Cache<R> {
     value_cache: TrunkCache<R>,
 }
 
+/// Spare buffers for forward and backward passes. The update runs thousands of passes of
+/// one shape per iteration; allocating (and zeroing) their ~2 MB afresh each time cost
+/// more than a tenth of it.
+#[derive(Debug, Default)]
+pub struct Pool<R> {
+    spare: Vec<Vec<R>>,
+}
+
+impl<R: Real> Pool<R> {
+    /// A buffer of `len` elements with unspecified contents (stale values or zeros): only
+    /// for outputs written in full.
+    pub fn take(&mut self, len: usize) -> Vec<R> {
+        // The smallest spare that holds `len` (shapes repeat, so one usually fits).
+        let best = (0..self.spare.len())
+            .filter(|&i| self.spare[i].capacity() >= len)
+            .min_by_key(|&i| self.spare[i].capacity());
+        let mut v = match best {
+            Some(i) => self.spare.swap_remove(i),
+            None => self.spare.pop().unwrap_or_default(),
+        };
+        v.resize(len, R::ZERO);
+        v.truncate(len);
+        v
+    }
+
+    /// A buffer of `len` zeros.
+    pub fn zeroed(&mut self, len: usize) -> Vec<R> {
+        let mut v = self.take(len);
+        v.fill(R::ZERO);
+        v
+    }
+
+    /// `src` copied into a pooled buffer.
+    pub fn copy_of(&mut self, src: &[R]) -> Vec<R> {
+        let mut v = self.take(src.len());
+        v.copy_from_slice(src);
+        v
+    }
+
+    /// Returns a buffer for reuse.
+    pub fn give(&mut self, v: Vec<R>) {
+        if v.capacity() > 0 {
+            self.spare.push(v);
+        }
+    }
+}
+
+impl<R: Real> TrunkCache<R> {
+    fn recycle(self, pool: &mut Pool<R>) {
+        let lists = [
+            self.round_in,
+            self.round_tanh,
+            self.round_norm,
+            self.round_out,
+            self.head_out,
+        ];
+        for v in lists.into_iter().flatten() {
+            pool.give(v);
+        }
+        pool.give(self.head_in);
+        pool.give(self.out);
+    }
+}
+
+impl<R: Real> Cache<R> {
+    /// Hands every buffer of this pass back to `pool`.
+    pub fn recycle(self, pool: &mut Pool<R>) {
+        for v in [self.mean, self.value, self.node_in, self.obs] {
+            pool.give(v);
+        }
+        self.policy.recycle(pool);
+        self.value_cache.recycle(pool);
+    }
+}
+
 impl Model {
     /// Lays out the parameters of `spec`.
     pub fn new(spec: Spec) -> Model {
@@ -345,18 +420,30 @@ impl Model {
         robot: &[usize],
         ground: &[usize],
     ) -> Cache<R> {
+        self.forward_in(p, obs, robot, ground, &mut Pool::default())
+    }
+
+    /// [`Model::forward`] with its buffers from `pool`.
+    pub fn forward_in<R: Real>(
+        &self,
+        p: &[R],
+        obs: &[R],
+        robot: &[usize],
+        ground: &[usize],
+        pool: &mut Pool<R>,
+    ) -> Cache<R> {
         let s = &self.spec;
         let batch = robot.len();
         let mut c = Cache {
             batch,
             robot: robot.to_vec(),
             ground: ground.to_vec(),
-            obs: obs.to_vec(),
+            obs: pool.copy_of(obs),
             ..Default::default()
         };
         if s.kind == ModelKind::GnnEmbedding {
             let n = s.nodes();
-            let mut h0 = vec![R::ZERO; batch * n * NODE_OBS_DIM];
+            let mut h0 = pool.zeroed(batch * n * NODE_OBS_DIM);
             for b in 0..batch {
                 for (node, slots) in s.slots.iter().enumerate() {
                     for (k, slot) in slots.iter().enumerate() {
@@ -368,20 +455,21 @@ impl Model {
             }
             c.node_in = h0;
         }
-        c.policy = self.trunk_forward(p, &self.layout.policy, &c);
-        c.value_cache = self.trunk_forward(p, &self.layout.value, &c);
+        c.policy = self.trunk_forward(p, &self.layout.policy, &c, pool);
+        c.value_cache = self.trunk_forward(p, &self.layout.value, &c, pool);
         // Outputs.
+        c.mean = pool.copy_of(&c.policy.out);
         if s.kind == ModelKind::GnnEmbedding {
-            c.mean = c.policy.out.clone();
-            c.value = c
-                .value_cache
-                .out
-                .chunks_exact(s.joints)
-                .map(|v| v.iter().fold(R::ZERO, |a, &x| a + x) / R::of(s.joints as f64))
-                .collect();
+            let mut value = pool.take(batch);
+            for (o, v) in value
+                .iter_mut()
+                .zip(c.value_cache.out.chunks_exact(s.joints))
+            {
+                *o = v.iter().fold(R::ZERO, |a, &x| a + x) / R::of(s.joints as f64);
+            }
+            c.value = value;
         } else {
-            c.mean = c.policy.out.clone();
-            c.value = c.value_cache.out.clone();
+            c.value = pool.copy_of(&c.value_cache.out);
         }
         c
     }
@@ -396,7 +484,13 @@ impl Model {
         );
     }
 
-    fn trunk_forward<R: Real>(&self, p: &[R], t: &Trunk, c: &Cache<R>) -> TrunkCache<R> {
+    fn trunk_forward<R: Real>(
+        &self,
+        p: &[R],
+        t: &Trunk,
+        c: &Cache<R>,
+        pool: &mut Pool<R>,
+    ) -> TrunkCache<R> {
         let s = &self.spec;
         let batch = c.batch;
         let mut tc = TrunkCache::default();
@@ -404,30 +498,31 @@ impl Model {
         let rows;
         if s.kind == ModelKind::GnnEmbedding {
             let n = s.nodes();
-            let mut h = c.node_in.clone();
             let mut d = NODE_OBS_DIM;
             for layer in &t.rounds {
-                let mut x = vec![R::ZERO; batch * n * 2 * d];
-                nn::concat_mean_forward(&h, batch, n, d, &self.neighbours, &mut x);
+                // Every buffer below is written in full before it is read.
+                let mut x = pool.take(batch * n * 2 * d);
+                let h = tc.round_out.last().unwrap_or(&c.node_in);
+                nn::concat_mean_forward(h, batch, n, d, &self.neighbours, &mut x);
                 let hd = layer.outputs;
-                let mut y = vec![R::ZERO; batch * n * hd];
+                let mut y = pool.take(batch * n * hd);
                 layer.forward(p, &x, batch * n, &mut y);
                 nn::tanh_inplace(&mut y);
-                let mut norms = vec![R::ZERO; batch * n];
-                let mut out = vec![R::ZERO; batch * n * hd];
+                let mut norms = pool.take(batch * n);
+                let mut out = pool.take(batch * n * hd);
                 nn::l2norm_forward(&y, hd, &mut out, &mut norms);
                 tc.round_in.push(x);
                 tc.round_tanh.push(y);
                 tc.round_norm.push(norms);
-                h = out.clone();
                 tc.round_out.push(out);
                 d = hd;
             }
+            let h = tc.round_out.last().unwrap_or(&c.node_in);
             // Head input per joint node: [h_i ; h_torso ; e_robot ; e_env].
             let width = 2 * d + re + ee;
             let j = s.joints;
             rows = batch * j;
-            let mut x = vec![R::ZERO; rows * width];
+            let mut x = pool.take(rows * width);
             for b in 0..batch {
                 for k in 0..j {
                     let r = &mut x[(b * j + k) * width..(b * j + k + 1) * width];
@@ -441,7 +536,7 @@ impl Model {
             let od = s.obs_dim();
             let width = od + re + ee;
             rows = batch;
-            let mut x = vec![R::ZERO; rows * width];
+            let mut x = pool.take(rows * width);
             for b in 0..batch {
                 let r = &mut x[b * width..(b + 1) * width];
                 r[..od].copy_from_slice(&c.obs[b * od..(b + 1) * od]);
@@ -456,7 +551,7 @@ impl Model {
             } else {
                 &tc.head_out[i - 1]
             };
-            let mut y = vec![R::ZERO; rows * layer.outputs];
+            let mut y = pool.take(rows * layer.outputs);
             layer.forward(p, input, rows, &mut y);
             if i + 1 < nl {
                 nn::tanh_inplace(&mut y);
@@ -469,7 +564,21 @@ impl Model {
     }
 
     /// Backward: accumulates into `g` the gradients of `Σ dmean ⊙ mean + Σ dvalue ⊙ value`.
+    #[cfg(test)]
     pub fn backward<R: Real>(&self, p: &[R], c: &Cache<R>, dmean: &[R], dvalue: &[R], g: &mut [R]) {
+        self.backward_in(p, c, dmean, dvalue, g, &mut Pool::default())
+    }
+
+    /// [`Model::backward`] with its buffers from `pool`.
+    pub fn backward_in<R: Real>(
+        &self,
+        p: &[R],
+        c: &Cache<R>,
+        dmean: &[R],
+        dvalue: &[R],
+        g: &mut [R],
+        pool: &mut Pool<R>,
+    ) {
         let s = &self.spec;
         if s.kind == ModelKind::GnnEmbedding {
             let inv = R::ONE / R::of(s.joints as f64);
@@ -477,11 +586,11 @@ impl Model {
                 .iter()
                 .flat_map(|&d| std::iter::repeat_n(d * inv, s.joints))
                 .collect();
-            self.trunk_backward(p, &self.layout.policy, &c.policy, c, dmean, g);
-            self.trunk_backward(p, &self.layout.value, &c.value_cache, c, &dv, g);
+            self.trunk_backward(p, &self.layout.policy, &c.policy, c, dmean, g, pool);
+            self.trunk_backward(p, &self.layout.value, &c.value_cache, c, &dv, g, pool);
         } else {
-            self.trunk_backward(p, &self.layout.policy, &c.policy, c, dmean, g);
-            self.trunk_backward(p, &self.layout.value, &c.value_cache, c, dvalue, g);
+            self.trunk_backward(p, &self.layout.policy, &c.policy, c, dmean, g, pool);
+            self.trunk_backward(p, &self.layout.value, &c.value_cache, c, dvalue, g, pool);
         }
     }
 
@@ -502,6 +611,7 @@ impl Model {
         }
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn trunk_backward<R: Real>(
         &self,
         p: &[R],
@@ -510,6 +620,7 @@ impl Model {
         c: &Cache<R>,
         dout: &[R],
         g: &mut [R],
+        pool: &mut Pool<R>,
     ) {
         let s = &self.spec;
         let batch = c.batch;
@@ -519,7 +630,7 @@ impl Model {
             batch
         };
         let nl = t.head.len();
-        let mut dy = dout.to_vec();
+        let mut dy = pool.copy_of(dout);
         for i in (0..nl).rev() {
             let layer = &t.head[i];
             let input = if i == 0 {
@@ -527,12 +638,13 @@ impl Model {
             } else {
                 &tc.head_out[i - 1]
             };
-            let mut dx = vec![R::ZERO; rows * layer.inputs];
+            // Written in full by the product (β = 0).
+            let mut dx = pool.take(rows * layer.inputs);
             layer.backward(p, input, &dy, rows, g, Some(&mut dx));
             if i > 0 {
                 nn::tanh_backward(&tc.head_out[i - 1], &mut dx);
             }
-            dy = dx;
+            pool.give(std::mem::replace(&mut dy, dx));
         }
         let dhead_in = dy;
         let (re, ee) = (s.re(), s.ee());
@@ -541,7 +653,7 @@ impl Model {
             let j = s.joints;
             let d = t.rounds.last().map_or(NODE_OBS_DIM, |l| l.outputs);
             let width = 2 * d + re + ee;
-            let mut dh = vec![R::ZERO; batch * n * d];
+            let mut dh = pool.zeroed(batch * n * d);
             for b in 0..batch {
                 for k in 0..j {
                     let r = &dhead_in[(b * j + k) * width..(b * j + k + 1) * width];
@@ -562,16 +674,25 @@ impl Model {
             }
             for (ti, layer) in t.rounds.iter().enumerate().rev() {
                 let hd = layer.outputs;
-                let mut dy = vec![R::ZERO; batch * n * hd];
+                let mut dy = pool.take(batch * n * hd);
                 nn::l2norm_backward(&tc.round_out[ti], &tc.round_norm[ti], hd, &dh, &mut dy);
                 nn::tanh_backward(&tc.round_tanh[ti], &mut dy);
-                let mut dx = vec![R::ZERO; batch * n * layer.inputs];
+                if ti == 0 {
+                    // The first round's input is the observation: no gradient to pass on.
+                    layer.backward(p, &tc.round_in[ti], &dy, batch * n, g, None);
+                    pool.give(dy);
+                    break;
+                }
+                let mut dx = pool.take(batch * n * layer.inputs);
                 layer.backward(p, &tc.round_in[ti], &dy, batch * n, g, Some(&mut dx));
                 let din = layer.inputs / 2;
-                let mut dprev = vec![R::ZERO; batch * n * din];
+                let mut dprev = pool.zeroed(batch * n * din);
                 nn::concat_mean_backward(&dx, batch, n, din, &self.neighbours, &mut dprev);
-                dh = dprev;
+                pool.give(dx);
+                pool.give(dy);
+                pool.give(std::mem::replace(&mut dh, dprev));
             }
+            pool.give(dh);
         } else {
             let od = s.obs_dim();
             let width = od + re + ee;

@@ -364,12 +364,13 @@ pub fn l2norm_forward<R: Real>(x: &[R], width: usize, y: &mut [R], norms: &mut [
 /// [`l2norm_forward`]'s one definition, compiled per vector width.
 #[inline(always)]
 pub(crate) fn l2norm_forward_body<R: Real>(x: &[R], width: usize, y: &mut [R], norms: &mut [R]) {
+    row_dots(x, x, width, norms);
     for ((xr, yr), n) in x
         .chunks_exact(width)
         .zip(y.chunks_exact_mut(width))
         .zip(norms.iter_mut())
     {
-        let s = xr.iter().fold(R::ZERO, |a, &v| a + v * v).sqrt();
+        let s = n.sqrt();
         let d = if s.f64() > L2_EPS { s } else { R::of(L2_EPS) };
         *n = d;
         for (o, &v) in yr.iter_mut().zip(xr) {
@@ -392,14 +393,16 @@ pub(crate) fn l2norm_backward_body<R: Real>(
     dy: &[R],
     dx: &mut [R],
 ) {
-    for (((yr, dyr), dxr), &n) in y
+    let mut dots = vec![R::ZERO; norms.len()];
+    row_dots(y, dy, width, &mut dots);
+    for ((((yr, dyr), dxr), &n), &dot) in y
         .chunks_exact(width)
         .zip(dy.chunks_exact(width))
         .zip(dx.chunks_exact_mut(width))
         .zip(norms)
+        .zip(&dots)
     {
         if n.f64() > L2_EPS {
-            let dot = yr.iter().zip(dyr).fold(R::ZERO, |a, (&u, &v)| a + u * v);
             for ((o, &u), &v) in dxr.iter_mut().zip(yr).zip(dyr) {
                 *o = (v - u * dot) / n;
             }
@@ -408,6 +411,37 @@ pub(crate) fn l2norm_backward_body<R: Real>(
                 *o = v / n;
             }
         }
+    }
+}
+
+/// `out[r] = Σ_k a[r][k]·b[r][k]` for rows of `width`, each row's sum taken from zero in k
+/// order (as a fold over the row), eight rows at a time so that their chains of dependent
+/// additions overlap instead of waiting on each other.
+#[inline(always)]
+fn row_dots<R: Real>(a: &[R], b: &[R], width: usize, out: &mut [R]) {
+    const G: usize = 8;
+    let rows = out.len();
+    fn row<R>(m: &[R], r: usize, width: usize) -> &[R] {
+        &m[r * width..(r + 1) * width]
+    }
+    let mut r0 = 0;
+    while r0 + G <= rows {
+        let ra: [&[R]; G] = std::array::from_fn(|g| row(a, r0 + g, width));
+        let rb: [&[R]; G] = std::array::from_fn(|g| row(b, r0 + g, width));
+        let mut acc = [R::ZERO; G];
+        for k in 0..width {
+            for g in 0..G {
+                acc[g] += ra[g][k] * rb[g][k];
+            }
+        }
+        out[r0..r0 + G].copy_from_slice(&acc);
+        r0 += G;
+    }
+    for (r, o) in out.iter_mut().enumerate().skip(r0) {
+        *o = row(a, r, width)
+            .iter()
+            .zip(row(b, r, width))
+            .fold(R::ZERO, |s, (&u, &v)| s + u * v);
     }
 }
 

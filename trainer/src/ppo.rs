@@ -9,7 +9,7 @@
 //! frozen during the next one; truncated episodes bootstrap with the value of their last
 //! observation instead of being treated as terminal.
 
-use crate::model::{Cache, Model, ObsNorm};
+use crate::model::{Cache, Model, ObsNorm, Pool};
 use crate::nn;
 use crate::wide;
 use rand::{Rng, SeedableRng};
@@ -574,10 +574,12 @@ impl Ppo {
         let mut stats = Vec::with_capacity(minibatches.len());
         let (model, config, frozen) = (&self.model, &self.config, self.frozen.as_deref());
         if rayon::current_num_threads() < 2 {
-            let mut grad = Vec::new();
+            let (mut grad, mut pool) = (Vec::new(), Pool::default());
             for idx in minibatches {
                 let parts: Vec<_> = chunks(idx)
-                    .map(|ids| chunk_gradient(model, &self.learner.params, config, idx, ids, s))
+                    .map(|ids| {
+                        chunk_gradient(model, &self.learner.params, config, idx, ids, s, &mut pool)
+                    })
                     .collect();
                 let second = parts.get(1).map_or(&[][..], |p| &p.0[..]);
                 stats.push(chunk_stats(&parts[0].1, parts.get(1).map(|p| &p.1)));
@@ -590,6 +592,7 @@ impl Ppo {
                     lr,
                     &mut grad,
                 );
+                parts.into_iter().for_each(|p| pool.give(p.0));
             }
             return stats;
         }
@@ -602,14 +605,18 @@ impl Ppo {
         let run = |side: usize, l: &mut Learner, mut stats: Option<&mut Vec<[f64; 5]>>| {
             // Releases the partner whatever happens here, a panic included.
             let _finish = ready[side].on_drop();
-            let mut grad = Vec::new();
+            let (mut grad, mut pool) = (Vec::new(), Pool::default());
             for (i, idx) in minibatches.iter().enumerate() {
-                let part = chunks(idx)
-                    .nth(side)
-                    .map(|ids| chunk_gradient(model, &l.params, config, idx, ids, s));
-                *slots[side][i % 2]
+                let mut slot = slots[side][i % 2]
                     .write()
-                    .unwrap_or_else(|e| e.into_inner()) = part;
+                    .unwrap_or_else(|e| e.into_inner());
+                if let Some((old, _)) = slot.take() {
+                    pool.give(old);
+                }
+                *slot = chunks(idx)
+                    .nth(side)
+                    .map(|ids| chunk_gradient(model, &l.params, config, idx, ids, s, &mut pool));
+                drop(slot);
                 ready[side].set(i + 1);
                 if !ready[1 - side].wait_past(i) {
                     return; // the partner stopped; its panic surfaces at the scope's end
@@ -732,6 +739,7 @@ fn chunk_gradient(
     idx: &[usize],
     ids: &[usize],
     s: &Flat<'_>,
+    pool: &mut Pool<f32>,
 ) -> (Vec<f32>, [f64; 5]) {
     let od = model.spec.obs_dim();
     let a_dim = model.spec.joints;
@@ -765,7 +773,7 @@ fn chunk_gradient(
         smp.target.push(s.target[i]);
         smp.old_value.push(s.vals[i]);
     }
-    let (_, st, grad) = ppo_loss(model, p, &smp, &consts, 0.0);
+    let (_, st, grad) = ppo_loss_in(model, p, &smp, &consts, 0.0, pool);
     (grad, st)
 }
 
@@ -859,6 +867,7 @@ pub struct LossConsts {
 /// `L = mean(max(−A·r, −A·clip(r, 1±ε))) + c_v · ½·mean(max((v − R)², (v_clip − R)²)) − c_e · H`,
 /// `r = exp(log π − log π_old)`. Returns (L, [policy loss, value loss, 0, approx KL, clip
 /// fraction], ∇L). `ent_coef` weighs the entropy of the state-independent Gaussian.
+#[cfg(test)]
 pub fn ppo_loss<R: crate::nn::Real>(
     model: &Model,
     p: &[R],
@@ -866,12 +875,24 @@ pub fn ppo_loss<R: crate::nn::Real>(
     k: &LossConsts,
     ent_coef: f64,
 ) -> (f64, [f64; 5], Vec<R>) {
+    ppo_loss_in(model, p, s, k, ent_coef, &mut Pool::default())
+}
+
+/// [`ppo_loss`] with the passes' buffers (and the returned gradient) from `pool`.
+pub fn ppo_loss_in<R: crate::nn::Real>(
+    model: &Model,
+    p: &[R],
+    s: &Samples<R>,
+    k: &LossConsts,
+    ent_coef: f64,
+    pool: &mut Pool<R>,
+) -> (f64, [f64; 5], Vec<R>) {
     let a_dim = model.spec.joints;
     let b = s.robot.len();
     let n = R::of(k.n as f64);
     let clip = R::of(k.clip);
     let log_std: Vec<R> = model.log_std(p).to_vec();
-    let c = model.forward(p, &s.obs, &s.robot, &s.ground);
+    let c = model.forward_in(p, &s.obs, &s.robot, &s.ground, pool);
     let mut newlp = vec![R::ZERO; b];
     nn::gaussian_log_prob(&c.mean, &log_std, &s.act, a_dim, &mut newlp);
     let mut w = vec![R::ZERO; b];
@@ -919,11 +940,12 @@ pub fn ppo_loss<R: crate::nn::Real>(
             dv[i] = vf * (v - vt) / n;
         }
     }
-    let mut grad = vec![R::ZERO; p.len()];
+    let mut grad = pool.zeroed(p.len());
     let mut dmean = vec![R::ZERO; b * a_dim];
     let mut dls = vec![R::ZERO; a_dim];
     nn::gaussian_log_prob_backward(&c.mean, &log_std, &s.act, a_dim, &w, &mut dmean, &mut dls);
-    model.backward(p, &c, &dmean, &dv, &mut grad);
+    model.backward_in(p, &c, &dmean, &dv, &mut grad, pool);
+    c.recycle(pool);
     let ls = model.layout_log_std();
     for (gi, d) in grad[ls..ls + a_dim].iter_mut().zip(&dls) {
         *gi += *d - R::of(ent_coef);
