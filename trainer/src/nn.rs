@@ -365,17 +365,30 @@ pub fn l2norm_forward<R: Real>(x: &[R], width: usize, y: &mut [R], norms: &mut [
 #[inline(always)]
 pub(crate) fn l2norm_forward_body<R: Real>(x: &[R], width: usize, y: &mut [R], norms: &mut [R]) {
     row_dots(x, x, width, norms);
-    for ((xr, yr), n) in x
-        .chunks_exact(width)
-        .zip(y.chunks_exact_mut(width))
-        .zip(norms.iter_mut())
-    {
+    // All the divisors first, then the divisions: no row waits on its own square root.
+    for n in norms.iter_mut() {
         let s = n.sqrt();
-        let d = if s.f64() > L2_EPS { s } else { R::of(L2_EPS) };
-        *n = d;
-        for (o, &v) in yr.iter_mut().zip(xr) {
-            *o = v / d;
+        *n = if s.f64() > L2_EPS { s } else { R::of(L2_EPS) };
+    }
+    for ((xr, yr), &d) in x.chunks_exact(width).zip(y.chunks_exact_mut(width)).zip(&*norms) {
+        by_sixteen(yr, xr, xr, |_, v| v / d);
+    }
+}
+
+/// `out[i] = f(a[i], b[i])`, sixteen at a time (a row of 32 is two 16-lane operations
+/// rather than a 64-wide loop's eight-lane remainder).
+#[inline(always)]
+fn by_sixteen<R: Real>(out: &mut [R], a: &[R], b: &[R], f: impl Fn(R, R) -> R) {
+    let mut o16 = out.chunks_exact_mut(16);
+    let (mut a16, mut b16) = (a.chunks_exact(16), b.chunks_exact(16));
+    for ((o, a), b) in (&mut o16).zip(&mut a16).zip(&mut b16) {
+        for i in 0..16 {
+            o[i] = f(a[i], b[i]);
         }
+    }
+    let rest = o16.into_remainder().iter_mut();
+    for ((o, &a), &b) in rest.zip(a16.remainder()).zip(b16.remainder()) {
+        *o = f(a, b);
     }
 }
 
@@ -403,13 +416,9 @@ pub(crate) fn l2norm_backward_body<R: Real>(
         .zip(&dots)
     {
         if n.f64() > L2_EPS {
-            for ((o, &u), &v) in dxr.iter_mut().zip(yr).zip(dyr) {
-                *o = (v - u * dot) / n;
-            }
+            by_sixteen(dxr, yr, dyr, |u, v| (v - u * dot) / n);
         } else {
-            for (o, &v) in dxr.iter_mut().zip(dyr) {
-                *o = v / n;
-            }
+            by_sixteen(dxr, yr, dyr, |_, v| v / n);
         }
     }
 }
