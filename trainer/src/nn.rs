@@ -68,6 +68,12 @@ pub trait Real:
         tanh_backward_body(y, dy)
     }
 
+    /// `out[r] = Σ_k a[r][k]·b[r][k]`, each row's sum from zero in k order ([`row_dots_body`];
+    /// f32: sixteen rows at a time through AVX-512F registers where present).
+    fn row_dots(a: &[Self], b: &[Self], width: usize, out: &mut [Self]) {
+        row_dots_body(a, b, width, out)
+    }
+
     /// [`l2norm_forward`] (f32: compiled for AVX-512F where present).
     fn l2norm_forward_rows(x: &[Self], width: usize, y: &mut [Self], norms: &mut [Self]) {
         l2norm_forward_body(x, width, y, norms)
@@ -217,6 +223,9 @@ real_impl!(f32, matrixmultiply::sgemm, crate::gemm::sgemm, fast_tanh, {
     fn l2norm_forward_rows(x: &[f32], width: usize, y: &mut [f32], norms: &mut [f32]) {
         crate::wide::l2norm_forward(x, width, y, norms)
     }
+    fn row_dots(a: &[f32], b: &[f32], width: usize, out: &mut [f32]) {
+        crate::wide::row_dots(a, b, width, out)
+    }
     fn l2norm_backward_rows(y: &[f32], norms: &[f32], width: usize, dy: &[f32], dx: &mut [f32]) {
         crate::wide::l2norm_backward(y, norms, width, dy, dx)
     }
@@ -364,13 +373,17 @@ pub fn l2norm_forward<R: Real>(x: &[R], width: usize, y: &mut [R], norms: &mut [
 /// [`l2norm_forward`]'s one definition, compiled per vector width.
 #[inline(always)]
 pub(crate) fn l2norm_forward_body<R: Real>(x: &[R], width: usize, y: &mut [R], norms: &mut [R]) {
-    row_dots(x, x, width, norms);
+    R::row_dots(x, x, width, norms);
     // All the divisors first, then the divisions: no row waits on its own square root.
     for n in norms.iter_mut() {
         let s = n.sqrt();
         *n = if s.f64() > L2_EPS { s } else { R::of(L2_EPS) };
     }
-    for ((xr, yr), &d) in x.chunks_exact(width).zip(y.chunks_exact_mut(width)).zip(&*norms) {
+    for ((xr, yr), &d) in x
+        .chunks_exact(width)
+        .zip(y.chunks_exact_mut(width))
+        .zip(&*norms)
+    {
         by_sixteen(yr, xr, xr, |_, v| v / d);
     }
 }
@@ -407,7 +420,7 @@ pub(crate) fn l2norm_backward_body<R: Real>(
     dx: &mut [R],
 ) {
     let mut dots = vec![R::ZERO; norms.len()];
-    row_dots(y, dy, width, &mut dots);
+    R::row_dots(y, dy, width, &mut dots);
     for ((((yr, dyr), dxr), &n), &dot) in y
         .chunks_exact(width)
         .zip(dy.chunks_exact(width))
@@ -427,7 +440,7 @@ pub(crate) fn l2norm_backward_body<R: Real>(
 /// order (as a fold over the row), eight rows at a time so that their chains of dependent
 /// additions overlap instead of waiting on each other.
 #[inline(always)]
-fn row_dots<R: Real>(a: &[R], b: &[R], width: usize, out: &mut [R]) {
+pub(crate) fn row_dots_body<R: Real>(a: &[R], b: &[R], width: usize, out: &mut [R]) {
     const G: usize = 8;
     let rows = out.len();
     fn row<R>(m: &[R], r: usize, width: usize) -> &[R] {

@@ -133,6 +133,117 @@ with_avx512! {
     }
 }
 
+/// [`crate::nn::row_dots_body`] for f32: with AVX-512F, sixteen rows at a time — a
+/// 16 × 16 block of each operand is transposed in registers, so that lane `r` of the
+/// `k`-th vector holds row `r`'s `k`-th element, and every lane then adds its products in
+/// k order, as the scalar fold does. Rows past the last full sixteen, and widths that are
+/// not a multiple of 16, take the scalar form.
+pub fn row_dots(a: &[f32], b: &[f32], width: usize, out: &mut [f32]) {
+    let rows = out.len();
+    assert!(
+        a.len() >= rows * width && b.len() >= rows * width,
+        "row_dots: short input"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if width.is_multiple_of(16) && rows >= 16 && std::arch::is_x86_feature_detected!("avx512f") {
+        let full = rows - rows % 16;
+        for r0 in (0..full).step_by(16) {
+            let (ab, bb) = (
+                &a[r0 * width..(r0 + 16) * width],
+                &b[r0 * width..(r0 + 16) * width],
+            );
+            // SAFETY: AVX-512F detected; both blocks hold 16 rows of `width` (a multiple of
+            // 16) elements.
+            let sums = unsafe { transposed::dots16(ab, bb, width) };
+            out[r0..r0 + 16].copy_from_slice(&sums);
+        }
+        crate::nn::row_dots_body(
+            &a[full * width..],
+            &b[full * width..],
+            width,
+            &mut out[full..],
+        );
+        return;
+    }
+    crate::nn::row_dots_body(a, b, width, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+mod transposed {
+    use std::arch::x86_64::*;
+
+    /// Sixteen rows' dot products (see [`super::row_dots`]).
+    ///
+    /// # Safety
+    /// AVX-512F; `a` and `b` hold 16 rows of `width` elements, `width` a multiple of 16.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn dots16(a: &[f32], b: &[f32], width: usize) -> [f32; 16] {
+        debug_assert!(width.is_multiple_of(16) && a.len() >= 16 * width && b.len() >= 16 * width);
+        let mut acc = _mm512_setzero_ps();
+        for k0 in (0..width).step_by(16) {
+            // SAFETY: rows 0..16, columns k0..k0 + 16 are inside both blocks.
+            let ta = unsafe { transpose16(a.as_ptr().add(k0), width) };
+            let tb = unsafe { transpose16(b.as_ptr().add(k0), width) };
+            for k in 0..16 {
+                acc = _mm512_add_ps(acc, _mm512_mul_ps(ta[k], tb[k]));
+            }
+        }
+        let mut out = [0.0f32; 16];
+        // SAFETY: `out` holds 16 floats.
+        unsafe { _mm512_storeu_ps(out.as_mut_ptr(), acc) };
+        out
+    }
+
+    /// The 16 × 16 block at `p` (rows `stride` apart) transposed: vector `k` holds column
+    /// `k`. Four butterfly stages: at stage `s` registers `i` and `i + s` swap their
+    /// off-diagonal `s`-lane halves (two-source permutes).
+    ///
+    /// # Safety
+    /// AVX-512F; 16 rows of 16 floats from `p`, `stride` apart, must be readable.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn transpose16(p: *const f32, stride: usize) -> [__m512; 16] {
+        let mut m = [_mm512_setzero_ps(); 16];
+        for (i, v) in m.iter_mut().enumerate() {
+            // SAFETY: row i of the block (the caller's contract).
+            *v = unsafe { _mm512_loadu_ps(p.add(i * stride)) };
+        }
+        for s in [8usize, 4, 2, 1] {
+            // lo takes lane j from the first register if j & s == 0, else lane j − s of the
+            // second; hi takes lane j + s of the first if j & s == 0, else lane j of the
+            // second (second-source indices are 16 + lane).
+            let lo: [i32; 16] = std::array::from_fn(|j| {
+                if j & s == 0 {
+                    j as i32
+                } else {
+                    16 + (j - s) as i32
+                }
+            });
+            let hi: [i32; 16] = std::array::from_fn(|j| {
+                if j & s == 0 {
+                    (j + s) as i32
+                } else {
+                    16 + j as i32
+                }
+            });
+            // SAFETY: two 16-lane index arrays.
+            let (lo, hi) = unsafe {
+                (
+                    _mm512_loadu_si512(lo.as_ptr().cast()),
+                    _mm512_loadu_si512(hi.as_ptr().cast()),
+                )
+            };
+            for i in 0..16 {
+                if i & s == 0 {
+                    let (x, y) = (m[i], m[i + s]);
+                    m[i] = _mm512_permutex2var_ps(x, lo, y);
+                    m[i + s] = _mm512_permutex2var_ps(x, hi, y);
+                }
+            }
+        }
+        m
+    }
+}
+
 /// The global-norm clip's factor for gradient `g` and bound `max`: `None` when
 /// `‖g‖ ≤ max`, else `Some((max / ‖g‖) as f32)` — with `‖g‖` exactly as the sequential f64
 /// sum `g.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt()` computes it.
@@ -224,6 +335,29 @@ mod tests {
             clip_factor(&g, 0.5).map(f32::to_bits),
             sequential(&g, 0.5).map(f32::to_bits)
         );
+    }
+
+    #[test]
+    fn row_dots_match_the_scalar_fold() {
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(9);
+        for &(rows, width) in &[(128, 64), (37, 32), (16, 16), (40, 48), (20, 40), (5, 64)] {
+            let scale = |r: &mut rand::rngs::SmallRng| 2f32.powi(r.random_range(-10..10));
+            let a: Vec<f32> = (0..rows * width)
+                .map(|_| rng.random_range(-1.0f32..1.0) * scale(&mut rng))
+                .collect();
+            let b: Vec<f32> = (0..rows * width)
+                .map(|_| rng.random_range(-1.0f32..1.0) * scale(&mut rng))
+                .collect();
+            let mut got = vec![0.0; rows];
+            row_dots(&a, &b, width, &mut got);
+            for r in 0..rows {
+                let want = a[r * width..(r + 1) * width]
+                    .iter()
+                    .zip(&b[r * width..(r + 1) * width])
+                    .fold(0.0f32, |s, (&u, &v)| s + u * v);
+                assert_eq!(got[r].to_bits(), want.to_bits(), "{rows}×{width}, row {r}");
+            }
+        }
     }
 
     #[test]
