@@ -584,12 +584,15 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
     let cores = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
-    let peak_1 = sgemm_peak(512, 1);
-    let peak_all = sgemm_peak(512, cores);
+    // The peak is measured before and after the configurations and the higher value kept:
+    // this shared machine's speed drifts within a run, and the ratio should not flatter.
+    let peak_1_before = sgemm_peak(512, 1);
+    let peak_all_before = sgemm_peak(512, cores);
     // The update's own largest product: a GNN round on a minibatch chunk (rows = 32 samples ×
     // 4 nodes, k = 2H = 128, n = H = 64), as anchors.md's "at the model's shape".
     let model_shape = sgemm_shape(128, 128, 64, cores);
     let mut out = serde_json::Map::new();
+    let mut measured = Vec::new();
     // Each model's own largest product in its update, on a minibatch chunk of 32 samples
     // (`Ppo::minibatch`): the MLP's 64 × 64 hidden layer; a GNN round's update on 32 × 4
     // node rows, `[h ; mean] (2H) → H`.
@@ -638,10 +641,6 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
                 ),
             );
             o.insert(
-                "update_fraction_of_sgemm_peak".into(),
-                json!(all["update_gflops"].as_f64().unwrap_or(0.0) / peak_all),
-            );
-            o.insert(
                 "update_fraction_of_sgemm_at_model_shape".into(),
                 json!(all["update_gflops"].as_f64().unwrap_or(0.0) / model_shape),
             );
@@ -654,14 +653,27 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
             o.insert("runs_env_steps_per_s".into(), json!(runs_all));
             o.insert("runs_env_steps_per_s_1thread".into(), json!(runs_one));
         }
+        measured.push((key, v, one, own_shape, shape));
+    }
+    let peak_1 = peak_1_before.max(sgemm_peak(512, 1));
+    let peak_all_after = sgemm_peak(512, cores);
+    let peak_all = peak_all_before.max(peak_all_after);
+    for (key, mut v, one, own_shape, shape) in measured {
+        let gflops = v["update_gflops"].as_f64().unwrap_or(0.0);
+        if let Some(o) = v.as_object_mut() {
+            o.insert(
+                "update_fraction_of_sgemm_peak".into(),
+                json!(gflops / peak_all),
+            );
+        }
         if !a.json {
             eprintln!(
                 "{key:<12} {:>8.0} env-steps/s on {cores} threads ({:.0} on 1), update {:.1} GFLOP/s ({:.0} % of sgemm peak, {:.0} % of sgemm at its own {}×{}×{})",
-                all["env_steps_per_s"].as_f64().unwrap_or(0.0),
+                v["env_steps_per_s"].as_f64().unwrap_or(0.0),
                 one["env_steps_per_s"].as_f64().unwrap_or(0.0),
-                all["update_gflops"].as_f64().unwrap_or(0.0),
-                100.0 * all["update_gflops"].as_f64().unwrap_or(0.0) / peak_all,
-                100.0 * all["update_gflops"].as_f64().unwrap_or(0.0) / own_shape,
+                gflops,
+                100.0 * gflops / peak_all,
+                100.0 * gflops / own_shape,
                 shape.0,
                 shape.1,
                 shape.2
@@ -670,6 +682,10 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
         out.insert(key.into(), v);
     }
     out.insert("sgemm_peak_gflops".into(), json!(peak_all));
+    out.insert(
+        "sgemm_peak_gflops_before_after".into(),
+        json!([peak_all_before, peak_all_after]),
+    );
     out.insert("sgemm_peak_gflops_1thread".into(), json!(peak_1));
     out.insert("sgemm_gflops_at_model_shape".into(), json!(model_shape));
     out.insert("threads".into(), json!(cores));
@@ -679,7 +695,7 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
             serde_json::to_string_pretty(&serde_json::Value::Object(out))?
         );
     } else {
-        println!("sgemm peak (512³, matrixmultiply, same run): {peak_all:.1} GFLOP/s on {cores} threads, {peak_1:.1} on 1; at the update's shape (128×128×64): {model_shape:.1}");
+        println!("sgemm peak (512³, matrixmultiply, same run, the higher of before and after): {peak_all:.1} GFLOP/s on {cores} threads ({peak_all_before:.1} before, {peak_all_after:.1} after), {peak_1:.1} on 1; at the update's shape (128×128×64): {model_shape:.1}");
     }
     Ok(())
 }

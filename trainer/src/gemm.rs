@@ -86,7 +86,7 @@ pub fn sgemm(
             SCRATCH.with(|s| {
                 let mut s = s.borrow_mut();
                 s.resize(k * n, 0.0);
-                // SAFETY: AVX was detected (AVX-512F implies it); B's n rows of k elements,
+                // SAFETY: AVX-512F was detected (and implies AVX); B's n rows of k elements,
                 // `csb` apart, lie inside `b` (checked by the caller), `s` holds k × n.
                 unsafe { avx::transpose(b, csb, n, k, &mut s) };
                 run(&s, n, c);

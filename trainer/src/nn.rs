@@ -516,7 +516,12 @@ pub fn concat_mean_forward<R: Real>(
                 }
             }
             let c = nb.of[i].len();
-            if c > 0 {
+            if c.is_power_of_two() {
+                // x / 2ⁿ is exactly x · 2⁻ⁿ (the same real number, rounded once), and a
+                // multiplication is a fraction of a division's cost.
+                let inv = R::ONE / R::of(c as f64);
+                agg.iter_mut().for_each(|v| *v *= inv);
+            } else if c > 0 {
                 let c = R::of(c as f64);
                 agg.iter_mut().for_each(|v| *v = *v / c);
             }
