@@ -669,22 +669,29 @@ impl Ppo {
         let a_dim = model.spec.joints;
         // Every element is written by the sum: no zeroing.
         grad.resize(l.params.len(), 0.0);
-        wide::sum_parts(first, second, grad);
         // Entropy bonus: −ent_coef · Σ (const + log σ) ⇒ −ent_coef per log σ.
         let ls = model.layout_log_std();
-        for gi in &mut grad[ls..ls + a_dim] {
-            *gi -= cfg.ent_coef as f32;
-        }
-        if let Some(frozen) = frozen {
-            for (g, &f) in grad.iter_mut().zip(frozen) {
-                if f {
-                    *g = 0.0;
-                }
+        let estimate = match frozen {
+            // The usual case: sum, bonus and the norm's estimate in one pass.
+            None => {
+                wide::sum_parts_squares(first, second, grad, (ls, ls + a_dim), cfg.ent_coef as f32)
             }
-        }
+            Some(frozen) => {
+                wide::sum_parts(first, second, grad);
+                for gi in &mut grad[ls..ls + a_dim] {
+                    *gi -= cfg.ent_coef as f32;
+                }
+                for (g, &f) in grad.iter_mut().zip(frozen) {
+                    if f {
+                        *g = 0.0;
+                    }
+                }
+                wide::sum_squares_8(grad)
+            }
+        };
         // Global gradient-norm clip (the factor scales the gradient as Adam reads it), then
         // Adam (ε 1e-5 as CleanRL's).
-        let scale = wide::clip_factor(grad, cfg.max_grad_norm);
+        let scale = wide::clip_factor_with(grad, estimate, cfg.max_grad_norm);
         l.t += 1;
         let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-5f64);
         let bc1 = 1.0 - b1.powi(l.t as i32);

@@ -52,8 +52,52 @@ with_avx512! {
 }
 
 with_avx512! {
+    /// [`sum_parts`], then `g[i] −= ent` for `i` in `ent_range` (the entropy bonus on the
+    /// log-stds), in one pass that also returns the eight-lane estimate of `Σ g²` of the
+    /// result (as [`sum_squares_8`] would, lanes grouped differently).
+    fn sum_parts_squares(a: &[f32], b: &[f32], g: &mut [f32], ent_range: (usize, usize), ent: f32) -> f64 {
+        let mut acc = [0.0f64; 8];
+        let (lo, hi) = ent_range;
+        let both = !b.is_empty();
+        let mut segment = |g: &mut [f32], a: &[f32], b: &[f32], ent: Option<f32>| {
+            let mut o8 = g.chunks_exact_mut(8);
+            let mut a8 = a.chunks_exact(8);
+            let mut b8 = b.chunks_exact(8);
+            let one = |o: &mut f32, x: f32, y: Option<f32>, lane: &mut f64| {
+                let mut v = match y {
+                    Some(y) => (0.0 + x) + y,
+                    None => 0.0 + x,
+                };
+                if let Some(e) = ent {
+                    v -= e;
+                }
+                *o = v;
+                *lane += (v as f64) * (v as f64);
+            };
+            for (o, x) in (&mut o8).zip(&mut a8) {
+                let y = if both { b8.next() } else { None };
+                for l in 0..8 {
+                    one(&mut o[l], x[l], y.map(|y| y[l]), &mut acc[l]);
+                }
+            }
+            let (ra, rb) = (a8.remainder(), if both { b8.remainder() } else { &[][..] });
+            for (l, o) in o8.into_remainder().iter_mut().enumerate() {
+                one(o, ra[l], rb.get(l).copied(), &mut acc[l]);
+            }
+        };
+        let b_at = |r: std::ops::Range<usize>| if both { &b[r] } else { &[][..] };
+        let (g0, rest) = g.split_at_mut(lo);
+        let (g1, g2) = rest.split_at_mut(hi - lo);
+        segment(g0, &a[..lo], b_at(0..lo), None);
+        segment(g1, &a[lo..hi], b_at(lo..hi), Some(ent));
+        segment(g2, &a[hi..], b_at(hi..a.len()), None);
+        acc.iter().fold(0.0, |s, &x| s + x)
+    }
+}
+
+with_avx512! {
     /// Eight interleaved f64 sums of `g²` (lane `i % 8` takes element `i`), summed in lane
-    /// order: [`clip_factor`]'s fast estimate of `Σ g²`.
+    /// order: an estimate of `Σ g²` for [`clip_factor_with`].
     fn sum_squares_8(g: &[f32]) -> f64 {
         let mut acc = [0.0f64; 8];
         let mut it = g.chunks_exact(8);
@@ -244,7 +288,15 @@ mod transposed {
     }
 }
 
-/// The global-norm clip's factor for gradient `g` and bound `max`: `None` when
+/// [`clip_factor_with`] with [`sum_squares_8`]'s estimate.
+#[cfg(test)]
+pub fn clip_factor(g: &[f32], max: f64) -> Option<f32> {
+    clip_factor_with(g, sum_squares_8(g), max)
+}
+
+/// The global-norm clip's factor for gradient `g` and bound `max`, given an estimate of
+/// `Σ g²` (any grouping of f64 sums of the exact squares: [`sum_parts_squares`]'s,
+/// [`sum_squares_8`]'s): `None` when
 /// `‖g‖ ≤ max`, else `Some((max / ‖g‖) as f32)` — with `‖g‖` exactly as the sequential f64
 /// sum `g.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt()` computes it.
 ///
@@ -255,14 +307,15 @@ mod transposed {
 /// (recursive summation of non-negative terms, Higham, *Accuracy and Stability of
 /// Numerical Algorithms*, §4.2; γ_n = nu/(1 − nu), u = 2⁻⁵³). If the clip decision and
 /// the f32 factor are the same at both ends of that interval (`sqrt`, the division and
-/// the f32 conversion are monotone), they are what the sequential chain gives. Otherwise —
-/// about one minibatch in 10⁴, or a non-finite gradient — the chain itself runs.
-pub fn clip_factor(g: &[f32], max: f64) -> Option<f32> {
+/// the f32 conversion are monotone), they are what the sequential chain gives. Otherwise the
+/// chain itself runs: for a non-finite gradient, a norm within the interval's width
+/// (~4nu relative, 2.5e-11 at 55k parameters) of `max`, or a factor that close to an f32
+/// rounding boundary (f32 steps are 6e-8 relative, so by that ratio, rarely).
+pub fn clip_factor_with(g: &[f32], estimate: f64, max: f64) -> Option<f32> {
     let exact = |g: &[f32]| {
         let norm = g.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt();
         (norm > max).then(|| (max / norm) as f32)
     };
-    let estimate = sum_squares_8(g);
     let n = g.len() as f64 + 16.0;
     // Twice γ_n (the two sums' bounds), with room for the roundings of this very check.
     let delta = 4.0 * n * f64::EPSILON / 2.0 + 8.0 * f64::EPSILON;
@@ -319,6 +372,33 @@ mod tests {
                     sequential(&g, max).map(f32::to_bits),
                     "case {case}: n {n}, max {max}"
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn fused_sum_is_the_separate_passes() {
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(13);
+        for &(n, lo, hi) in &[(1001usize, 320usize, 323usize), (64, 0, 3), (19, 16, 19)] {
+            let a: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let b: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            for two in [true, false] {
+                let second = if two { &b[..] } else { &[][..] };
+                let (mut g1, mut g2) = (vec![0.0; n], vec![0.0; n]);
+                let est = sum_parts_squares(&a, second, &mut g1, (lo, hi), 0.01);
+                sum_parts(&a, second, &mut g2);
+                for v in &mut g2[lo..hi] {
+                    *v -= 0.01;
+                }
+                assert!(g1.iter().zip(&g2).all(|(x, y)| x.to_bits() == y.to_bits()));
+                let exact: f64 = g2.iter().map(|&x| (x as f64).powi(2)).sum();
+                assert!((est - exact).abs() <= 4.0 * n as f64 * f64::EPSILON * exact);
+                for max in [0.1, 1.0, exact.sqrt()] {
+                    assert_eq!(
+                        clip_factor_with(&g1, est, max).map(f32::to_bits),
+                        sequential(&g2, max).map(f32::to_bits)
+                    );
+                }
             }
         }
     }
