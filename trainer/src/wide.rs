@@ -56,42 +56,23 @@ with_avx512! {
     /// log-stds), in one pass that also returns the eight-lane estimate of `Σ g²` of the
     /// result (as [`sum_squares_8`] would, lanes grouped differently).
     fn sum_parts_squares(a: &[f32], b: &[f32], g: &mut [f32], ent_range: (usize, usize), ent: f32) -> f64 {
-        let mut acc = [0.0f64; 8];
         let (lo, hi) = ent_range;
-        let both = !b.is_empty();
-        let mut segment = |g: &mut [f32], a: &[f32], b: &[f32], ent: Option<f32>| {
-            let mut o8 = g.chunks_exact_mut(8);
-            let mut a8 = a.chunks_exact(8);
-            let mut b8 = b.chunks_exact(8);
-            let one = |o: &mut f32, x: f32, y: Option<f32>, lane: &mut f64| {
-                let mut v = match y {
-                    Some(y) => (0.0 + x) + y,
-                    None => 0.0 + x,
-                };
-                if let Some(e) = ent {
-                    v -= e;
-                }
-                *o = v;
-                *lane += (v as f64) * (v as f64);
-            };
-            for (o, x) in (&mut o8).zip(&mut a8) {
-                let y = if both { b8.next() } else { None };
-                for l in 0..8 {
-                    one(&mut o[l], x[l], y.map(|y| y[l]), &mut acc[l]);
-                }
+        let n = g.len();
+        assert!(a.len() == n && (b.is_empty() || b.len() == n) && lo <= hi && hi <= n);
+        if b.is_empty() {
+            for (o, &x) in g.iter_mut().zip(a) {
+                *o = 0.0 + x;
             }
-            let (ra, rb) = (a8.remainder(), if both { b8.remainder() } else { &[][..] });
-            for (l, o) in o8.into_remainder().iter_mut().enumerate() {
-                one(o, ra[l], rb.get(l).copied(), &mut acc[l]);
+        } else {
+            for ((o, &x), &y) in g.iter_mut().zip(a).zip(b) {
+                *o = (0.0 + x) + y;
             }
-        };
-        let b_at = |r: std::ops::Range<usize>| if both { &b[r] } else { &[][..] };
-        let (g0, rest) = g.split_at_mut(lo);
-        let (g1, g2) = rest.split_at_mut(hi - lo);
-        segment(g0, &a[..lo], b_at(0..lo), None);
-        segment(g1, &a[lo..hi], b_at(lo..hi), Some(ent));
-        segment(g2, &a[hi..], b_at(hi..a.len()), None);
-        acc.iter().fold(0.0, |s, &x| s + x)
+        }
+        for v in &mut g[lo..hi] {
+            *v -= ent;
+        }
+        // The estimate over the final values, in the same pass's cache-warm data.
+        sum_squares_8_body(g)
     }
 }
 
@@ -99,18 +80,24 @@ with_avx512! {
     /// Eight interleaved f64 sums of `g²` (lane `i % 8` takes element `i`), summed in lane
     /// order: an estimate of `Σ g²` for [`clip_factor_with`].
     fn sum_squares_8(g: &[f32]) -> f64 {
-        let mut acc = [0.0f64; 8];
-        let mut it = g.chunks_exact(8);
-        for c in &mut it {
-            for (a, &x) in acc.iter_mut().zip(c) {
-                *a += (x as f64) * (x as f64);
-            }
-        }
-        for (a, &x) in acc.iter_mut().zip(it.remainder()) {
+        sum_squares_8_body(g)
+    }
+}
+
+/// [`sum_squares_8`]'s definition.
+#[inline(always)]
+fn sum_squares_8_body(g: &[f32]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let mut it = g.chunks_exact(8);
+    for c in &mut it {
+        for (a, &x) in acc.iter_mut().zip(c) {
             *a += (x as f64) * (x as f64);
         }
-        acc.iter().fold(0.0, |s, &a| s + a)
     }
+    for (a, &x) in acc.iter_mut().zip(it.remainder()) {
+        *a += (x as f64) * (x as f64);
+    }
+    acc.iter().fold(0.0, |s, &a| s + a)
 }
 
 with_avx512! {
@@ -243,8 +230,9 @@ mod transposed {
     /// off-diagonal `s`-lane halves (two-source permutes).
     ///
     /// # Safety
-    /// AVX-512F; 16 rows of 16 floats from `p`, `stride` apart, must be readable.
-    #[target_feature(enable = "avx512f")]
+    /// AVX-512F; 16 rows of 16 floats from `p`, `stride` apart, must be readable. (No
+    /// `target_feature` of its own, so that it inlines into its AVX-512F caller.)
+    #[inline(always)]
     pub(super) unsafe fn transpose16(p: *const f32, stride: usize) -> [__m512; 16] {
         let mut m = [_mm512_setzero_ps(); 16];
         for (i, v) in m.iter_mut().enumerate() {
