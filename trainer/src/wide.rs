@@ -214,7 +214,12 @@ mod transposed {
         for k0 in (0..width).step_by(16) {
             // SAFETY: rows 0..16, columns k0..k0 + 16 are inside both blocks.
             let ta = unsafe { transpose16(a.as_ptr().add(k0), width) };
-            let tb = unsafe { transpose16(b.as_ptr().add(k0), width) };
+            // A sum of squares (the forward norm) transposes its one operand once.
+            let tb = if std::ptr::eq(a, b) {
+                ta
+            } else {
+                unsafe { transpose16(b.as_ptr().add(k0), width) }
+            };
             for k in 0..16 {
                 acc = _mm512_add_ps(acc, _mm512_mul_ps(ta[k], tb[k]));
             }
@@ -424,6 +429,17 @@ mod tests {
                     .zip(&b[r * width..(r + 1) * width])
                     .fold(0.0f32, |s, (&u, &v)| s + u * v);
                 assert_eq!(got[r].to_bits(), want.to_bits(), "{rows}×{width}, row {r}");
+            }
+            // One operand twice (the forward's sum of squares).
+            row_dots(&a, &a, width, &mut got);
+            for r in 0..rows {
+                let row = &a[r * width..(r + 1) * width];
+                let want = row.iter().fold(0.0f32, |s, &u| s + u * u);
+                assert_eq!(
+                    got[r].to_bits(),
+                    want.to_bits(),
+                    "{rows}×{width}, row {r}, a·a"
+                );
             }
         }
     }
