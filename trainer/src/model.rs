@@ -413,6 +413,7 @@ impl Model {
     }
 
     /// Forward pass of policy mean and value for a batch: `obs` normalised `[batch × obs]`.
+    #[cfg(test)]
     pub fn forward<R: Real>(
         &self,
         p: &[R],
@@ -427,6 +428,32 @@ impl Model {
     pub fn forward_in<R: Real>(
         &self,
         p: &[R],
+        obs: &[R],
+        robot: &[usize],
+        ground: &[usize],
+        pool: &mut Pool<R>,
+    ) -> Cache<R> {
+        self.forward_with(p, None, obs, robot, ground, pool)
+    }
+
+    /// The parameters with every dense weight transposed to `[in × out]` (the rest
+    /// copied), for [`Model::forward_with`].
+    pub fn transposed<R: Real>(&self, p: &[R]) -> Vec<R> {
+        let mut wt = p.to_vec();
+        for t in [&self.layout.policy, &self.layout.value] {
+            for d in t.rounds.iter().chain(&t.head) {
+                d.transpose_into(p, &mut wt);
+            }
+        }
+        wt
+    }
+
+    /// [`Model::forward_in`] with the transposed weights `wt` ([`Model::transposed`] of
+    /// `p`) when given: the same numbers, without a transposition per layer per call.
+    pub fn forward_with<R: Real>(
+        &self,
+        p: &[R],
+        wt: Option<&[R]>,
         obs: &[R],
         robot: &[usize],
         ground: &[usize],
@@ -455,8 +482,8 @@ impl Model {
             }
             c.node_in = h0;
         }
-        c.policy = self.trunk_forward(p, &self.layout.policy, &c, pool);
-        c.value_cache = self.trunk_forward(p, &self.layout.value, &c, pool);
+        c.policy = self.trunk_forward(p, wt, &self.layout.policy, &c, pool);
+        c.value_cache = self.trunk_forward(p, wt, &self.layout.value, &c, pool);
         // Outputs.
         c.mean = pool.copy_of(&c.policy.out);
         if s.kind == ModelKind::GnnEmbedding {
@@ -487,6 +514,7 @@ impl Model {
     fn trunk_forward<R: Real>(
         &self,
         p: &[R],
+        wt: Option<&[R]>,
         t: &Trunk,
         c: &Cache<R>,
         pool: &mut Pool<R>,
@@ -506,7 +534,7 @@ impl Model {
                 nn::concat_mean_forward(h, batch, n, d, &self.neighbours, &mut x);
                 let hd = layer.outputs;
                 let mut y = pool.take(batch * n * hd);
-                layer.forward(p, &x, batch * n, &mut y);
+                layer.forward_with(p, wt, &x, batch * n, &mut y);
                 nn::tanh_inplace(&mut y);
                 let mut norms = pool.take(batch * n);
                 let mut out = pool.take(batch * n * hd);
@@ -552,7 +580,7 @@ impl Model {
                 &tc.head_out[i - 1]
             };
             let mut y = pool.take(rows * layer.outputs);
-            layer.forward(p, input, rows, &mut y);
+            layer.forward_with(p, wt, input, rows, &mut y);
             if i + 1 < nl {
                 nn::tanh_inplace(&mut y);
                 tc.head_out.push(y);
@@ -905,6 +933,40 @@ pub(crate) mod tests {
             slots: (0..=joints)
                 .map(|n| strider_runtime::graph::node_slots(joints, n).expect("slots"))
                 .collect(),
+        }
+    }
+
+    /// The forward pass on pre-transposed weights is the plain one, bit for bit, for every
+    /// kind, one sample (the rollout's) and a chunk of 32 (the update's).
+    #[test]
+    fn forward_on_transposed_weights_is_the_same() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(21);
+        for kind in [
+            ModelKind::GnnEmbedding,
+            ModelKind::Mlp,
+            ModelKind::MlpRobotEmbedding,
+            ModelKind::MlpEmbedding,
+        ] {
+            let m = Model::new(spec(kind));
+            let p = m.init::<f32>(5);
+            let wt = m.transposed(&p);
+            for batch in [1usize, 32] {
+                let obs: Vec<f32> = (0..batch * m.spec.obs_dim())
+                    .map(|_| rng.random_range(-2.0..2.0))
+                    .collect();
+                let robot: Vec<usize> = (0..batch).map(|i| i % 4).collect();
+                let ground: Vec<usize> = (0..batch).map(|i| i % 3).collect();
+                let a = m.forward(&p, &obs, &robot, &ground);
+                let b = m.forward_with(&p, Some(&wt), &obs, &robot, &ground, &mut Pool::default());
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&a.mean), bits(&b.mean), "{kind:?} batch {batch}: mean");
+                assert_eq!(
+                    bits(&a.value),
+                    bits(&b.value),
+                    "{kind:?} batch {batch}: value"
+                );
+            }
         }
     }
 

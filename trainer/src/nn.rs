@@ -269,28 +269,45 @@ impl Dense {
     }
 
     /// `y = x Wᵀ + b` for `rows` rows.
+    #[cfg(test)]
     pub fn forward<R: Real>(&self, p: &[R], x: &[R], rows: usize, y: &mut [R]) {
+        self.forward_with(p, None, x, rows, y)
+    }
+
+    /// [`Dense::forward`], given (optionally) `wt`: the parameters with every weight
+    /// transposed ([`crate::model::Model::transposed`]), so that the product reads `Wᵀ`'s
+    /// rows directly instead of transposing `W` on each call — the same numbers, bit for
+    /// bit. A rollout evaluates fixed parameters thousands of times.
+    pub fn forward_with<R: Real>(
+        &self,
+        p: &[R],
+        wt: Option<&[R]>,
+        x: &[R],
+        rows: usize,
+        y: &mut [R],
+    ) {
         let (i, o) = (self.inputs, self.outputs);
         let b = self.bias(p);
         for r in y[..rows * o].chunks_exact_mut(o) {
             r.copy_from_slice(b);
         }
-        R::gemm(
-            rows,
-            i,
-            o,
-            R::ONE,
-            x,
-            i,
-            1,
-            self.weight(p),
-            1,
-            i,
-            R::ONE,
-            y,
-            o,
-            1,
-        );
+        let (w, rsb, csb) = match wt {
+            Some(wt) => (&wt[self.w..self.w + i * o], o, 1),
+            None => (self.weight(p), 1, i),
+        };
+        R::gemm(rows, i, o, R::ONE, x, i, 1, w, rsb, csb, R::ONE, y, o, 1);
+    }
+
+    /// Writes this layer's `Wᵀ` (`[in × out]`, row-major) into `wt` at the weight's offset.
+    pub fn transpose_into<R: Real>(&self, p: &[R], wt: &mut [R]) {
+        let (i, o) = (self.inputs, self.outputs);
+        let w = self.weight(p);
+        let out = &mut wt[self.w..self.w + i * o];
+        for (j, row) in w.chunks_exact(i).enumerate() {
+            for (k, &v) in row.iter().enumerate() {
+                out[k * o + j] = v;
+            }
+        }
     }
 
     /// Given `dy`, accumulates `dW += dyᵀ x`, `db += Σ dy` into `g`, and writes `dx = dy W`

@@ -231,13 +231,18 @@ pub struct Ppo {
     total_iterations: u64,
 }
 
-fn normalise(stat: &RunningStat, clip: f64, raw: &[f64], out: &mut [f32]) {
-    let norm = ObsNorm {
+/// The observation normaliser of the running statistics (as exported into the blob).
+fn obs_normaliser(stat: &RunningStat, clip: f64) -> ObsNorm {
+    ObsNorm {
         mean: stat.mean.iter().map(|&v| v as f32).collect(),
         var: stat.var.iter().map(|&v| v as f32).collect(),
         clip: clip as f32,
         eps: 1e-8,
-    };
+    }
+}
+
+/// `raw` (f64, from the simulator) normalised into `out`.
+fn apply_norm(norm: &ObsNorm, raw: &[f64], out: &mut [f32]) {
     let r: Vec<f32> = raw.iter().map(|&v| v as f32).collect();
     norm.apply(&r, out);
 }
@@ -327,7 +332,12 @@ impl Ppo {
         let log_std: Vec<f32> = model.log_std(params).to_vec();
         let od = model.spec.obs_dim();
         let a_dim = model.spec.joints;
+        // The parameters are fixed for the whole rollout: transpose the weights once, not
+        // on every forward pass (the same numbers), and build the normaliser once.
+        let wt = model.transposed(params);
+        let obs_norm = obs_normaliser(stat, cfg.obs_clip);
         let chunks = self.batch.par_chunks(|chunk: &mut [Slot]| {
+            let mut pool = Pool::default();
             let mut out = Vec::with_capacity(chunk.len());
             for slot in chunk.iter_mut() {
                 let task = &tasks[slot.index];
@@ -338,8 +348,15 @@ impl Ppo {
                 let mut tr = Trajectory::default();
                 let mut norm = vec![0.0f32; od];
                 for _ in 0..cfg.num_steps {
-                    normalise(stat, cfg.obs_clip, &slot.obs, &mut norm);
-                    let c: Cache<f32> = model.forward(params, &norm, &[task.robot], &[task.ground]);
+                    apply_norm(&obs_norm, &slot.obs, &mut norm);
+                    let c: Cache<f32> = model.forward_with(
+                        params,
+                        Some(&wt),
+                        &norm,
+                        &[task.robot],
+                        &[task.ground],
+                        &mut pool,
+                    );
                     let action: Vec<f32> = (0..a_dim)
                         .map(|k| {
                             let eps: f32 = standard_normal(&mut rng);
@@ -353,6 +370,7 @@ impl Ppo {
                     tr.actions.extend_from_slice(&action);
                     tr.logp.push(lp[0]);
                     tr.values.push(c.value[0]);
+                    c.recycle(&mut pool);
                     let a64: Vec<f64> = action.iter().map(|&a| a as f64).collect();
                     let step = match slot.step(&a64) {
                         Ok(s) => s,
@@ -362,21 +380,34 @@ impl Ppo {
                     tr.terminal.push(step.info.terminated);
                     let mut boot = 0.0;
                     if step.info.truncated {
-                        normalise(stat, cfg.obs_clip, &step.obs, &mut norm);
-                        let v = model
-                            .forward(params, &norm, &[task.robot], &[task.ground])
-                            .value[0];
-                        boot = v as f64;
+                        apply_norm(&obs_norm, &step.obs, &mut norm);
+                        let c = model.forward_with(
+                            params,
+                            Some(&wt),
+                            &norm,
+                            &[task.robot],
+                            &[task.ground],
+                            &mut pool,
+                        );
+                        boot = c.value[0] as f64;
+                        c.recycle(&mut pool);
                     }
                     tr.bootstrap.push(boot);
                     if let Some((ret, len, _)) = step.finished {
                         tr.finished.push((ret, len));
                     }
                 }
-                normalise(stat, cfg.obs_clip, &slot.obs, &mut norm);
-                tr.last_value = model
-                    .forward(params, &norm, &[task.robot], &[task.ground])
-                    .value[0];
+                apply_norm(&obs_norm, &slot.obs, &mut norm);
+                let c = model.forward_with(
+                    params,
+                    Some(&wt),
+                    &norm,
+                    &[task.robot],
+                    &[task.ground],
+                    &mut pool,
+                );
+                tr.last_value = c.value[0];
+                c.recycle(&mut pool);
                 out.push(tr);
             }
             out
