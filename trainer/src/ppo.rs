@@ -634,8 +634,8 @@ impl Ppo {
         let ready = [Flag::default(), Flag::default()];
         let mut mirror = self.learner.clone();
         let run = |side: usize, l: &mut Learner, mut stats: Option<&mut Vec<[f64; 5]>>| {
-            // Releases the partner whatever happens here, a panic included.
-            let _finish = ready[side].on_drop();
+            // Releases the partner if this side stops early, a panic included.
+            let guard = ready[side].stop_guard();
             let (mut grad, mut pool) = (Vec::new(), Pool::default());
             for (i, idx) in minibatches.iter().enumerate() {
                 let mut slot = slots[side][i % 2]
@@ -663,6 +663,9 @@ impl Ppo {
                 let second = second.as_ref().map_or(&[][..], |p| &p.0[..]);
                 Self::adam_step(l, model, config, frozen, (&first.0, second), lr, &mut grad);
             }
+            // Done: the partner may still be waiting for this side's last counter, which
+            // must stay as it is (a "stopped" here would cut the partner's last step).
+            guard.finished();
         };
         std::thread::scope(|scope| {
             scope.spawn(|| run(1, &mut mirror, None));
@@ -836,8 +839,8 @@ impl Flag {
         self.0.store(v, std::sync::atomic::Ordering::Release);
     }
 
-    /// Waits until the counter passes `i`; `false` if it was raised by [`Flag::on_drop`]
-    /// (the other side stopped).
+    /// Waits until the counter passes `i`; `false` if it was raised by a [`StopGuard`]
+    /// (the other side stopped early).
     fn wait_past(&self, i: usize) -> bool {
         let mut spins = 0u32;
         loop {
@@ -855,15 +858,28 @@ impl Flag {
         }
     }
 
-    /// A guard that raises the counter to "stopped" when dropped.
-    fn on_drop(&self) -> impl Drop + '_ {
-        struct Guard<'f>(&'f Flag);
-        impl Drop for Guard<'_> {
-            fn drop(&mut self) {
-                self.0.set(usize::MAX);
-            }
+    /// A guard that raises the counter to "stopped" if dropped before
+    /// [`StopGuard::finished`]: an early return or a panic never leaves the partner waiting.
+    fn stop_guard(&self) -> StopGuard<'_> {
+        StopGuard(Some(self))
+    }
+}
+
+/// See [`Flag::stop_guard`].
+struct StopGuard<'f>(Option<&'f Flag>);
+
+impl StopGuard<'_> {
+    /// The side completed: leave the counter as it is.
+    fn finished(mut self) {
+        self.0 = None;
+    }
+}
+
+impl Drop for StopGuard<'_> {
+    fn drop(&mut self) {
+        if let Some(flag) = self.0 {
+            flag.set(usize::MAX);
         }
-        Guard(self)
     }
 }
 
@@ -1009,6 +1025,57 @@ mod tests {
     /// thread (sequential path) and on two (the lockstep helper, both Adam copies): the
     /// same parameters, Adam moments and losses, bit for bit. A minibatch count that leaves
     /// a last one-chunk minibatch (2040 = 31 × 64 + 56, 56 = 32 + 24) is part of it.
+    /// Many tiny updates on two threads (one-chunk minibatches, so the helper has almost
+    /// nothing to do and finishes first): every minibatch is taken, as on one thread. A
+    /// helper that signalled "stopped" when it merely finished cut the last step short.
+    #[test]
+    fn lockstep_takes_every_minibatch_of_tiny_updates() {
+        use crate::train::{setup, Method, TrainConfig};
+        for minibatches in [1, 2, 3] {
+            let mut cfg = TrainConfig {
+                method: Method::Mlp,
+                seed: 2,
+                ..TrainConfig::default()
+            };
+            cfg.tasks = vec!["hopper-00:concrete".into()];
+            cfg.ppo.num_envs = 1;
+            cfg.ppo.num_steps = 48;
+            cfg.ppo.num_minibatches = minibatches;
+            cfg.ppo.update_epochs = 2;
+            cfg.steps = 48 * 40;
+            let s = setup(&cfg).unwrap();
+            let run = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                pool.install(|| {
+                    let (batch, world_tasks) = crate::train::worlds(&s.tasks, &cfg);
+                    let mut ppo = Ppo::new(
+                        s.model.clone(),
+                        cfg.ppo.clone(),
+                        batch,
+                        world_tasks,
+                        cfg.seed,
+                        cfg.steps,
+                    );
+                    for _ in 0..40 {
+                        ppo.iterate();
+                    }
+                    ppo.learner
+                })
+            };
+            let (one, two) = (run(1), run(2));
+            assert_eq!(one.t, two.t, "{minibatches} minibatches: Adam steps");
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&one.params),
+                bits(&two.params),
+                "{minibatches} minibatches"
+            );
+        }
+    }
+
     #[test]
     fn update_is_the_same_on_one_and_two_threads() {
         use crate::train::{setup, Method, TrainConfig};
