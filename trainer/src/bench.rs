@@ -545,15 +545,7 @@ fn train_config(
         .build()
         .context("thread pool")?;
     tp.install(|| -> Result<serde_json::Value> {
-        let (batch, world_tasks) = crate::train::worlds(&s.tasks, &cfg);
-        let mut ppo = crate::ppo::Ppo::new(
-            s.model.clone(),
-            cfg.ppo.clone(),
-            batch,
-            world_tasks,
-            cfg.seed,
-            cfg.steps,
-        );
+        let mut ppo = crate::train::fresh_learner(&s, &cfg);
         ppo.iterate(); // warm-up
         let (mut roll, mut upd) = (0.0, 0.0);
         let t = Instant::now();

@@ -347,16 +347,16 @@ impl Ppo {
                 ));
                 let mut tr = Trajectory::default();
                 let mut norm = vec![0.0f32; od];
+                // The policy and value of a raw observation (normalised into `norm`).
+                let evaluate = |raw: &[f64],
+                                norm: &mut [f32],
+                                pool: &mut Pool<f32>|
+                 -> Cache<f32> {
+                    apply_norm(&obs_norm, raw, norm);
+                    model.forward_with(params, Some(&wt), norm, &[task.robot], &[task.ground], pool)
+                };
                 for _ in 0..cfg.num_steps {
-                    apply_norm(&obs_norm, &slot.obs, &mut norm);
-                    let c: Cache<f32> = model.forward_with(
-                        params,
-                        Some(&wt),
-                        &norm,
-                        &[task.robot],
-                        &[task.ground],
-                        &mut pool,
-                    );
+                    let c = evaluate(&slot.obs, &mut norm, &mut pool);
                     let action: Vec<f32> = (0..a_dim)
                         .map(|k| {
                             let eps: f32 = standard_normal(&mut rng);
@@ -380,15 +380,7 @@ impl Ppo {
                     tr.terminal.push(step.info.terminated);
                     let mut boot = 0.0;
                     if step.info.truncated {
-                        apply_norm(&obs_norm, &step.obs, &mut norm);
-                        let c = model.forward_with(
-                            params,
-                            Some(&wt),
-                            &norm,
-                            &[task.robot],
-                            &[task.ground],
-                            &mut pool,
-                        );
+                        let c = evaluate(&step.obs, &mut norm, &mut pool);
                         boot = c.value[0] as f64;
                         c.recycle(&mut pool);
                     }
@@ -397,15 +389,7 @@ impl Ppo {
                         tr.finished.push((ret, len));
                     }
                 }
-                apply_norm(&obs_norm, &slot.obs, &mut norm);
-                let c = model.forward_with(
-                    params,
-                    Some(&wt),
-                    &norm,
-                    &[task.robot],
-                    &[task.ground],
-                    &mut pool,
-                );
+                let c = evaluate(&slot.obs, &mut norm, &mut pool);
                 tr.last_value = c.value[0];
                 c.recycle(&mut pool);
                 out.push(tr);
@@ -1025,12 +1009,34 @@ mod tests {
     /// thread (sequential path) and on two (the lockstep helper, both Adam copies): the
     /// same parameters, Adam moments and losses, bit for bit. A minibatch count that leaves
     /// a last one-chunk minibatch (2040 = 31 × 64 + 56, 56 = 32 + 24) is part of it.
+    /// `iterations` PPO iterations of a fresh learner for `cfg` on `threads` threads: the
+    /// learner and the last iteration's metrics.
+    fn iterate_on(
+        threads: usize,
+        cfg: &crate::train::TrainConfig,
+        iterations: usize,
+    ) -> (Learner, Metrics) {
+        let s = crate::train::setup(cfg).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut ppo = crate::train::fresh_learner(&s, cfg);
+            let mut last = None;
+            for _ in 0..iterations {
+                last = Some(ppo.iterate());
+            }
+            (ppo.learner, last.expect("at least one iteration"))
+        })
+    }
+
     /// Many tiny updates on two threads (one-chunk minibatches, so the helper has almost
     /// nothing to do and finishes first): every minibatch is taken, as on one thread. A
     /// helper that signalled "stopped" when it merely finished cut the last step short.
     #[test]
     fn lockstep_takes_every_minibatch_of_tiny_updates() {
-        use crate::train::{setup, Method, TrainConfig};
+        use crate::train::{Method, TrainConfig};
         for minibatches in [1, 2, 3] {
             let mut cfg = TrainConfig {
                 method: Method::Mlp,
@@ -1043,29 +1049,7 @@ mod tests {
             cfg.ppo.num_minibatches = minibatches;
             cfg.ppo.update_epochs = 2;
             cfg.steps = 48 * 40;
-            let s = setup(&cfg).unwrap();
-            let run = |threads: usize| {
-                let pool = rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .build()
-                    .unwrap();
-                pool.install(|| {
-                    let (batch, world_tasks) = crate::train::worlds(&s.tasks, &cfg);
-                    let mut ppo = Ppo::new(
-                        s.model.clone(),
-                        cfg.ppo.clone(),
-                        batch,
-                        world_tasks,
-                        cfg.seed,
-                        cfg.steps,
-                    );
-                    for _ in 0..40 {
-                        ppo.iterate();
-                    }
-                    ppo.learner
-                })
-            };
-            let (one, two) = (run(1), run(2));
+            let ((one, _), (two, _)) = (iterate_on(1, &cfg, 40), iterate_on(2, &cfg, 40));
             assert_eq!(one.t, two.t, "{minibatches} minibatches: Adam steps");
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(
@@ -1078,7 +1062,7 @@ mod tests {
 
     #[test]
     fn update_is_the_same_on_one_and_two_threads() {
-        use crate::train::{setup, Method, TrainConfig};
+        use crate::train::{Method, TrainConfig};
         let mut cfg = TrainConfig {
             method: Method::GnnEmbedding,
             seed: 4,
@@ -1090,25 +1074,9 @@ mod tests {
         cfg.net.rounds = 2;
         cfg.net.head = vec![16];
         cfg.steps = 2040 * 2;
-        let s = setup(&cfg).unwrap();
-        let run = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            pool.install(|| {
-                let (batch, world_tasks) = crate::train::worlds(&s.tasks, &cfg);
-                let mut ppo = Ppo::new(
-                    s.model.clone(),
-                    cfg.ppo.clone(),
-                    batch,
-                    world_tasks,
-                    cfg.seed,
-                    cfg.steps,
-                );
-                let m = ppo.iterate();
-                (ppo.learner, m.policy_loss, m.value_loss, m.approx_kl)
-            })
+        let run = |threads| {
+            let (learner, m) = iterate_on(threads, &cfg, 1);
+            (learner, m.policy_loss, m.value_loss, m.approx_kl)
         };
         let (one, two) = (run(1), run(2));
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();

@@ -219,6 +219,19 @@ fn run_note(cfg: &TrainConfig, iteration: u64) -> String {
     )
 }
 
+/// A fresh learner for a resolved run: the model's initial parameters, the run's worlds.
+pub fn fresh_learner(s: &Setup, cfg: &TrainConfig) -> Ppo {
+    let (batch, world_tasks) = worlds(&s.tasks, cfg);
+    Ppo::new(
+        s.model.clone(),
+        cfg.ppo.clone(),
+        batch,
+        world_tasks,
+        cfg.seed,
+        cfg.steps,
+    )
+}
+
 /// The worlds of a run: `num_envs` of them, tasks assigned round-robin (a balanced
 /// schedule), seeded from the run's seed.
 pub fn worlds(tasks: &[strider_sim::family::Task], cfg: &TrainConfig) -> (Batch, Vec<WorldTask>) {
