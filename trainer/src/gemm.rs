@@ -86,8 +86,8 @@ pub fn sgemm(
             SCRATCH.with(|s| {
                 let mut s = s.borrow_mut();
                 s.resize(k * n, 0.0);
-                // SAFETY: AVX-512F was detected (and implies AVX); B's n rows of k elements,
-                // `csb` apart, lie inside `b` (checked by the caller), `s` holds k × n.
+                // SAFETY: AVX-512F was detected; B's n rows of k elements, `csb` apart, lie
+                // inside `b` (checked by the caller), `s` holds k × n.
                 unsafe { avx::transpose(b, csb, n, k, &mut s) };
                 run(&s, n, c);
             });
@@ -111,12 +111,13 @@ thread_local! {
 mod avx {
     use std::arch::x86_64::*;
 
-    /// `out[c·rows + r] = src[r·stride + c]` for an `rows × cols` source: 8 × 8 blocks
-    /// through registers (24 shuffles a block), the ragged edges element by element.
+    /// `out[c·rows + r] = src[r·stride + c]` for an `rows × cols` source: 16 × 16 blocks
+    /// through AVX-512 registers (four permute stages), then 8 × 8 blocks through AVX ones
+    /// (24 shuffles a block), the ragged edges element by element.
     ///
     /// # Safety
-    /// AVX must be available.
-    #[target_feature(enable = "avx")]
+    /// AVX-512F must be available.
+    #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn transpose(
         src: &[f32],
         stride: usize,
@@ -126,9 +127,25 @@ mod avx {
     ) {
         assert!(rows == 0 || cols == 0 || (rows - 1) * stride + cols <= src.len());
         assert!(out.len() >= rows * cols);
+        let (r16, c16) = (rows - rows % 16, cols - cols % 16);
+        for r0 in (0..r16).step_by(16) {
+            for c0 in (0..c16).step_by(16) {
+                // SAFETY: rows r0..r0+16 and columns c0..c0+16 are inside both matrices
+                // (asserted above); AVX-512F is available (the caller's contract).
+                unsafe {
+                    let t = crate::wide::transpose16(src.as_ptr().add(r0 * stride + c0), stride);
+                    for (k, v) in t.iter().enumerate() {
+                        _mm512_storeu_ps(out.as_mut_ptr().add((c0 + k) * rows + r0), *v);
+                    }
+                }
+            }
+        }
         let (r8, c8) = (rows - rows % 8, cols - cols % 8);
         for r0 in (0..r8).step_by(8) {
             for c0 in (0..c8).step_by(8) {
+                if r0 < r16 && c0 < c16 {
+                    continue; // inside a 16 × 16 block, done above
+                }
                 // SAFETY: rows r0..r0+8 and columns c0..c0+8 are inside both matrices
                 // (asserted above).
                 unsafe {

@@ -200,6 +200,9 @@ pub fn row_dots(a: &[f32], b: &[f32], width: usize, out: &mut [f32]) {
 }
 
 #[cfg(target_arch = "x86_64")]
+pub(crate) use transposed::transpose16;
+
+#[cfg(target_arch = "x86_64")]
 mod transposed {
     use std::arch::x86_64::*;
 
@@ -238,7 +241,7 @@ mod transposed {
     /// AVX-512F; 16 rows of 16 floats from `p`, `stride` apart, must be readable. (No
     /// `target_feature` of its own, so that it inlines into its AVX-512F caller.)
     #[inline(always)]
-    pub(super) unsafe fn transpose16(p: *const f32, stride: usize) -> [__m512; 16] {
+    pub(crate) unsafe fn transpose16(p: *const f32, stride: usize) -> [__m512; 16] {
         let mut m = [_mm512_setzero_ps(); 16];
         for (i, v) in m.iter_mut().enumerate() {
             // SAFETY: row i of the block (the caller's contract).
