@@ -1,11 +1,13 @@
 //! The update's f32 matrix products, for its small shapes (a minibatch chunk of 32 samples:
 //! 32–128 rows, 1–160 columns, k ≤ 160), without `matrixmultiply`'s packing.
 //!
-//! Why it exists: at these shapes `matrixmultiply` spends as long copying its operands into
-//! packed panels (and allocating them, per call) as multiplying. Here the output tile is
-//! held in AVX-512 registers and both operands are read where they lie: `B`'s rows must be
-//! contiguous (a weight `W [o × i]` used as `Wᵀ` is transposed once, into a per-thread
-//! scratch buffer), `A`'s elements are broadcast from any strides.
+//! Why it exists: at these shapes `matrixmultiply` spent half as long packing its operands
+//! into panels (allocated per call) as multiplying them (`perf` of the update before this
+//! module: 14 % of the samples packing, 29 % in its kernel). Here the output tile is held
+//! in AVX-512 registers and both operands are read where they lie: `B`'s rows must be
+//! contiguous (a weight `W [o × i]` used as `Wᵀ` is transposed per call into a per-thread
+//! scratch buffer, unless the caller passes it pre-transposed), `A`'s elements are
+//! broadcast from any strides.
 //!
 //! **Bit-identical to `matrixmultiply::sgemm`** for α = 1 and β ∈ {0, 1} (the only values
 //! the trainer uses), so every trained result stays what it was. That crate computes each
