@@ -13,6 +13,7 @@ use crate::model::{Cache, Model, ObsNorm, Pool};
 use crate::nn;
 use crate::wide;
 use rand::{Rng, SeedableRng};
+use std::sync::atomic::{AtomicU64, Ordering};
 use strider_sim::batch::{env_seed, Batch, Slot};
 
 /// PPO hyper-parameters (defaults: CleanRL's).
@@ -612,15 +613,32 @@ impl Ppo {
             return stats;
         }
         type Slot = std::sync::RwLock<Option<(Vec<f32>, [f64; 5])>>;
+        type Half = std::sync::RwLock<Vec<f32>>;
         // slots[side][minibatch parity]: a side overwrites its slot of parity i % 2 only
         // after the partner has published minibatch i − 1, i.e. finished reading i − 2.
         let slots: [[Slot; 2]; 2] = Default::default();
-        let ready = [Flag::default(), Flag::default()];
+        // Each side sums, clips and steps Adam over its half of the parameters only, then
+        // takes the other half's new values from the partner's mailbox.
+        let n = self.learner.params.len();
+        let split = (n / 2) & !15;
+        let halves = [0..split, split..n];
+        let summed: [Half; 2] = Default::default(); // each half of the summed gradient
+        let mailbox: [Half; 2] = Default::default(); // each half's new parameters
+        let estimates = [AtomicU64::new(0), AtomicU64::new(0)];
+        // Phases: part published, gradient half summed, parameter half stepped.
+        let ready: [[Flag; 2]; 3] = Default::default();
+        let ls = model.layout_log_std();
+        let log_std = ls..ls + model.spec.joints;
         let mut mirror = self.learner.clone();
         let run = |side: usize, l: &mut Learner, mut stats: Option<&mut Vec<[f64; 5]>>| {
             // Releases the partner if this side stops early, a panic included.
-            let guard = ready[side].stop_guard();
-            let (mut grad, mut pool) = (Vec::new(), Pool::default());
+            let guards = [
+                ready[0][side].stop_guard(),
+                ready[1][side].stop_guard(),
+                ready[2][side].stop_guard(),
+            ];
+            let mut pool = Pool::default();
+            let (mine, theirs) = (halves[side].clone(), halves[1 - side].clone());
             for (i, idx) in minibatches.iter().enumerate() {
                 let mut slot = slots[side][i % 2]
                     .write()
@@ -632,24 +650,66 @@ impl Ppo {
                     .nth(side)
                     .map(|ids| chunk_gradient(model, &l.params, config, idx, ids, s, &mut pool));
                 drop(slot);
-                ready[side].set(i + 1);
-                if !ready[1 - side].wait_past(i) {
+                ready[0][side].set(i + 1);
+                if !ready[0][1 - side].wait_past(i) {
                     return; // the partner stopped; its panic surfaces at the scope's end
                 }
-                let first = slots[0][i % 2].read().unwrap_or_else(|e| e.into_inner());
-                let second = slots[1][i % 2].read().unwrap_or_else(|e| e.into_inner());
-                let Some(first) = first.as_ref() else {
-                    return; // the partner failed before its chunk
-                };
-                if let Some(stats) = stats.as_deref_mut() {
-                    stats.push(chunk_stats(&first.1, second.as_ref().map(|p| &p.1)));
+                {
+                    let first = slots[0][i % 2].read().unwrap_or_else(|e| e.into_inner());
+                    let second = slots[1][i % 2].read().unwrap_or_else(|e| e.into_inner());
+                    let Some(first) = first.as_ref() else {
+                        return; // the partner failed before its chunk
+                    };
+                    if let Some(stats) = stats.as_deref_mut() {
+                        stats.push(chunk_stats(&first.1, second.as_ref().map(|p| &p.1)));
+                    }
+                    let second = second.as_ref().map_or(&[][..], |p| &p.0[mine.clone()]);
+                    let mut g = summed[side].write().unwrap_or_else(|e| e.into_inner());
+                    let estimate = Self::sum_gradient(
+                        model,
+                        config,
+                        frozen.map(|f| &f[mine.clone()]),
+                        (&first.0[mine.clone()], second),
+                        shifted(&log_std, &mine),
+                        &mut g,
+                    );
+                    estimates[side].store(estimate.to_bits(), Ordering::Relaxed);
                 }
-                let second = second.as_ref().map_or(&[][..], |p| &p.0[..]);
-                Self::adam_step(l, model, config, frozen, (&first.0, second), lr, &mut grad);
+                ready[1][side].set(i + 1);
+                if !ready[1][1 - side].wait_past(i) {
+                    return;
+                }
+                // Both sides add the two estimates in the same order: the same factor.
+                let estimate = f64::from_bits(estimates[0].load(Ordering::Relaxed))
+                    + f64::from_bits(estimates[1].load(Ordering::Relaxed));
+                let scale = wide::certified_clip_factor(estimate, n, config.max_grad_norm)
+                    .unwrap_or_else(|| {
+                        let (a, b) = (summed[0].read(), summed[1].read());
+                        let (a, b) = (
+                            a.unwrap_or_else(|e| e.into_inner()),
+                            b.unwrap_or_else(|e| e.into_inner()),
+                        );
+                        wide::exact_clip_factor(a.iter().chain(b.iter()), config.max_grad_norm)
+                    });
+                {
+                    let g = summed[side].read().unwrap_or_else(|e| e.into_inner());
+                    Self::adam_half(l, mine.clone(), &g, scale, lr);
+                    let mut out = mailbox[side].write().unwrap_or_else(|e| e.into_inner());
+                    out.clear();
+                    out.extend_from_slice(&l.params[mine.clone()]);
+                }
+                ready[2][side].set(i + 1);
+                if !ready[2][1 - side].wait_past(i) {
+                    return;
+                }
+                let other = mailbox[1 - side].read().unwrap_or_else(|e| e.into_inner());
+                l.params[theirs.clone()].copy_from_slice(&other);
             }
-            // Done: the partner may still be waiting for this side's last counter, which
-            // must stay as it is (a "stopped" here would cut the partner's last step).
-            guard.finished();
+            // Done: the partner may still be waiting for this side's last counters, which
+            // must stay as they are (a "stopped" here would cut the partner's last step).
+            for g in guards {
+                g.finished();
+            }
         };
         std::thread::scope(|scope| {
             scope.spawn(|| run(1, &mut mirror, None));
@@ -660,6 +720,10 @@ impl Ppo {
             minibatches.len(),
             "the update's helper thread stopped early"
         );
+        // This side's Adam moments cover its half; the helper's, the other.
+        let other = halves[1].clone();
+        self.learner.m[other.clone()].copy_from_slice(&mirror.m[other.clone()]);
+        self.learner.v[other.clone()].copy_from_slice(&mirror.v[other]);
         debug_assert!(
             mirror
                 .params
@@ -680,24 +744,40 @@ impl Ppo {
         model: &Model,
         cfg: &PpoConfig,
         frozen: Option<&[bool]>,
-        (first, second): (&[f32], &[f32]),
+        parts: (&[f32], &[f32]),
         lr: f64,
         grad: &mut Vec<f32>,
     ) {
-        let a_dim = model.spec.joints;
-        // Every element is written by the sum: no zeroing.
-        grad.resize(l.params.len(), 0.0);
-        // Entropy bonus: −ent_coef · Σ (const + log σ) ⇒ −ent_coef per log σ.
         let ls = model.layout_log_std();
-        let estimate = match frozen {
+        let estimate =
+            Self::sum_gradient(model, cfg, frozen, parts, ls..ls + model.spec.joints, grad);
+        let scale = wide::clip_factor_with(grad, estimate, cfg.max_grad_norm);
+        let all = 0..l.params.len();
+        Self::adam_half(l, all, grad, scale, lr);
+    }
+
+    /// A stretch of the summed gradient: `grad = (0 + first) + second` (`second` empty for
+    /// a one-chunk minibatch), the entropy bonus on the log-stds in `log_std` (indices into
+    /// the stretch), frozen parameters zeroed; returns the estimate of its `Σ g²`.
+    fn sum_gradient(
+        _model: &Model,
+        cfg: &PpoConfig,
+        frozen: Option<&[bool]>,
+        (first, second): (&[f32], &[f32]),
+        log_std: std::ops::Range<usize>,
+        grad: &mut Vec<f32>,
+    ) -> f64 {
+        // Every element is written by the sum: no zeroing.
+        grad.resize(first.len(), 0.0);
+        // Entropy bonus: −ent_coef · Σ (const + log σ) ⇒ −ent_coef per log σ.
+        let ent = cfg.ent_coef as f32;
+        match frozen {
             // The usual case: sum, bonus and the norm's estimate in one pass.
-            None => {
-                wide::sum_parts_squares(first, second, grad, (ls, ls + a_dim), cfg.ent_coef as f32)
-            }
+            None => wide::sum_parts_squares(first, second, grad, (log_std.start, log_std.end), ent),
             Some(frozen) => {
                 wide::sum_parts(first, second, grad);
-                for gi in &mut grad[ls..ls + a_dim] {
-                    *gi -= cfg.ent_coef as f32;
+                for gi in &mut grad[log_std] {
+                    *gi -= ent;
                 }
                 for (g, &f) in grad.iter_mut().zip(frozen) {
                     if f {
@@ -706,19 +786,27 @@ impl Ppo {
                 }
                 wide::sum_squares_8(grad)
             }
-        };
-        // Global gradient-norm clip (the factor scales the gradient as Adam reads it), then
-        // Adam (ε 1e-5 as CleanRL's).
-        let scale = wide::clip_factor_with(grad, estimate, cfg.max_grad_norm);
+        }
+    }
+
+    /// One Adam step (ε 1e-5 as CleanRL's) on the parameters in `range`, with their summed
+    /// gradient `grad` scaled by the global-norm clip's factor `scale` (if it applies).
+    fn adam_half(
+        l: &mut Learner,
+        range: std::ops::Range<usize>,
+        grad: &[f32],
+        scale: Option<f32>,
+        lr: f64,
+    ) {
         l.t += 1;
         let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-5f64);
         let bc1 = 1.0 - b1.powi(l.t as i32);
         let bc2 = 1.0 - b2.powi(l.t as i32);
         let step = (lr * bc2.sqrt() / bc1) as f32;
         wide::adam(
-            &mut l.params,
-            &mut l.m,
-            &mut l.v,
+            &mut l.params[range.clone()],
+            &mut l.m[range.clone()],
+            &mut l.v[range],
             grad,
             scale,
             b1 as f32,
@@ -800,6 +888,16 @@ fn chunk_gradient(
     }
     let (_, st, grad) = ppo_loss_in(model, p, &smp, &consts, 0.0, pool);
     (grad, st)
+}
+
+/// The part of `r` inside `within`, as indices relative to `within`'s start.
+fn shifted(r: &std::ops::Range<usize>, within: &std::ops::Range<usize>) -> std::ops::Range<usize> {
+    let (lo, hi) = (r.start.max(within.start), r.end.min(within.end));
+    if lo >= hi {
+        0..0
+    } else {
+        lo - within.start..hi - within.start
+    }
 }
 
 /// A minibatch's statistics: its chunks', summed in chunk order.

@@ -308,29 +308,34 @@ pub fn clip_factor(g: &[f32], max: f64) -> Option<f32> {
 /// (~4nu relative, 2.5e-11 at 55k parameters) of `max`, or a factor that close to an f32
 /// rounding boundary (f32 steps are 6e-8 relative, so by that ratio, rarely).
 pub fn clip_factor_with(g: &[f32], estimate: f64, max: f64) -> Option<f32> {
-    let exact = |g: &[f32]| {
-        let norm = g.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt();
-        (norm > max).then(|| (max / norm) as f32)
-    };
-    let n = g.len() as f64 + 16.0;
+    certified_clip_factor(estimate, g.len(), max)
+        .unwrap_or_else(|| exact_clip_factor(g.iter(), max))
+}
+
+/// The sequential chain's clip factor, the gradient's elements in order.
+pub fn exact_clip_factor<'g>(g: impl Iterator<Item = &'g f32>, max: f64) -> Option<f32> {
+    let norm = g.map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt();
+    (norm > max).then(|| (max / norm) as f32)
+}
+
+/// [`clip_factor_with`]'s certificate alone: `Some(answer)` when the estimate of `Σ g²`
+/// over `len` elements proves it, `None` when the chain must run.
+pub fn certified_clip_factor(estimate: f64, len: usize, max: f64) -> Option<Option<f32>> {
+    let n = len as f64 + 16.0;
     // Twice γ_n (the two sums' bounds), with room for the roundings of this very check.
     let delta = 4.0 * n * f64::EPSILON / 2.0 + 8.0 * f64::EPSILON;
     if !estimate.is_finite() || n * f64::EPSILON >= 0.01 {
-        return exact(g);
+        return None;
     }
     let (lo, hi) = (estimate * (1.0 - delta), estimate * (1.0 + delta));
     let (norm_lo, norm_hi) = (lo.sqrt(), hi.sqrt());
     match (norm_lo > max, norm_hi > max) {
-        (false, false) => None,
+        (false, false) => Some(None),
         (true, true) => {
             let (s_hi, s_lo) = ((max / norm_lo) as f32, (max / norm_hi) as f32);
-            if s_hi.to_bits() == s_lo.to_bits() {
-                Some(s_hi)
-            } else {
-                exact(g)
-            }
+            (s_hi.to_bits() == s_lo.to_bits()).then_some(Some(s_hi))
         }
-        _ => exact(g),
+        _ => None,
     }
 }
 
