@@ -230,6 +230,19 @@ pub struct Ppo {
     /// Keep the observation normaliser as it is (an imported policy's).
     pub freeze_obs_norm: bool,
     total_iterations: u64,
+    /// The update's buffers, kept from one iteration to the next (fresh ones page-faulted
+    /// through the helper thread's first minibatches of every iteration).
+    scratch: UpdateScratch,
+}
+
+/// See [`Ppo::minibatches`]: per side, a buffer pool and the summed-gradient and mailbox
+/// halves; the helper's parameter and moment copy.
+#[derive(Debug, Default)]
+struct UpdateScratch {
+    pools: [Pool<f32>; 2],
+    summed: [Vec<f32>; 2],
+    mailbox: [Vec<f32>; 2],
+    mirror: Option<Learner>,
 }
 
 /// The observation normaliser of the running statistics (as exported into the blob).
@@ -283,6 +296,7 @@ impl Ppo {
                 seed,
             },
             total_iterations: total_steps.div_ceil(per_iter).max(1),
+            scratch: UpdateScratch::default(),
             frozen: None,
             freeze_obs_norm: false,
             model,
@@ -589,12 +603,13 @@ impl Ppo {
     fn minibatches(&mut self, minibatches: &[&[usize]], s: &Flat<'_>, lr: f64) -> Vec<[f64; 5]> {
         let mut stats = Vec::with_capacity(minibatches.len());
         let (model, config, frozen) = (&self.model, &self.config, self.frozen.as_deref());
+        let mut scratch = std::mem::take(&mut self.scratch);
         if rayon::current_num_threads() < 2 {
-            let (mut grad, mut pool) = (Vec::new(), Pool::default());
+            let (mut grad, pool) = (Vec::new(), &mut scratch.pools[0]);
             for idx in minibatches {
                 let parts: Vec<_> = chunks(idx)
                     .map(|ids| {
-                        chunk_gradient(model, &self.learner.params, config, idx, ids, s, &mut pool)
+                        chunk_gradient(model, &self.learner.params, config, idx, ids, s, pool)
                     })
                     .collect();
                 let second = parts.get(1).map_or(&[][..], |p| &p.0[..]);
@@ -610,6 +625,7 @@ impl Ppo {
                 );
                 parts.into_iter().for_each(|p| pool.give(p.0));
             }
+            self.scratch = scratch;
             return stats;
         }
         type Slot = std::sync::RwLock<Option<(Vec<f32>, [f64; 5])>>;
@@ -622,22 +638,35 @@ impl Ppo {
         let n = self.learner.params.len();
         let split = (n / 2) & !15;
         let halves = [0..split, split..n];
-        let summed: [Half; 2] = Default::default(); // each half of the summed gradient
-        let mailbox: [Half; 2] = Default::default(); // each half's new parameters
+        let [s0, s1] = std::mem::take(&mut scratch.summed);
+        let summed: [Half; 2] = [s0.into(), s1.into()]; // each half of the summed gradient
+        let [m0, m1] = std::mem::take(&mut scratch.mailbox);
+        let mailbox: [Half; 2] = [m0.into(), m1.into()]; // each half's new parameters
         let estimates = [AtomicU64::new(0), AtomicU64::new(0)];
         // Phases: part published, gradient half summed, parameter half stepped.
         let ready: [[Flag; 2]; 3] = Default::default();
         let ls = model.layout_log_std();
         let log_std = ls..ls + model.spec.joints;
-        let mut mirror = self.learner.clone();
-        let run = |side: usize, l: &mut Learner, mut stats: Option<&mut Vec<[f64; 5]>>| {
+        // The helper's copy: only the parameters, the moments and the step count are read.
+        let mut mirror = scratch
+            .mirror
+            .take()
+            .unwrap_or_else(|| self.learner.clone());
+        mirror.params.clone_from(&self.learner.params);
+        mirror.m.clone_from(&self.learner.m);
+        mirror.v.clone_from(&self.learner.v);
+        mirror.t = self.learner.t;
+        let [mut pool0, mut pool1] = std::mem::take(&mut scratch.pools);
+        let run = |side: usize,
+                   l: &mut Learner,
+                   mut stats: Option<&mut Vec<[f64; 5]>>,
+                   pool: &mut Pool<f32>| {
             // Releases the partner if this side stops early, a panic included.
             let guards = [
                 ready[0][side].stop_guard(),
                 ready[1][side].stop_guard(),
                 ready[2][side].stop_guard(),
             ];
-            let mut pool = Pool::default();
             let (mine, theirs) = (halves[side].clone(), halves[1 - side].clone());
             for (i, idx) in minibatches.iter().enumerate() {
                 let mut slot = slots[side][i % 2]
@@ -648,7 +677,7 @@ impl Ppo {
                 }
                 *slot = chunks(idx)
                     .nth(side)
-                    .map(|ids| chunk_gradient(model, &l.params, config, idx, ids, s, &mut pool));
+                    .map(|ids| chunk_gradient(model, &l.params, config, idx, ids, s, pool));
                 drop(slot);
                 ready[0][side].set(i + 1);
                 if !ready[0][1 - side].wait_past(i) {
@@ -712,8 +741,8 @@ impl Ppo {
             }
         };
         std::thread::scope(|scope| {
-            scope.spawn(|| run(1, &mut mirror, None));
-            run(0, &mut self.learner, Some(&mut stats));
+            scope.spawn(|| run(1, &mut mirror, None, &mut pool1));
+            run(0, &mut self.learner, Some(&mut stats), &mut pool0);
         });
         assert_eq!(
             stats.len(),
@@ -732,6 +761,23 @@ impl Ppo {
                 .all(|(a, b)| a.to_bits() == b.to_bits()),
             "the two threads' parameter copies diverged"
         );
+        // Everything back for the next iteration.
+        for (side, pool) in [&mut pool0, &mut pool1].into_iter().enumerate() {
+            for slot in &slots[side] {
+                if let Some((v, _)) = slot.write().unwrap_or_else(|e| e.into_inner()).take() {
+                    pool.give(v);
+                }
+            }
+        }
+        let unlock = |h: Half| h.into_inner().unwrap_or_else(|e| e.into_inner());
+        let [s0, s1] = summed;
+        let [m0, m1] = mailbox;
+        self.scratch = UpdateScratch {
+            pools: [pool0, pool1],
+            summed: [unlock(s0), unlock(s1)],
+            mailbox: [unlock(m0), unlock(m1)],
+            mirror: Some(mirror),
+        };
         stats
     }
 
