@@ -490,10 +490,17 @@ fn sgemm_peak_once(n: usize, threads: usize) -> f64 {
 /// sgemm GFLOP/s for `m × k × n` products on `threads` threads, many repetitions, best of
 /// five trials.
 fn sgemm_shape(m: usize, k: usize, n: usize, threads: usize) -> f64 {
-    best_of_five(|| sgemm_shape_once(m, k, n, threads))
+    best_of_five(|| gemm_shape_once(false, m, k, n, threads))
 }
 
-fn sgemm_shape_once(m: usize, k: usize, n: usize, threads: usize) -> f64 {
+/// The same for the trainer's own products (`<f32 as Real>::gemm`: `gemm.rs` where the CPU
+/// has AVX-512F), the comparison the speed claim for them rests on.
+fn trainer_gemm_shape(m: usize, k: usize, n: usize, threads: usize) -> f64 {
+    best_of_five(|| gemm_shape_once(true, m, k, n, threads))
+}
+
+fn gemm_shape_once(trainer: bool, m: usize, k: usize, n: usize, threads: usize) -> f64 {
+    use crate::nn::Real;
     let a = vec![0.5f32; m * k];
     let b = vec![0.25f32; k * n];
     let run = || {
@@ -501,7 +508,11 @@ fn sgemm_shape_once(m: usize, k: usize, n: usize, threads: usize) -> f64 {
         let reps = 1000;
         let t = Instant::now();
         for _ in 0..reps {
-            reference_sgemm(m, k, n, &a, &b, &mut c);
+            if trainer {
+                f32::gemm(m, k, n, 1.0, &a, k, 1, &b, n, 1, 0.0, &mut c, n, 1);
+            } else {
+                reference_sgemm(m, k, n, &a, &b, &mut c);
+            }
         }
         std::hint::black_box(&c);
         (2.0 * (m * k * n) as f64 * reps as f64) / t.elapsed().as_secs_f64() / 1e9
@@ -602,6 +613,7 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
         } else {
             sgemm_shape(shape.0, shape.1, shape.2, cores)
         };
+        let trainer_shape = trainer_gemm_shape(shape.0, shape.1, shape.2, cores);
         let (mut ones, mut alls) = (Vec::new(), Vec::new());
         for _ in 0..a.repeats.max(1) {
             ones.push(train_config(method, compact, a.iterations, 1)?);
@@ -645,6 +657,16 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
             o.insert("runs_env_steps_per_s".into(), json!(runs_all));
             o.insert("runs_env_steps_per_s_1thread".into(), json!(runs_one));
         }
+        if let Some(o) = v.as_object_mut() {
+            o.insert(
+                "trainer_gemm_gflops_at_own_shape".into(),
+                json!(trainer_shape),
+            );
+            o.insert(
+                "trainer_gemm_vs_sgemm_at_own_shape".into(),
+                json!(trainer_shape / own_shape),
+            );
+        }
         measured.push((key, v, one, own_shape, shape));
     }
     let peak_1 = peak_1_before.max(sgemm_peak(512, 1));
@@ -660,7 +682,7 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
         }
         if !a.json {
             eprintln!(
-                "{key:<12} {:>8.0} env-steps/s on {cores} threads ({:.0} on 1), update {:.1} GFLOP/s ({:.0} % of sgemm peak, {:.0} % of sgemm at its own {}×{}×{})",
+                "{key:<12} {:>8.0} env-steps/s on {cores} threads ({:.0} on 1), update {:.1} GFLOP/s ({:.0} % of sgemm peak, {:.0} % of sgemm at its own {}×{}×{}; there the trainer's gemm {:.1} GFLOP/s, {:.2}× sgemm's)",
                 v["env_steps_per_s"].as_f64().unwrap_or(0.0),
                 one["env_steps_per_s"].as_f64().unwrap_or(0.0),
                 gflops,
@@ -668,7 +690,9 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
                 100.0 * gflops / own_shape,
                 shape.0,
                 shape.1,
-                shape.2
+                shape.2,
+                v["trainer_gemm_gflops_at_own_shape"].as_f64().unwrap_or(0.0),
+                v["trainer_gemm_vs_sgemm_at_own_shape"].as_f64().unwrap_or(0.0),
             );
         }
         out.insert(key.into(), v);
