@@ -432,27 +432,8 @@ fn bench_runtime(a: RuntimeBenchArgs) -> Result<()> {
 /// `C = A·B`, row-major `m × k` by `k × n`, by `matrixmultiply` itself: the comparator the
 /// update is measured against, whatever the trainer's own products run on.
 fn reference_sgemm(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
-    // SAFETY: the three slices hold the row-major matrices (asserted above); C is a `&mut`
-    // borrow, so it cannot alias A or B.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            k as isize,
-            1,
-            b.as_ptr(),
-            n as isize,
-            1,
-            0.0,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        )
-    }
+    use crate::nn::Real;
+    f32::matrixmultiply_gemm(m, k, n, 1.0, a, k, 1, b, n, 1, 0.0, c, n, 1);
 }
 
 /// The best of five trials of `f` (a peak is the best the machine does; one short trial

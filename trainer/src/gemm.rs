@@ -352,42 +352,8 @@ mod avx512 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::Real;
     use rand::{Rng, SeedableRng};
-
-    /// matrixmultiply's product for the same call.
-    #[allow(clippy::too_many_arguments)]
-    fn reference(
-        m: usize,
-        k: usize,
-        n: usize,
-        a: &[f32],
-        (rsa, csa): (usize, usize),
-        b: &[f32],
-        (rsb, csb): (usize, usize),
-        beta: f32,
-        c: &mut [f32],
-        rsc: usize,
-    ) {
-        // SAFETY: the test sizes every slice for its strides.
-        unsafe {
-            matrixmultiply::sgemm(
-                m,
-                k,
-                n,
-                1.0,
-                a.as_ptr(),
-                rsa as isize,
-                csa as isize,
-                b.as_ptr(),
-                rsb as isize,
-                csb as isize,
-                beta,
-                c.as_mut_ptr(),
-                rsc as isize,
-                1,
-            )
-        }
-    }
 
     #[test]
     fn bit_identical_to_matrixmultiply() {
@@ -433,17 +399,8 @@ mod tests {
                 for beta in [0.0f32, 1.0] {
                     let mut want = c0.clone();
                     let mut got = c0.clone();
-                    reference(
-                        m,
-                        k,
-                        n,
-                        &a,
-                        (rsa, csa),
-                        &b,
-                        (rsb, csb),
-                        beta,
-                        &mut want,
-                        rsc,
+                    f32::matrixmultiply_gemm(
+                        m, k, n, 1.0, &a, rsa, csa, &b, rsb, csb, beta, &mut want, rsc, 1,
                     );
                     let done = sgemm(
                         m,

@@ -58,6 +58,26 @@ pub trait Real:
         csc: usize,
     );
 
+    /// [`Real::gemm`] by `matrixmultiply` alone (no fast path): the comparator the trainer's
+    /// own products are tested and benchmarked against.
+    #[allow(clippy::too_many_arguments)]
+    fn matrixmultiply_gemm(
+        m: usize,
+        k: usize,
+        n: usize,
+        alpha: Self,
+        a: &[Self],
+        rsa: usize,
+        csa: usize,
+        b: &[Self],
+        rsb: usize,
+        csb: usize,
+        beta: Self,
+        c: &mut [Self],
+        rsc: usize,
+        csc: usize,
+    );
+
     /// [`tanh_inplace`] (f32: compiled for AVX-512F where present, [`crate::wide`]).
     fn tanh_slice(x: &mut [Self]) {
         tanh_inplace_body(x)
@@ -89,6 +109,23 @@ pub trait Real:
     ) {
         l2norm_backward_body(y, norms, width, dy, dx)
     }
+}
+
+/// Panics unless every element a `gemm` of this shape and these strides touches lies inside
+/// its slice (so that the kernels' unsafe accesses stay in bounds).
+#[allow(clippy::too_many_arguments)]
+fn check_gemm_bounds<T>(
+    (m, k, n): (usize, usize, usize),
+    a: &[T],
+    (rsa, csa): (usize, usize),
+    b: &[T],
+    (rsb, csb): (usize, usize),
+    c: &[T],
+    (rsc, csc): (usize, usize),
+) {
+    assert!(extent(m, k, rsa, csa) <= a.len(), "gemm: A out of bounds");
+    assert!(extent(k, n, rsb, csb) <= b.len(), "gemm: B out of bounds");
+    assert!(extent(m, n, rsc, csc) <= c.len(), "gemm: C out of bounds");
 }
 
 /// The largest index a strided `rows × cols` matrix touches, plus one.
@@ -144,11 +181,9 @@ macro_rules! real_impl {
                 rsc: usize,
                 csc: usize,
             ) {
-                // The bounds the kernel will touch are checked here, once, so the unsafe
-                // call below only ever reads and writes inside the three slices.
-                assert!(extent(m, k, rsa, csa) <= a.len(), "gemm: A out of bounds");
-                assert!(extent(k, n, rsb, csb) <= b.len(), "gemm: B out of bounds");
-                assert!(extent(m, n, rsc, csc) <= c.len(), "gemm: C out of bounds");
+                // The bounds the fast path will touch are checked first.
+                let shape = (m, k, n);
+                check_gemm_bounds(shape, a, (rsa, csa), b, (rsb, csb), c, (rsc, csc));
                 if m == 0 || n == 0 {
                     return;
                 }
@@ -165,6 +200,29 @@ macro_rules! real_impl {
                     c,
                     (rsc, csc),
                 ) {
+                    return;
+                }
+                Self::matrixmultiply_gemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc)
+            }
+            fn matrixmultiply_gemm(
+                m: usize,
+                k: usize,
+                n: usize,
+                alpha: Self,
+                a: &[Self],
+                rsa: usize,
+                csa: usize,
+                b: &[Self],
+                rsb: usize,
+                csb: usize,
+                beta: Self,
+                c: &mut [Self],
+                rsc: usize,
+                csc: usize,
+            ) {
+                let shape = (m, k, n);
+                check_gemm_bounds(shape, a, (rsa, csa), b, (rsb, csb), c, (rsc, csc));
+                if m == 0 || n == 0 {
                     return;
                 }
                 // SAFETY: every index the kernel uses, i·rs + j·cs for i < rows and j < cols,

@@ -695,7 +695,6 @@ impl Ppo {
                     let second = second.as_ref().map_or(&[][..], |p| &p.0[mine.clone()]);
                     let mut g = summed[side].write().unwrap_or_else(|e| e.into_inner());
                     let estimate = Self::sum_gradient(
-                        model,
                         config,
                         frozen.map(|f| &f[mine.clone()]),
                         (&first.0[mine.clone()], second),
@@ -722,7 +721,7 @@ impl Ppo {
                     });
                 {
                     let g = summed[side].read().unwrap_or_else(|e| e.into_inner());
-                    Self::adam_half(l, mine.clone(), &g, scale, lr);
+                    Self::adam_on(l, mine.clone(), &g, scale, lr);
                     let mut out = mailbox[side].write().unwrap_or_else(|e| e.into_inner());
                     out.clear();
                     out.extend_from_slice(&l.params[mine.clone()]);
@@ -795,18 +794,16 @@ impl Ppo {
         grad: &mut Vec<f32>,
     ) {
         let ls = model.layout_log_std();
-        let estimate =
-            Self::sum_gradient(model, cfg, frozen, parts, ls..ls + model.spec.joints, grad);
+        let estimate = Self::sum_gradient(cfg, frozen, parts, ls..ls + model.spec.joints, grad);
         let scale = wide::clip_factor_with(grad, estimate, cfg.max_grad_norm);
         let all = 0..l.params.len();
-        Self::adam_half(l, all, grad, scale, lr);
+        Self::adam_on(l, all, grad, scale, lr);
     }
 
     /// A stretch of the summed gradient: `grad = (0 + first) + second` (`second` empty for
     /// a one-chunk minibatch), the entropy bonus on the log-stds in `log_std` (indices into
     /// the stretch), frozen parameters zeroed; returns the estimate of its `Σ g²`.
     fn sum_gradient(
-        _model: &Model,
         cfg: &PpoConfig,
         frozen: Option<&[bool]>,
         (first, second): (&[f32], &[f32]),
@@ -837,7 +834,7 @@ impl Ppo {
 
     /// One Adam step (ε 1e-5 as CleanRL's) on the parameters in `range`, with their summed
     /// gradient `grad` scaled by the global-norm clip's factor `scale` (if it applies).
-    fn adam_half(
+    fn adam_on(
         l: &mut Learner,
         range: std::ops::Range<usize>,
         grad: &[f32],
