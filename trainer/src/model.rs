@@ -658,25 +658,35 @@ impl Model {
             batch
         };
         let nl = t.head.len();
+        let (re, ee) = (s.re(), s.ee());
+        let gnn = s.kind == ModelKind::GnnEmbedding;
         let mut dy = pool.copy_of(dout);
-        for i in (0..nl).rev() {
+        for i in (1..nl).rev() {
             let layer = &t.head[i];
-            let input = if i == 0 {
-                &tc.head_in
-            } else {
-                &tc.head_out[i - 1]
-            };
             // Written in full by the product (β = 0).
             let mut dx = pool.take(rows * layer.inputs);
-            layer.backward(p, input, &dy, rows, g, Some(&mut dx));
-            if i > 0 {
-                nn::tanh_backward(&tc.head_out[i - 1], &mut dx);
-            }
+            layer.backward(p, &tc.head_out[i - 1], &dy, rows, g, Some(&mut dx));
+            nn::tanh_backward(&tc.head_out[i - 1], &mut dx);
             pool.give(std::mem::replace(&mut dy, dx));
         }
-        let dhead_in = dy;
-        let (re, ee) = (s.re(), s.ee());
-        if s.kind == ModelKind::GnnEmbedding {
+        // The head's input: the GNN's node features (all of it passed on), or the MLP's
+        // observation and embeddings (only the embeddings' part is needed).
+        let first = &t.head[0];
+        let od = first.inputs - re - ee;
+        let mut dhead_in = pool.take(rows * if gnn { first.inputs } else { re + ee });
+        first.backward(
+            p,
+            &tc.head_in,
+            &dy,
+            rows,
+            g,
+            gnn.then_some(&mut dhead_in[..]),
+        );
+        if !gnn && re + ee > 0 {
+            first.input_gradient_cols(p, &dy, rows, od..first.inputs, &mut dhead_in);
+        }
+        pool.give(dy);
+        if gnn {
             let n = s.nodes();
             let j = s.joints;
             let d = t.rounds.last().map_or(NODE_OBS_DIM, |l| l.outputs);
@@ -721,18 +731,12 @@ impl Model {
                 pool.give(std::mem::replace(&mut dh, dprev));
             }
             pool.give(dh);
-        } else {
-            let od = s.obs_dim();
-            let width = od + re + ee;
-            for b in 0..batch {
-                self.embed_backward(
-                    c.robot[b],
-                    c.ground[b],
-                    &dhead_in[b * width + od..(b + 1) * width],
-                    g,
-                );
+        } else if re + ee > 0 {
+            for (b, d) in dhead_in.chunks_exact(re + ee).enumerate().take(batch) {
+                self.embed_backward(c.robot[b], c.ground[b], d, g);
             }
         }
+        pool.give(dhead_in);
     }
 }
 

@@ -368,6 +368,36 @@ impl Dense {
         }
     }
 
+    /// Writes `dx = dy · W[:, cols]`: the input gradient's columns `cols` only (`dx` is
+    /// `rows × cols.len()`). Each element is the one [`Dense::backward`] forms.
+    pub fn input_gradient_cols<R: Real>(
+        &self,
+        p: &[R],
+        dy: &[R],
+        rows: usize,
+        cols: std::ops::Range<usize>,
+        dx: &mut [R],
+    ) {
+        let (i, o) = (self.inputs, self.outputs);
+        let w = &self.weight(p)[cols.start..];
+        R::gemm(
+            rows,
+            o,
+            cols.len(),
+            R::ONE,
+            dy,
+            o,
+            1,
+            w,
+            i,
+            1,
+            R::ZERO,
+            dx,
+            cols.len(),
+            1,
+        );
+    }
+
     /// Given `dy`, accumulates `dW += dyᵀ x`, `db += Σ dy` into `g`, and writes `dx = dy W`
     /// (if asked).
     pub fn backward<R: Real>(
