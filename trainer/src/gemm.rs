@@ -7,7 +7,8 @@
 //! in AVX-512 registers and both operands are read where they lie: `B`'s rows must be
 //! contiguous (a weight `W [o × i]` used as `Wᵀ` is transposed per call into a per-thread
 //! scratch buffer, unless the caller passes it pre-transposed), `A`'s elements are
-//! broadcast from any strides.
+//! broadcast from any strides. Products of at most four columns are formed as their
+//! transpose ([`swapped`]), so that the rows fill the vectors.
 //!
 //! **Bit-identical to `matrixmultiply::sgemm`** for α = 1 and β ∈ {0, 1} (the only values
 //! the trainer uses), so every trained result stays what it was. That crate computes each
@@ -61,6 +62,10 @@ pub fn sgemm(
             }
             return true;
         }
+        if n <= 4 && m > n && k <= KC && (rsa == 1 || csa == 1) {
+            swapped(m, k, n, a, (rsa, csa), b, (rsb, csb), beta == 1.0, c, rsc);
+            return true;
+        }
         let run = |b: &[f32], ldb: usize, c: &mut [f32]| {
             // SAFETY: AVX-512F was detected above; the caller checked that A's (m × k), B's
             // (k × n, rows `ldb` apart, unit column stride) and C's (m × n, rows `rsc`
@@ -107,15 +112,80 @@ pub fn sgemm(
 thread_local! {
     /// Per-thread buffer for a transposed B.
     static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// Per-thread buffers for [`swapped`]: its B (A transposed) and its product.
+    static SWAPPED: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// A product with few columns (`n ≤ 4`: the policy's and the value's output layers; one
+/// vector per row of a tile, mostly masked) and more rows, as its transpose `Cᵀ = Bᵀ·Aᵀ`: `m` becomes the vector dimension. Every element
+/// is the same chain — `fma(a, b, acc)` is `fma(b, a, acc)` — over one k-block (`k ≤ KC`),
+/// formed from zero into a scratch `n × m`, then stored into C or added to it (one
+/// rounding, as the kernel's epilogue): the same bits as the direct product.
+///
+/// Needs A's rows or columns contiguous (`rsa == 1`: Aᵀ's rows are A's columns, read in
+/// place; `csa == 1`: A is transposed into scratch first) and AVX-512F (checked by the
+/// caller). Measured against the direct product in the same process: 32 × 64 × 3 and
+/// 31 × 64 × 1 (the MLP's heads) 670 vs 850 ns, 96 × 32 × 1 (the compact GNN's value
+/// head) 1.33 vs 1.49 µs; at n = 11 it was no faster (64 × 32 × 11) or slower
+/// (32 × 64 × 11: 890 vs 710 ns), hence the bound.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+fn swapped(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &[f32],
+    (rsb, csb): (usize, usize),
+    add: bool,
+    c: &mut [f32],
+    rsc: usize,
+) {
+    SWAPPED.with(|s| {
+        let (at, ct) = &mut *s.borrow_mut();
+        ct.resize(n * m, 0.0);
+        let (bp, ldb) = if rsa == 1 {
+            (a.as_ptr(), csa)
+        } else {
+            at.resize(k * m, 0.0);
+            // SAFETY: AVX-512F (the caller's check); A's m rows of k elements, `rsa` apart,
+            // lie inside `a` (checked by sgemm's caller); `at` holds k × m.
+            unsafe { avx::transpose(a, rsa, m, k, at) };
+            (at.as_ptr(), m)
+        };
+        // SAFETY: AVX-512F; Bᵀ's element (j, kk) is B's (kk, j), inside `b`; Aᵀ's k rows of
+        // m elements are `ldb` apart inside `a` or `at`; `ct` holds n × m.
+        unsafe {
+            avx512::gemm(
+                n,
+                k,
+                m,
+                b.as_ptr(),
+                csb,
+                rsb,
+                bp,
+                ldb,
+                false,
+                ct.as_mut_ptr(),
+                m,
+            )
+        };
+        // SAFETY: AVX-512F; `ct` holds n rows of m, C's m rows of n are inside `c` (checked
+        // by sgemm's caller).
+        unsafe { avx::transpose_into(ct, m, m, n, add, c, rsc) };
+    });
 }
 
 #[cfg(target_arch = "x86_64")]
 mod avx {
     use std::arch::x86_64::*;
 
-    /// `out[c·rows + r] = src[r·stride + c]` for an `rows × cols` source: 16 × 16 blocks
-    /// through AVX-512 registers (four permute stages), then 8 × 8 blocks through AVX ones
-    /// (24 shuffles a block), the ragged edges element by element.
+    /// `out[c·rows + r] = src[r·stride + c]` for an `rows × cols` source, in 16 × 16 blocks
+    /// through AVX-512 registers (four permute stages); a ragged block's missing rows and
+    /// columns are masked off on load and store (element-wise edges cost as much as the
+    /// rest: a 31-row source spent most of its time on its last 7 rows).
     ///
     /// # Safety
     /// AVX-512F must be available.
@@ -129,64 +199,80 @@ mod avx {
     ) {
         assert!(rows == 0 || cols == 0 || (rows - 1) * stride + cols <= src.len());
         assert!(out.len() >= rows * cols);
-        let (r16, c16) = (rows - rows % 16, cols - cols % 16);
-        for r0 in (0..r16).step_by(16) {
-            for c0 in (0..c16).step_by(16) {
-                // SAFETY: rows r0..r0+16 and columns c0..c0+16 are inside both matrices
-                // (asserted above); AVX-512F is available (the caller's contract).
+        for r0 in (0..rows).step_by(16) {
+            let rr = (rows - r0).min(16);
+            for c0 in (0..cols).step_by(16) {
+                let cc = (cols - c0).min(16);
+                // SAFETY: rows r0..r0 + rr, columns c0..c0 + cc are inside the source, and
+                // their transposes inside `out` (asserted above); the rest is masked.
                 unsafe {
-                    let t = crate::wide::transpose16(src.as_ptr().add(r0 * stride + c0), stride);
-                    for (k, v) in t.iter().enumerate() {
-                        _mm512_storeu_ps(out.as_mut_ptr().add((c0 + k) * rows + r0), *v);
+                    let mut m = [_mm512_setzero_ps(); 16];
+                    for (i, v) in m.iter_mut().enumerate().take(rr) {
+                        *v = _mm512_maskz_loadu_ps(
+                            mask(cc),
+                            src.as_ptr().add((r0 + i) * stride + c0),
+                        );
+                    }
+                    let t = crate::wide::transpose16_regs(m);
+                    for (k, v) in t.iter().enumerate().take(cc) {
+                        _mm512_mask_storeu_ps(
+                            out.as_mut_ptr().add((c0 + k) * rows + r0),
+                            mask(rr),
+                            *v,
+                        );
                     }
                 }
             }
         }
-        let (r8, c8) = (rows - rows % 8, cols - cols % 8);
-        for r0 in (0..r8).step_by(8) {
-            for c0 in (0..c8).step_by(8) {
-                if r0 < r16 && c0 < c16 {
-                    continue; // inside a 16 × 16 block, done above
-                }
-                // SAFETY: rows r0..r0+8 and columns c0..c0+8 are inside both matrices
-                // (asserted above).
-                unsafe {
-                    let ld = |i: usize| _mm256_loadu_ps(src.as_ptr().add((r0 + i) * stride + c0));
-                    let (a0, a1, a2, a3) = (ld(0), ld(1), ld(2), ld(3));
-                    let (a4, a5, a6, a7) = (ld(4), ld(5), ld(6), ld(7));
-                    let t0 = _mm256_unpacklo_ps(a0, a1);
-                    let t1 = _mm256_unpackhi_ps(a0, a1);
-                    let t2 = _mm256_unpacklo_ps(a2, a3);
-                    let t3 = _mm256_unpackhi_ps(a2, a3);
-                    let t4 = _mm256_unpacklo_ps(a4, a5);
-                    let t5 = _mm256_unpackhi_ps(a4, a5);
-                    let t6 = _mm256_unpacklo_ps(a6, a7);
-                    let t7 = _mm256_unpackhi_ps(a6, a7);
-                    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-                    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-                    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-                    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-                    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
-                    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
-                    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
-                    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
-                    let o = out.as_mut_ptr();
-                    let st = |i: usize, v| _mm256_storeu_ps(o.add((c0 + i) * rows + r0), v);
-                    st(0, _mm256_permute2f128_ps::<0x20>(u0, u4));
-                    st(1, _mm256_permute2f128_ps::<0x20>(u1, u5));
-                    st(2, _mm256_permute2f128_ps::<0x20>(u2, u6));
-                    st(3, _mm256_permute2f128_ps::<0x20>(u3, u7));
-                    st(4, _mm256_permute2f128_ps::<0x31>(u0, u4));
-                    st(5, _mm256_permute2f128_ps::<0x31>(u1, u5));
-                    st(6, _mm256_permute2f128_ps::<0x31>(u2, u6));
-                    st(7, _mm256_permute2f128_ps::<0x31>(u3, u7));
-                }
-            }
+    }
+
+    /// The lane mask of the first `n` (≤ 16) lanes.
+    #[inline(always)]
+    pub(super) fn mask(n: usize) -> u16 {
+        if n >= 16 {
+            u16::MAX
+        } else {
+            (1u16 << n) - 1
         }
-        for r in 0..rows {
-            let from = if r < r8 { c8 } else { 0 };
-            for c in from..cols {
-                out[c * rows + r] = src[r * stride + c];
+    }
+
+    /// `C[i·rsc + j] (+)= t[j·ld + i]` for `i < m`, `j < n ≤ 16`: the transposed product
+    /// of [`super::swapped`] stored into C, or added (one rounding per element).
+    ///
+    /// # Safety
+    /// AVX-512F; `t` holds `n` rows of `m` elements `ld` apart, C's `m` rows of `n` are
+    /// inside `c`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn transpose_into(
+        t: &[f32],
+        ld: usize,
+        m: usize,
+        n: usize,
+        add: bool,
+        c: &mut [f32],
+        rsc: usize,
+    ) {
+        assert!(n <= 16 && (n == 0 || m == 0 || (n - 1) * ld + m <= t.len()));
+        assert!(m == 0 || n == 0 || (m - 1) * rsc + n <= c.len());
+        for i0 in (0..m).step_by(16) {
+            let ii = (m - i0).min(16);
+            // SAFETY: rows 0..n, columns i0..i0 + ii of `t`, and rows i0..i0 + ii, columns
+            // 0..n of C, are inside their slices (asserted above); the rest is masked.
+            unsafe {
+                let mut r = [_mm512_setzero_ps(); 16];
+                for (j, v) in r.iter_mut().enumerate().take(n) {
+                    *v = _mm512_maskz_loadu_ps(mask(ii), t.as_ptr().add(j * ld + i0));
+                }
+                let cols = crate::wide::transpose16_regs(r);
+                for (k, v) in cols.iter().enumerate().take(ii) {
+                    let cp = c.as_mut_ptr().add((i0 + k) * rsc);
+                    let out = if add {
+                        _mm512_add_ps(_mm512_maskz_loadu_ps(mask(n), cp), *v)
+                    } else {
+                        *v
+                    };
+                    _mm512_mask_storeu_ps(cp, mask(n), out);
+                }
             }
         }
     }
@@ -373,6 +459,11 @@ mod tests {
             (1, 1, 1),
             (25, 600, 97),
             (40, 0, 9),
+            // Few columns (the transposed product), also past one k-block.
+            (64, 32, 3),
+            (32, 64, 3),
+            (31, 64, 1),
+            (40, 300, 3),
         ];
         for (case, &(m, k, n)) in shapes.iter().enumerate() {
             for layout in 0..4 {

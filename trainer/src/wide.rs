@@ -200,7 +200,7 @@ pub fn row_dots(a: &[f32], b: &[f32], width: usize, out: &mut [f32]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use transposed::transpose16;
+pub(crate) use transposed::transpose16_regs;
 
 #[cfg(target_arch = "x86_64")]
 mod transposed {
@@ -241,46 +241,76 @@ mod transposed {
     /// AVX-512F; 16 rows of 16 floats from `p`, `stride` apart, must be readable. (No
     /// `target_feature` of its own, so that it inlines into its AVX-512F caller.)
     #[inline(always)]
-    pub(crate) unsafe fn transpose16(p: *const f32, stride: usize) -> [__m512; 16] {
+    unsafe fn transpose16(p: *const f32, stride: usize) -> [__m512; 16] {
         let mut m = [_mm512_setzero_ps(); 16];
         for (i, v) in m.iter_mut().enumerate() {
             // SAFETY: row i of the block (the caller's contract).
             *v = unsafe { _mm512_loadu_ps(p.add(i * stride)) };
         }
-        for s in [8usize, 4, 2, 1] {
-            // lo takes lane j from the first register if j & s == 0, else lane j − s of the
-            // second; hi takes lane j + s of the first if j & s == 0, else lane j of the
-            // second (second-source indices are 16 + lane).
-            let lo: [i32; 16] = std::array::from_fn(|j| {
-                if j & s == 0 {
-                    j as i32
-                } else {
-                    16 + (j - s) as i32
-                }
-            });
-            let hi: [i32; 16] = std::array::from_fn(|j| {
-                if j & s == 0 {
-                    (j + s) as i32
-                } else {
-                    16 + j as i32
-                }
-            });
-            // SAFETY: two 16-lane index arrays.
-            let (lo, hi) = unsafe {
-                (
-                    _mm512_loadu_si512(lo.as_ptr().cast()),
-                    _mm512_loadu_si512(hi.as_ptr().cast()),
-                )
-            };
-            for i in 0..16 {
-                if i & s == 0 {
-                    let (x, y) = (m[i], m[i + s]);
+        // SAFETY: AVX-512F (the caller's contract).
+        unsafe { transpose16_regs(m) }
+    }
+
+    /// [`transpose16`] of a block already in registers.
+    ///
+    /// # Safety
+    /// AVX-512F (inlined into its AVX-512F caller).
+    #[inline(always)]
+    pub(crate) unsafe fn transpose16_regs(mut m: [__m512; 16]) -> [__m512; 16] {
+        // The stages as separate instantiations, their index vectors constants: a loop over
+        // `s` left the tables computed at run time and the block spilled to the stack
+        // (3× slower).
+        // SAFETY: AVX-512F (the caller's contract).
+        unsafe {
+            stage::<8>(&mut m);
+            stage::<4>(&mut m);
+            stage::<2>(&mut m);
+            stage::<1>(&mut m);
+        }
+        m
+    }
+
+    /// One butterfly stage: `lo` takes lane j from the first register if j & S == 0, else
+    /// lane j − S of the second; `hi` takes lane j + S of the first if j & S == 0, else lane
+    /// j of the second (second-source indices are 16 + lane).
+    ///
+    /// # Safety
+    /// AVX-512F (inlined into its AVX-512F caller).
+    #[inline(always)]
+    unsafe fn stage<const S: usize>(m: &mut [__m512; 16]) {
+        const fn table(s: usize, high: bool) -> [i32; 16] {
+            let mut t = [0i32; 16];
+            let mut j = 0;
+            while j < 16 {
+                t[j] = match (j & s == 0, high) {
+                    (true, false) => j as i32,
+                    (false, false) => 16 + (j - s) as i32,
+                    (true, true) => (j + s) as i32,
+                    (false, true) => 16 + j as i32,
+                };
+                j += 1;
+            }
+            t
+        }
+        let lo = table(S, false);
+        let hi = table(S, true);
+        // SAFETY: two 16-lane index arrays (AVX-512F: the caller's contract).
+        let (lo, hi) = unsafe {
+            (
+                _mm512_loadu_si512(lo.as_ptr().cast()),
+                _mm512_loadu_si512(hi.as_ptr().cast()),
+            )
+        };
+        for i in 0..16 {
+            if i & S == 0 {
+                let (x, y) = (m[i], m[i + S]);
+                // SAFETY: AVX-512F (the caller's contract).
+                unsafe {
                     m[i] = _mm512_permutex2var_ps(x, lo, y);
-                    m[i + s] = _mm512_permutex2var_ps(x, hi, y);
+                    m[i + S] = _mm512_permutex2var_ps(x, hi, y);
                 }
             }
         }
-        m
     }
 }
 
