@@ -119,6 +119,8 @@ pub struct Cache<R> {
     robot: Vec<usize>,
     ground: Vec<usize>,
     node_in: Vec<R>,
+    /// The first GNN round's input, `[h ; mean of neighbours' h]` of `node_in`.
+    node_x: Vec<R>,
     obs: Vec<R>,
     policy: TrunkCache<R>,
     value_cache: TrunkCache<R>,
@@ -191,7 +193,7 @@ impl<R: Real> TrunkCache<R> {
 impl<R: Real> Cache<R> {
     /// Hands every buffer of this pass back to `pool`.
     pub fn recycle(self, pool: &mut Pool<R>) {
-        for v in [self.mean, self.value, self.node_in, self.obs] {
+        for v in [self.mean, self.value, self.node_in, self.node_x, self.obs] {
             pool.give(v);
         }
         self.policy.recycle(pool);
@@ -480,7 +482,10 @@ impl Model {
                     }
                 }
             }
+            let mut x = pool.take(batch * n * 2 * NODE_OBS_DIM);
+            nn::concat_mean_forward(&h0, batch, n, NODE_OBS_DIM, &self.neighbours, &mut x);
             c.node_in = h0;
+            c.node_x = x;
         }
         c.policy = self.trunk_forward(p, wt, &self.layout.policy, &c, pool);
         c.value_cache = self.trunk_forward(p, wt, &self.layout.value, &c, pool);
@@ -511,6 +516,17 @@ impl Model {
         );
     }
 
+    /// The GNN head's input layout for the samples of `c`.
+    fn joint_rows<'a, R: Real>(&self, c: &'a Cache<R>) -> nn::JointRows<'a> {
+        nn::JointRows {
+            joints: self.spec.joints,
+            robot: &c.robot[..c.batch],
+            ground: &c.ground[..c.batch],
+            robot_emb: (self.layout.robot_emb, self.spec.re()),
+            env_emb: (self.layout.env_emb, self.spec.ee()),
+        }
+    }
+
     fn trunk_forward<R: Real>(
         &self,
         p: &[R],
@@ -528,13 +544,18 @@ impl Model {
             let n = s.nodes();
             let mut d = NODE_OBS_DIM;
             for layer in &t.rounds {
-                // Every buffer below is written in full before it is read.
-                let mut x = pool.take(batch * n * 2 * d);
-                let h = tc.round_out.last().unwrap_or(&c.node_in);
-                nn::concat_mean_forward(h, batch, n, d, &self.neighbours, &mut x);
+                // Every buffer below is written in full before it is read. The first
+                // round's input, the observations', is shared by both trunks
+                // (`Cache::node_x`); an empty entry stands for it in `round_in`.
+                let x = tc.round_out.last().map(|h| {
+                    let mut x = pool.take(batch * n * 2 * d);
+                    nn::concat_mean_forward(h, batch, n, d, &self.neighbours, &mut x);
+                    x
+                });
                 let hd = layer.outputs;
                 let mut y = pool.take(batch * n * hd);
-                layer.forward_with(p, wt, &x, batch * n, &mut y);
+                layer.forward_with(p, wt, x.as_deref().unwrap_or(&c.node_x), batch * n, &mut y);
+                let x = x.unwrap_or_default();
                 nn::tanh_inplace(&mut y);
                 let mut norms = pool.take(batch * n);
                 let mut out = pool.take(batch * n * hd);
@@ -547,18 +568,10 @@ impl Model {
             }
             let h = tc.round_out.last().unwrap_or(&c.node_in);
             // Head input per joint node: [h_i ; h_torso ; e_robot ; e_env].
-            let width = 2 * d + re + ee;
-            let j = s.joints;
-            rows = batch * j;
-            let mut x = pool.take(rows * width);
-            for b in 0..batch {
-                for k in 0..j {
-                    let r = &mut x[(b * j + k) * width..(b * j + k + 1) * width];
-                    r[..d].copy_from_slice(&h[(b * n + k + 1) * d..(b * n + k + 2) * d]);
-                    r[d..2 * d].copy_from_slice(&h[(b * n) * d..(b * n + 1) * d]);
-                    self.embed_into(p, c.robot[b], c.ground[b], &mut r[2 * d..]);
-                }
-            }
+            let e = self.joint_rows(c);
+            rows = batch * s.joints;
+            let mut x = pool.take(rows * e.width(d));
+            nn::joint_rows_forward(h, n, d, &e, p, &mut x);
             tc.head_in = x;
         } else {
             let od = s.obs_dim();
@@ -688,28 +701,9 @@ impl Model {
         pool.give(dy);
         if gnn {
             let n = s.nodes();
-            let j = s.joints;
             let d = t.rounds.last().map_or(NODE_OBS_DIM, |l| l.outputs);
-            let width = 2 * d + re + ee;
             let mut dh = pool.zeroed(batch * n * d);
-            for b in 0..batch {
-                for k in 0..j {
-                    let r = &dhead_in[(b * j + k) * width..(b * j + k + 1) * width];
-                    for (a, &v) in dh[(b * n + k + 1) * d..(b * n + k + 2) * d]
-                        .iter_mut()
-                        .zip(&r[..d])
-                    {
-                        *a += v;
-                    }
-                    for (a, &v) in dh[(b * n) * d..(b * n + 1) * d]
-                        .iter_mut()
-                        .zip(&r[d..2 * d])
-                    {
-                        *a += v;
-                    }
-                    self.embed_backward(c.robot[b], c.ground[b], &r[2 * d..], g);
-                }
-            }
+            nn::joint_rows_backward(&dhead_in, n, d, &self.joint_rows(c), &mut dh, g);
             for (ti, layer) in t.rounds.iter().enumerate().rev() {
                 let hd = layer.outputs;
                 let mut dy = pool.take(batch * n * hd);
@@ -717,7 +711,7 @@ impl Model {
                 nn::tanh_backward(&tc.round_tanh[ti], &mut dy);
                 if ti == 0 {
                     // The first round's input is the observation: no gradient to pass on.
-                    layer.backward(p, &tc.round_in[ti], &dy, batch * n, g, None);
+                    layer.backward(p, &c.node_x, &dy, batch * n, g, None);
                     pool.give(dy);
                     break;
                 }

@@ -99,6 +99,59 @@ pub trait Real:
         l2norm_forward_body(x, width, y, norms)
     }
 
+    /// [`concat_mean_forward`] (f32: compiled for AVX-512F where present).
+    fn concat_mean_forward_rows(
+        h: &[Self],
+        samples: usize,
+        nodes: usize,
+        d: usize,
+        nb: &Neighbours,
+        out: &mut [Self],
+    ) {
+        concat_mean_forward_body(h, samples, nodes, d, nb, out)
+    }
+
+    /// [`concat_mean_backward`] (f32: compiled for AVX-512F where present).
+    fn concat_mean_backward_rows(
+        dout: &[Self],
+        samples: usize,
+        nodes: usize,
+        d: usize,
+        nb: &Neighbours,
+        dh: &mut [Self],
+    ) {
+        concat_mean_backward_body(dout, samples, nodes, d, nb, dh)
+    }
+
+    /// [`joint_rows_forward`] (f32: compiled for AVX-512F where present).
+    fn joint_rows_forward_rows(
+        h: &[Self],
+        nodes: usize,
+        d: usize,
+        e: &JointRows<'_>,
+        p: &[Self],
+        out: &mut [Self],
+    ) {
+        joint_rows_forward_body(h, nodes, d, e, p, out)
+    }
+
+    /// [`joint_rows_backward`] (f32: compiled for AVX-512F where present).
+    fn joint_rows_backward_rows(
+        dout: &[Self],
+        nodes: usize,
+        d: usize,
+        e: &JointRows<'_>,
+        dh: &mut [Self],
+        g: &mut [Self],
+    ) {
+        joint_rows_backward_body(dout, nodes, d, e, dh, g)
+    }
+
+    /// `gb[j] += Σ_r dy[r][j]`, rows in order (f32: compiled for AVX-512F where present).
+    fn add_row_sums(dy: &[Self], width: usize, gb: &mut [Self]) {
+        add_row_sums_body(dy, width, gb)
+    }
+
     /// [`l2norm_backward`] (f32: compiled for AVX-512F where present).
     fn l2norm_backward_rows(
         y: &[Self],
@@ -287,6 +340,49 @@ real_impl!(f32, matrixmultiply::sgemm, crate::gemm::sgemm, fast_tanh, {
     fn l2norm_backward_rows(y: &[f32], norms: &[f32], width: usize, dy: &[f32], dx: &mut [f32]) {
         crate::wide::l2norm_backward(y, norms, width, dy, dx)
     }
+    fn concat_mean_forward_rows(
+        h: &[f32],
+        samples: usize,
+        nodes: usize,
+        d: usize,
+        nb: &Neighbours,
+        out: &mut [f32],
+    ) {
+        crate::wide::concat_mean_forward(h, samples, nodes, d, nb, out)
+    }
+    fn concat_mean_backward_rows(
+        dout: &[f32],
+        samples: usize,
+        nodes: usize,
+        d: usize,
+        nb: &Neighbours,
+        dh: &mut [f32],
+    ) {
+        crate::wide::concat_mean_backward(dout, samples, nodes, d, nb, dh)
+    }
+    fn joint_rows_forward_rows(
+        h: &[f32],
+        nodes: usize,
+        d: usize,
+        e: &JointRows<'_>,
+        p: &[f32],
+        out: &mut [f32],
+    ) {
+        crate::wide::joint_rows_forward(h, nodes, d, e, p, out)
+    }
+    fn joint_rows_backward_rows(
+        dout: &[f32],
+        nodes: usize,
+        d: usize,
+        e: &JointRows<'_>,
+        dh: &mut [f32],
+        g: &mut [f32],
+    ) {
+        crate::wide::joint_rows_backward(dout, nodes, d, e, dh, g)
+    }
+    fn add_row_sums(dy: &[f32], width: usize, gb: &mut [f32]) {
+        crate::wide::add_row_sums(dy, width, gb)
+    }
 });
 real_impl!(f64, matrixmultiply::dgemm, no_fast_path, exact_tanh, {});
 
@@ -414,14 +510,7 @@ impl Dense {
             let gw = &mut g[self.w..self.w + i * o];
             R::gemm(o, rows, i, R::ONE, dy, 1, o, x, i, 1, R::ONE, gw, i, 1);
         }
-        {
-            let gb = &mut g[self.b..self.b + o];
-            for r in dy[..rows * o].chunks_exact(o) {
-                for (a, v) in gb.iter_mut().zip(r) {
-                    *a += *v;
-                }
-            }
-        }
+        R::add_row_sums(&dy[..rows * o], o, &mut g[self.b..self.b + o]);
         if let Some(dx) = dx {
             R::gemm(
                 rows,
@@ -596,9 +685,21 @@ impl Neighbours {
     }
 }
 
-/// For `samples` graphs of `nodes` rows each (row = sample·nodes + node) of width `d`:
-/// writes `[h_i ; mean_{j∈N(i)} h_j]` (width `2d`) into `out`.
+/// Per node row: `[h_i ; mean of h_j over i's neighbours]` (`out` is `[rows × 2d]`).
 pub fn concat_mean_forward<R: Real>(
+    h: &[R],
+    samples: usize,
+    nodes: usize,
+    d: usize,
+    nb: &Neighbours,
+    out: &mut [R],
+) {
+    R::concat_mean_forward_rows(h, samples, nodes, d, nb, out)
+}
+
+/// [`concat_mean_forward`]'s one definition, compiled per vector width.
+#[inline(always)]
+pub(crate) fn concat_mean_forward_body<R: Real>(
     h: &[R],
     samples: usize,
     nodes: usize,
@@ -610,27 +711,76 @@ pub fn concat_mean_forward<R: Real>(
         for i in 0..nodes {
             let row = (s * nodes + i) * 2 * d;
             let (own, agg) = out[row..row + 2 * d].split_at_mut(d);
-            own.copy_from_slice(&h[(s * nodes + i) * d..(s * nodes + i + 1) * d]);
-            agg.iter_mut().for_each(|v| *v = R::ZERO);
-            for &j in &nb.of[i] {
-                for (a, &v) in agg
-                    .iter_mut()
-                    .zip(&h[(s * nodes + j) * d..(s * nodes + j + 1) * d])
-                {
-                    *a += v;
+            copy16(own, &h[(s * nodes + i) * d..(s * nodes + i + 1) * d]);
+            let list = &nb.of[i];
+            let c = list.len();
+            // The mean sixteen columns at a time, its sum held in registers: from zero, the
+            // neighbours in list order, then scaled.
+            let mean = |acc: &mut [R]| {
+                if c.is_power_of_two() {
+                    // x / 2ⁿ is exactly x · 2⁻ⁿ (the same real number, rounded once), and
+                    // a multiplication is a fraction of a division's cost.
+                    let inv = R::ONE / R::of(c as f64);
+                    acc.iter_mut().for_each(|v| *v *= inv);
+                } else if c > 0 {
+                    let c = R::of(c as f64);
+                    acc.iter_mut().for_each(|v| *v = *v / c);
                 }
+            };
+            let mut c0 = 0;
+            while c0 + 16 <= d {
+                let mut acc = [R::ZERO; 16];
+                for &j in list {
+                    let x = &h[(s * nodes + j) * d + c0..(s * nodes + j) * d + c0 + 16];
+                    for k in 0..16 {
+                        acc[k] += x[k];
+                    }
+                }
+                mean(&mut acc);
+                agg[c0..c0 + 16].copy_from_slice(&acc);
+                c0 += 16;
             }
-            let c = nb.of[i].len();
-            if c.is_power_of_two() {
-                // x / 2ⁿ is exactly x · 2⁻ⁿ (the same real number, rounded once), and a
-                // multiplication is a fraction of a division's cost.
-                let inv = R::ONE / R::of(c as f64);
-                agg.iter_mut().for_each(|v| *v *= inv);
-            } else if c > 0 {
-                let c = R::of(c as f64);
-                agg.iter_mut().for_each(|v| *v = *v / c);
+            // The last columns one by one, each sum in a register (a masked vector sum
+            // through memory stalled on every store-to-load forward).
+            for (k, a) in agg.iter_mut().enumerate().skip(c0) {
+                let mut sum = R::ZERO;
+                for &j in list {
+                    sum += h[(s * nodes + j) * d + k];
+                }
+                *a = sum;
             }
+            mean(&mut agg[c0..]);
         }
+    }
+}
+
+/// `acc[i] += x[i]`, sixteen at a time (see [`by_sixteen`]).
+#[inline(always)]
+fn add_into<R: Real>(acc: &mut [R], x: &[R]) {
+    let mut a16 = acc.chunks_exact_mut(16);
+    let mut x16 = x.chunks_exact(16);
+    for (a, x) in (&mut a16).zip(&mut x16) {
+        for i in 0..16 {
+            a[i] += x[i];
+        }
+    }
+    for (a, &x) in a16.into_remainder().iter_mut().zip(x16.remainder()) {
+        *a += x;
+    }
+}
+
+/// `acc[i] += x[i] · k`, sixteen at a time (the product rounded, then the sum).
+#[inline(always)]
+fn add_scaled_into<R: Real>(acc: &mut [R], x: &[R], k: R) {
+    let mut a16 = acc.chunks_exact_mut(16);
+    let mut x16 = x.chunks_exact(16);
+    for (a, x) in (&mut a16).zip(&mut x16) {
+        for i in 0..16 {
+            a[i] += x[i] * k;
+        }
+    }
+    for (a, &x) in a16.into_remainder().iter_mut().zip(x16.remainder()) {
+        *a += x * k;
     }
 }
 
@@ -643,29 +793,189 @@ pub fn concat_mean_backward<R: Real>(
     nb: &Neighbours,
     dh: &mut [R],
 ) {
+    R::concat_mean_backward_rows(dout, samples, nodes, d, nb, dh)
+}
+
+/// [`concat_mean_backward`]'s one definition, compiled per vector width.
+#[inline(always)]
+pub(crate) fn concat_mean_backward_body<R: Real>(
+    dout: &[R],
+    samples: usize,
+    nodes: usize,
+    d: usize,
+    nb: &Neighbours,
+    dh: &mut [R],
+) {
     for s in 0..samples {
         for i in 0..nodes {
             let row = (s * nodes + i) * 2 * d;
             let (own, agg) = dout[row..row + 2 * d].split_at(d);
-            for (a, &v) in dh[(s * nodes + i) * d..(s * nodes + i + 1) * d]
-                .iter_mut()
-                .zip(own)
-            {
-                *a += v;
-            }
+            add_into(&mut dh[(s * nodes + i) * d..(s * nodes + i + 1) * d], own);
             let c = nb.of[i].len();
             if c == 0 {
                 continue;
             }
             let inv = R::ONE / R::of(c as f64);
             for &j in &nb.of[i] {
-                for (a, &v) in dh[(s * nodes + j) * d..(s * nodes + j + 1) * d]
-                    .iter_mut()
-                    .zip(agg)
-                {
-                    *a += v * inv;
-                }
+                add_scaled_into(
+                    &mut dh[(s * nodes + j) * d..(s * nodes + j + 1) * d],
+                    agg,
+                    inv,
+                );
             }
+        }
+    }
+}
+
+/// The GNN head's input rows: per sample `b` and joint `k`, `[h_{k+1} ; h_0 ; e_robot ;
+/// e_env]` (node 0 is the torso), the embeddings read from the parameters.
+#[derive(Clone, Copy, Debug)]
+pub struct JointRows<'a> {
+    /// Joints per sample (nodes − 1).
+    pub joints: usize,
+    /// Each sample's robot.
+    pub robot: &'a [usize],
+    /// Each sample's ground.
+    pub ground: &'a [usize],
+    /// Offset of the robot embedding table in the parameters, and its width.
+    pub robot_emb: (usize, usize),
+    /// Offset of the ground embedding table in the parameters, and its width.
+    pub env_emb: (usize, usize),
+}
+
+impl JointRows<'_> {
+    /// The head input's width for node features of width `d`.
+    pub fn width(&self, d: usize) -> usize {
+        2 * d + self.robot_emb.1 + self.env_emb.1
+    }
+}
+
+/// Writes the head's input rows ([`JointRows`]) from node features `h` (`[rows × d]`, `nodes`
+/// rows per sample) and the embeddings in `p`.
+pub fn joint_rows_forward<R: Real>(
+    h: &[R],
+    nodes: usize,
+    d: usize,
+    e: &JointRows<'_>,
+    p: &[R],
+    out: &mut [R],
+) {
+    R::joint_rows_forward_rows(h, nodes, d, e, p, out)
+}
+
+/// [`joint_rows_forward`]'s one definition, compiled per vector width.
+#[inline(always)]
+pub(crate) fn joint_rows_forward_body<R: Real>(
+    h: &[R],
+    nodes: usize,
+    d: usize,
+    e: &JointRows<'_>,
+    p: &[R],
+    out: &mut [R],
+) {
+    let (j, width) = (e.joints, e.width(d));
+    let ((ra, re), (ea, ee)) = (e.robot_emb, e.env_emb);
+    for (b, (&robot, &ground)) in e.robot.iter().zip(e.ground).enumerate() {
+        for k in 0..j {
+            let r = &mut out[(b * j + k) * width..(b * j + k + 1) * width];
+            copy16(
+                &mut r[..d],
+                &h[(b * nodes + k + 1) * d..(b * nodes + k + 2) * d],
+            );
+            copy16(&mut r[d..2 * d], &h[(b * nodes) * d..(b * nodes + 1) * d]);
+            copy16(
+                &mut r[2 * d..2 * d + re],
+                &p[ra + robot * re..ra + (robot + 1) * re],
+            );
+            copy16(
+                &mut r[2 * d + re..],
+                &p[ea + ground * ee..ea + (ground + 1) * ee],
+            );
+        }
+    }
+}
+
+/// Backward of [`joint_rows_forward`]: adds each row's node parts into `dh` (zeroed by the
+/// caller) and its embedding parts into the gradient `g`, rows in order.
+pub fn joint_rows_backward<R: Real>(
+    dout: &[R],
+    nodes: usize,
+    d: usize,
+    e: &JointRows<'_>,
+    dh: &mut [R],
+    g: &mut [R],
+) {
+    R::joint_rows_backward_rows(dout, nodes, d, e, dh, g)
+}
+
+/// [`joint_rows_backward`]'s one definition, compiled per vector width.
+#[inline(always)]
+pub(crate) fn joint_rows_backward_body<R: Real>(
+    dout: &[R],
+    nodes: usize,
+    d: usize,
+    e: &JointRows<'_>,
+    dh: &mut [R],
+    g: &mut [R],
+) {
+    let (j, width) = (e.joints, e.width(d));
+    let ((ra, re), (ea, ee)) = (e.robot_emb, e.env_emb);
+    for (b, (&robot, &ground)) in e.robot.iter().zip(e.ground).enumerate() {
+        for k in 0..j {
+            let r = &dout[(b * j + k) * width..(b * j + k + 1) * width];
+            add_into(
+                &mut dh[(b * nodes + k + 1) * d..(b * nodes + k + 2) * d],
+                &r[..d],
+            );
+            add_into(&mut dh[(b * nodes) * d..(b * nodes + 1) * d], &r[d..2 * d]);
+            add_into(
+                &mut g[ra + robot * re..ra + (robot + 1) * re],
+                &r[2 * d..2 * d + re],
+            );
+            add_into(
+                &mut g[ea + ground * ee..ea + (ground + 1) * ee],
+                &r[2 * d + re..],
+            );
+        }
+    }
+}
+
+/// `out.copy_from_slice(x)` for short rows, inline and sixteen at a time (a call to
+/// `memcpy` per 32-float row cost more than the copy).
+#[inline(always)]
+fn copy16<R: Real>(out: &mut [R], x: &[R]) {
+    assert_eq!(out.len(), x.len());
+    let mut o16 = out.chunks_exact_mut(16);
+    let mut x16 = x.chunks_exact(16);
+    for (o, x) in (&mut o16).zip(&mut x16) {
+        o[..16].copy_from_slice(&x[..16]);
+    }
+    for (o, &x) in o16.into_remainder().iter_mut().zip(x16.remainder()) {
+        *o = x;
+    }
+}
+
+/// [`Real::add_row_sums`]'s one definition, compiled per vector width.
+#[inline(always)]
+pub(crate) fn add_row_sums_body<R: Real>(dy: &[R], width: usize, gb: &mut [R]) {
+    // Sixteen columns at a time, their sums held in registers across the rows (summed
+    // through memory, each row's add waited on the previous row's store).
+    let mut c0 = 0;
+    while c0 + 16 <= width {
+        let mut acc = [R::ZERO; 16];
+        acc.copy_from_slice(&gb[c0..c0 + 16]);
+        for r in dy.chunks_exact(width) {
+            let x = &r[c0..c0 + 16];
+            for k in 0..16 {
+                acc[k] += x[k];
+            }
+        }
+        gb[c0..c0 + 16].copy_from_slice(&acc);
+        c0 += 16;
+    }
+    if c0 < width {
+        for r in dy.chunks_exact(width) {
+            add_into(&mut gb[c0..], &r[c0..]);
         }
     }
 }

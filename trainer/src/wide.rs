@@ -164,6 +164,41 @@ with_avx512! {
     }
 }
 
+with_avx512! {
+    /// [`crate::nn::concat_mean_forward`] for f32.
+    fn concat_mean_forward(h: &[f32], samples: usize, nodes: usize, d: usize, nb: &crate::nn::Neighbours, out: &mut [f32]) {
+        crate::nn::concat_mean_forward_body(h, samples, nodes, d, nb, out)
+    }
+}
+
+with_avx512! {
+    /// [`crate::nn::concat_mean_backward`] for f32.
+    fn concat_mean_backward(dout: &[f32], samples: usize, nodes: usize, d: usize, nb: &crate::nn::Neighbours, dh: &mut [f32]) {
+        crate::nn::concat_mean_backward_body(dout, samples, nodes, d, nb, dh)
+    }
+}
+
+with_avx512! {
+    /// [`crate::nn::joint_rows_forward`] for f32.
+    fn joint_rows_forward(h: &[f32], nodes: usize, d: usize, e: &crate::nn::JointRows<'_>, p: &[f32], out: &mut [f32]) {
+        crate::nn::joint_rows_forward_body(h, nodes, d, e, p, out)
+    }
+}
+
+with_avx512! {
+    /// [`crate::nn::joint_rows_backward`] for f32.
+    fn joint_rows_backward(dout: &[f32], nodes: usize, d: usize, e: &crate::nn::JointRows<'_>, dh: &mut [f32], g: &mut [f32]) {
+        crate::nn::joint_rows_backward_body(dout, nodes, d, e, dh, g)
+    }
+}
+
+with_avx512! {
+    /// [`crate::nn::Real::add_row_sums`] for f32.
+    fn add_row_sums(dy: &[f32], width: usize, gb: &mut [f32]) {
+        crate::nn::add_row_sums_body(dy, width, gb)
+    }
+}
+
 /// [`crate::nn::row_dots_body`] for f32: with AVX-512F, sixteen rows at a time — a
 /// 16 × 16 block of each operand is transposed in registers, so that lane `r` of the
 /// `k`-th vector holds row `r`'s `k`-th element, and every lane then adds its products in
@@ -515,5 +550,134 @@ mod tests {
         assert!(p.iter().zip(&p2).all(|(x, y)| x.to_bits() == y.to_bits()));
         assert!(m.iter().zip(&m2).all(|(x, y)| x.to_bits() == y.to_bits()));
         assert!(v.iter().zip(&v2).all(|(x, y)| x.to_bits() == y.to_bits()));
+    }
+
+    /// The GNN's gather and scatter loops against the plain element loops they replaced,
+    /// bit for bit: neighbour counts of 0, 1, 2 (power of two: a multiply) and 3 (a
+    /// division), widths with and without a ragged tail.
+    #[test]
+    fn graph_loops_match_the_plain_loops() {
+        use crate::nn::{JointRows, Neighbours};
+        let bits = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| a.to_bits() == b.to_bits());
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(9);
+        let nodes = 6;
+        let nb = Neighbours::new(nodes, &[(0, 1), (1, 2), (2, 3), (0, 4), (0, 2)]); // node 5 alone
+        let samples = 3;
+        for d in [10usize, 16, 32, 37] {
+            let h: Vec<f32> = (0..samples * nodes * d)
+                .map(|_| rng.random_range(-2.0f32..2.0))
+                .collect();
+            let mut got = vec![0.0; samples * nodes * 2 * d];
+            concat_mean_forward(&h, samples, nodes, d, &nb, &mut got);
+            let mut want = vec![0.0; got.len()];
+            for s in 0..samples {
+                for i in 0..nodes {
+                    let row = (s * nodes + i) * 2 * d;
+                    for k in 0..d {
+                        want[row + k] = h[(s * nodes + i) * d + k];
+                        let mut a = 0.0f32;
+                        for &j in &nb.of[i] {
+                            a += h[(s * nodes + j) * d + k];
+                        }
+                        let c = nb.of[i].len();
+                        want[row + d + k] = match c {
+                            0 => a,
+                            1 | 2 | 4 => a * (1.0 / c as f32),
+                            _ => a / c as f32,
+                        };
+                    }
+                }
+            }
+            assert!(bits(&got, &want), "concat_mean_forward, d = {d}");
+            let dout: Vec<f32> = (0..got.len())
+                .map(|_| rng.random_range(-1.0f32..1.0))
+                .collect();
+            let start: Vec<f32> = (0..h.len())
+                .map(|_| rng.random_range(-1.0f32..1.0))
+                .collect();
+            let mut got = start.clone();
+            concat_mean_backward(&dout, samples, nodes, d, &nb, &mut got);
+            let mut want = start;
+            for s in 0..samples {
+                for i in 0..nodes {
+                    let row = (s * nodes + i) * 2 * d;
+                    for k in 0..d {
+                        want[(s * nodes + i) * d + k] += dout[row + k];
+                    }
+                    let c = nb.of[i].len();
+                    if c > 0 {
+                        let inv = 1.0 / c as f32;
+                        for &j in &nb.of[i] {
+                            for k in 0..d {
+                                want[(s * nodes + j) * d + k] += dout[row + d + k] * inv;
+                            }
+                        }
+                    }
+                }
+            }
+            assert!(bits(&got, &want), "concat_mean_backward, d = {d}");
+            // The head's rows: 3 joints (nodes 1..=3 of 4), embeddings of 5 and 7 floats.
+            let (joints, n4) = (3, 4);
+            let p: Vec<f32> = (0..100).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let e = JointRows {
+                joints,
+                robot: &[2, 0, 1],
+                ground: &[1, 1, 0],
+                robot_emb: (4, 5),
+                env_emb: (40, 7),
+            };
+            let w = e.width(d);
+            let h4 = &h[..samples * n4 * d];
+            let mut got = vec![0.0; samples * joints * w];
+            joint_rows_forward(h4, n4, d, &e, &p, &mut got);
+            let mut want = Vec::new();
+            for b in 0..samples {
+                for k in 0..joints {
+                    want.extend_from_slice(&h4[(b * n4 + k + 1) * d..(b * n4 + k + 2) * d]);
+                    want.extend_from_slice(&h4[b * n4 * d..(b * n4 + 1) * d]);
+                    want.extend_from_slice(&p[4 + e.robot[b] * 5..4 + e.robot[b] * 5 + 5]);
+                    want.extend_from_slice(&p[40 + e.ground[b] * 7..40 + e.ground[b] * 7 + 7]);
+                }
+            }
+            assert!(bits(&got, &want), "joint_rows_forward, d = {d}");
+            let dout: Vec<f32> = (0..got.len())
+                .map(|_| rng.random_range(-1.0f32..1.0))
+                .collect();
+            let (mut dh, mut g) = (vec![0.0f32; h4.len()], p.clone());
+            joint_rows_backward(&dout, n4, d, &e, &mut dh, &mut g);
+            let (mut dh2, mut g2) = (vec![0.0f32; h4.len()], p.clone());
+            for b in 0..samples {
+                for k in 0..joints {
+                    let r = &dout[(b * joints + k) * w..(b * joints + k + 1) * w];
+                    for i in 0..d {
+                        dh2[(b * n4 + k + 1) * d + i] += r[i];
+                    }
+                    for i in 0..d {
+                        dh2[b * n4 * d + i] += r[d + i];
+                    }
+                    for i in 0..5 {
+                        g2[4 + e.robot[b] * 5 + i] += r[2 * d + i];
+                    }
+                    for i in 0..7 {
+                        g2[40 + e.ground[b] * 7 + i] += r[2 * d + 5 + i];
+                    }
+                }
+            }
+            assert!(
+                bits(&dh, &dh2) && bits(&g, &g2),
+                "joint_rows_backward, d = {d}"
+            );
+            // Bias sums over 11 rows.
+            let dy = &dout[..11 * d];
+            let mut got = p[..d].to_vec();
+            add_row_sums(dy, d, &mut got);
+            let mut want = p[..d].to_vec();
+            for r in dy.chunks_exact(d) {
+                for (a, &v) in want.iter_mut().zip(r) {
+                    *a += v;
+                }
+            }
+            assert!(bits(&got, &want), "add_row_sums, d = {d}");
+        }
     }
 }
