@@ -577,6 +577,7 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
     let model_shape = sgemm_shape(128, 128, 64, cores);
     let mut out = serde_json::Map::new();
     let mut measured = Vec::new();
+    let mut peaks_all = Vec::new();
     // Each model's own largest product in its update, on a minibatch chunk of 32 samples
     // (`Ppo::minibatch`): the MLP's 64 × 64 hidden layer; a GNN round's update on 32 × 4
     // node rows, `[h ; mean] (2H) → H`.
@@ -596,9 +597,20 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
         };
         let trainer_shape = trainer_gemm_shape(shape.0, shape.1, shape.2, cores);
         let (mut ones, mut alls) = (Vec::new(), Vec::new());
+        // Each all-threads run is bracketed by peak measurements: its ratio to the higher
+        // of the two says how the update compares with the machine's speed of that moment
+        // (this VM's two-thread speed drifts by up to 2× within minutes).
+        let mut adjacent = Vec::new();
+        let mut before = sgemm_peak(512, cores);
         for _ in 0..a.repeats.max(1) {
             ones.push(train_config(method, compact, a.iterations, 1)?);
-            alls.push(train_config(method, compact, a.iterations, cores)?);
+            let run = train_config(method, compact, a.iterations, cores)?;
+            let after = sgemm_peak(512, cores);
+            let peak = before.max(after);
+            peaks_all.extend([before, after]);
+            adjacent.push(run["update_gflops"].as_f64().unwrap_or(0.0) / peak);
+            alls.push(run);
+            before = after;
         }
         let runs_all: Vec<f64> = alls
             .iter()
@@ -635,6 +647,14 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
                 "update_fraction_of_sgemm_at_own_shape".into(),
                 json!(all["update_gflops"].as_f64().unwrap_or(0.0) / own_shape),
             );
+            o.insert(
+                "update_fraction_of_adjacent_sgemm_peak".into(),
+                json!(median(adjacent.clone())),
+            );
+            o.insert(
+                "runs_update_fraction_of_adjacent_sgemm_peak".into(),
+                json!(adjacent),
+            );
             o.insert("runs_env_steps_per_s".into(), json!(runs_all));
             o.insert("runs_env_steps_per_s_1thread".into(), json!(runs_one));
         }
@@ -652,7 +672,10 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
     }
     let peak_1 = peak_1_before.max(sgemm_peak(512, 1));
     let peak_all_after = sgemm_peak(512, cores);
-    let peak_all = peak_all_before.max(peak_all_after);
+    // The run's peak: the highest of every measurement in it (the strictest comparator).
+    let peak_all = peaks_all
+        .iter()
+        .fold(peak_all_before.max(peak_all_after), |m, &p| m.max(p));
     for (key, mut v, one, own_shape, shape) in measured {
         let gflops = v["update_gflops"].as_f64().unwrap_or(0.0);
         if let Some(o) = v.as_object_mut() {
@@ -663,11 +686,14 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
         }
         if !a.json {
             eprintln!(
-                "{key:<12} {:>8.0} env-steps/s on {cores} threads ({:.0} on 1), update {:.1} GFLOP/s ({:.0} % of sgemm peak, {:.0} % of sgemm at its own {}×{}×{}; there the trainer's gemm {:.1} GFLOP/s, {:.2}× sgemm's)",
+                "{key:<12} {:>8.0} env-steps/s on {cores} threads ({:.0} on 1), update {:.1} GFLOP/s ({:.0} % of the run's sgemm peak, {:.0} % of the peak around each run; {:.0} % of sgemm at its own {}×{}×{}; there the trainer's gemm {:.1} GFLOP/s, {:.2}× sgemm's)",
                 v["env_steps_per_s"].as_f64().unwrap_or(0.0),
                 one["env_steps_per_s"].as_f64().unwrap_or(0.0),
                 gflops,
                 100.0 * gflops / peak_all,
+                100.0 * v["update_fraction_of_adjacent_sgemm_peak"]
+                    .as_f64()
+                    .unwrap_or(0.0),
                 100.0 * gflops / own_shape,
                 shape.0,
                 shape.1,
@@ -692,7 +718,7 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
             serde_json::to_string_pretty(&serde_json::Value::Object(out))?
         );
     } else {
-        println!("sgemm peak (512³, matrixmultiply, same run, the higher of before and after): {peak_all:.1} GFLOP/s on {cores} threads ({peak_all_before:.1} before, {peak_all_after:.1} after), {peak_1:.1} on 1; at the update's shape (128×128×64): {model_shape:.1}");
+        println!("sgemm peak (512³, matrixmultiply, same run, the highest of its measurements): {peak_all:.1} GFLOP/s on {cores} threads ({peak_all_before:.1} before, {peak_all_after:.1} after), {peak_1:.1} on 1; at the update's shape (128×128×64): {model_shape:.1}");
     }
     Ok(())
 }
