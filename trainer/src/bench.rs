@@ -510,7 +510,7 @@ fn train_config(
     compact: bool,
     iterations: u64,
     threads: usize,
-) -> Result<serde_json::Value> {
+) -> Result<(serde_json::Value, Option<crate::ppo::PhaseTimes>)> {
     use crate::train::{setup, Method, TrainConfig};
     let mut cfg = TrainConfig {
         method,
@@ -536,9 +536,11 @@ fn train_config(
         .num_threads(threads)
         .build()
         .context("thread pool")?;
-    tp.install(|| -> Result<serde_json::Value> {
+    tp.install(|| {
         let mut ppo = crate::train::fresh_learner(&s, &cfg);
         ppo.iterate(); // warm-up
+                       // The two-thread update's phases, timed over the measured iterations.
+        ppo.phase_times = (threads > 1).then(crate::ppo::PhaseTimes::default);
         let (mut roll, mut upd) = (0.0, 0.0);
         let t = Instant::now();
         for _ in 0..iterations {
@@ -551,7 +553,7 @@ fn train_config(
         // Update work: forward + backward ≈ 3 × the forward MACs, 2 FLOP each, per sample
         // per epoch.
         let flops = 6.0 * macs as f64 * samples * cfg.ppo.update_epochs as f64;
-        Ok(json!({
+        let run = json!({
             "env_steps_per_s": samples / wall,
             "rollout_env_steps_per_s": samples / roll,
             "update_s_per_iteration": upd / iterations as f64,
@@ -559,8 +561,26 @@ fn train_config(
             "macs_per_sample": macs,
             "samples_per_iteration": per_iter,
             "threads": threads,
-        }))
+        });
+        Ok((run, ppo.phase_times))
     })
+}
+
+/// Per phase of the two-thread update ([`crate::ppo::PHASES`]), each side's mean µs per
+/// minibatch over `runs`.
+fn phases_json(runs: &[crate::ppo::PhaseTimes]) -> serde_json::Value {
+    let count: usize = runs.iter().map(|t| t.minibatches).sum();
+    let mut out = serde_json::Map::new();
+    for (k, name) in crate::ppo::PHASES.iter().enumerate() {
+        let per_side: Vec<f64> = (0..2)
+            .map(|side| {
+                let total: f64 = runs.iter().map(|t| t.seconds[side][k]).sum();
+                1e6 * total / count.max(1) as f64
+            })
+            .collect();
+        out.insert((*name).into(), json!(per_side));
+    }
+    serde_json::Value::Object(out)
 }
 
 fn bench_train(a: TrainBenchArgs) -> Result<()> {
@@ -600,11 +620,12 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
         // Each all-threads run is bracketed by peak measurements: its ratio to the higher
         // of the two says how the update compares with the machine's speed of that moment
         // (this VM's two-thread speed drifts by up to 2× within minutes).
-        let mut adjacent = Vec::new();
+        let (mut adjacent, mut phases) = (Vec::new(), Vec::new());
         let mut before = sgemm_peak(512, cores);
         for _ in 0..a.repeats.max(1) {
-            ones.push(train_config(method, compact, a.iterations, 1)?);
-            let run = train_config(method, compact, a.iterations, cores)?;
+            ones.push(train_config(method, compact, a.iterations, 1)?.0);
+            let (run, times) = train_config(method, compact, a.iterations, cores)?;
+            phases.extend(times);
             let after = sgemm_peak(512, cores);
             let peak = before.max(after);
             peaks_all.extend([before, after]);
@@ -656,6 +677,12 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
                 json!(adjacent),
             );
             o.insert("runs_env_steps_per_s".into(), json!(runs_all));
+            if !phases.is_empty() {
+                o.insert(
+                    "update_phases_us_per_minibatch".into(),
+                    phases_json(&phases),
+                );
+            }
             o.insert("runs_env_steps_per_s_1thread".into(), json!(runs_one));
         }
         if let Some(o) = v.as_object_mut() {
@@ -701,6 +728,20 @@ fn bench_train(a: TrainBenchArgs) -> Result<()> {
                 v["trainer_gemm_gflops_at_own_shape"].as_f64().unwrap_or(0.0),
                 v["trainer_gemm_vs_sgemm_at_own_shape"].as_f64().unwrap_or(0.0),
             );
+            if let Some(ph) = v["update_phases_us_per_minibatch"].as_object() {
+                let parts: Vec<String> = ph
+                    .iter()
+                    .map(|(name, sides)| {
+                        let at = |i: usize| sides[i].as_f64().unwrap_or(0.0);
+                        format!("{name} {:.1}/{:.1}", at(0), at(1))
+                    })
+                    .collect();
+                eprintln!(
+                    "{:<12} µs per minibatch, side 0/1: {}",
+                    "",
+                    parts.join(", ")
+                );
+            }
         }
         out.insert(key.into(), v);
     }

@@ -233,6 +233,55 @@ pub struct Ppo {
     /// The update's buffers, kept from one iteration to the next (fresh ones page-faulted
     /// through the helper thread's first minibatches of every iteration).
     scratch: UpdateScratch,
+    /// When `Some`, the two-thread update adds where its time goes to it (`bench train`).
+    pub phase_times: Option<PhaseTimes>,
+}
+
+/// Where a two-thread update's time goes, per side, summed over its minibatches.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PhaseTimes {
+    /// Minibatches timed.
+    pub minibatches: usize,
+    /// Per side, seconds in each of [`PHASES`].
+    pub seconds: [[f64; PHASES.len()]; 2],
+}
+
+/// The phases of a minibatch on each side of the two-thread update ([`Ppo::minibatches`]):
+/// its chunk's gradient, the wait for the partner's, the sum of its half of the gradient
+/// (and the norm's estimate), the wait for the partner's estimate, the Adam step on its
+/// half (and the mailbox), the wait for the partner's half, the copy of that half.
+pub const PHASES: [&str; 7] = [
+    "gradient",
+    "wait_gradient",
+    "sum",
+    "wait_sum",
+    "adam",
+    "wait_adam",
+    "copy",
+];
+
+/// [`PhaseTimes`]' stopwatch on one side (no clock read when off).
+struct Laps {
+    last: Option<std::time::Instant>,
+    seconds: [f64; PHASES.len()],
+}
+
+impl Laps {
+    fn new(on: bool) -> Self {
+        Laps {
+            last: on.then(std::time::Instant::now),
+            seconds: [0.0; PHASES.len()],
+        }
+    }
+
+    /// Adds the time since the last lap to phase `k`.
+    fn lap(&mut self, k: usize) {
+        if let Some(t) = self.last.as_mut() {
+            let now = std::time::Instant::now();
+            self.seconds[k] += (now - *t).as_secs_f64();
+            *t = now;
+        }
+    }
 }
 
 /// See [`Ppo::minibatches`]: per side, a buffer pool and the summed-gradient and mailbox
@@ -297,6 +346,7 @@ impl Ppo {
             },
             total_iterations: total_steps.div_ceil(per_iter).max(1),
             scratch: UpdateScratch::default(),
+            phase_times: None,
             frozen: None,
             freeze_obs_norm: false,
             model,
@@ -657,10 +707,12 @@ impl Ppo {
         mirror.v.clone_from(&self.learner.v);
         mirror.t = self.learner.t;
         let [mut pool0, mut pool1] = std::mem::take(&mut scratch.pools);
+        let timed = self.phase_times.is_some();
         let run = |side: usize,
                    l: &mut Learner,
                    mut stats: Option<&mut Vec<[f64; 5]>>,
                    pool: &mut Pool<f32>| {
+            let mut laps = Laps::new(timed);
             // Releases the partner if this side stops early, a panic included.
             let guards = [
                 ready[0][side].stop_guard(),
@@ -679,15 +731,17 @@ impl Ppo {
                     .nth(side)
                     .map(|ids| chunk_gradient(model, &l.params, config, idx, ids, s, pool));
                 drop(slot);
+                laps.lap(0);
                 ready[0][side].set(i + 1);
                 if !ready[0][1 - side].wait_past(i) {
-                    return; // the partner stopped; its panic surfaces at the scope's end
+                    return laps.seconds; // the partner stopped; its panic surfaces below
                 }
+                laps.lap(1);
                 {
                     let first = slots[0][i % 2].read().unwrap_or_else(|e| e.into_inner());
                     let second = slots[1][i % 2].read().unwrap_or_else(|e| e.into_inner());
                     let Some(first) = first.as_ref() else {
-                        return; // the partner failed before its chunk
+                        return laps.seconds; // the partner failed before its chunk
                     };
                     if let Some(stats) = stats.as_deref_mut() {
                         stats.push(chunk_stats(&first.1, second.as_ref().map(|p| &p.1)));
@@ -703,10 +757,12 @@ impl Ppo {
                     );
                     estimates[side].store(estimate.to_bits(), Ordering::Relaxed);
                 }
+                laps.lap(2);
                 ready[1][side].set(i + 1);
                 if !ready[1][1 - side].wait_past(i) {
-                    return;
+                    return laps.seconds;
                 }
+                laps.lap(3);
                 // Both sides add the two estimates in the same order: the same factor.
                 let estimate = f64::from_bits(estimates[0].load(Ordering::Relaxed))
                     + f64::from_bits(estimates[1].load(Ordering::Relaxed));
@@ -726,23 +782,40 @@ impl Ppo {
                     out.clear();
                     out.extend_from_slice(&l.params[mine.clone()]);
                 }
+                laps.lap(4);
                 ready[2][side].set(i + 1);
                 if !ready[2][1 - side].wait_past(i) {
-                    return;
+                    return laps.seconds;
                 }
+                laps.lap(5);
                 let other = mailbox[1 - side].read().unwrap_or_else(|e| e.into_inner());
                 l.params[theirs.clone()].copy_from_slice(&other);
+                drop(other);
+                laps.lap(6);
             }
             // Done: the partner may still be waiting for this side's last counters, which
             // must stay as they are (a "stopped" here would cut the partner's last step).
             for g in guards {
                 g.finished();
             }
+            laps.seconds
         };
-        std::thread::scope(|scope| {
-            scope.spawn(|| run(1, &mut mirror, None, &mut pool1));
-            run(0, &mut self.learner, Some(&mut stats), &mut pool0);
+        let seconds = std::thread::scope(|scope| {
+            let helper = scope.spawn(|| run(1, &mut mirror, None, &mut pool1));
+            let main = run(0, &mut self.learner, Some(&mut stats), &mut pool0);
+            let helper = helper
+                .join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+            [main, helper]
         });
+        if let Some(t) = self.phase_times.as_mut() {
+            t.minibatches += minibatches.len();
+            for (acc, side) in t.seconds.iter_mut().zip(seconds) {
+                for (a, v) in acc.iter_mut().zip(side) {
+                    *a += v;
+                }
+            }
+        }
         assert_eq!(
             stats.len(),
             minibatches.len(),
@@ -1157,6 +1230,16 @@ mod tests {
         cfg: &crate::train::TrainConfig,
         iterations: usize,
     ) -> (Learner, Metrics) {
+        let (learner, metrics, _) = iterate_timed(threads, cfg, iterations);
+        (learner, metrics)
+    }
+
+    /// [`iterate_on`] with the update's phases timed (two or more threads).
+    fn iterate_timed(
+        threads: usize,
+        cfg: &crate::train::TrainConfig,
+        iterations: usize,
+    ) -> (Learner, Metrics, Option<PhaseTimes>) {
         let s = crate::train::setup(cfg).unwrap();
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
@@ -1164,11 +1247,13 @@ mod tests {
             .unwrap();
         pool.install(|| {
             let mut ppo = crate::train::fresh_learner(&s, cfg);
+            ppo.phase_times = (threads > 1).then(PhaseTimes::default);
             let mut last = None;
             for _ in 0..iterations {
                 last = Some(ppo.iterate());
             }
-            (ppo.learner, last.expect("at least one iteration"))
+            let times = ppo.phase_times;
+            (ppo.learner, last.expect("at least one iteration"), times)
         })
     }
 
@@ -1215,11 +1300,19 @@ mod tests {
         cfg.net.rounds = 2;
         cfg.net.head = vec![16];
         cfg.steps = 2040 * 2;
+        // The two-thread run times its phases: the stopwatch must not change a bit.
         let run = |threads| {
-            let (learner, m) = iterate_on(threads, &cfg, 1);
-            (learner, m.policy_loss, m.value_loss, m.approx_kl)
+            let (learner, m, times) = iterate_timed(threads, &cfg, 1);
+            ((learner, m.policy_loss, m.value_loss, m.approx_kl), times)
         };
-        let (one, two) = (run(1), run(2));
+        let ((one, none), (two, times)) = (run(1), run(2));
+        assert!(none.is_none(), "one thread has no lockstep to time");
+        let times = times.expect("the two-thread update's phases");
+        // 2040 samples in minibatches of 2040 / 32 = 63: 32 of them and one of 24, 10 epochs.
+        assert_eq!(times.minibatches, 10 * 33, "every minibatch timed");
+        for side in times.seconds {
+            assert!(side.iter().all(|&s| s >= 0.0) && side[0] > 0.0, "{side:?}");
+        }
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&one.0.params), bits(&two.0.params), "parameters");
         assert_eq!(bits(&one.0.m), bits(&two.0.m), "Adam first moments");
