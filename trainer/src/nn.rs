@@ -99,57 +99,10 @@ pub trait Real:
         l2norm_forward_body(x, width, y, norms)
     }
 
-    /// [`concat_mean_forward`] (f32: compiled for AVX-512F where present).
-    fn concat_mean_forward_rows(
-        h: &[Self],
-        samples: usize,
-        nodes: usize,
-        d: usize,
-        nb: &Neighbours,
-        out: &mut [Self],
-    ) {
-        concat_mean_forward_body(h, samples, nodes, d, nb, out)
-    }
-
-    /// [`concat_mean_backward`] (f32: compiled for AVX-512F where present).
-    fn concat_mean_backward_rows(
-        dout: &[Self],
-        samples: usize,
-        nodes: usize,
-        d: usize,
-        nb: &Neighbours,
-        dh: &mut [Self],
-    ) {
-        concat_mean_backward_body(dout, samples, nodes, d, nb, dh)
-    }
-
-    /// [`joint_rows_forward`] (f32: compiled for AVX-512F where present).
-    fn joint_rows_forward_rows(
-        h: &[Self],
-        nodes: usize,
-        d: usize,
-        e: &JointRows<'_>,
-        p: &[Self],
-        out: &mut [Self],
-    ) {
-        joint_rows_forward_body(h, nodes, d, e, p, out)
-    }
-
-    /// [`joint_rows_backward`] (f32: compiled for AVX-512F where present).
-    fn joint_rows_backward_rows(
-        dout: &[Self],
-        nodes: usize,
-        d: usize,
-        e: &JointRows<'_>,
-        dh: &mut [Self],
-        g: &mut [Self],
-    ) {
-        joint_rows_backward_body(dout, nodes, d, e, dh, g)
-    }
-
-    /// `gb[j] += Σ_r dy[r][j]`, rows in order (f32: compiled for AVX-512F where present).
-    fn add_row_sums(dy: &[Self], width: usize, gb: &mut [Self]) {
-        add_row_sums_body(dy, width, gb)
+    /// One of the layers' row gathers, scatters and sums ([`RowOp`]; f32: compiled for
+    /// AVX-512F where present).
+    fn row_op(op: RowOp<'_, Self>) {
+        row_op_body(op)
     }
 
     /// [`l2norm_backward`] (f32: compiled for AVX-512F where present).
@@ -340,48 +293,8 @@ real_impl!(f32, matrixmultiply::sgemm, crate::gemm::sgemm, fast_tanh, {
     fn l2norm_backward_rows(y: &[f32], norms: &[f32], width: usize, dy: &[f32], dx: &mut [f32]) {
         crate::wide::l2norm_backward(y, norms, width, dy, dx)
     }
-    fn concat_mean_forward_rows(
-        h: &[f32],
-        samples: usize,
-        nodes: usize,
-        d: usize,
-        nb: &Neighbours,
-        out: &mut [f32],
-    ) {
-        crate::wide::concat_mean_forward(h, samples, nodes, d, nb, out)
-    }
-    fn concat_mean_backward_rows(
-        dout: &[f32],
-        samples: usize,
-        nodes: usize,
-        d: usize,
-        nb: &Neighbours,
-        dh: &mut [f32],
-    ) {
-        crate::wide::concat_mean_backward(dout, samples, nodes, d, nb, dh)
-    }
-    fn joint_rows_forward_rows(
-        h: &[f32],
-        nodes: usize,
-        d: usize,
-        e: &JointRows<'_>,
-        p: &[f32],
-        out: &mut [f32],
-    ) {
-        crate::wide::joint_rows_forward(h, nodes, d, e, p, out)
-    }
-    fn joint_rows_backward_rows(
-        dout: &[f32],
-        nodes: usize,
-        d: usize,
-        e: &JointRows<'_>,
-        dh: &mut [f32],
-        g: &mut [f32],
-    ) {
-        crate::wide::joint_rows_backward(dout, nodes, d, e, dh, g)
-    }
-    fn add_row_sums(dy: &[f32], width: usize, gb: &mut [f32]) {
-        crate::wide::add_row_sums(dy, width, gb)
+    fn row_op(op: RowOp<'_, f32>) {
+        crate::wide::row_op(op)
     }
 });
 real_impl!(f64, matrixmultiply::dgemm, no_fast_path, exact_tanh, {});
@@ -510,7 +423,7 @@ impl Dense {
             let gw = &mut g[self.w..self.w + i * o];
             R::gemm(o, rows, i, R::ONE, dy, 1, o, x, i, 1, R::ONE, gw, i, 1);
         }
-        R::add_row_sums(&dy[..rows * o], o, &mut g[self.b..self.b + o]);
+        add_row_sums(&dy[..rows * o], o, &mut g[self.b..self.b + o]);
         if let Some(dx) = dx {
             R::gemm(
                 rows,
@@ -694,12 +607,19 @@ pub fn concat_mean_forward<R: Real>(
     nb: &Neighbours,
     out: &mut [R],
 ) {
-    R::concat_mean_forward_rows(h, samples, nodes, d, nb, out)
+    R::row_op(RowOp::ConcatMeanForward {
+        h,
+        samples,
+        nodes,
+        d,
+        nb,
+        out,
+    })
 }
 
 /// [`concat_mean_forward`]'s one definition, compiled per vector width.
 #[inline(always)]
-pub(crate) fn concat_mean_forward_body<R: Real>(
+fn concat_mean_forward_body<R: Real>(
     h: &[R],
     samples: usize,
     nodes: usize,
@@ -793,12 +713,19 @@ pub fn concat_mean_backward<R: Real>(
     nb: &Neighbours,
     dh: &mut [R],
 ) {
-    R::concat_mean_backward_rows(dout, samples, nodes, d, nb, dh)
+    R::row_op(RowOp::ConcatMeanBackward {
+        dout,
+        samples,
+        nodes,
+        d,
+        nb,
+        dh,
+    })
 }
 
 /// [`concat_mean_backward`]'s one definition, compiled per vector width.
 #[inline(always)]
-pub(crate) fn concat_mean_backward_body<R: Real>(
+fn concat_mean_backward_body<R: Real>(
     dout: &[R],
     samples: usize,
     nodes: usize,
@@ -860,12 +787,19 @@ pub fn joint_rows_forward<R: Real>(
     p: &[R],
     out: &mut [R],
 ) {
-    R::joint_rows_forward_rows(h, nodes, d, e, p, out)
+    R::row_op(RowOp::JointRowsForward {
+        h,
+        nodes,
+        d,
+        e,
+        p,
+        out,
+    })
 }
 
 /// [`joint_rows_forward`]'s one definition, compiled per vector width.
 #[inline(always)]
-pub(crate) fn joint_rows_forward_body<R: Real>(
+fn joint_rows_forward_body<R: Real>(
     h: &[R],
     nodes: usize,
     d: usize,
@@ -905,12 +839,19 @@ pub fn joint_rows_backward<R: Real>(
     dh: &mut [R],
     g: &mut [R],
 ) {
-    R::joint_rows_backward_rows(dout, nodes, d, e, dh, g)
+    R::row_op(RowOp::JointRowsBackward {
+        dout,
+        nodes,
+        d,
+        e,
+        dh,
+        g,
+    })
 }
 
 /// [`joint_rows_backward`]'s one definition, compiled per vector width.
 #[inline(always)]
-pub(crate) fn joint_rows_backward_body<R: Real>(
+fn joint_rows_backward_body<R: Real>(
     dout: &[R],
     nodes: usize,
     d: usize,
@@ -955,9 +896,103 @@ fn copy16<R: Real>(out: &mut [R], x: &[R]) {
     }
 }
 
-/// [`Real::add_row_sums`]'s one definition, compiled per vector width.
+/// `gb[j] += Σ_r dy[r][j]` over the rows of `dy` (`width` apart), in row order: a dense
+/// layer's bias gradient.
+pub fn add_row_sums<R: Real>(dy: &[R], width: usize, gb: &mut [R]) {
+    R::row_op(RowOp::AddRowSums { dy, width, gb })
+}
+
+/// The layers' row gathers, scatters and sums, as one operation per call of
+/// [`Real::row_op`] (so that one hook, compiled for AVX-512F once, serves them all); each
+/// variant holds its function's arguments.
+pub enum RowOp<'a, R> {
+    /// [`concat_mean_forward`].
+    ConcatMeanForward {
+        h: &'a [R],
+        samples: usize,
+        nodes: usize,
+        d: usize,
+        nb: &'a Neighbours,
+        out: &'a mut [R],
+    },
+    /// [`concat_mean_backward`].
+    ConcatMeanBackward {
+        dout: &'a [R],
+        samples: usize,
+        nodes: usize,
+        d: usize,
+        nb: &'a Neighbours,
+        dh: &'a mut [R],
+    },
+    /// [`joint_rows_forward`].
+    JointRowsForward {
+        h: &'a [R],
+        nodes: usize,
+        d: usize,
+        e: &'a JointRows<'a>,
+        p: &'a [R],
+        out: &'a mut [R],
+    },
+    /// [`joint_rows_backward`].
+    JointRowsBackward {
+        dout: &'a [R],
+        nodes: usize,
+        d: usize,
+        e: &'a JointRows<'a>,
+        dh: &'a mut [R],
+        g: &'a mut [R],
+    },
+    /// [`add_row_sums`].
+    AddRowSums {
+        dy: &'a [R],
+        width: usize,
+        gb: &'a mut [R],
+    },
+}
+
+/// [`Real::row_op`]'s one definition, compiled per vector width.
 #[inline(always)]
-pub(crate) fn add_row_sums_body<R: Real>(dy: &[R], width: usize, gb: &mut [R]) {
+pub(crate) fn row_op_body<R: Real>(op: RowOp<'_, R>) {
+    match op {
+        RowOp::ConcatMeanForward {
+            h,
+            samples,
+            nodes,
+            d,
+            nb,
+            out,
+        } => concat_mean_forward_body(h, samples, nodes, d, nb, out),
+        RowOp::ConcatMeanBackward {
+            dout,
+            samples,
+            nodes,
+            d,
+            nb,
+            dh,
+        } => concat_mean_backward_body(dout, samples, nodes, d, nb, dh),
+        RowOp::JointRowsForward {
+            h,
+            nodes,
+            d,
+            e,
+            p,
+            out,
+        } => joint_rows_forward_body(h, nodes, d, e, p, out),
+        RowOp::JointRowsBackward {
+            dout,
+            nodes,
+            d,
+            e,
+            dh,
+            g,
+        } => joint_rows_backward_body(dout, nodes, d, e, dh, g),
+        RowOp::AddRowSums { dy, width, gb } => add_row_sums_body(dy, width, gb),
+    }
+}
+
+/// [`add_row_sums`]' definition.
+#[inline(always)]
+fn add_row_sums_body<R: Real>(dy: &[R], width: usize, gb: &mut [R]) {
     // Sixteen columns at a time, their sums held in registers across the rows (summed
     // through memory, each row's add waited on the previous row's store).
     let mut c0 = 0;

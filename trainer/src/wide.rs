@@ -165,37 +165,9 @@ with_avx512! {
 }
 
 with_avx512! {
-    /// [`crate::nn::concat_mean_forward`] for f32.
-    fn concat_mean_forward(h: &[f32], samples: usize, nodes: usize, d: usize, nb: &crate::nn::Neighbours, out: &mut [f32]) {
-        crate::nn::concat_mean_forward_body(h, samples, nodes, d, nb, out)
-    }
-}
-
-with_avx512! {
-    /// [`crate::nn::concat_mean_backward`] for f32.
-    fn concat_mean_backward(dout: &[f32], samples: usize, nodes: usize, d: usize, nb: &crate::nn::Neighbours, dh: &mut [f32]) {
-        crate::nn::concat_mean_backward_body(dout, samples, nodes, d, nb, dh)
-    }
-}
-
-with_avx512! {
-    /// [`crate::nn::joint_rows_forward`] for f32.
-    fn joint_rows_forward(h: &[f32], nodes: usize, d: usize, e: &crate::nn::JointRows<'_>, p: &[f32], out: &mut [f32]) {
-        crate::nn::joint_rows_forward_body(h, nodes, d, e, p, out)
-    }
-}
-
-with_avx512! {
-    /// [`crate::nn::joint_rows_backward`] for f32.
-    fn joint_rows_backward(dout: &[f32], nodes: usize, d: usize, e: &crate::nn::JointRows<'_>, dh: &mut [f32], g: &mut [f32]) {
-        crate::nn::joint_rows_backward_body(dout, nodes, d, e, dh, g)
-    }
-}
-
-with_avx512! {
-    /// [`crate::nn::Real::add_row_sums`] for f32.
-    fn add_row_sums(dy: &[f32], width: usize, gb: &mut [f32]) {
-        crate::nn::add_row_sums_body(dy, width, gb)
+    /// [`crate::nn::Real::row_op`] for f32.
+    fn row_op(op: crate::nn::RowOp<'_, f32>) {
+        crate::nn::row_op_body(op)
     }
 }
 
@@ -557,7 +529,10 @@ mod tests {
     /// division), widths with and without a ragged tail.
     #[test]
     fn graph_loops_match_the_plain_loops() {
-        use crate::nn::{JointRows, Neighbours};
+        use crate::nn::{
+            add_row_sums, concat_mean_backward, concat_mean_forward, joint_rows_backward,
+            joint_rows_forward, JointRows, Neighbours,
+        };
         let bits = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| a.to_bits() == b.to_bits());
         let mut rng = rand::rngs::SmallRng::seed_from_u64(9);
         let nodes = 6;
