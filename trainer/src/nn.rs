@@ -495,6 +495,19 @@ pub(crate) fn l2norm_forward_body<R: Real>(x: &[R], width: usize, y: &mut [R], n
     }
 }
 
+/// A 16-element chunk as an array: its length known, the loop over it is one vector
+/// operation (indexing the slice kept a bounds check per element, and the loop scalar).
+#[inline(always)]
+fn sixteen<R>(x: &[R]) -> &[R; 16] {
+    x.try_into().expect("a chunk of 16")
+}
+
+/// [`sixteen`], mutable.
+#[inline(always)]
+fn sixteen_mut<R>(x: &mut [R]) -> &mut [R; 16] {
+    x.try_into().expect("a chunk of 16")
+}
+
 /// `out[i] = f(a[i], b[i])`, sixteen at a time (a row of 32 is two 16-lane operations
 /// rather than a 64-wide loop's eight-lane remainder).
 #[inline(always)]
@@ -502,6 +515,7 @@ fn by_sixteen<R: Real>(out: &mut [R], a: &[R], b: &[R], f: impl Fn(R, R) -> R) {
     let mut o16 = out.chunks_exact_mut(16);
     let (mut a16, mut b16) = (a.chunks_exact(16), b.chunks_exact(16));
     for ((o, a), b) in (&mut o16).zip(&mut a16).zip(&mut b16) {
+        let (o, a, b) = (sixteen_mut(o), sixteen(a), sixteen(b));
         for i in 0..16 {
             o[i] = f(a[i], b[i]);
         }
@@ -680,27 +694,13 @@ fn add_into<R: Real>(acc: &mut [R], x: &[R]) {
     let mut a16 = acc.chunks_exact_mut(16);
     let mut x16 = x.chunks_exact(16);
     for (a, x) in (&mut a16).zip(&mut x16) {
+        let (a, x) = (sixteen_mut(a), sixteen(x));
         for i in 0..16 {
             a[i] += x[i];
         }
     }
     for (a, &x) in a16.into_remainder().iter_mut().zip(x16.remainder()) {
         *a += x;
-    }
-}
-
-/// `acc[i] += x[i] · k`, sixteen at a time (the product rounded, then the sum).
-#[inline(always)]
-fn add_scaled_into<R: Real>(acc: &mut [R], x: &[R], k: R) {
-    let mut a16 = acc.chunks_exact_mut(16);
-    let mut x16 = x.chunks_exact(16);
-    for (a, x) in (&mut a16).zip(&mut x16) {
-        for i in 0..16 {
-            a[i] += x[i] * k;
-        }
-    }
-    for (a, &x) in a16.into_remainder().iter_mut().zip(x16.remainder()) {
-        *a += x * k;
     }
 }
 
@@ -733,24 +733,76 @@ fn concat_mean_backward_body<R: Real>(
     nb: &Neighbours,
     dh: &mut [R],
 ) {
+    // Node i passes its own part to dh[i] and its mean part, scaled by 1/|N(i)|, to each
+    // neighbour's: destination j takes its terms in the order of i, as a loop over i adding
+    // into memory would — but summed in registers (each row's repeated read-modify-write
+    // through memory waited on store forwarding: 8 µs for a paper-size chunk's round).
+    let inv: Vec<R> = nb
+        .of
+        .iter()
+        .map(|l| R::ONE / R::of(l.len() as f64))
+        .collect();
+    // Per destination node, its terms in order: (source node, its mean part?).
+    let plan: Vec<Vec<(usize, bool)>> = (0..nodes)
+        .map(|j| {
+            (0..nodes)
+                .flat_map(|i| {
+                    let own = (i == j).then_some((i, false));
+                    let mean = nb.of[i].iter().filter(|&&n| n == j).map(move |_| (i, true));
+                    own.into_iter().chain(mean)
+                })
+                .collect()
+        })
+        .collect();
     for s in 0..samples {
-        for i in 0..nodes {
-            let row = (s * nodes + i) * 2 * d;
-            let (own, agg) = dout[row..row + 2 * d].split_at(d);
-            add_into(&mut dh[(s * nodes + i) * d..(s * nodes + i + 1) * d], own);
-            let c = nb.of[i].len();
-            if c == 0 {
-                continue;
-            }
-            let inv = R::ONE / R::of(c as f64);
-            for &j in &nb.of[i] {
-                add_scaled_into(
-                    &mut dh[(s * nodes + j) * d..(s * nodes + j + 1) * d],
-                    agg,
-                    inv,
-                );
+        for (j, plan) in plan.iter().enumerate() {
+            let terms = || {
+                plan.iter().map(|&(i, mean)| {
+                    let row = (s * nodes + i) * 2 * d;
+                    if mean {
+                        (&dout[row + d..row + 2 * d], Some(inv[i]))
+                    } else {
+                        (&dout[row..row + d], None)
+                    }
+                })
+            };
+            accumulate(&mut dh[(s * nodes + j) * d..(s * nodes + j + 1) * d], terms);
+        }
+    }
+}
+
+/// `dst[c] = ((dst[c] + t₁[c]) + t₂[c]) + …` for the terms `terms()` yields in order, each a
+/// row and an optional factor (`x[c]·k` rounded, then added), sixteen columns at a time with
+/// the sums in registers; the same additions in the same order as adding each term into
+/// `dst` in turn.
+#[inline(always)]
+fn accumulate<'a, R: Real, I: Iterator<Item = (&'a [R], Option<R>)>>(
+    dst: &mut [R],
+    terms: impl Fn() -> I,
+) {
+    let n = dst.len();
+    let mut c0 = 0;
+    while c0 + 16 <= n {
+        let mut acc = *sixteen(&dst[c0..c0 + 16]);
+        for (x, k) in terms() {
+            let x = sixteen(&x[c0..c0 + 16]);
+            match k {
+                None => (0..16).for_each(|i| acc[i] += x[i]),
+                Some(k) => (0..16).for_each(|i| acc[i] += x[i] * k),
             }
         }
+        dst[c0..c0 + 16].copy_from_slice(&acc);
+        c0 += 16;
+    }
+    for (c, out) in dst.iter_mut().enumerate().skip(c0) {
+        let mut a = *out;
+        for (x, k) in terms() {
+            a += match k {
+                None => x[c],
+                Some(k) => x[c] * k,
+            };
+        }
+        *out = a;
     }
 }
 
@@ -859,24 +911,37 @@ fn joint_rows_backward_body<R: Real>(
     dh: &mut [R],
     g: &mut [R],
 ) {
+    // Every destination row takes its terms in row order (sample, then joint), summed in
+    // registers ([`accumulate`]): a joint's node row one term, the torso's one per joint,
+    // an embedding row one per joint of every sample of its robot (or ground).
     let (j, width) = (e.joints, e.width(d));
     let ((ra, re), (ea, ee)) = (e.robot_emb, e.env_emb);
-    for (b, (&robot, &ground)) in e.robot.iter().zip(e.ground).enumerate() {
+    let part = |b: usize, k: usize, at: usize, len: usize| {
+        let row = (b * j + k) * width;
+        &dout[row + at..row + at + len]
+    };
+    let samples = e.robot.len();
+    for b in 0..samples {
         for k in 0..j {
-            let r = &dout[(b * j + k) * width..(b * j + k + 1) * width];
-            add_into(
-                &mut dh[(b * nodes + k + 1) * d..(b * nodes + k + 2) * d],
-                &r[..d],
-            );
-            add_into(&mut dh[(b * nodes) * d..(b * nodes + 1) * d], &r[d..2 * d]);
-            add_into(
-                &mut g[ra + robot * re..ra + (robot + 1) * re],
-                &r[2 * d..2 * d + re],
-            );
-            add_into(
-                &mut g[ea + ground * ee..ea + (ground + 1) * ee],
-                &r[2 * d + re..],
-            );
+            let dst = &mut dh[(b * nodes + k + 1) * d..(b * nodes + k + 2) * d];
+            accumulate(dst, || std::iter::once((part(b, k, 0, d), None)));
+        }
+        let torso = &mut dh[(b * nodes) * d..(b * nodes + 1) * d];
+        accumulate(torso, || (0..j).map(move |k| (part(b, k, d, d), None)));
+    }
+    // Each table row once, at its first sample.
+    for (table, at, width, first) in [(e.robot, ra, re, 2 * d), (e.ground, ea, ee, 2 * d + re)] {
+        for b in 0..samples {
+            let row = table[b];
+            if table[..b].contains(&row) {
+                continue;
+            }
+            let terms = || {
+                (b..samples)
+                    .filter(move |&b2| table[b2] == row)
+                    .flat_map(move |b2| (0..j).map(move |k| (part(b2, k, first, width), None)))
+            };
+            accumulate(&mut g[at + row * width..at + (row + 1) * width], terms);
         }
     }
 }

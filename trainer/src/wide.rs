@@ -525,8 +525,9 @@ mod tests {
     }
 
     /// The GNN's gather and scatter loops against the plain element loops they replaced,
-    /// bit for bit: neighbour counts of 0, 1, 2 (power of two: a multiply) and 3 (a
-    /// division), widths with and without a ragged tail.
+    /// bit for bit: neighbour counts of 0 to 4 (powers of two: a multiply; 3: a division),
+    /// a repeated edge, robots and grounds shared by several samples, widths with and
+    /// without a ragged tail.
     #[test]
     fn graph_loops_match_the_plain_loops() {
         use crate::nn::{
@@ -536,7 +537,9 @@ mod tests {
         let bits = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| a.to_bits() == b.to_bits());
         let mut rng = rand::rngs::SmallRng::seed_from_u64(9);
         let nodes = 6;
-        let nb = Neighbours::new(nodes, &[(0, 1), (1, 2), (2, 3), (0, 4), (0, 2)]); // node 5 alone
+        // Node 5 alone; (1, 2) twice (a term per edge).
+        let edges = [(0, 1), (1, 2), (2, 3), (0, 4), (0, 2), (1, 2)];
+        let nb = Neighbours::new(nodes, &edges);
         let samples = 3;
         for d in [10usize, 16, 32, 37] {
             let h: Vec<f32> = (0..samples * nodes * d)
@@ -596,7 +599,7 @@ mod tests {
             let p: Vec<f32> = (0..100).map(|_| rng.random_range(-1.0f32..1.0)).collect();
             let e = JointRows {
                 joints,
-                robot: &[2, 0, 1],
+                robot: &[2, 0, 2],
                 ground: &[1, 1, 0],
                 robot_emb: (4, 5),
                 env_emb: (40, 7),
