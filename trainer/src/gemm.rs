@@ -91,12 +91,12 @@ pub fn sgemm(
         } else {
             // B is a transposed row-major matrix (rsb = 1): lay its rows out contiguously.
             SCRATCH.with(|s| {
-                let mut s = s.borrow_mut();
+                let s = &mut s.borrow_mut().0;
                 s.resize(k * n, 0.0);
                 // SAFETY: AVX-512F was detected; B's n rows of k elements, `csb` apart, lie
                 // inside `b` (checked by the caller), `s` holds k × n.
-                unsafe { avx::transpose(b, csb, n, k, &mut s) };
-                run(&s, n, c);
+                unsafe { avx::transpose(b, csb, n, k, s) };
+                run(s, n, c);
             });
         }
         true
@@ -110,10 +110,9 @@ pub fn sgemm(
 
 #[cfg(target_arch = "x86_64")]
 thread_local! {
-    /// Per-thread buffer for a transposed B.
-    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
-    /// Per-thread buffers for [`swapped`]: its B (A transposed) and its product.
-    static SWAPPED: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+    /// Per-thread buffers: a transposed operand (B, or A for [`swapped`]) and [`swapped`]'s
+    /// product.
+    static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
         const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
@@ -143,7 +142,7 @@ fn swapped(
     c: &mut [f32],
     rsc: usize,
 ) {
-    SWAPPED.with(|s| {
+    SCRATCH.with(|s| {
         let (at, ct) = &mut *s.borrow_mut();
         ct.resize(n * m, 0.0);
         let (bp, ldb) = if rsa == 1 {

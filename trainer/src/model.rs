@@ -685,7 +685,6 @@ impl Model {
         // The head's input: the GNN's node features (all of it passed on), or the MLP's
         // observation and embeddings (only the embeddings' part is needed).
         let first = &t.head[0];
-        let od = first.inputs - re - ee;
         let mut dhead_in = pool.take(rows * if gnn { first.inputs } else { re + ee });
         first.backward(
             p,
@@ -696,7 +695,8 @@ impl Model {
             gnn.then_some(&mut dhead_in[..]),
         );
         if !gnn && re + ee > 0 {
-            first.input_gradient_cols(p, &dy, rows, od..first.inputs, &mut dhead_in);
+            let embeddings = first.inputs - re - ee..first.inputs;
+            first.input_gradient_cols(p, &dy, rows, embeddings, &mut dhead_in);
         }
         pool.give(dy);
         if gnn {
@@ -852,6 +852,14 @@ impl Model {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+
+    /// Every model kind, for the tests that cover them all.
+    const KINDS: [ModelKind; 4] = [
+        ModelKind::GnnEmbedding,
+        ModelKind::Mlp,
+        ModelKind::MlpRobotEmbedding,
+        ModelKind::MlpEmbedding,
+    ];
     use rand::{Rng, SeedableRng};
 
     /// The trainer's forward and the runtime's forward on the exported blob agree within
@@ -860,12 +868,7 @@ pub(crate) mod tests {
     fn exported_blob_matches_the_trainer_forward() {
         use strider_runtime::blob::Policy;
         use strider_runtime::model::{forward, Workspace};
-        for kind in [
-            ModelKind::GnnEmbedding,
-            ModelKind::Mlp,
-            ModelKind::MlpRobotEmbedding,
-            ModelKind::MlpEmbedding,
-        ] {
+        for kind in KINDS {
             let mut sp = spec(kind);
             sp.hidden = 64;
             sp.rounds = 3;
@@ -940,12 +943,7 @@ pub(crate) mod tests {
     fn forward_on_transposed_weights_is_the_same() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand::rngs::SmallRng::seed_from_u64(21);
-        for kind in [
-            ModelKind::GnnEmbedding,
-            ModelKind::Mlp,
-            ModelKind::MlpRobotEmbedding,
-            ModelKind::MlpEmbedding,
-        ] {
+        for kind in KINDS {
             let m = Model::new(spec(kind));
             let p = m.init::<f32>(5);
             let wt = m.transposed(&p);
@@ -970,12 +968,7 @@ pub(crate) mod tests {
 
     #[test]
     fn import_inverts_export_for_every_kind() {
-        for kind in [
-            ModelKind::GnnEmbedding,
-            ModelKind::Mlp,
-            ModelKind::MlpRobotEmbedding,
-            ModelKind::MlpEmbedding,
-        ] {
+        for kind in KINDS {
             let m = Model::new(spec(kind));
             let p = m.init::<f32>(3);
             let norm = ObsNorm {
@@ -1060,12 +1053,7 @@ pub(crate) mod tests {
     /// embedding tables) against central differences, in f64.
     #[test]
     fn full_model_gradients_match_finite_differences() {
-        for kind in [
-            ModelKind::GnnEmbedding,
-            ModelKind::Mlp,
-            ModelKind::MlpRobotEmbedding,
-            ModelKind::MlpEmbedding,
-        ] {
+        for kind in KINDS {
             let m = Model::new(spec(kind));
             let mut p: Vec<f64> = m.init(1);
             let mut rng = rand::rngs::SmallRng::seed_from_u64(2);
