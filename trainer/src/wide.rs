@@ -39,14 +39,20 @@ with_avx512! {
     /// `g = (0 + a) + b` element by element (the chunks' gradients summed in chunk order,
     /// as a zeroed accumulator would; `b` may be empty: one chunk).
     fn sum_parts(a: &[f32], b: &[f32], g: &mut [f32]) {
-        if b.is_empty() {
-            for (o, &x) in g.iter_mut().zip(a) {
-                *o = 0.0 + x;
-            }
-        } else {
-            for ((o, &x), &y) in g.iter_mut().zip(a).zip(b) {
-                *o = (0.0 + x) + y;
-            }
+        sum_parts_body(a, b, g)
+    }
+}
+
+/// [`sum_parts`]' definition.
+#[inline(always)]
+fn sum_parts_body(a: &[f32], b: &[f32], g: &mut [f32]) {
+    if b.is_empty() {
+        for (o, &x) in g.iter_mut().zip(a) {
+            *o = 0.0 + x;
+        }
+    } else {
+        for ((o, &x), &y) in g.iter_mut().zip(a).zip(b) {
+            *o = (0.0 + x) + y;
         }
     }
 }
@@ -59,15 +65,7 @@ with_avx512! {
         let (lo, hi) = ent_range;
         let n = g.len();
         assert!(a.len() == n && (b.is_empty() || b.len() == n) && lo <= hi && hi <= n);
-        if b.is_empty() {
-            for (o, &x) in g.iter_mut().zip(a) {
-                *o = 0.0 + x;
-            }
-        } else {
-            for ((o, &x), &y) in g.iter_mut().zip(a).zip(b) {
-                *o = (0.0 + x) + y;
-            }
-        }
+        sum_parts_body(a, b, g);
         for v in &mut g[lo..hi] {
             *v -= ent;
         }
