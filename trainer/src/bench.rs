@@ -20,7 +20,9 @@ pub enum BenchCommand {
     Runtime(RuntimeBenchArgs),
     /// End-to-end PPO speed (rollout + update) for the PPO MLP (CleanRL hyper-parameters,
     /// one Hopper) and GNN-embedding paper-size and compact (the 20 training tasks), on one
-    /// thread and on all cores, with the update's GFLOP/s next to a same-run sgemm peak.
+    /// thread and on all cores, with the update's GFLOP/s next to a same-run sgemm peak
+    /// (measured before, around every all-threads run and after) and the two-thread
+    /// update's time per phase and thread.
     Train(TrainBenchArgs),
     /// Instructions per control step of the firmware on an emulated Cortex-M4F (QEMU
     /// mps2-an386, `-icount`), for the paper-size and the compact GNN-embedding and the PPO
