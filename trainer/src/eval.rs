@@ -1,12 +1,8 @@
-//! `strider eval`: runs an exported blob through the **runtime's** forward pass
+//! Evaluation: runs an exported blob through the **runtime's** forward pass
 //! (deterministic actions: the Gaussian mean, clamped) in the simulator, per task.
 
-use crate::util::load_pool;
 use anyhow::Result;
-use clap::Args;
 use rayon::prelude::*;
-use serde_json::json;
-use std::path::PathBuf;
 use strider_runtime::blob::Policy;
 use strider_runtime::model::{forward, Workspace};
 use strider_sim::env::{Env, EnvConfig};
@@ -14,29 +10,6 @@ use strider_sim::env::{Env, EnvConfig};
 /// The default episode seed base, shared with `strider hil` so the two are comparable:
 /// episode `k` is seeded with `EVAL_SEED + k`.
 pub const EVAL_SEED: u64 = 20_261_214;
-
-/// Options of `eval`.
-#[derive(Args)]
-pub struct EvalArgs {
-    /// The policy blob.
-    #[arg(long)]
-    policy: PathBuf,
-    /// Tasks: `train`, `unseen` or `ROBOT:GROUND[,…]`.
-    #[arg(long, default_value = "train")]
-    tasks: String,
-    /// Episodes per task.
-    #[arg(long, default_value_t = 10)]
-    episodes: usize,
-    /// Episode seed base.
-    #[arg(long, default_value_t = EVAL_SEED)]
-    seed: u64,
-    /// Pool file (default: the shipped pool).
-    #[arg(long)]
-    pool: Option<PathBuf>,
-    /// Print JSON.
-    #[arg(long)]
-    json: bool,
-}
 
 /// One episode with the runtime's forward pass: (return, length).
 pub fn episode(
@@ -93,7 +66,7 @@ pub fn evaluate(
         .par_iter()
         .map(|&(t, e)| {
             let task = &tasks[t];
-            let (robot, ground) = crate::util::task_ids(policy, task)?;
+            let (robot, ground) = crate::tasks::task_ids(policy, task)?;
             let mut env = Env::new(
                 &task.robot,
                 &task.ground,
@@ -126,34 +99,4 @@ pub fn evaluate(
             }
         })
         .collect())
-}
-
-/// Runs `eval`.
-pub fn run(a: EvalArgs) -> Result<()> {
-    let bytes = crate::util::read_blob(&a.policy)?;
-    let policy = crate::util::policy_of(&a.policy, &bytes)?;
-    let pool = load_pool(a.pool.as_deref())?;
-    let tasks = crate::train::resolve_tasks(&pool, std::slice::from_ref(&a.tasks))?;
-    let rows: Vec<serde_json::Value> = evaluate(&policy, &tasks, a.episodes, a.seed)?
-        .into_iter()
-        .map(|e| json!({"task": e.task, "mean_return": e.mean_return, "std_return": e.std_return, "mean_length": e.mean_length, "episodes": e.episodes}))
-        .collect();
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
-    } else {
-        println!(
-            "{:<24} {:>12} {:>10} {:>10}",
-            "task", "mean return", "std", "length"
-        );
-        for r in &rows {
-            println!(
-                "{:<24} {:>12.1} {:>10.1} {:>10.1}",
-                r["task"].as_str().unwrap_or(""),
-                r["mean_return"].as_f64().unwrap_or(f64::NAN),
-                r["std_return"].as_f64().unwrap_or(f64::NAN),
-                r["mean_length"].as_f64().unwrap_or(f64::NAN)
-            );
-        }
-    }
-    Ok(())
 }

@@ -1,27 +1,10 @@
 //! The `strider` command line: simulate, benchmark, train, evaluate, export, adapt and run
 //! GNN-embedding policies — in the simulator, hardware-in-the-loop over the bus, or on the
 //! firmware under QEMU — and the paper's experiments. Every subcommand is documented in
-//! `--help` and in the README; `--json` outputs are part of the interface.
+//! `--help` and in `docs/cli.md`; `--json` outputs are part of the interface. The work is
+//! done by the `strider` library; each subcommand is a file of [`cmd`].
 
-mod adapt;
-mod bench;
-mod blobgen;
-mod demo;
-mod eval;
-mod experiment;
-mod gemm;
-mod hil;
-mod inspect;
-mod model;
-mod nn;
-mod plot;
-mod ppo;
-mod qemu;
-mod render;
-mod sim_cmd;
-mod train;
-mod util;
-mod wide;
+mod cmd;
 
 use clap::{Parser, Subcommand};
 
@@ -44,54 +27,54 @@ enum Command {
     /// The simulator: import models, reference rollouts, robot families, tasks.
     Sim {
         #[command(subcommand)]
-        command: sim_cmd::SimCommand,
+        command: cmd::sim::SimCommand,
     },
     /// Benchmarks that print speed against a comparator measured in the same run.
     Bench {
         #[command(subcommand)]
-        command: bench::BenchCommand,
+        command: cmd::bench::BenchCommand,
     },
     /// Train a policy with PPO over a set of tasks (the paper's Algorithm 1).
-    Train(train::TrainArgs),
+    Train(cmd::train::TrainArgs),
     /// Evaluate a policy blob with the runtime's forward pass in the simulator, per task.
-    Eval(eval::EvalArgs),
+    Eval(cmd::eval::EvalArgs),
     /// The paper's experiments: Table I and the learning curves, Table II (resumable).
     Experiment {
         #[command(subcommand)]
-        command: experiment::ExperimentCommand,
+        command: cmd::experiment::ExperimentCommand,
     },
     /// Few-shot adaptation to a new robot: learn only its embedding, the network frozen.
-    Adapt(adapt::AdaptArgs),
+    Adapt(cmd::adapt::AdaptArgs),
     /// Export a run's checkpoint into a policy blob.
-    Export(train::ExportArgs),
+    Export(cmd::export::ExportArgs),
     /// Show what a policy blob holds, its sizes and RAM needs, and whether it is intact.
-    Inspect(inspect::InspectArgs),
+    Inspect(cmd::inspect::InspectArgs),
     /// Hardware in the loop: the simulator as the robot on the bus, the runtime as the
     /// controller (in process, over TCP, or as firmware under QEMU).
-    Hil(hil::HilArgs),
+    Hil(cmd::hil::HilArgs),
     /// Host the runtime as a controller on a TCP port at the blob's control rate.
-    Controller(hil::ControllerArgs),
+    Controller(cmd::controller::ControllerArgs),
     /// Draw a policy's episode: links, joints, ground per segment, time (`.gif` or `.svg`).
-    Render(render::RenderArgs),
+    Render(cmd::render::RenderArgs),
     /// The newcomer's tour: a short simulated episode of each ground of the pool.
-    Demo(demo::DemoArgs),
+    Demo(cmd::demo::DemoArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Sim { command } => sim_cmd::run(command),
-        Command::Bench { command } => bench::run(command),
-        Command::Demo(args) => demo::run(args),
-        Command::Inspect(args) => inspect::run(args),
-        Command::Train(args) => train::run(args),
-        Command::Eval(args) => eval::run(args),
-        Command::Adapt(args) => adapt::run(args),
-        Command::Experiment { command } => experiment::run(command),
-        Command::Export(args) => train::export(args),
-        Command::Hil(args) => hil::run(args),
-        Command::Render(args) => render::run(args),
-        Command::Controller(args) => hil::controller(args),
+        Command::Sim { command } => cmd::sim::run(command),
+        Command::Bench { command } => cmd::bench::run(command),
+        Command::Demo(args) => cmd::demo::run(args),
+        Command::Inspect(args) => cmd::inspect::run(args),
+        Command::Train(args) => cmd::train::run(args),
+        Command::Eval(args) => cmd::eval::run(args),
+        Command::Adapt(args) => cmd::adapt::run(args),
+        Command::Experiment { command } => cmd::experiment::run(command),
+        Command::Export(args) => cmd::export::run(args),
+        Command::Hil(args) => cmd::hil::run(args),
+        Command::Render(args) => cmd::render::run(args),
+        Command::Controller(args) => cmd::controller::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,4 +1,4 @@
-//! `strider render`: draws a policy's episode — the robot's links and joints over the
+//! Rendering: draws a policy's episode — the robot's links and joints over the
 //! ground, coloured per terrain segment, with a time overlay. A `.gif` is the animation
 //! (every 5th control step, 25 frames/s = 1.6× slower than real time… at 8 ms per step, 40 ms
 //! per frame: real time); an `.svg` is a stroboscopic still (a pose every 25 steps, fading
@@ -8,38 +8,14 @@
 //! with the body poses the simulator reports (`World::body_poses`).
 
 use anyhow::{anyhow, bail, Context, Result};
-use clap::Args;
 use plotters::coord::Shift;
 use plotters::prelude::*;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use strider_runtime::blob::Policy;
 use strider_runtime::model::{forward, Workspace};
 use strider_sim::env::{Env, EnvConfig};
 use strider_sim::family::Task;
 use strider_sim::world::World;
-
-/// Options of `render`.
-#[derive(Args)]
-pub struct RenderArgs {
-    /// The policy blob.
-    #[arg(long)]
-    policy: PathBuf,
-    /// The task, `ROBOT:GROUND`.
-    #[arg(long)]
-    task: String,
-    /// Output: `.gif` (animation) or `.svg` (stroboscopic still).
-    #[arg(long)]
-    out: PathBuf,
-    /// Episode seed (as `strider eval`'s first episode).
-    #[arg(long, default_value_t = crate::eval::EVAL_SEED)]
-    seed: u64,
-    /// At most this many control steps.
-    #[arg(long, default_value_t = 1000)]
-    steps: usize,
-    /// Pool file (default: the shipped pool).
-    #[arg(long)]
-    pool: Option<PathBuf>,
-}
 
 /// One recorded step: time, body poses, torso x.
 struct Frame {
@@ -57,23 +33,6 @@ pub struct Rendered {
     pub frames: usize,
 }
 
-/// Runs `render`.
-pub fn run(a: RenderArgs) -> Result<()> {
-    let bytes = crate::util::read_blob(&a.policy)?;
-    let policy = crate::util::policy_of(&a.policy, &bytes)?;
-    let pool = crate::util::load_pool(a.pool.as_deref())?;
-    let task = pool.task(&a.task).map_err(anyhow::Error::msg)?;
-    let r = render(&policy, &task, a.seed, a.steps, &a.out)?;
-    eprintln!(
-        "wrote {} ({} frames of a {}-step episode, return {:.1})",
-        a.out.display(),
-        r.frames,
-        r.steps,
-        r.ret
-    );
-    Ok(())
-}
-
 /// Renders one episode of `policy` on `task` into `out` (`.gif` or `.svg`), atomically.
 pub fn render(
     policy: &Policy<'_>,
@@ -86,7 +45,7 @@ pub fn render(
     if ext != "gif" && ext != "svg" {
         bail!("--out must end in .gif or .svg, got {}", out.display());
     }
-    let (robot, ground) = crate::util::task_ids(policy, task)?;
+    let (robot, ground) = crate::tasks::task_ids(policy, task)?;
     let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), seed);
     // Body poses at the reference configuration: the frame the geoms are given in.
     let mut reference = World::new(&task.robot, &task.ground);

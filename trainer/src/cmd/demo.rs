@@ -7,13 +7,13 @@
 //! The run directory is an ordinary training run: running the demo again reuses (or
 //! finishes) the training and redoes the rest.
 
-use crate::eval::{evaluate, EVAL_SEED};
-use crate::train::{train, Method, NetConfig, TrainConfig};
-use crate::util::load_pool;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
 use std::time::Instant;
+use strider::eval::{evaluate, EVAL_SEED};
+use strider::tasks::load_pool;
+use strider::train::{train, Method, NetConfig, TrainConfig};
 use strider_runtime::controller::TickMode;
 use strider_sim::env::{Env, EnvConfig};
 
@@ -111,8 +111,8 @@ pub fn run(a: DemoArgs) -> Result<()> {
 
     // 2. The exported blob.
     let blob_path = a.out.join("policy.blob");
-    let bytes = crate::util::read_blob(&blob_path)?;
-    let policy = crate::util::policy_of(&blob_path, &bytes)?;
+    let bytes = strider::files::read_blob(&blob_path)?;
+    let policy = strider::files::policy_of(&blob_path, &bytes)?;
     println!(
         "2. exported {} ({} bytes, {} multiply-accumulates per control step)",
         blob_path.display(),
@@ -125,9 +125,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let mut hil_rows = Vec::new();
     for (kind, name) in [("seen", SEEN[0]), ("unseen", UNSEEN[0])] {
         let task = pool.task(name).map_err(anyhow::Error::msg)?;
-        let config = crate::hil::hil_config(&policy, &task, 1, EVAL_SEED)?;
+        let config = strider::hil::hil_config(&policy, &task, 1, EVAL_SEED)?;
         let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), EVAL_SEED);
-        let (report, extra) = crate::hil::run_inproc(
+        let (report, extra) = strider::hil::run_inproc(
             policy.clone(),
             TickMode::SensorSet,
             &mut env,
@@ -172,7 +172,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             s.task, s.mean_return, s.mean_length, u.task, u.mean_return, u.mean_length
         );
     }
-    let mean = |v: &[crate::eval::TaskEval]| {
+    let mean = |v: &[strider::eval::TaskEval]| {
         v.iter().map(|e| e.mean_return).sum::<f64>() / v.len().max(1) as f64
     };
     let (ms, mu) = (mean(&es), mean(&eu));
@@ -183,7 +183,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
 
     // 5. A rendered rollout and the learning curve.
     let gif = a.out.join("rollout.gif");
-    let r = crate::render::render(&policy, &seen[0], EVAL_SEED, 1000, &gif)?;
+    let r = strider::render::render(&policy, &seen[0], EVAL_SEED, 1000, &gif)?;
     println!(
         "5. wrote {} ({} frames, return {:.1}) and {}",
         gif.display(),

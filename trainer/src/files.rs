@@ -1,4 +1,5 @@
-//! Small helpers shared by the subcommands: atomic file writes and pool loading.
+//! Reading and writing strider's files: atomic writes (a reader never sees a half-written
+//! file) and policy blobs read and validated with the file named in every error.
 
 use anyhow::{Context, Result};
 use std::io::Write;
@@ -30,14 +31,6 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
-/// Loads the pool at `path`, or the default pool.
-pub fn load_pool(path: Option<&Path>) -> Result<strider_sim::family::Pool> {
-    Ok(match path {
-        Some(p) => strider_sim::family::Pool::load(p)?,
-        None => strider_sim::family::Pool::load_default()?,
-    })
-}
-
 /// Reads a policy blob file.
 pub fn read_blob(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))
@@ -47,18 +40,4 @@ pub fn read_blob(path: &Path) -> Result<Vec<u8>> {
 pub fn policy_of<'a>(path: &Path, bytes: &'a [u8]) -> Result<strider_runtime::blob::Policy<'a>> {
     strider_runtime::blob::Policy::from_bytes(bytes)
         .map_err(|e| anyhow::anyhow!("{}: invalid policy blob: {e}", path.display()))
-}
-
-/// A task's robot and ground rows in a blob's embedding tables.
-pub fn task_ids(
-    policy: &strider_runtime::blob::Policy<'_>,
-    task: &strider_sim::family::Task,
-) -> Result<(u16, u16)> {
-    let robot = policy
-        .robot_id(&task.robot.name)
-        .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
-    let ground = policy
-        .ground_id(&task.ground.name)
-        .with_context(|| format!("the blob has no ground `{}`", task.ground.name))?;
-    Ok((robot, ground))
 }

@@ -8,15 +8,16 @@
 //! with the same budget, and both are evaluated (deterministic, the runtime's forward pass)
 //! at the same env-step counts.
 
-use crate::eval::{evaluate, EVAL_SEED};
-use crate::model::{Model, Spec};
-use crate::ppo::{Ppo, PpoConfig};
-use crate::train::TrainConfig;
-use crate::util::{load_pool, policy_of, read_blob, write_atomic};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde_json::json;
 use std::path::PathBuf;
+use strider::eval::{evaluate, EVAL_SEED};
+use strider::files::{policy_of, read_blob, write_atomic};
+use strider::model::{Model, Spec};
+use strider::ppo::{Ppo, PpoConfig};
+use strider::tasks::load_pool;
+use strider::train::TrainConfig;
 use strider_runtime::blob::{ModelKind, Policy};
 use strider_sim::family::{RobotFamily, Task};
 
@@ -219,7 +220,7 @@ pub fn run(a: AdaptArgs) -> Result<()> {
         slots: graph.slots.clone(),
     };
     let mut tc = TrainConfig {
-        method: crate::train::Method::GnnEmbedding,
+        method: strider::train::Method::GnnEmbedding,
         steps: a.steps,
         seed: a.seed,
         ..TrainConfig::default()
@@ -233,7 +234,7 @@ pub fn run(a: AdaptArgs) -> Result<()> {
     };
 
     // The adapted learner: imported, frozen but for the new row, the critic and σ.
-    let (batch, world_tasks) = crate::train::worlds(&tasks, &tc);
+    let (batch, world_tasks) = strider::train::worlds(&tasks, &tc);
     let model = Model::new(spec.clone());
     let mut ppo = Ppo::new(
         model,
@@ -284,7 +285,7 @@ pub fn run(a: AdaptArgs) -> Result<()> {
     write_atomic(&a.out, &blob)?;
 
     let scratch = if a.compare_scratch {
-        let (batch, world_tasks) = crate::train::worlds(&tasks, &tc);
+        let (batch, world_tasks) = strider::train::worlds(&tasks, &tc);
         let mut s = tc.ppo.clone();
         s.learning_rate = PpoConfig::default().learning_rate;
         let mut ppo = Ppo::new(

@@ -21,14 +21,40 @@
 //! Every other case (no AVX-512F, other α or β, C with a column stride) returns `false` and
 //! the caller falls back to `matrixmultiply`.
 
+/// Panics unless every element a `gemm` of this shape and these strides touches lies inside
+/// its slice (so that the kernels' unsafe accesses stay in bounds).
+#[allow(clippy::too_many_arguments)]
+pub fn check_bounds<T>(
+    (m, k, n): (usize, usize, usize),
+    a: &[T],
+    (rsa, csa): (usize, usize),
+    b: &[T],
+    (rsb, csb): (usize, usize),
+    c: &[T],
+    (rsc, csc): (usize, usize),
+) {
+    assert!(extent(m, k, rsa, csa) <= a.len(), "gemm: A out of bounds");
+    assert!(extent(k, n, rsb, csb) <= b.len(), "gemm: B out of bounds");
+    assert!(extent(m, n, rsc, csc) <= c.len(), "gemm: C out of bounds");
+}
+
+/// The largest index a strided `rows × cols` matrix touches, plus one.
+fn extent(rows: usize, cols: usize, rs: usize, cs: usize) -> usize {
+    if rows == 0 || cols == 0 {
+        0
+    } else {
+        (rows - 1) * rs + (cols - 1) * cs + 1
+    }
+}
+
 /// matrixmultiply's k-block for sgemm (`archparam_defaults::S_KC`): each block's chain is
 /// rounded into C before the next starts.
 pub const KC: usize = 256;
 
 /// `C ← A·B` (β = 0) or `C ← C + A·B` (β = 1), row-major C with row stride `rsc`; A's
 /// element (i, k) at `a[i·rsa + k·csa]`, B's at `b[k·rsb + j·csb]`. Returns `false`, having
-/// done nothing, when this case is not handled here. The caller has checked that every
-/// index lies inside its slice.
+/// done nothing, when this case is not handled here. Panics unless every element the shape
+/// and strides address lies inside its slice ([`check_bounds`]).
 #[allow(clippy::too_many_arguments)]
 pub fn sgemm(
     m: usize,
@@ -43,12 +69,13 @@ pub fn sgemm(
     c: &mut [f32],
     (rsc, csc): (usize, usize),
 ) -> bool {
+    check_bounds((m, k, n), a, (rsa, csa), b, (rsb, csb), c, (rsc, csc));
     #[cfg(target_arch = "x86_64")]
     {
         if alpha != 1.0 || !(beta == 0.0 || beta == 1.0) || csc != 1 || (csb != 1 && rsb != 1) {
             return false;
         }
-        if !std::arch::is_x86_feature_detected!("avx512f") {
+        if !super::avx512f() {
             return false;
         }
         if m == 0 || n == 0 {
@@ -150,7 +177,7 @@ fn swapped(
         } else {
             at.resize(k * m, 0.0);
             // SAFETY: AVX-512F (the caller's check); A's m rows of k elements, `rsa` apart,
-            // lie inside `a` (checked by sgemm's caller); `at` holds k × m.
+            // lie inside `a` (checked by sgemm); `at` holds k × m.
             unsafe { avx::transpose(a, rsa, m, k, at) };
             (at.as_ptr(), m)
         };
@@ -172,7 +199,7 @@ fn swapped(
             )
         };
         // SAFETY: AVX-512F; `ct` holds n rows of m, C's m rows of n are inside `c` (checked
-        // by sgemm's caller).
+        // by sgemm).
         unsafe { avx::transpose_into(ct, m, m, n, add, c, rsc) };
     });
 }
@@ -212,7 +239,7 @@ mod avx {
                             src.as_ptr().add((r0 + i) * stride + c0),
                         );
                     }
-                    let t = crate::wide::transpose16_regs(m);
+                    let t = crate::kernels::simd::transpose16_regs(m);
                     for (k, v) in t.iter().enumerate().take(cc) {
                         _mm512_mask_storeu_ps(
                             out.as_mut_ptr().add((c0 + k) * rows + r0),
@@ -262,7 +289,7 @@ mod avx {
                 for (j, v) in r.iter_mut().enumerate().take(n) {
                     *v = _mm512_maskz_loadu_ps(mask(ii), t.as_ptr().add(j * ld + i0));
                 }
-                let cols = crate::wide::transpose16_regs(r);
+                let cols = crate::kernels::simd::transpose16_regs(r);
                 for (k, v) in cols.iter().enumerate().take(ii) {
                     let cp = c.as_mut_ptr().add((i0 + k) * rsc);
                     let out = if add {
@@ -437,13 +464,13 @@ mod avx512 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::Real;
+    use crate::kernels::Real;
     use rand::{Rng, SeedableRng};
 
     #[test]
     fn bit_identical_to_matrixmultiply() {
-        if !cfg!(target_arch = "x86_64") || !std::arch::is_x86_feature_detected!("avx512f") {
-            eprintln!("no AVX-512F here: the fast path is not taken, nothing to compare");
+        if !crate::kernels::avx512f() {
+            eprintln!("skipped: {}", crate::kernels::NO_AVX512_SKIP);
             return;
         }
         let mut rng = rand::rngs::SmallRng::seed_from_u64(7);

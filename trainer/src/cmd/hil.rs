@@ -1,23 +1,20 @@
-//! `strider hil` and `strider controller`: hardware-in-the-loop runs with the simulator as
-//! the robot on the bus (`strider_sim::hil`) and the runtime as the controller — in this
-//! process, in another process over TCP, or as firmware on an emulated Cortex-M4F (QEMU).
+//! `strider hil`: the simulator as the robot on the bus against the runtime as the controller — in process, over TCP (a `strider controller` child), or the firmware under QEMU.
 
-use crate::util::load_pool;
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use serde_json::json;
 use std::io::Read;
-use std::net::{TcpListener, TcpStream};
+use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-use strider_runtime::blob::Policy;
-use strider_runtime::controller::{Controller, ControllerConfig, TickMode};
-use strider_runtime::protocol::{encode_serial, SerialDecoder, MAX_SERIAL_FRAME};
+use strider::hil::{default_firmware, env_schedule, run_inproc, run_qemu};
+use strider::tasks::load_pool;
+use strider_runtime::controller::TickMode;
 use strider_sim::env::{Env, EnvConfig};
 use strider_sim::hil::capture::Capture;
 use strider_sim::hil::faults::FaultConfig;
-use strider_sim::hil::transport::{Inproc, LinkError, Tcp, Transport};
+use strider_sim::hil::transport::Tcp;
 use strider_sim::hil::{percentiles, HilConfig, HilError, HilReport};
 
 /// Where the controller runs.
@@ -65,7 +62,7 @@ pub struct HilArgs {
     #[arg(long, default_value_t = 1)]
     episodes: usize,
     /// Episode seed base (episode k uses SEED + k, as `strider eval`).
-    #[arg(long, default_value_t = crate::eval::EVAL_SEED)]
+    #[arg(long, default_value_t = strider::eval::EVAL_SEED)]
     seed: u64,
     /// Percentage of frames dropped, each direction.
     #[arg(long, default_value_t = 0.0)]
@@ -115,8 +112,8 @@ pub struct HilArgs {
 
 /// Runs `hil`.
 pub fn run(a: HilArgs) -> Result<()> {
-    let bytes = crate::util::read_blob(&a.policy)?;
-    let policy = crate::util::policy_of(&a.policy, &bytes)?;
+    let bytes = strider::files::read_blob(&a.policy)?;
+    let policy = strider::files::policy_of(&a.policy, &bytes)?;
     let pool = load_pool(a.pool.as_deref())?;
     let task = pool.task(&a.task).map_err(anyhow::Error::msg)?;
     let robot_id = policy
@@ -266,14 +263,6 @@ pub fn run(a: HilArgs) -> Result<()> {
         bail!("{e}");
     }
     Ok(())
-}
-
-fn counters_json(c: &strider_runtime::controller::Counters) -> serde_json::Value {
-    json!({
-        "ticks": c.ticks, "policy_ticks": c.policy_ticks, "overruns": c.overruns,
-        "incomplete_ticks": c.incomplete_ticks, "stale": c.stale, "faults": c.faults,
-        "rejected_frames": c.rejected_frames, "messages": c.messages,
-    })
 }
 
 fn report_json(
@@ -455,243 +444,4 @@ fn connect_retry(addr: &str, within: Duration) -> Result<TcpStream> {
             Err(_) => std::thread::sleep(Duration::from_millis(20)),
         }
     }
-}
-
-/// Runs `config.episodes` episodes against the runtime's controller in this process, on
-/// virtual time; returns the robot's report and the controller's counters and tick times.
-pub fn run_inproc(
-    policy: Policy<'_>,
-    tick: TickMode,
-    env: &mut Env,
-    config: &HilConfig,
-    capture: Option<&mut Capture>,
-    progress: impl FnMut(usize, &strider_sim::hil::EpisodeReport),
-) -> (Result<HilReport, HilError>, serde_json::Value) {
-    let mut cc = ControllerConfig::for_period(config.period_us as u32);
-    cc.tick = tick;
-    let mut t = Inproc::new(Controller::new(policy, cc, 0));
-    let r = strider_sim::hil::run(env, &mut t, config, capture, progress);
-    let c = t.counters();
-    let (p50, p99, max) = percentiles(t.tick_ns());
-    (
-        r,
-        json!({
-            "controller": counters_json(&c),
-            "step_ns": {"p50": p50, "p99": p99, "max": max, "clock": "host wall time of the controller's tick"},
-        }),
-    )
-}
-
-/// The embedding schedule of a terrain course: each segment's ground row from its start
-/// (the course's own surface before the first segment is the pool ground it equals).
-pub fn env_schedule(
-    policy: &Policy<'_>,
-    pool: &strider_sim::family::Pool,
-    ground: &strider_sim::ground::GroundDesc,
-) -> Result<Vec<(f64, u16)>> {
-    if ground.segments.is_empty() {
-        bail!(
-            "--switch-env: ground `{}` has no terrain segments",
-            ground.name
-        );
-    }
-    let id = |name: &str| {
-        policy
-            .ground_id(name)
-            .with_context(|| format!("the blob has no ground `{name}`"))
-    };
-    let base = pool
-        .grounds
-        .iter()
-        .find(|g| g.segments.is_empty() && g.surface == ground.surface)
-        .with_context(|| {
-            format!(
-                "the surface of `{}` before its first segment is no pool ground's; give it a segment from x = -1000",
-                ground.name
-            )
-        })?;
-    let mut v = vec![(f64::NEG_INFINITY, id(&base.name)?)];
-    for s in &ground.segments {
-        v.push((s.x_start, id(&s.ground)?));
-    }
-    Ok(v)
-}
-
-/// A robot stand-in configuration for `policy` on `task`: perfect link, default deadline.
-pub fn hil_config(
-    policy: &Policy<'_>,
-    task: &strider_sim::family::Task,
-    episodes: usize,
-    seed: u64,
-) -> Result<HilConfig> {
-    let (robot, ground) = crate::util::task_ids(policy, task)?;
-    Ok(hil_config_ids(policy, robot, ground, episodes, seed))
-}
-
-/// [`hil_config`] from embedding rows.
-pub fn hil_config_ids(
-    policy: &Policy<'_>,
-    robot_id: u16,
-    ground_id: u16,
-    episodes: usize,
-    seed: u64,
-) -> HilConfig {
-    let period_us = policy.manifest.control_period_us as u64;
-    HilConfig {
-        period_us,
-        deadline_us: period_us * 3 / 4,
-        episodes,
-        seed,
-        robot_id,
-        ground_id,
-        faults: FaultConfig::default(),
-        record_actions: false,
-        startup_timeout_us: 10_000_000,
-        ground_schedule: Vec::new(),
-    }
-}
-
-/// Runs `config.episodes` episodes against the firmware under QEMU; returns the robot's
-/// report and the firmware's (footprints, instructions per step).
-pub fn run_qemu(
-    firmware: &Path,
-    blob: &Path,
-    env: &mut Env,
-    config: &HilConfig,
-    capture: Option<&mut Capture>,
-    progress: impl FnMut(usize, &strider_sim::hil::EpisodeReport),
-) -> Result<(Result<HilReport, HilError>, serde_json::Value)> {
-    let mut q = crate::qemu::Qemu::start(firmware, blob)?;
-    let stream = q.accept(Duration::from_secs(20))?;
-    let mut t = Tcp::new(stream, Duration::from_secs(5))?;
-    let r = strider_sim::hil::run(env, &mut t, config, capture, progress);
-    drop(t);
-    let fw = q.finish()?;
-    Ok((r, fw))
-}
-
-/// The firmware `cargo build --release` in `runtime/firmware` writes.
-pub fn default_firmware() -> Result<PathBuf> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let f = root.join("target/firmware/thumbv7em-none-eabihf/release/strider-firmware");
-    if !f.exists() {
-        bail!(
-            "no firmware at {}: build it with `cargo build --release` in runtime/firmware, or pass --firmware",
-            f.display()
-        );
-    }
-    Ok(f)
-}
-
-/// Options of `controller`.
-#[derive(Args)]
-pub struct ControllerArgs {
-    /// Address to listen on, `127.0.0.1:PORT` (port 0 = any free port; the chosen address
-    /// is printed on stderr as `listening on ADDR`).
-    #[arg(long)]
-    listen: String,
-    /// The policy blob.
-    #[arg(long)]
-    policy: PathBuf,
-    /// When the controller ticks.
-    #[arg(long, value_enum, default_value = "sensor-set")]
-    tick: Tick,
-    /// Safe-state damping (effort = −damping × joint velocity).
-    #[arg(long, default_value_t = 0.0)]
-    safe_damping: f32,
-    /// Give up if no robot connects, or a connected one is silent, for this long (s).
-    #[arg(long, default_value_t = 30.0)]
-    idle_timeout_s: f64,
-    /// Print the closing report as JSON on stdout.
-    #[arg(long)]
-    json: bool,
-}
-
-/// Runs `controller`: serves one robot connection at the blob's control rate on the wall
-/// clock, then prints its counters.
-pub fn controller(a: ControllerArgs) -> Result<()> {
-    let bytes = crate::util::read_blob(&a.policy)?;
-    let policy = crate::util::policy_of(&a.policy, &bytes)?;
-    if !(a.idle_timeout_s.is_finite() && a.idle_timeout_s > 0.0) {
-        bail!("--idle-timeout-s must be positive");
-    }
-    let idle = Duration::from_secs_f64(a.idle_timeout_s);
-    let listener =
-        TcpListener::bind(&a.listen).with_context(|| format!("cannot listen on {}", a.listen))?;
-    eprintln!("listening on {}", listener.local_addr()?);
-    listener.set_nonblocking(true)?;
-    let waited = Instant::now();
-    let (stream, peer) = loop {
-        match listener.accept() {
-            Ok(s) => break s,
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                if waited.elapsed() > idle {
-                    bail!("no robot connected within {:?}", idle);
-                }
-                std::thread::sleep(Duration::from_millis(1));
-            }
-            Err(e) => return Err(e.into()),
-        }
-    };
-    stream.set_nonblocking(false)?;
-    let mut link = Tcp::new(stream, idle)?;
-    let mut cfg = ControllerConfig::for_period(policy.manifest.control_period_us);
-    cfg.tick = a.tick.into();
-    cfg.safe_damping = a.safe_damping;
-    let start = Instant::now();
-    let mut ctrl = Controller::new(policy, cfg, link.now());
-    let mut decoder = SerialDecoder::new();
-    let mut tick_us: Vec<u64> = Vec::new();
-    let mut rx = Vec::new();
-    let reason = 'serve: loop {
-        // Send everything due.
-        loop {
-            let ticks = ctrl.counters().ticks;
-            let t0 = Instant::now();
-            let Some(msg) = ctrl.poll(link.now()) else {
-                break;
-            };
-            if ctrl.counters().ticks != ticks {
-                tick_us.push(t0.elapsed().as_micros() as u64);
-            }
-            let mut f = [0u8; MAX_SERIAL_FRAME];
-            if let Ok(n) = encode_serial(&msg, &mut f) {
-                if let Err(e) = link.send(&f[..n]) {
-                    break 'serve format!("robot disconnected ({e})");
-                }
-            }
-        }
-        match link.wait(ctrl.poll_at(), &mut rx) {
-            Ok(()) => {
-                let t = link.now();
-                for b in rx.drain(..) {
-                    match decoder.feed(b) {
-                        Some(Ok(m)) => ctrl.on_message(m, t),
-                        Some(Err(_)) => ctrl.on_rejected_frame(),
-                        None => {}
-                    }
-                }
-            }
-            Err(LinkError::Closed(why)) => break format!("robot closed the link ({why})"),
-            Err(e) => break e.to_string(),
-        }
-    };
-    let c = ctrl.counters();
-    let (p50, p99, max) = percentiles(&tick_us);
-    let elapsed = start.elapsed().as_secs_f64();
-    let report = json!({
-        "peer": peer.to_string(),
-        "ended": reason,
-        "seconds": elapsed,
-        "tick_rate_hz": c.ticks as f64 / elapsed.max(1e-9),
-        "counters": counters_json(&c),
-        "tick_us": {"p50": p50, "p99": p99, "max": max},
-    });
-    eprintln!("controller: {reason} after {} ticks", c.ticks);
-    if a.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    }
-    Ok(())
 }

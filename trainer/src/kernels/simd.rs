@@ -9,32 +9,6 @@
 //! reorders floating-point arithmetic without fast-math, whatever the vector width), so
 //! they give the same bits.
 
-/// Runs `body` compiled for AVX-512F when the CPU has it.
-macro_rules! with_avx512 {
-    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
-        $(#[$doc])*
-        #[allow(clippy::too_many_arguments)]
-        pub fn $name($($arg: $ty),*) $(-> $ret)? {
-            #[inline(always)]
-            #[allow(clippy::too_many_arguments)]
-            fn body($($arg: $ty),*) $(-> $ret)? $body
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                #[allow(clippy::too_many_arguments)]
-                unsafe fn wide($($arg: $ty),*) $(-> $ret)? {
-                    body($($arg),*)
-                }
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has AVX-512F (checked on the line above).
-                    return unsafe { wide($($arg),*) };
-                }
-            }
-            body($($arg),*)
-        }
-    };
-}
-
 with_avx512! {
     /// `g = (0 + a) + b` element by element (the chunks' gradients summed in chunk order,
     /// as a zeroed accumulator would; `b` may be empty: one chunk).
@@ -135,41 +109,41 @@ with_avx512! {
 }
 
 with_avx512! {
-    /// [`crate::nn::tanh_inplace`] for f32.
+    /// [`super::loops::tanh_inplace_body`] for f32.
     fn tanh(x: &mut [f32]) {
-        crate::nn::tanh_inplace_body(x)
+        super::loops::tanh_inplace_body(x)
     }
 }
 
 with_avx512! {
-    /// [`crate::nn::tanh_backward`] for f32.
+    /// [`super::loops::tanh_backward_body`] for f32.
     fn tanh_backward(y: &[f32], dy: &mut [f32]) {
-        crate::nn::tanh_backward_body(y, dy)
+        super::loops::tanh_backward_body(y, dy)
     }
 }
 
 with_avx512! {
-    /// [`crate::nn::l2norm_forward`] for f32.
+    /// [`super::loops::l2norm_forward_body`] for f32.
     fn l2norm_forward(x: &[f32], width: usize, y: &mut [f32], norms: &mut [f32]) {
-        crate::nn::l2norm_forward_body(x, width, y, norms)
+        super::loops::l2norm_forward_body(x, width, y, norms)
     }
 }
 
 with_avx512! {
-    /// [`crate::nn::l2norm_backward`] for f32.
+    /// [`super::loops::l2norm_backward_body`] for f32.
     fn l2norm_backward(y: &[f32], norms: &[f32], width: usize, dy: &[f32], dx: &mut [f32]) {
-        crate::nn::l2norm_backward_body(y, norms, width, dy, dx)
+        super::loops::l2norm_backward_body(y, norms, width, dy, dx)
     }
 }
 
 with_avx512! {
-    /// [`crate::nn::Real::row_op`] for f32.
-    fn row_op(op: crate::nn::RowOp<'_, f32>) {
-        crate::nn::row_op_body(op)
+    /// [`super::real::Real::row_op`] for f32.
+    fn row_op(op: super::graph::RowOp<'_, f32>) {
+        super::rows::row_op_body(op)
     }
 }
 
-/// [`crate::nn::row_dots_body`] for f32: with AVX-512F, sixteen rows at a time — a
+/// [`super::loops::row_dots_body`] for f32: with AVX-512F, sixteen rows at a time — a
 /// 16 × 16 block of each operand is transposed in registers, so that lane `r` of the
 /// `k`-th vector holds row `r`'s `k`-th element, and every lane then adds its products in
 /// k order, as the scalar fold does. Rows past the last full sixteen, and widths that are
@@ -181,7 +155,7 @@ pub fn row_dots(a: &[f32], b: &[f32], width: usize, out: &mut [f32]) {
         "row_dots: short input"
     );
     #[cfg(target_arch = "x86_64")]
-    if width.is_multiple_of(16) && rows >= 16 && std::arch::is_x86_feature_detected!("avx512f") {
+    if width.is_multiple_of(16) && rows >= 16 && super::avx512f() {
         let full = rows - rows % 16;
         for r0 in (0..full).step_by(16) {
             let (ab, bb) = (
@@ -193,7 +167,7 @@ pub fn row_dots(a: &[f32], b: &[f32], width: usize, out: &mut [f32]) {
             let sums = unsafe { transposed::dots16(ab, bb, width) };
             out[r0..r0 + 16].copy_from_slice(&sums);
         }
-        crate::nn::row_dots_body(
+        super::loops::row_dots_body(
             &a[full * width..],
             &b[full * width..],
             width,
@@ -201,7 +175,7 @@ pub fn row_dots(a: &[f32], b: &[f32], width: usize, out: &mut [f32]) {
         );
         return;
     }
-    crate::nn::row_dots_body(a, b, width, out)
+    super::loops::row_dots_body(a, b, width, out)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -247,7 +221,8 @@ mod transposed {
     /// `target_feature` of its own, so that it inlines into its AVX-512F caller.)
     #[inline(always)]
     unsafe fn transpose16(p: *const f32, stride: usize) -> [__m512; 16] {
-        let mut m = [_mm512_setzero_ps(); 16];
+        // SAFETY: AVX-512F (the caller's contract).
+        let mut m = [unsafe { _mm512_setzero_ps() }; 16];
         for (i, v) in m.iter_mut().enumerate() {
             // SAFETY: row i of the block (the caller's contract).
             *v = unsafe { _mm512_loadu_ps(p.add(i * stride)) };
@@ -520,140 +495,5 @@ mod tests {
         assert!(p.iter().zip(&p2).all(|(x, y)| x.to_bits() == y.to_bits()));
         assert!(m.iter().zip(&m2).all(|(x, y)| x.to_bits() == y.to_bits()));
         assert!(v.iter().zip(&v2).all(|(x, y)| x.to_bits() == y.to_bits()));
-    }
-
-    /// The GNN's gather and scatter loops against the plain element loops they replaced,
-    /// bit for bit: neighbour counts of 0 to 4 (powers of two: a multiply; 3: a division),
-    /// a repeated edge, robots and grounds shared by several samples, widths with and
-    /// without a ragged tail.
-    #[test]
-    fn graph_loops_match_the_plain_loops() {
-        use crate::nn::{
-            add_row_sums, concat_mean_backward, concat_mean_forward, joint_rows_backward,
-            joint_rows_forward, JointRows, Neighbours,
-        };
-        let bits = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| a.to_bits() == b.to_bits());
-        let mut rng = rand::rngs::SmallRng::seed_from_u64(9);
-        let nodes = 6;
-        // Node 5 alone; (1, 2) twice (a term per edge).
-        let edges = [(0, 1), (1, 2), (2, 3), (0, 4), (0, 2), (1, 2)];
-        let nb = Neighbours::new(nodes, &edges);
-        let samples = 3;
-        for d in [10usize, 16, 32, 37] {
-            let h: Vec<f32> = (0..samples * nodes * d)
-                .map(|_| rng.random_range(-2.0f32..2.0))
-                .collect();
-            let mut got = vec![0.0; samples * nodes * 2 * d];
-            concat_mean_forward(&h, samples, nodes, d, &nb, &mut got);
-            let mut want = vec![0.0; got.len()];
-            for s in 0..samples {
-                for i in 0..nodes {
-                    let row = (s * nodes + i) * 2 * d;
-                    for k in 0..d {
-                        want[row + k] = h[(s * nodes + i) * d + k];
-                        let mut a = 0.0f32;
-                        for &j in &nb.of[i] {
-                            a += h[(s * nodes + j) * d + k];
-                        }
-                        let c = nb.of[i].len();
-                        want[row + d + k] = match c {
-                            0 => a,
-                            1 | 2 | 4 => a * (1.0 / c as f32),
-                            _ => a / c as f32,
-                        };
-                    }
-                }
-            }
-            assert!(bits(&got, &want), "concat_mean_forward, d = {d}");
-            let dout: Vec<f32> = (0..got.len())
-                .map(|_| rng.random_range(-1.0f32..1.0))
-                .collect();
-            let start: Vec<f32> = (0..h.len())
-                .map(|_| rng.random_range(-1.0f32..1.0))
-                .collect();
-            let mut got = start.clone();
-            concat_mean_backward(&dout, samples, nodes, d, &nb, &mut got);
-            let mut want = start;
-            for s in 0..samples {
-                for i in 0..nodes {
-                    let row = (s * nodes + i) * 2 * d;
-                    for k in 0..d {
-                        want[(s * nodes + i) * d + k] += dout[row + k];
-                    }
-                    let c = nb.of[i].len();
-                    if c > 0 {
-                        let inv = 1.0 / c as f32;
-                        for &j in &nb.of[i] {
-                            for k in 0..d {
-                                want[(s * nodes + j) * d + k] += dout[row + d + k] * inv;
-                            }
-                        }
-                    }
-                }
-            }
-            assert!(bits(&got, &want), "concat_mean_backward, d = {d}");
-            // The head's rows: 3 joints (nodes 1..=3 of 4), embeddings of 5 and 7 floats.
-            let (joints, n4) = (3, 4);
-            let p: Vec<f32> = (0..100).map(|_| rng.random_range(-1.0f32..1.0)).collect();
-            let e = JointRows {
-                joints,
-                robot: &[2, 0, 2],
-                ground: &[1, 1, 0],
-                robot_emb: (4, 5),
-                env_emb: (40, 7),
-            };
-            let w = e.width(d);
-            let h4 = &h[..samples * n4 * d];
-            let mut got = vec![0.0; samples * joints * w];
-            joint_rows_forward(h4, n4, d, &e, &p, &mut got);
-            let mut want = Vec::new();
-            for b in 0..samples {
-                for k in 0..joints {
-                    want.extend_from_slice(&h4[(b * n4 + k + 1) * d..(b * n4 + k + 2) * d]);
-                    want.extend_from_slice(&h4[b * n4 * d..(b * n4 + 1) * d]);
-                    want.extend_from_slice(&p[4 + e.robot[b] * 5..4 + e.robot[b] * 5 + 5]);
-                    want.extend_from_slice(&p[40 + e.ground[b] * 7..40 + e.ground[b] * 7 + 7]);
-                }
-            }
-            assert!(bits(&got, &want), "joint_rows_forward, d = {d}");
-            let dout: Vec<f32> = (0..got.len())
-                .map(|_| rng.random_range(-1.0f32..1.0))
-                .collect();
-            let (mut dh, mut g) = (vec![0.0f32; h4.len()], p.clone());
-            joint_rows_backward(&dout, n4, d, &e, &mut dh, &mut g);
-            let (mut dh2, mut g2) = (vec![0.0f32; h4.len()], p.clone());
-            for b in 0..samples {
-                for k in 0..joints {
-                    let r = &dout[(b * joints + k) * w..(b * joints + k + 1) * w];
-                    for i in 0..d {
-                        dh2[(b * n4 + k + 1) * d + i] += r[i];
-                    }
-                    for i in 0..d {
-                        dh2[b * n4 * d + i] += r[d + i];
-                    }
-                    for i in 0..5 {
-                        g2[4 + e.robot[b] * 5 + i] += r[2 * d + i];
-                    }
-                    for i in 0..7 {
-                        g2[40 + e.ground[b] * 7 + i] += r[2 * d + 5 + i];
-                    }
-                }
-            }
-            assert!(
-                bits(&dh, &dh2) && bits(&g, &g2),
-                "joint_rows_backward, d = {d}"
-            );
-            // Bias sums over 11 rows.
-            let dy = &dout[..11 * d];
-            let mut got = p[..d].to_vec();
-            add_row_sums(dy, d, &mut got);
-            let mut want = p[..d].to_vec();
-            for r in dy.chunks_exact(d) {
-                for (a, &v) in want.iter_mut().zip(r) {
-                    *a += v;
-                }
-            }
-            assert!(bits(&got, &want), "add_row_sums, d = {d}");
-        }
     }
 }

@@ -7,10 +7,19 @@
 //! All parameters live in one flat vector (for Adam and global gradient clipping); the
 //! robot and ground embedding tables are shared by policy and value and trained by the same
 //! gradient (the paper's eq. 7).
+//!
+//! [`export`] writes the policy into a blob and reads one back; [`scratch`] holds the
+//! passes' reusable buffers.
+
+pub mod export;
+pub mod scratch;
 
 use crate::nn::{self, Dense, Neighbours, Real};
-use strider_runtime::blob::{ModelKind, Policy};
+use strider_runtime::blob::ModelKind;
 use strider_runtime::graph::NODE_OBS_DIM;
+
+pub use export::ObsNorm;
+pub use scratch::BufferPool;
 
 /// A network's shape and the task pool it embeds.
 #[derive(Clone, Debug, PartialEq)]
@@ -126,55 +135,8 @@ pub struct Cache<R> {
     value_cache: TrunkCache<R>,
 }
 
-/// Spare buffers for forward and backward passes. The update runs thousands of passes of
-/// one shape per iteration; allocating (and zeroing) their ~2 MB afresh each time cost
-/// more than a tenth of it.
-#[derive(Debug, Default)]
-pub struct Pool<R> {
-    spare: Vec<Vec<R>>,
-}
-
-impl<R: Real> Pool<R> {
-    /// A buffer of `len` elements with unspecified contents (stale values or zeros): only
-    /// for outputs written in full.
-    pub fn take(&mut self, len: usize) -> Vec<R> {
-        // The smallest spare that holds `len` (shapes repeat, so one usually fits).
-        let best = (0..self.spare.len())
-            .filter(|&i| self.spare[i].capacity() >= len)
-            .min_by_key(|&i| self.spare[i].capacity());
-        let mut v = match best {
-            Some(i) => self.spare.swap_remove(i),
-            None => self.spare.pop().unwrap_or_default(),
-        };
-        v.resize(len, R::ZERO);
-        v.truncate(len);
-        v
-    }
-
-    /// A buffer of `len` zeros.
-    pub fn zeroed(&mut self, len: usize) -> Vec<R> {
-        let mut v = self.take(len);
-        v.fill(R::ZERO);
-        v
-    }
-
-    /// `src` copied into a pooled buffer.
-    pub fn copy_of(&mut self, src: &[R]) -> Vec<R> {
-        let mut v = self.take(src.len());
-        v.copy_from_slice(src);
-        v
-    }
-
-    /// Returns a buffer for reuse.
-    pub fn give(&mut self, v: Vec<R>) {
-        if v.capacity() > 0 {
-            self.spare.push(v);
-        }
-    }
-}
-
 impl<R: Real> TrunkCache<R> {
-    fn recycle(self, pool: &mut Pool<R>) {
+    fn recycle(self, pool: &mut BufferPool<R>) {
         let lists = [
             self.round_in,
             self.round_tanh,
@@ -192,7 +154,7 @@ impl<R: Real> TrunkCache<R> {
 
 impl<R: Real> Cache<R> {
     /// Hands every buffer of this pass back to `pool`.
-    pub fn recycle(self, pool: &mut Pool<R>) {
+    pub fn recycle(self, pool: &mut BufferPool<R>) {
         for v in [self.mean, self.value, self.node_in, self.node_x, self.obs] {
             pool.give(v);
         }
@@ -311,77 +273,6 @@ impl Model {
         self.layout.log_std
     }
 
-    /// Loads a blob's policy network into `p` (the inverse of [`Model::export`]): the
-    /// embedding rows it has (this model may have more robots: those rows are left), the
-    /// policy trunk's weights and biases. The value trunk and `log σ` are not in a blob.
-    pub fn import_policy(&self, p: &mut [f32], policy: &Policy<'_>) -> anyhow::Result<()> {
-        use strider_runtime::blob::Role;
-        let s = &self.spec;
-        let a = &policy.manifest.arch;
-        anyhow::ensure!(
-            a.model == s.kind
-                && (s.kind != ModelKind::GnnEmbedding
-                    || (a.hidden as usize == s.hidden && a.rounds as usize == s.rounds))
-                && a.layers.iter().map(|&l| l as usize).eq(s.layers.iter().copied())
-                && a.action_dim as usize == s.joints
-                && (!s.kind.uses_robot() || a.robot_embed as usize == s.robot_embed)
-                && (!s.kind.uses_env() || a.env_embed as usize == s.env_embed),
-            "the blob's network ({:?}, hidden {}, rounds {}, layers {:?}) is not this model's ({:?}, hidden {}, rounds {}, layers {:?})",
-            a.model, a.hidden, a.rounds, a.layers, s.kind, s.hidden, s.rounds, s.layers
-        );
-        let tensor = |role: Role| {
-            policy
-                .tensor(role)
-                .ok_or_else(|| anyhow::anyhow!("the blob has no {role:?} tensor"))
-        };
-        let (re, ee) = (s.re(), s.ee());
-        if s.kind.uses_robot() {
-            let t = tensor(Role::RobotEmbedding)?;
-            let n = (policy.manifest.robots.len() * re).min(s.robots * re);
-            for i in 0..n {
-                p[self.layout.robot_emb + i] = t.get(i);
-            }
-        }
-        if s.kind.uses_env() {
-            let t = tensor(Role::EnvEmbedding)?;
-            let n = (policy.manifest.grounds.len() * ee).min(s.grounds * ee);
-            for i in 0..n {
-                p[self.layout.env_emb + i] = t.get(i);
-            }
-        }
-        let layers = self
-            .layout
-            .policy
-            .rounds
-            .iter()
-            .enumerate()
-            .map(|(r, d)| (Role::RoundWeight(r as u8), Role::RoundBias(r as u8), d))
-            .chain(
-                self.layout
-                    .policy
-                    .head
-                    .iter()
-                    .enumerate()
-                    .map(|(l, d)| (Role::LayerWeight(l as u8), Role::LayerBias(l as u8), d)),
-            );
-        for (wr, br, d) in layers {
-            let (w, b) = (tensor(wr)?, tensor(br)?);
-            let (rows, cols) = (d.outputs, d.inputs);
-            anyhow::ensure!(
-                w.len() == rows.div_ceil(4) * 4 * cols && b.len() == rows,
-                "{wr:?}: shape differs from the model's [{rows} × {cols}]"
-            );
-            // Blocked by four outputs: W[r][c] sits at ((r / 4) · cols + c) · 4 + r % 4.
-            for r in 0..rows {
-                for c in 0..cols {
-                    p[d.w + r * cols + c] = w.get(((r / 4) * cols + c) * 4 + r % 4);
-                }
-                p[d.b + r] = b.get(r);
-            }
-        }
-        Ok(())
-    }
-
     /// Which parameters a blob holds (the policy network and every embedding): `true` at
     /// those indices. The value trunk and `log σ` are `false`.
     pub fn policy_mask(&self) -> Vec<bool> {
@@ -423,7 +314,7 @@ impl Model {
         robot: &[usize],
         ground: &[usize],
     ) -> Cache<R> {
-        self.forward_in(p, obs, robot, ground, &mut Pool::default())
+        self.forward_in(p, obs, robot, ground, &mut BufferPool::default())
     }
 
     /// [`Model::forward`] with its buffers from `pool`.
@@ -433,7 +324,7 @@ impl Model {
         obs: &[R],
         robot: &[usize],
         ground: &[usize],
-        pool: &mut Pool<R>,
+        pool: &mut BufferPool<R>,
     ) -> Cache<R> {
         self.forward_with(p, None, obs, robot, ground, pool)
     }
@@ -459,7 +350,7 @@ impl Model {
         obs: &[R],
         robot: &[usize],
         ground: &[usize],
-        pool: &mut Pool<R>,
+        pool: &mut BufferPool<R>,
     ) -> Cache<R> {
         let s = &self.spec;
         let batch = robot.len();
@@ -533,7 +424,7 @@ impl Model {
         wt: Option<&[R]>,
         t: &Trunk,
         c: &Cache<R>,
-        pool: &mut Pool<R>,
+        pool: &mut BufferPool<R>,
     ) -> TrunkCache<R> {
         let s = &self.spec;
         let batch = c.batch;
@@ -607,7 +498,7 @@ impl Model {
     /// Backward: accumulates into `g` the gradients of `Σ dmean ⊙ mean + Σ dvalue ⊙ value`.
     #[cfg(test)]
     pub fn backward<R: Real>(&self, p: &[R], c: &Cache<R>, dmean: &[R], dvalue: &[R], g: &mut [R]) {
-        self.backward_in(p, c, dmean, dvalue, g, &mut Pool::default())
+        self.backward_in(p, c, dmean, dvalue, g, &mut BufferPool::default())
     }
 
     /// [`Model::backward`] with its buffers from `pool`.
@@ -618,7 +509,7 @@ impl Model {
         dmean: &[R],
         dvalue: &[R],
         g: &mut [R],
-        pool: &mut Pool<R>,
+        pool: &mut BufferPool<R>,
     ) {
         let s = &self.spec;
         if s.kind == ModelKind::GnnEmbedding {
@@ -661,7 +552,7 @@ impl Model {
         c: &Cache<R>,
         dout: &[R],
         g: &mut [R],
-        pool: &mut Pool<R>,
+        pool: &mut BufferPool<R>,
     ) {
         let s = &self.spec;
         let batch = c.batch;
@@ -762,93 +653,6 @@ pub fn orthogonal(rows: usize, cols: usize, gain: f64, rng: &mut rand::rngs::Sma
     out
 }
 
-/// The observation normaliser as the runtime applies it:
-/// `clamp((o − mean) / sqrt(var + eps), ±clip)`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct ObsNorm {
-    /// Mean per observation value.
-    pub mean: Vec<f32>,
-    /// Variance per observation value.
-    pub var: Vec<f32>,
-    /// Clip after standardising.
-    pub clip: f32,
-    /// Epsilon under the square root.
-    pub eps: f32,
-}
-
-impl ObsNorm {
-    /// Normalises one raw observation, exactly as the runtime does in f32.
-    pub fn apply(&self, raw: &[f32], out: &mut [f32]) {
-        for (i, (o, &x)) in out.iter_mut().zip(raw).enumerate() {
-            let z = (x - self.mean[i]) / (self.var[i] + self.eps).sqrt();
-            *o = z.clamp(-self.clip, self.clip);
-        }
-    }
-}
-
-impl Model {
-    /// Writes the policy (not the value net) into a runtime blob.
-    pub fn export(
-        &self,
-        p: &[f32],
-        norm: &ObsNorm,
-        robots: &[String],
-        grounds: &[String],
-        control_period_us: u32,
-        note: &str,
-    ) -> anyhow::Result<Vec<u8>> {
-        use crate::blobgen::{architecture, build_blob, BlobParts, GraphBytes, Shape};
-        let s = &self.spec;
-        anyhow::ensure!(
-            robots.len() == s.robots && grounds.len() == s.grounds,
-            "export: {} robot and {} ground names for a model of {} and {}",
-            robots.len(),
-            grounds.len(),
-            s.robots,
-            s.grounds
-        );
-        let shape = Shape {
-            kind: s.kind,
-            hidden: s.hidden as u16,
-            rounds: s.rounds as u8,
-            layers: s.layers.iter().map(|&l| l as u16).collect(),
-            robot_embed: s.robot_embed as u16,
-            env_embed: s.env_embed as u16,
-        };
-        let arch = architecture(&shape, s.joints)?;
-        let mut values: Vec<Vec<f32>> = vec![norm.mean.clone(), norm.var.clone()];
-        let (re, ee) = (s.re(), s.ee());
-        if s.kind.uses_robot() {
-            values.push(p[self.layout.robot_emb..self.layout.robot_emb + s.robots * re].to_vec());
-        }
-        if s.kind.uses_env() {
-            values.push(p[self.layout.env_emb..self.layout.env_emb + s.grounds * ee].to_vec());
-        }
-        for d in self
-            .layout
-            .policy
-            .rounds
-            .iter()
-            .chain(&self.layout.policy.head)
-        {
-            values.push(d.weight(p).to_vec());
-            values.push(d.bias(p).to_vec());
-        }
-        values.push(vec![-1.0; s.joints]);
-        values.push(vec![1.0; s.joints]);
-        let graph = GraphBytes::from_parts(&s.edges, &s.slots);
-        let parts = BlobParts {
-            robots,
-            grounds,
-            obs_clip: norm.clip,
-            obs_eps: norm.eps,
-            control_period_us,
-            note,
-        };
-        build_blob(&arch, &graph, &parts, &values)
-    }
-}
-
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -861,6 +665,7 @@ pub(crate) mod tests {
         ModelKind::MlpEmbedding,
     ];
     use rand::{Rng, SeedableRng};
+    use strider_runtime::blob::Policy;
 
     /// The trainer's forward and the runtime's forward on the exported blob agree within
     /// 1e-5 (actions before clamping are inside ±1 here).
@@ -954,7 +759,14 @@ pub(crate) mod tests {
                 let robot: Vec<usize> = (0..batch).map(|i| i % 4).collect();
                 let ground: Vec<usize> = (0..batch).map(|i| i % 3).collect();
                 let a = m.forward(&p, &obs, &robot, &ground);
-                let b = m.forward_with(&p, Some(&wt), &obs, &robot, &ground, &mut Pool::default());
+                let b = m.forward_with(
+                    &p,
+                    Some(&wt),
+                    &obs,
+                    &robot,
+                    &ground,
+                    &mut BufferPool::default(),
+                );
                 let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(&a.mean), bits(&b.mean), "{kind:?} batch {batch}: mean");
                 assert_eq!(

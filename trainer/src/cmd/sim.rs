@@ -1,10 +1,11 @@
 //! `strider sim …`: the simulator's subcommands.
 
-use crate::util::{load_pool, write_atomic};
 use anyhow::{bail, Context, Result};
 use clap::{Subcommand, ValueEnum};
 use serde_json::json;
 use std::path::PathBuf;
+use strider::files::write_atomic;
+use strider::tasks::load_pool;
 use strider_sim::env::{Env, EnvConfig};
 use strider_sim::family::{hcp_hopper_sampling, sample_variants, BaseFile, RobotFamilyFile};
 use strider_sim::ground::GroundDesc;

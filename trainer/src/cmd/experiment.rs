@@ -13,14 +13,16 @@
 //! - transfer: Table II — zero-shot return and episode length on the unseen robot × ground
 //!   combinations against the training ones, from the exported blobs.
 
-use crate::eval::{evaluate, TaskEval, EVAL_SEED};
-use crate::ppo::PpoConfig;
-use crate::train::{resolve_tasks, train, Method, NetConfig, TrainConfig};
-use crate::util::{load_pool, write_atomic};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use serde_json::json;
 use std::path::{Path, PathBuf};
+use strider::eval::{evaluate, TaskEval, EVAL_SEED};
+use strider::files::write_atomic;
+use strider::ppo::PpoConfig;
+use strider::tasks::load_pool;
+use strider::tasks::resolve_tasks;
+use strider::train::{train, Method, NetConfig, TrainConfig};
 
 /// The experiments.
 #[derive(Subcommand)]
@@ -291,7 +293,7 @@ fn eval_run(
     pool: &strider_sim::family::Pool,
 ) -> Result<Vec<TaskEval>> {
     let blob_path = dir.join("policy.blob");
-    let bytes = crate::util::read_blob(&blob_path)?;
+    let bytes = strider::files::read_blob(&blob_path)?;
     let crc = bytes
         .get(bytes.len().saturating_sub(4)..)
         .unwrap_or(&[])
@@ -307,7 +309,7 @@ fn eval_run(
             }
         }
     }
-    let policy = crate::util::policy_of(&blob_path, &bytes)?;
+    let policy = strider::files::policy_of(&blob_path, &bytes)?;
     let tasks = resolve_tasks(pool, &[split.to_string()])?;
     let r = evaluate(&policy, &tasks, cfg.eval_episodes, EVAL_SEED)?;
     write_atomic(
@@ -428,7 +430,7 @@ fn multitask(a: ExperimentArgs) -> Result<()> {
 fn seed_mean(runs: &[&PathBuf], column: &str) -> Result<Vec<(f64, f64)>> {
     let mut per: Vec<Vec<f64>> = Vec::new();
     for dir in runs {
-        let c = crate::plot::read_metrics(&dir.join("metrics.csv"))?;
+        let c = strider::plot::read_metrics(&dir.join("metrics.csv"))?;
         let v = if column == "mean" {
             c.mean
         } else {
@@ -485,7 +487,7 @@ fn curves(out: &Path, cfg: &ExperimentConfig, runs: &[(Method, u64, PathBuf)]) -
             smooth(&seed_mean(&by_method(m), "mean")?, SMOOTH),
         ));
     }
-    crate::plot::write_panels(
+    strider::plot::write_panels(
         &out.join("fig4.png"),
         &format!(
             "Mean return over the training tasks (mean of {} seeds, {SMOOTH}-iteration moving average)",
@@ -499,7 +501,7 @@ fn curves(out: &Path, cfg: &ExperimentConfig, runs: &[(Method, u64, PathBuf)]) -
     )?;
     let first = runs.first().map(|r| r.2.join("metrics.csv"));
     let tasks: Vec<String> = match first {
-        Some(p) => crate::plot::read_metrics(&p)?
+        Some(p) => strider::plot::read_metrics(&p)?
             .tasks
             .into_iter()
             .map(|t| t.0)
@@ -517,7 +519,7 @@ fn curves(out: &Path, cfg: &ExperimentConfig, runs: &[(Method, u64, PathBuf)]) -
         }
         panels.push((t.clone(), lines));
     }
-    crate::plot::write_panels(
+    strider::plot::write_panels(
         &out.join("fig5.png"),
         "Return per training task against iteration (mean over seeds, moving average)",
         "iteration",
@@ -598,15 +600,15 @@ fn transfer(a: ExperimentArgs) -> Result<()> {
 
 fn terrain(a: TerrainArgs) -> Result<()> {
     let pool = load_pool(a.pool.as_deref())?;
-    let bytes = crate::util::read_blob(&a.policy)?;
-    let policy = crate::util::policy_of(&a.policy, &bytes)?;
+    let bytes = strider::files::read_blob(&a.policy)?;
+    let policy = strider::files::policy_of(&a.policy, &bytes)?;
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
     let course = pool
         .task(&format!("{}:{}", a.robot, a.course))
         .map_err(anyhow::Error::msg)?;
-    let schedule = crate::hil::env_schedule(&policy, &pool, &course.ground)?;
+    let schedule = strider::hil::env_schedule(&policy, &pool, &course.ground)?;
     let names: Vec<String> = {
         let mut v = Vec::new();
         for &(_, id) in &schedule {
@@ -666,7 +668,7 @@ fn terrain(a: TerrainArgs) -> Result<()> {
         let robot = policy
             .robot_id(&task.robot.name)
             .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
-        let mut config = crate::hil::hil_config_ids(&policy, robot, 0, a.episodes, EVAL_SEED);
+        let mut config = strider::hil::hil_config_ids(&policy, robot, 0, a.episodes, EVAL_SEED);
         match fixed {
             Some(id) => config.ground_id = id,
             None => config.ground_schedule = schedule.clone(),
@@ -677,7 +679,7 @@ fn terrain(a: TerrainArgs) -> Result<()> {
             strider_sim::env::EnvConfig::default(),
             EVAL_SEED,
         );
-        let (report, _) = crate::hil::run_inproc(
+        let (report, _) = strider::hil::run_inproc(
             policy.clone(),
             strider_runtime::controller::TickMode::SensorSet,
             &mut env,

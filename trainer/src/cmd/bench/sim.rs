@@ -1,0 +1,186 @@
+//! `strider bench sim`: the simulator's env-steps per second against MuJoCo's, same run.
+
+use super::median;
+use anyhow::{Context, Result};
+use clap::Args;
+use rand::{Rng, SeedableRng};
+use serde_json::json;
+use std::time::Instant;
+use strider_sim::batch::{env_seed, Batch};
+use strider_sim::env::EnvConfig;
+
+/// Options of `bench sim`.
+#[derive(Args)]
+pub struct SimBenchArgs {
+    /// Env steps per measurement.
+    #[arg(long, default_value_t = 40_000)]
+    steps: usize,
+    /// Alternating repetitions of the 1-thread and all-cores measurements; medians are
+    /// reported (this machine's speed drifts between runs).
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    /// Environments, split into one contiguous chunk per thread (as a rollout runs).
+    #[arg(long, default_value_t = 16)]
+    envs: usize,
+    /// Skip the MuJoCo comparator.
+    #[arg(long)]
+    no_mujoco: bool,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+pub(super) struct Measured {
+    steps_per_s: f64,
+    episodes: usize,
+}
+
+/// Steps a batch of the reference Hopper with uniform random actions in a rayon pool of
+/// `threads` threads.
+pub(super) fn measure(threads: usize, envs: usize, steps: usize) -> Result<Measured> {
+    let pool = strider_sim::family::Pool::load_default()?;
+    let base = pool.family.robots[0].1.clone();
+    let ground = strider_sim::ground::GroundDesc::mujoco_default();
+    let tp = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("building the thread pool")?;
+    tp.install(|| {
+        let worlds = vec![(base, ground); envs];
+        let mut batch = Batch::new(&worlds, &EnvConfig::default(), 1);
+        let rounds = steps.div_ceil(envs);
+        let t = Instant::now();
+        // As a rollout runs: each thread steps its chunk of environments for the whole run.
+        let per_chunk = batch.par_chunks(|chunk| -> Result<usize> {
+            let mut rngs: Vec<_> = chunk
+                .iter()
+                .map(|s| rand::rngs::SmallRng::seed_from_u64(env_seed(7, s.index)))
+                .collect();
+            let mut episodes = 0;
+            let mut action = [0.0f64; 3];
+            for _ in 0..rounds {
+                for (slot, rng) in chunk.iter_mut().zip(&mut rngs) {
+                    action
+                        .iter_mut()
+                        .for_each(|a| *a = rng.random_range(-1.0..1.0));
+                    let out = slot
+                        .step(&action)
+                        .map_err(|e| anyhow::anyhow!("env {}: {e}", slot.index))?;
+                    episodes += out.finished.is_some() as usize;
+                }
+            }
+            Ok(episodes)
+        });
+        let dt = t.elapsed().as_secs_f64();
+        let mut episodes = 0;
+        for r in per_chunk {
+            episodes += r?;
+        }
+        Ok(Measured {
+            steps_per_s: (rounds * envs) as f64 / dt,
+            episodes,
+        })
+    })
+}
+
+/// MuJoCo's Hopper-v5 `mj_step` × frame_skip 4 with random controls and resets, on one
+/// core, through the `mujoco` Python package, if installed.
+fn measure_mujoco(steps: usize) -> Option<f64> {
+    let xml = strider_sim::family::default_pool_path()
+        .parent()?
+        .join("mjcf/hopper.xml");
+    let script = format!(
+        r#"
+import time, mujoco, numpy as np
+m = mujoco.MjModel.from_xml_path({xml:?}); d = mujoco.MjData(m)
+rng = np.random.default_rng(0); n = {steps}
+t = time.perf_counter()
+for i in range(n):
+    d.ctrl[:] = rng.uniform(-1, 1, 3)
+    for _ in range(4): mujoco.mj_step(m, d)
+    if d.qpos[1] <= 0.7 or abs(d.qpos[2]) >= 0.2:
+        mujoco.mj_resetData(m, d)
+print(n / (time.perf_counter() - t))
+"#,
+        xml = xml.display().to_string()
+    );
+    let out = std::process::Command::new("python3")
+        .args(["-c", &script])
+        .output()
+        .ok()?;
+    if !out.status.success() {
+        return None;
+    }
+    String::from_utf8(out.stdout).ok()?.trim().parse().ok()
+}
+
+pub(super) fn bench_sim(a: SimBenchArgs) -> Result<()> {
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let repeats = a.repeats.max(1);
+    let (mut one, mut all, mut ratio, mut mujoco) = (vec![], vec![], vec![], vec![]);
+    let mut episodes = 0;
+    for r in 0..repeats {
+        let m1 = measure(1, a.envs, a.steps)?;
+        let ma = measure(cores, a.envs, a.steps)?;
+        episodes = m1.episodes;
+        ratio.push(ma.steps_per_s / m1.steps_per_s);
+        one.push(m1.steps_per_s);
+        all.push(ma.steps_per_s);
+        if !a.no_mujoco {
+            if let Some(m) = measure_mujoco(a.steps / 2) {
+                mujoco.push(m);
+            }
+        }
+        if !a.json {
+            eprintln!(
+                "  run {}/{repeats}: {:.0} env-steps/s on 1 thread, {:.0} on {cores}{}",
+                r + 1,
+                m1.steps_per_s,
+                ma.steps_per_s,
+                mujoco
+                    .last()
+                    .map(|m| format!(", MuJoCo {m:.0}"))
+                    .unwrap_or_default()
+            );
+        }
+    }
+    let (one_m, all_m) = (median(one.clone()), median(all.clone()));
+    let mj = if mujoco.is_empty() {
+        None
+    } else {
+        Some(median(mujoco.clone()))
+    };
+    let anchor = 14_000.0;
+    let out = json!({
+        "env_steps_per_s_1thread": one_m.round(),
+        "env_steps_per_s_all": all_m.round(),
+        "threads_all": cores,
+        "scaling_all_vs_1thread": median(ratio),
+        "physics_steps_per_s_1thread": (one_m * 4.0).round(),
+        "runs_1thread": one.iter().map(|x| x.round()).collect::<Vec<_>>(),
+        "runs_all": all.iter().map(|x| x.round()).collect::<Vec<_>>(),
+        "episodes_per_run_1thread": episodes,
+        "mean_episode_len": (a.steps as f64) / episodes.max(1) as f64,
+        "envs": a.envs,
+        "steps_per_run": a.steps,
+        "mujoco_env_steps_per_s_1thread": mj.map(|m| m.round()),
+        "mujoco_source": if mj.is_some() { "measured in this run: python mujoco, mj_step x frame_skip 4, random controls, resets" } else { "not measured (no python mujoco): anchor 14000 from shared/reference/anchors.md" },
+        "ratio_1thread_vs_mujoco": one_m / mj.unwrap_or(anchor),
+    });
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!(
+            "strider sim, Hopper-v5 random actions (median of {repeats}): {:.0} env-steps/s on 1 thread, {:.0} on {} threads ({:.2}x); MuJoCo {} → {:.2}x MuJoCo",
+            one_m,
+            all_m,
+            cores,
+            out["scaling_all_vs_1thread"].as_f64().unwrap_or(f64::NAN),
+            mj.map(|m| format!("{m:.0} env-steps/s (measured now)")).unwrap_or_else(|| "14000 env-steps/s (anchor, not measured)".into()),
+            one_m / mj.unwrap_or(anchor)
+        );
+    }
+    Ok(())
+}

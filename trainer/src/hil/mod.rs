@@ -1,0 +1,156 @@
+//! Hardware-in-the-loop runs of a policy blob: the runtime's controller against the
+//! simulator's robot stand-in (`strider_sim::hil`) in this process on virtual time, or the
+//! firmware under QEMU ([`qemu`]) over its emulated UART.
+//!
+//! This lives in the trainer's library rather than in `strider-sim` because it joins what
+//! the simulator does not need: the runtime's controller, child processes (QEMU) and the
+//! firmware image. The robot's side of the bus stays in `strider_sim::hil`.
+
+pub mod qemu;
+
+use anyhow::{bail, Context, Result};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+use strider_runtime::blob::Policy;
+use strider_runtime::controller::{Controller, ControllerConfig, TickMode};
+use strider_sim::env::Env;
+use strider_sim::hil::capture::Capture;
+use strider_sim::hil::faults::FaultConfig;
+use strider_sim::hil::transport::{Inproc, Tcp};
+use strider_sim::hil::{percentiles, HilConfig, HilError, HilReport};
+
+/// The controller's counters as JSON (the `controller` key of `hil --json`).
+pub fn counters_json(c: &strider_runtime::controller::Counters) -> serde_json::Value {
+    json!({
+        "ticks": c.ticks, "policy_ticks": c.policy_ticks, "overruns": c.overruns,
+        "incomplete_ticks": c.incomplete_ticks, "stale": c.stale, "faults": c.faults,
+        "rejected_frames": c.rejected_frames, "messages": c.messages,
+    })
+}
+
+/// Runs `config.episodes` episodes against the runtime's controller in this process, on
+/// virtual time; returns the robot's report and the controller's counters and tick times.
+pub fn run_inproc(
+    policy: Policy<'_>,
+    tick: TickMode,
+    env: &mut Env,
+    config: &HilConfig,
+    capture: Option<&mut Capture>,
+    progress: impl FnMut(usize, &strider_sim::hil::EpisodeReport),
+) -> (Result<HilReport, HilError>, serde_json::Value) {
+    let mut cc = ControllerConfig::for_period(config.period_us as u32);
+    cc.tick = tick;
+    let mut t = Inproc::new(Controller::new(policy, cc, 0));
+    let r = strider_sim::hil::run(env, &mut t, config, capture, progress);
+    let c = t.counters();
+    let (p50, p99, max) = percentiles(t.tick_ns());
+    (
+        r,
+        json!({
+            "controller": counters_json(&c),
+            "step_ns": {"p50": p50, "p99": p99, "max": max, "clock": "host wall time of the controller's tick"},
+        }),
+    )
+}
+
+/// The embedding schedule of a terrain course: each segment's ground row from its start
+/// (the course's own surface before the first segment is the pool ground it equals).
+pub fn env_schedule(
+    policy: &Policy<'_>,
+    pool: &strider_sim::family::Pool,
+    ground: &strider_sim::ground::GroundDesc,
+) -> Result<Vec<(f64, u16)>> {
+    if ground.segments.is_empty() {
+        bail!(
+            "--switch-env: ground `{}` has no terrain segments",
+            ground.name
+        );
+    }
+    let id = |name: &str| {
+        policy
+            .ground_id(name)
+            .with_context(|| format!("the blob has no ground `{name}`"))
+    };
+    let base = pool
+        .grounds
+        .iter()
+        .find(|g| g.segments.is_empty() && g.surface == ground.surface)
+        .with_context(|| {
+            format!(
+                "the surface of `{}` before its first segment is no pool ground's; give it a segment from x = -1000",
+                ground.name
+            )
+        })?;
+    let mut v = vec![(f64::NEG_INFINITY, id(&base.name)?)];
+    for s in &ground.segments {
+        v.push((s.x_start, id(&s.ground)?));
+    }
+    Ok(v)
+}
+
+/// A robot stand-in configuration for `policy` on `task`: perfect link, default deadline.
+pub fn hil_config(
+    policy: &Policy<'_>,
+    task: &strider_sim::family::Task,
+    episodes: usize,
+    seed: u64,
+) -> Result<HilConfig> {
+    let (robot, ground) = crate::tasks::task_ids(policy, task)?;
+    Ok(hil_config_ids(policy, robot, ground, episodes, seed))
+}
+
+/// [`hil_config`] from embedding rows.
+pub fn hil_config_ids(
+    policy: &Policy<'_>,
+    robot_id: u16,
+    ground_id: u16,
+    episodes: usize,
+    seed: u64,
+) -> HilConfig {
+    let period_us = policy.manifest.control_period_us as u64;
+    HilConfig {
+        period_us,
+        deadline_us: period_us * 3 / 4,
+        episodes,
+        seed,
+        robot_id,
+        ground_id,
+        faults: FaultConfig::default(),
+        record_actions: false,
+        startup_timeout_us: 10_000_000,
+        ground_schedule: Vec::new(),
+    }
+}
+
+/// Runs `config.episodes` episodes against the firmware under QEMU; returns the robot's
+/// report and the firmware's (footprints, instructions per step).
+pub fn run_qemu(
+    firmware: &Path,
+    blob: &Path,
+    env: &mut Env,
+    config: &HilConfig,
+    capture: Option<&mut Capture>,
+    progress: impl FnMut(usize, &strider_sim::hil::EpisodeReport),
+) -> Result<(Result<HilReport, HilError>, serde_json::Value)> {
+    let mut q = crate::hil::qemu::Qemu::start(firmware, blob)?;
+    let stream = q.accept(Duration::from_secs(20))?;
+    let mut t = Tcp::new(stream, Duration::from_secs(5))?;
+    let r = strider_sim::hil::run(env, &mut t, config, capture, progress);
+    drop(t);
+    let fw = q.finish()?;
+    Ok((r, fw))
+}
+
+/// The firmware `cargo build --release` in `runtime/firmware` writes.
+pub fn default_firmware() -> Result<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let f = root.join("target/firmware/thumbv7em-none-eabihf/release/strider-firmware");
+    if !f.exists() {
+        bail!(
+            "no firmware at {}: build it with `cargo build --release` in runtime/firmware, or pass --firmware",
+            f.display()
+        );
+    }
+    Ok(f)
+}

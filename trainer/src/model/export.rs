@@ -1,0 +1,165 @@
+//! The policy into the runtime's blob and back: [`Model::export`] writes the trained policy
+//! (normaliser, GNN rounds or MLP, head, embeddings, log-std) with the manifest built from
+//! the robot's graph; [`Model::import_policy`] loads a blob's policy into a parameter vector
+//! (few-shot adaptation starts from it).
+
+use super::Model;
+use strider_runtime::blob::{ModelKind, Policy};
+
+/// The observation normaliser as the runtime applies it:
+/// `clamp((o − mean) / sqrt(var + eps), ±clip)`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ObsNorm {
+    /// Mean per observation value.
+    pub mean: Vec<f32>,
+    /// Variance per observation value.
+    pub var: Vec<f32>,
+    /// Clip after standardising.
+    pub clip: f32,
+    /// Epsilon under the square root.
+    pub eps: f32,
+}
+
+impl ObsNorm {
+    /// Normalises one raw observation, exactly as the runtime does in f32.
+    pub fn apply(&self, raw: &[f32], out: &mut [f32]) {
+        for (i, (o, &x)) in out.iter_mut().zip(raw).enumerate() {
+            let z = (x - self.mean[i]) / (self.var[i] + self.eps).sqrt();
+            *o = z.clamp(-self.clip, self.clip);
+        }
+    }
+}
+
+impl Model {
+    /// Loads a blob's policy network into `p` (the inverse of [`Model::export`]): the
+    /// embedding rows it has (this model may have more robots: those rows are left), the
+    /// policy trunk's weights and biases. The value trunk and `log σ` are not in a blob.
+    pub fn import_policy(&self, p: &mut [f32], policy: &Policy<'_>) -> anyhow::Result<()> {
+        use strider_runtime::blob::Role;
+        let s = &self.spec;
+        let a = &policy.manifest.arch;
+        anyhow::ensure!(
+            a.model == s.kind
+                && (s.kind != ModelKind::GnnEmbedding
+                    || (a.hidden as usize == s.hidden && a.rounds as usize == s.rounds))
+                && a.layers.iter().map(|&l| l as usize).eq(s.layers.iter().copied())
+                && a.action_dim as usize == s.joints
+                && (!s.kind.uses_robot() || a.robot_embed as usize == s.robot_embed)
+                && (!s.kind.uses_env() || a.env_embed as usize == s.env_embed),
+            "the blob's network ({:?}, hidden {}, rounds {}, layers {:?}) is not this model's ({:?}, hidden {}, rounds {}, layers {:?})",
+            a.model, a.hidden, a.rounds, a.layers, s.kind, s.hidden, s.rounds, s.layers
+        );
+        let tensor = |role: Role| {
+            policy
+                .tensor(role)
+                .ok_or_else(|| anyhow::anyhow!("the blob has no {role:?} tensor"))
+        };
+        let (re, ee) = (s.re(), s.ee());
+        if s.kind.uses_robot() {
+            let t = tensor(Role::RobotEmbedding)?;
+            let n = (policy.manifest.robots.len() * re).min(s.robots * re);
+            for i in 0..n {
+                p[self.layout.robot_emb + i] = t.get(i);
+            }
+        }
+        if s.kind.uses_env() {
+            let t = tensor(Role::EnvEmbedding)?;
+            let n = (policy.manifest.grounds.len() * ee).min(s.grounds * ee);
+            for i in 0..n {
+                p[self.layout.env_emb + i] = t.get(i);
+            }
+        }
+        let layers = self
+            .layout
+            .policy
+            .rounds
+            .iter()
+            .enumerate()
+            .map(|(r, d)| (Role::RoundWeight(r as u8), Role::RoundBias(r as u8), d))
+            .chain(
+                self.layout
+                    .policy
+                    .head
+                    .iter()
+                    .enumerate()
+                    .map(|(l, d)| (Role::LayerWeight(l as u8), Role::LayerBias(l as u8), d)),
+            );
+        for (wr, br, d) in layers {
+            let (w, b) = (tensor(wr)?, tensor(br)?);
+            let (rows, cols) = (d.outputs, d.inputs);
+            anyhow::ensure!(
+                w.len() == rows.div_ceil(4) * 4 * cols && b.len() == rows,
+                "{wr:?}: shape differs from the model's [{rows} × {cols}]"
+            );
+            // Blocked by four outputs: W[r][c] sits at ((r / 4) · cols + c) · 4 + r % 4.
+            for r in 0..rows {
+                for c in 0..cols {
+                    p[d.w + r * cols + c] = w.get(((r / 4) * cols + c) * 4 + r % 4);
+                }
+                p[d.b + r] = b.get(r);
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the policy (not the value net) into a runtime blob.
+    pub fn export(
+        &self,
+        p: &[f32],
+        norm: &ObsNorm,
+        robots: &[String],
+        grounds: &[String],
+        control_period_us: u32,
+        note: &str,
+    ) -> anyhow::Result<Vec<u8>> {
+        use crate::blob_writer::{architecture, build_blob, BlobParts, GraphBytes, Shape};
+        let s = &self.spec;
+        anyhow::ensure!(
+            robots.len() == s.robots && grounds.len() == s.grounds,
+            "export: {} robot and {} ground names for a model of {} and {}",
+            robots.len(),
+            grounds.len(),
+            s.robots,
+            s.grounds
+        );
+        let shape = Shape {
+            kind: s.kind,
+            hidden: s.hidden as u16,
+            rounds: s.rounds as u8,
+            layers: s.layers.iter().map(|&l| l as u16).collect(),
+            robot_embed: s.robot_embed as u16,
+            env_embed: s.env_embed as u16,
+        };
+        let arch = architecture(&shape, s.joints)?;
+        let mut values: Vec<Vec<f32>> = vec![norm.mean.clone(), norm.var.clone()];
+        let (re, ee) = (s.re(), s.ee());
+        if s.kind.uses_robot() {
+            values.push(p[self.layout.robot_emb..self.layout.robot_emb + s.robots * re].to_vec());
+        }
+        if s.kind.uses_env() {
+            values.push(p[self.layout.env_emb..self.layout.env_emb + s.grounds * ee].to_vec());
+        }
+        for d in self
+            .layout
+            .policy
+            .rounds
+            .iter()
+            .chain(&self.layout.policy.head)
+        {
+            values.push(d.weight(p).to_vec());
+            values.push(d.bias(p).to_vec());
+        }
+        values.push(vec![-1.0; s.joints]);
+        values.push(vec![1.0; s.joints]);
+        let graph = GraphBytes::from_parts(&s.edges, &s.slots);
+        let parts = BlobParts {
+            robots,
+            grounds,
+            obs_clip: norm.clip,
+            obs_eps: norm.eps,
+            control_period_us,
+            note,
+        };
+        build_blob(&arch, &graph, &parts, &values)
+    }
+}

@@ -1,0 +1,482 @@
+//! PPO over the task pool, after CleanRL's `ppo_continuous_action.py`; read it top to bottom
+//! against the paper's Algorithm 1: hyper-parameters, rollout, GAE, the minibatch loop with
+//! its losses, and the metrics, in that order.
+//!
+//! Differences from CleanRL, each for determinism on any number of threads: every world has
+//! its own seeded RNG and a fixed task (a balanced schedule: the pool's tasks are assigned to
+//! the worlds round-robin, so each iteration samples every task equally); the observation
+//! and reward normalisers are updated from each rollout after it, in world order, and used
+//! frozen during the next one; truncated episodes bootstrap with the value of their last
+//! observation instead of being treated as terminal.
+//!
+//! The files: [`rollout`] (step 1), this module (the iteration: reward scaling, GAE, the
+//! flattened samples), [`update`] (the minibatch loop and Adam), [`loss`] (PPO's loss and
+//! its gradient), [`lockstep`] (the two update threads' handshake).
+
+pub mod lockstep;
+pub mod loss;
+pub mod rollout;
+pub mod update;
+
+use crate::model::{Model, ObsNorm};
+use crate::nn;
+use rand::{Rng, SeedableRng};
+use strider_sim::batch::Batch;
+use update::{Flat, UpdateScratch};
+
+pub use update::{PhaseTimes, PHASES};
+
+/// PPO hyper-parameters (defaults: CleanRL's).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Worlds stepped in parallel.
+    pub num_envs: usize,
+    /// Steps per world per rollout (`num_envs × num_steps` samples per iteration).
+    pub num_steps: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Anneal the learning rate linearly to 0.
+    pub anneal_lr: bool,
+    /// Discount.
+    pub gamma: f64,
+    /// GAE λ.
+    pub gae_lambda: f64,
+    /// Minibatches per epoch.
+    pub num_minibatches: usize,
+    /// Epochs per iteration.
+    pub update_epochs: usize,
+    /// Normalise advantages per minibatch.
+    pub norm_adv: bool,
+    /// Surrogate clip ε.
+    pub clip_coef: f64,
+    /// Clip the value loss too.
+    pub clip_vloss: bool,
+    /// Entropy bonus weight.
+    pub ent_coef: f64,
+    /// Value loss weight.
+    pub vf_coef: f64,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f64,
+    /// Observation clip after normalising.
+    pub obs_clip: f64,
+    /// Scaled-reward clip.
+    pub reward_clip: f64,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        PpoConfig {
+            num_envs: 8,
+            num_steps: 256,
+            learning_rate: 3e-4,
+            anneal_lr: true,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            num_minibatches: 32,
+            update_epochs: 10,
+            norm_adv: true,
+            clip_coef: 0.2,
+            clip_vloss: true,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            obs_clip: 10.0,
+            reward_clip: 10.0,
+        }
+    }
+}
+
+/// Running mean and variance (Welford / Chan's parallel merge), in f64.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RunningStat {
+    /// Mean.
+    pub mean: Vec<f64>,
+    /// Variance.
+    pub var: Vec<f64>,
+    /// Count (starts at 1e-4 as Gymnasium's).
+    pub count: f64,
+}
+
+impl RunningStat {
+    /// For `dim` values.
+    pub fn new(dim: usize) -> Self {
+        RunningStat {
+            mean: vec![0.0; dim],
+            var: vec![1.0; dim],
+            count: 1e-4,
+        }
+    }
+
+    /// Merges a batch of rows.
+    pub fn update(&mut self, rows: &[Vec<f64>]) {
+        if rows.is_empty() {
+            return;
+        }
+        let n = rows.len() as f64;
+        let dim = self.mean.len();
+        let mut bm = vec![0.0; dim];
+        for r in rows {
+            for (m, v) in bm.iter_mut().zip(r) {
+                *m += v / n;
+            }
+        }
+        let mut bv = vec![0.0; dim];
+        for r in rows {
+            for ((s, v), m) in bv.iter_mut().zip(r).zip(&bm) {
+                *s += (v - m) * (v - m) / n;
+            }
+        }
+        let tot = self.count + n;
+        for i in 0..dim {
+            let delta = bm[i] - self.mean[i];
+            let m_a = self.var[i] * self.count;
+            let m_b = bv[i] * n;
+            self.var[i] = (m_a + m_b + delta * delta * self.count * n / tot) / tot;
+            self.mean[i] += delta * n / tot;
+        }
+        self.count = tot;
+    }
+}
+
+/// The learner's state: everything a checkpoint holds.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct Learner {
+    /// Parameters.
+    pub params: Vec<f32>,
+    /// Adam first moments.
+    pub m: Vec<f32>,
+    /// Adam second moments.
+    pub v: Vec<f32>,
+    /// Adam step.
+    pub t: u64,
+    /// Observation statistics.
+    pub obs_stat: RunningStat,
+    /// Discounted-return statistics for reward scaling.
+    pub ret_stat: RunningStat,
+    /// Running discounted return per world.
+    pub returns: Vec<f64>,
+    /// Iterations done.
+    pub iteration: u64,
+    /// Env steps done.
+    pub env_steps: u64,
+    /// Seed of the minibatch permutations and action noise.
+    pub seed: u64,
+}
+
+/// One world's assignment.
+#[derive(Clone, Debug)]
+pub struct WorldTask {
+    /// Task name.
+    pub name: String,
+    /// Robot row.
+    pub robot: usize,
+    /// Ground row.
+    pub ground: usize,
+}
+
+/// Per-iteration metrics (the literature's names).
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct Metrics {
+    /// Iteration.
+    pub iteration: u64,
+    /// Env steps so far.
+    pub env_steps: u64,
+    /// Policy loss.
+    pub policy_loss: f64,
+    /// Value loss.
+    pub value_loss: f64,
+    /// Entropy.
+    pub entropy: f64,
+    /// Approximate KL.
+    pub approx_kl: f64,
+    /// Fraction of clipped ratios.
+    pub clipfrac: f64,
+    /// Explained variance of the value targets.
+    pub explained_variance: f64,
+    /// Learning rate used.
+    pub learning_rate: f64,
+    /// Episodes finished in this rollout, per task: (return sum, count, length sum).
+    pub episodes: Vec<(f64, usize, f64)>,
+    /// Seconds spent in the rollout.
+    pub rollout_s: f64,
+    /// Seconds spent in the update.
+    pub update_s: f64,
+}
+
+/// Trains `model` on `tasks` (one per world, round-robin) — the training loop's state.
+pub struct Ppo {
+    /// The network.
+    pub model: Model,
+    /// Hyper-parameters.
+    pub config: PpoConfig,
+    /// Learner state.
+    pub learner: Learner,
+    /// The worlds.
+    pub batch: Batch,
+    /// Task per world.
+    pub tasks: Vec<WorldTask>,
+    /// Distinct task names, in first-seen order (metrics columns).
+    pub task_names: Vec<String>,
+    /// Parameters kept fixed (`true`): their gradient is zeroed before the clip and Adam
+    /// (few-shot adaptation trains only a new embedding row and the critic).
+    pub frozen: Option<Vec<bool>>,
+    /// Keep the observation normaliser as it is (an imported policy's).
+    pub freeze_obs_norm: bool,
+    total_iterations: u64,
+    /// The update's buffers, kept from one iteration to the next (fresh ones page-faulted
+    /// through the helper thread's first minibatches of every iteration).
+    scratch: UpdateScratch,
+    /// When `Some`, the two-thread update adds where its time goes to it (`bench train`).
+    pub phase_times: Option<PhaseTimes>,
+}
+
+impl Ppo {
+    /// A fresh learner.
+    pub fn new(
+        model: Model,
+        config: PpoConfig,
+        batch: Batch,
+        tasks: Vec<WorldTask>,
+        seed: u64,
+        total_steps: u64,
+    ) -> Ppo {
+        let params = model.init::<f32>(seed);
+        let n = params.len();
+        let obs_dim = model.spec.obs_dim();
+        let worlds = batch.len();
+        let mut task_names: Vec<String> = Vec::new();
+        for t in &tasks {
+            if !task_names.contains(&t.name) {
+                task_names.push(t.name.clone());
+            }
+        }
+        let per_iter = (config.num_envs * config.num_steps) as u64;
+        Ppo {
+            learner: Learner {
+                params,
+                m: vec![0.0; n],
+                v: vec![0.0; n],
+                t: 0,
+                obs_stat: RunningStat::new(obs_dim),
+                ret_stat: RunningStat::new(1),
+                returns: vec![0.0; worlds],
+                iteration: 0,
+                env_steps: 0,
+                seed,
+            },
+            total_iterations: total_steps.div_ceil(per_iter).max(1),
+            scratch: UpdateScratch::default(),
+            phase_times: None,
+            frozen: None,
+            freeze_obs_norm: false,
+            model,
+            config,
+            batch,
+            tasks,
+            task_names,
+        }
+    }
+
+    /// Iterations the budget allows.
+    pub fn total_iterations(&self) -> u64 {
+        self.total_iterations
+    }
+
+    /// The observation normaliser to export.
+    pub fn obs_norm(&self) -> ObsNorm {
+        ObsNorm {
+            mean: self
+                .learner
+                .obs_stat
+                .mean
+                .iter()
+                .map(|&v| v as f32)
+                .collect(),
+            var: self
+                .learner
+                .obs_stat
+                .var
+                .iter()
+                .map(|&v| v as f32)
+                .collect(),
+            clip: self.config.obs_clip as f32,
+            eps: 1e-8,
+        }
+    }
+
+    /// One iteration: rollout, normaliser updates, GAE, and `update_epochs` epochs of
+    /// minibatch updates.
+    pub fn iterate(&mut self) -> Metrics {
+        let cfg = self.config.clone();
+        let t0 = std::time::Instant::now();
+        let mut trajs = self.rollout();
+        let rollout_s = t0.elapsed().as_secs_f64();
+        let t1 = std::time::Instant::now();
+        let worlds = trajs.len();
+        let steps = cfg.num_steps;
+
+        // Reward scaling: discounted return statistics, updated in world order, then each
+        // reward divided by the return's standard deviation and clipped.
+        let mut ret_rows = Vec::with_capacity(worlds * steps);
+        for (w, tr) in trajs.iter().enumerate() {
+            let mut ret = self.learner.returns[w];
+            for (k, &r) in tr.rewards.iter().enumerate() {
+                ret = ret * cfg.gamma + r;
+                ret_rows.push(vec![ret]);
+                if tr.terminal[k] || tr.bootstrap[k] != 0.0 {
+                    ret = 0.0;
+                }
+            }
+            self.learner.returns[w] = ret;
+        }
+        self.learner.ret_stat.update(&ret_rows);
+        let rscale = 1.0 / (self.learner.ret_stat.var[0] + 1e-8).sqrt();
+        // Observation statistics from this rollout (used from the next one on).
+        let rows: Vec<Vec<f64>> = trajs
+            .iter()
+            .flat_map(|t| t.raw_obs.iter().cloned())
+            .collect();
+        if !self.freeze_obs_norm {
+            self.learner.obs_stat.update(&rows);
+        }
+
+        // 2. GAE(λ) per world.
+        let mut adv = vec![0.0f32; worlds * steps];
+        let mut target = vec![0.0f32; worlds * steps];
+        for (w, tr) in trajs.iter_mut().enumerate() {
+            let n = tr.rewards.len();
+            let mut last = 0.0f64;
+            for k in (0..n).rev() {
+                let r = (tr.rewards[k] * rscale).clamp(-cfg.reward_clip, cfg.reward_clip);
+                let (next_v, nonterminal) = if tr.bootstrap[k] != 0.0 {
+                    (tr.bootstrap[k], 1.0)
+                } else if tr.terminal[k] {
+                    (0.0, 0.0)
+                } else if k + 1 < n {
+                    (tr.values[k + 1] as f64, 1.0)
+                } else {
+                    (tr.last_value as f64, 1.0)
+                };
+                // An episode boundary stops the λ-accumulation too.
+                let cont = if tr.terminal[k] || tr.bootstrap[k] != 0.0 {
+                    0.0
+                } else {
+                    1.0
+                };
+                let delta = r + cfg.gamma * next_v * nonterminal - tr.values[k] as f64;
+                last = delta + cfg.gamma * cfg.gae_lambda * cont * last;
+                adv[w * steps + k] = last as f32;
+                target[w * steps + k] = (last + tr.values[k] as f64) as f32;
+            }
+        }
+
+        // Flatten.
+        let od = self.model.spec.obs_dim();
+        let a_dim = self.model.spec.joints;
+        let total = worlds * steps;
+        let mut obs = Vec::with_capacity(total * od);
+        let mut act = Vec::with_capacity(total * a_dim);
+        let mut logp = Vec::with_capacity(total);
+        let mut vals = Vec::with_capacity(total);
+        let mut robot = Vec::with_capacity(total);
+        let mut ground = Vec::with_capacity(total);
+        for (w, tr) in trajs.iter().enumerate() {
+            obs.extend_from_slice(&tr.obs);
+            act.extend_from_slice(&tr.actions);
+            logp.extend_from_slice(&tr.logp);
+            vals.extend_from_slice(&tr.values);
+            robot.extend(std::iter::repeat_n(self.tasks[w].robot, tr.rewards.len()));
+            ground.extend(std::iter::repeat_n(self.tasks[w].ground, tr.rewards.len()));
+        }
+        let total = logp.len();
+
+        // 3. The minibatch loop.
+        let frac = 1.0 - self.learner.iteration as f64 / self.total_iterations as f64;
+        let lr = if cfg.anneal_lr {
+            cfg.learning_rate * frac.max(0.0)
+        } else {
+            cfg.learning_rate
+        };
+        let mb = (total / cfg.num_minibatches.max(1)).max(1);
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(
+            self.learner.seed ^ 0x5EED ^ self.learner.iteration,
+        );
+        // Every epoch's permutation first (the generator serves nothing else here), then
+        // the minibatches in order.
+        let perms: Vec<Vec<usize>> = (0..cfg.update_epochs)
+            .map(|_| {
+                let mut perm: Vec<usize> = (0..total).collect();
+                for i in (1..total).rev() {
+                    perm.swap(i, rng.random_range(0..=i));
+                }
+                perm
+            })
+            .collect();
+        let minibatches: Vec<&[usize]> = perms.iter().flat_map(|p| p.chunks(mb)).collect();
+        let samples = Flat {
+            obs: &obs,
+            act: &act,
+            logp: &logp,
+            vals: &vals,
+            adv: &adv,
+            target: &target,
+            robot: &robot,
+            ground: &ground,
+        };
+        let stats = self.minibatches(&minibatches, &samples, lr);
+        let mut sums = [0.0f64; 5];
+        for st in &stats {
+            for (s, v) in sums.iter_mut().zip(st) {
+                *s += v;
+            }
+        }
+        let count = stats.len() as f64;
+        let (var_y, var_res) = {
+            let mean_t = target.iter().map(|&v| v as f64).sum::<f64>() / total.max(1) as f64;
+            let vy = target
+                .iter()
+                .map(|&v| (v as f64 - mean_t).powi(2))
+                .sum::<f64>();
+            let vr = target
+                .iter()
+                .zip(&vals)
+                .map(|(&t, &v)| (t as f64 - v as f64).powi(2))
+                .sum::<f64>();
+            (vy, vr)
+        };
+        let mut episodes = vec![(0.0, 0usize, 0.0); self.task_names.len()];
+        for (w, tr) in trajs.iter().enumerate() {
+            let k = self
+                .task_names
+                .iter()
+                .position(|n| n == &self.tasks[w].name)
+                .unwrap_or(0);
+            for &(ret, len) in &tr.finished {
+                episodes[k].0 += ret;
+                episodes[k].1 += 1;
+                episodes[k].2 += len as f64;
+            }
+        }
+        self.learner.iteration += 1;
+        self.learner.env_steps += total as u64;
+        Metrics {
+            iteration: self.learner.iteration,
+            env_steps: self.learner.env_steps,
+            policy_loss: sums[0] / count,
+            value_loss: sums[1] / count,
+            entropy: nn::gaussian_entropy(self.model.log_std(&self.learner.params)) as f64,
+            approx_kl: sums[3] / count,
+            clipfrac: sums[4] / count,
+            explained_variance: if var_y > 0.0 {
+                1.0 - var_res / var_y
+            } else {
+                f64::NAN
+            },
+            learning_rate: lr,
+            episodes,
+            rollout_s,
+            update_s: t1.elapsed().as_secs_f64(),
+        }
+    }
+}

@@ -1,0 +1,129 @@
+//! Step 1 of an iteration, the rollout: every world runs `num_steps` steps with the current
+//! policy, its own seeded noise, in parallel over chunks of worlds.
+
+use super::{Ppo, RunningStat};
+use crate::model::{BufferPool, Cache, ObsNorm};
+use crate::nn;
+use rand::{Rng, SeedableRng};
+use strider_sim::batch::{env_seed, Slot};
+
+/// The rollout buffer of one world.
+#[derive(Clone, Debug, Default)]
+pub(super) struct Trajectory {
+    pub(super) obs: Vec<f32>,
+    pub(super) raw_obs: Vec<Vec<f64>>,
+    pub(super) actions: Vec<f32>,
+    pub(super) logp: Vec<f32>,
+    pub(super) values: Vec<f32>,
+    pub(super) rewards: Vec<f64>,
+    pub(super) terminal: Vec<bool>,
+    /// Bootstrap value added at truncations (already discounted by γ).
+    pub(super) bootstrap: Vec<f64>,
+    pub(super) last_value: f32,
+    pub(super) finished: Vec<(f64, usize)>,
+}
+
+/// The observation normaliser of the running statistics (as exported into the blob).
+fn obs_normaliser(stat: &RunningStat, clip: f64) -> ObsNorm {
+    ObsNorm {
+        mean: stat.mean.iter().map(|&v| v as f32).collect(),
+        var: stat.var.iter().map(|&v| v as f32).collect(),
+        clip: clip as f32,
+        eps: 1e-8,
+    }
+}
+
+/// `raw` (f64, from the simulator) normalised into `out`.
+fn apply_norm(norm: &ObsNorm, raw: &[f64], out: &mut [f32]) {
+    let r: Vec<f32> = raw.iter().map(|&v| v as f32).collect();
+    norm.apply(&r, out);
+}
+
+/// A standard normal draw (Box–Muller), deterministic per RNG.
+fn standard_normal(rng: &mut rand::rngs::SmallRng) -> f32 {
+    let u1: f64 = rng.random_range(f64::MIN_POSITIVE..1.0);
+    let u2: f64 = rng.random_range(0.0..1.0);
+    ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+}
+
+impl Ppo {
+    /// Step 1, the rollout: every world runs `num_steps` steps with the current policy, in
+    /// parallel, each thread over its own chunk of worlds (no per-step synchronisation).
+    pub(super) fn rollout(&mut self) -> Vec<Trajectory> {
+        let model = &self.model;
+        let params = &self.learner.params;
+        let stat = &self.learner.obs_stat;
+        let cfg = &self.config;
+        let tasks = &self.tasks;
+        let iteration = self.learner.iteration;
+        let seed = self.learner.seed;
+        let log_std: Vec<f32> = model.log_std(params).to_vec();
+        let od = model.spec.obs_dim();
+        let a_dim = model.spec.joints;
+        // The parameters are fixed for the whole rollout: transpose the weights once, not
+        // on every forward pass (the same numbers), and build the normaliser once.
+        let wt = model.transposed(params);
+        let obs_norm = obs_normaliser(stat, cfg.obs_clip);
+        let chunks = self.batch.par_chunks(|chunk: &mut [Slot]| {
+            let mut pool = BufferPool::default();
+            let mut out = Vec::with_capacity(chunk.len());
+            for slot in chunk.iter_mut() {
+                let task = &tasks[slot.index];
+                let mut rng = rand::rngs::SmallRng::seed_from_u64(env_seed(
+                    seed ^ iteration.wrapping_mul(0xA24B_AED4_963E_E407),
+                    slot.index,
+                ));
+                let mut tr = Trajectory::default();
+                let mut norm = vec![0.0f32; od];
+                // The policy and value of a raw observation (normalised into `norm`).
+                let evaluate = |raw: &[f64],
+                                norm: &mut [f32],
+                                pool: &mut BufferPool<f32>|
+                 -> Cache<f32> {
+                    apply_norm(&obs_norm, raw, norm);
+                    model.forward_with(params, Some(&wt), norm, &[task.robot], &[task.ground], pool)
+                };
+                for _ in 0..cfg.num_steps {
+                    let c = evaluate(&slot.obs, &mut norm, &mut pool);
+                    let action: Vec<f32> = (0..a_dim)
+                        .map(|k| {
+                            let eps: f32 = standard_normal(&mut rng);
+                            c.mean[k] + log_std[k].exp() * eps
+                        })
+                        .collect();
+                    let mut lp = [0.0f32];
+                    nn::gaussian_log_prob(&c.mean, &log_std, &action, a_dim, &mut lp);
+                    tr.raw_obs.push(slot.obs.clone());
+                    tr.obs.extend_from_slice(&norm);
+                    tr.actions.extend_from_slice(&action);
+                    tr.logp.push(lp[0]);
+                    tr.values.push(c.value[0]);
+                    c.recycle(&mut pool);
+                    let a64: Vec<f64> = action.iter().map(|&a| a as f64).collect();
+                    let step = match slot.step(&a64) {
+                        Ok(s) => s,
+                        Err(_) => break,
+                    };
+                    tr.rewards.push(step.info.reward);
+                    tr.terminal.push(step.info.terminated);
+                    let mut boot = 0.0;
+                    if step.info.truncated {
+                        let c = evaluate(&step.obs, &mut norm, &mut pool);
+                        boot = c.value[0] as f64;
+                        c.recycle(&mut pool);
+                    }
+                    tr.bootstrap.push(boot);
+                    if let Some((ret, len, _)) = step.finished {
+                        tr.finished.push((ret, len));
+                    }
+                }
+                let c = evaluate(&slot.obs, &mut norm, &mut pool);
+                tr.last_value = c.value[0];
+                c.recycle(&mut pool);
+                out.push(tr);
+            }
+            out
+        });
+        chunks.into_iter().flatten().collect()
+    }
+}

@@ -1,0 +1,49 @@
+//! Selecting tasks: the pool file, task selectors (`train`, `unseen`, `ROBOT:GROUND,…`) and
+//! a task's rows in a blob's embedding tables.
+
+use anyhow::{bail, Context, Result};
+use std::path::Path;
+
+/// Loads the pool at `path`, or the default pool.
+pub fn load_pool(path: Option<&Path>) -> Result<strider_sim::family::Pool> {
+    Ok(match path {
+        Some(p) => strider_sim::family::Pool::load(p)?,
+        None => strider_sim::family::Pool::load_default()?,
+    })
+}
+
+/// Expands task selectors into task names.
+pub fn resolve_tasks(
+    pool: &strider_sim::family::Pool,
+    selectors: &[String],
+) -> Result<Vec<strider_sim::family::Task>> {
+    let mut out = Vec::new();
+    for s in selectors {
+        match s.as_str() {
+            "train" | "unseen" => out.extend(pool.split(s).map_err(anyhow::Error::msg)?),
+            list => {
+                for t in list.split(',').filter(|t| !t.is_empty()) {
+                    out.push(pool.task(t).map_err(anyhow::Error::msg)?);
+                }
+            }
+        }
+    }
+    if out.is_empty() {
+        bail!("no tasks selected");
+    }
+    Ok(out)
+}
+
+/// A task's robot and ground rows in a blob's embedding tables.
+pub fn task_ids(
+    policy: &strider_runtime::blob::Policy<'_>,
+    task: &strider_sim::family::Task,
+) -> Result<(u16, u16)> {
+    let robot = policy
+        .robot_id(&task.robot.name)
+        .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
+    let ground = policy
+        .ground_id(&task.ground.name)
+        .with_context(|| format!("the blob has no ground `{}`", task.ground.name))?;
+    Ok((robot, ground))
+}

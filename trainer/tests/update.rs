@@ -1,0 +1,105 @@
+//! The update's two-thread lockstep against the one-thread loop, bit for bit, through the
+//! library's training set-up (in process).
+
+use strider::ppo::{Learner, Metrics, PhaseTimes};
+use strider::train::{Method, TrainConfig};
+
+/// `iterations` PPO iterations of a fresh learner for `cfg` on `threads` threads: the
+/// learner and the last iteration's metrics.
+fn iterate_on(threads: usize, cfg: &TrainConfig, iterations: usize) -> (Learner, Metrics) {
+    let (learner, metrics, _) = iterate_timed(threads, cfg, iterations);
+    (learner, metrics)
+}
+
+/// [`iterate_on`] with the update's phases timed (two or more threads).
+fn iterate_timed(
+    threads: usize,
+    cfg: &TrainConfig,
+    iterations: usize,
+) -> (Learner, Metrics, Option<PhaseTimes>) {
+    let s = strider::train::setup(cfg).unwrap();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
+    pool.install(|| {
+        let mut ppo = strider::train::fresh_learner(&s, cfg);
+        ppo.phase_times = (threads > 1).then(PhaseTimes::default);
+        let mut last = None;
+        for _ in 0..iterations {
+            last = Some(ppo.iterate());
+        }
+        let times = ppo.phase_times;
+        (ppo.learner, last.expect("at least one iteration"), times)
+    })
+}
+
+/// Many tiny updates on two threads (one-chunk minibatches, so the helper has almost
+/// nothing to do and finishes first): every minibatch is taken, as on one thread. A
+/// helper that signalled "stopped" when it merely finished cut the last step short.
+#[test]
+fn lockstep_takes_every_minibatch_of_tiny_updates() {
+    for minibatches in [1, 2, 3] {
+        let mut cfg = TrainConfig {
+            method: Method::Mlp,
+            seed: 2,
+            ..TrainConfig::default()
+        };
+        cfg.tasks = vec!["hopper-00:concrete".into()];
+        cfg.ppo.num_envs = 1;
+        cfg.ppo.num_steps = 48;
+        cfg.ppo.num_minibatches = minibatches;
+        cfg.ppo.update_epochs = 2;
+        cfg.steps = 48 * 40;
+        let ((one, _), (two, _)) = (iterate_on(1, &cfg, 40), iterate_on(2, &cfg, 40));
+        assert_eq!(one.t, two.t, "{minibatches} minibatches: Adam steps");
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(
+            bits(&one.params),
+            bits(&two.params),
+            "{minibatches} minibatches"
+        );
+    }
+}
+
+/// One PPO iteration (rollout and 320 minibatch steps) from the same start, on one
+/// thread (sequential path) and on two (the lockstep helper, both Adam copies): the
+/// same parameters, Adam moments and losses, bit for bit. A minibatch count that leaves
+/// a last one-chunk minibatch (2040 = 31 × 64 + 56, 56 = 32 + 24) is part of it.
+#[test]
+fn update_is_the_same_on_one_and_two_threads() {
+    let mut cfg = TrainConfig {
+        method: Method::GnnEmbedding,
+        seed: 4,
+        ..TrainConfig::default()
+    };
+    cfg.ppo.num_envs = 20;
+    cfg.ppo.num_steps = 102;
+    cfg.net.hidden = 16;
+    cfg.net.rounds = 2;
+    cfg.net.head = vec![16];
+    cfg.steps = 2040 * 2;
+    // The two-thread run times its phases: the stopwatch must not change a bit.
+    let run = |threads| {
+        let (learner, m, times) = iterate_timed(threads, &cfg, 1);
+        ((learner, m.policy_loss, m.value_loss, m.approx_kl), times)
+    };
+    let ((one, none), (two, times)) = (run(1), run(2));
+    assert!(none.is_none(), "one thread has no lockstep to time");
+    let times = times.expect("the two-thread update's phases");
+    // 2040 samples in minibatches of 2040 / 32 = 63: 32 of them and one of 24, 10 epochs.
+    assert_eq!(times.minibatches, 10 * 33, "every minibatch timed");
+    for side in times.seconds {
+        assert!(side.iter().all(|&s| s >= 0.0) && side[0] > 0.0, "{side:?}");
+    }
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&one.0.params), bits(&two.0.params), "parameters");
+    assert_eq!(bits(&one.0.m), bits(&two.0.m), "Adam first moments");
+    assert_eq!(bits(&one.0.v), bits(&two.0.v), "Adam second moments");
+    assert_eq!(one.0.t, two.0.t);
+    assert_eq!(
+        (one.1.to_bits(), one.2.to_bits(), one.3.to_bits()),
+        (two.1.to_bits(), two.2.to_bits(), two.3.to_bits()),
+        "losses"
+    );
+}
