@@ -21,6 +21,7 @@ pub mod update;
 use crate::model::{Model, ObsNorm};
 use crate::nn;
 use rand::{Rng, SeedableRng};
+use rollout::Trajectory;
 use strider_sim::batch::Batch;
 use update::{Flat, UpdateScratch};
 
@@ -313,25 +314,7 @@ impl Ppo {
         let mut trajs = self.rollout();
         let rollout_s = t0.elapsed().as_secs_f64();
         let t1 = std::time::Instant::now();
-        let worlds = trajs.len();
-        let steps = cfg.num_steps;
-
-        // Reward scaling: discounted return statistics, updated in world order, then each
-        // reward divided by the return's standard deviation and clipped.
-        let mut ret_rows = Vec::with_capacity(worlds * steps);
-        for (w, tr) in trajs.iter().enumerate() {
-            let mut ret = self.learner.returns[w];
-            for (k, &r) in tr.rewards.iter().enumerate() {
-                ret = ret * cfg.gamma + r;
-                ret_rows.push(vec![ret]);
-                if tr.terminal[k] || tr.bootstrap[k] != 0.0 {
-                    ret = 0.0;
-                }
-            }
-            self.learner.returns[w] = ret;
-        }
-        self.learner.ret_stat.update(&ret_rows);
-        let rscale = 1.0 / (self.learner.ret_stat.var[0] + 1e-8).sqrt();
+        let rscale = self.scale_rewards(&trajs);
         // Observation statistics from this rollout (used from the next one on).
         let rows: Vec<Vec<f64>> = trajs
             .iter()
@@ -340,56 +323,9 @@ impl Ppo {
         if !self.freeze_obs_norm {
             self.learner.obs_stat.update(&rows);
         }
-
-        // 2. GAE(λ) per world.
-        let mut adv = vec![0.0f32; worlds * steps];
-        let mut target = vec![0.0f32; worlds * steps];
-        for (w, tr) in trajs.iter_mut().enumerate() {
-            let n = tr.rewards.len();
-            let mut last = 0.0f64;
-            for k in (0..n).rev() {
-                let r = (tr.rewards[k] * rscale).clamp(-cfg.reward_clip, cfg.reward_clip);
-                let (next_v, nonterminal) = if tr.bootstrap[k] != 0.0 {
-                    (tr.bootstrap[k], 1.0)
-                } else if tr.terminal[k] {
-                    (0.0, 0.0)
-                } else if k + 1 < n {
-                    (tr.values[k + 1] as f64, 1.0)
-                } else {
-                    (tr.last_value as f64, 1.0)
-                };
-                // An episode boundary stops the λ-accumulation too.
-                let cont = if tr.terminal[k] || tr.bootstrap[k] != 0.0 {
-                    0.0
-                } else {
-                    1.0
-                };
-                let delta = r + cfg.gamma * next_v * nonterminal - tr.values[k] as f64;
-                last = delta + cfg.gamma * cfg.gae_lambda * cont * last;
-                adv[w * steps + k] = last as f32;
-                target[w * steps + k] = (last + tr.values[k] as f64) as f32;
-            }
-        }
-
-        // Flatten.
-        let od = self.model.spec.obs_dim();
-        let a_dim = self.model.spec.joints;
-        let total = worlds * steps;
-        let mut obs = Vec::with_capacity(total * od);
-        let mut act = Vec::with_capacity(total * a_dim);
-        let mut logp = Vec::with_capacity(total);
-        let mut vals = Vec::with_capacity(total);
-        let mut robot = Vec::with_capacity(total);
-        let mut ground = Vec::with_capacity(total);
-        for (w, tr) in trajs.iter().enumerate() {
-            obs.extend_from_slice(&tr.obs);
-            act.extend_from_slice(&tr.actions);
-            logp.extend_from_slice(&tr.logp);
-            vals.extend_from_slice(&tr.values);
-            robot.extend(std::iter::repeat_n(self.tasks[w].robot, tr.rewards.len()));
-            ground.extend(std::iter::repeat_n(self.tasks[w].ground, tr.rewards.len()));
-        }
-        let total = logp.len();
+        let (adv, target) = gae(&mut trajs, rscale, &cfg);
+        let rollout = self.flatten(&trajs);
+        let total = rollout.logp.len();
 
         // 3. The minibatch loop.
         let frac = 1.0 - self.learner.iteration as f64 / self.total_iterations as f64;
@@ -398,31 +334,18 @@ impl Ppo {
         } else {
             cfg.learning_rate
         };
+        let perms = self.permutations(total);
         let mb = (total / cfg.num_minibatches.max(1)).max(1);
-        let mut rng = rand::rngs::SmallRng::seed_from_u64(
-            self.learner.seed ^ 0x5EED ^ self.learner.iteration,
-        );
-        // Every epoch's permutation first (the generator serves nothing else here), then
-        // the minibatches in order.
-        let perms: Vec<Vec<usize>> = (0..cfg.update_epochs)
-            .map(|_| {
-                let mut perm: Vec<usize> = (0..total).collect();
-                for i in (1..total).rev() {
-                    perm.swap(i, rng.random_range(0..=i));
-                }
-                perm
-            })
-            .collect();
         let minibatches: Vec<&[usize]> = perms.iter().flat_map(|p| p.chunks(mb)).collect();
         let samples = Flat {
-            obs: &obs,
-            act: &act,
-            logp: &logp,
-            vals: &vals,
+            obs: &rollout.obs,
+            act: &rollout.act,
+            logp: &rollout.logp,
+            vals: &rollout.vals,
             adv: &adv,
             target: &target,
-            robot: &robot,
-            ground: &ground,
+            robot: &rollout.robot,
+            ground: &rollout.ground,
         };
         let stats = self.minibatches(&minibatches, &samples, lr);
         let mut sums = [0.0f64; 5];
@@ -432,32 +355,8 @@ impl Ppo {
             }
         }
         let count = stats.len() as f64;
-        let (var_y, var_res) = {
-            let mean_t = target.iter().map(|&v| v as f64).sum::<f64>() / total.max(1) as f64;
-            let vy = target
-                .iter()
-                .map(|&v| (v as f64 - mean_t).powi(2))
-                .sum::<f64>();
-            let vr = target
-                .iter()
-                .zip(&vals)
-                .map(|(&t, &v)| (t as f64 - v as f64).powi(2))
-                .sum::<f64>();
-            (vy, vr)
-        };
-        let mut episodes = vec![(0.0, 0usize, 0.0); self.task_names.len()];
-        for (w, tr) in trajs.iter().enumerate() {
-            let k = self
-                .task_names
-                .iter()
-                .position(|n| n == &self.tasks[w].name)
-                .unwrap_or(0);
-            for &(ret, len) in &tr.finished {
-                episodes[k].0 += ret;
-                episodes[k].1 += 1;
-                episodes[k].2 += len as f64;
-            }
-        }
+        let (var_y, var_res) = target_variances(&target, &rollout.vals, total);
+        let episodes = self.finished_episodes(&trajs);
         self.learner.iteration += 1;
         self.learner.env_steps += total as u64;
         Metrics {
@@ -479,4 +378,145 @@ impl Ppo {
             update_s: t1.elapsed().as_secs_f64(),
         }
     }
+
+    /// Reward scaling: the discounted return's statistics, updated in world order; returns
+    /// the factor (one over the return's standard deviation) each reward is scaled by.
+    fn scale_rewards(&mut self, trajs: &[Trajectory]) -> f64 {
+        let gamma = self.config.gamma;
+        let mut ret_rows = Vec::with_capacity(trajs.len() * self.config.num_steps);
+        for (w, tr) in trajs.iter().enumerate() {
+            let mut ret = self.learner.returns[w];
+            for (k, &r) in tr.rewards.iter().enumerate() {
+                ret = ret * gamma + r;
+                ret_rows.push(vec![ret]);
+                if tr.terminal[k] || tr.bootstrap[k] != 0.0 {
+                    ret = 0.0;
+                }
+            }
+            self.learner.returns[w] = ret;
+        }
+        self.learner.ret_stat.update(&ret_rows);
+        1.0 / (self.learner.ret_stat.var[0] + 1e-8).sqrt()
+    }
+
+    /// The worlds' trajectories end to end, with each sample's robot and ground row.
+    fn flatten(&self, trajs: &[Trajectory]) -> FlatRollout {
+        let total = trajs.len() * self.config.num_steps;
+        let (od, a_dim) = (self.model.spec.obs_dim(), self.model.spec.joints);
+        let mut f = FlatRollout {
+            obs: Vec::with_capacity(total * od),
+            act: Vec::with_capacity(total * a_dim),
+            logp: Vec::with_capacity(total),
+            vals: Vec::with_capacity(total),
+            robot: Vec::with_capacity(total),
+            ground: Vec::with_capacity(total),
+        };
+        for (w, tr) in trajs.iter().enumerate() {
+            f.obs.extend_from_slice(&tr.obs);
+            f.act.extend_from_slice(&tr.actions);
+            f.logp.extend_from_slice(&tr.logp);
+            f.vals.extend_from_slice(&tr.values);
+            f.robot
+                .extend(std::iter::repeat_n(self.tasks[w].robot, tr.rewards.len()));
+            f.ground
+                .extend(std::iter::repeat_n(self.tasks[w].ground, tr.rewards.len()));
+        }
+        f
+    }
+
+    /// Every epoch's permutation of the `total` samples, drawn first (the generator serves
+    /// nothing else here); the minibatches then follow in order.
+    fn permutations(&self, total: usize) -> Vec<Vec<usize>> {
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(
+            self.learner.seed ^ 0x5EED ^ self.learner.iteration,
+        );
+        (0..self.config.update_epochs)
+            .map(|_| {
+                let mut perm: Vec<usize> = (0..total).collect();
+                for i in (1..total).rev() {
+                    perm.swap(i, rng.random_range(0..=i));
+                }
+                perm
+            })
+            .collect()
+    }
+
+    /// Episodes finished in the rollout, per task: (return sum, count, length sum).
+    fn finished_episodes(&self, trajs: &[Trajectory]) -> Vec<(f64, usize, f64)> {
+        let mut episodes = vec![(0.0, 0usize, 0.0); self.task_names.len()];
+        for (w, tr) in trajs.iter().enumerate() {
+            let k = self
+                .task_names
+                .iter()
+                .position(|n| n == &self.tasks[w].name)
+                .unwrap_or(0);
+            for &(ret, len) in &tr.finished {
+                episodes[k].0 += ret;
+                episodes[k].1 += 1;
+                episodes[k].2 += len as f64;
+            }
+        }
+        episodes
+    }
+}
+
+/// A rollout's samples end to end (observations already normalised).
+struct FlatRollout {
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    logp: Vec<f32>,
+    vals: Vec<f32>,
+    robot: Vec<usize>,
+    ground: Vec<usize>,
+}
+
+/// Step 2, GAE(λ) per world on the scaled, clipped rewards: the advantages and the value
+/// targets, `[worlds × num_steps]`.
+fn gae(trajs: &mut [Trajectory], rscale: f64, cfg: &PpoConfig) -> (Vec<f32>, Vec<f32>) {
+    let steps = cfg.num_steps;
+    let mut adv = vec![0.0f32; trajs.len() * steps];
+    let mut target = vec![0.0f32; trajs.len() * steps];
+    for (w, tr) in trajs.iter_mut().enumerate() {
+        let n = tr.rewards.len();
+        let mut last = 0.0f64;
+        for k in (0..n).rev() {
+            let r = (tr.rewards[k] * rscale).clamp(-cfg.reward_clip, cfg.reward_clip);
+            let (next_v, nonterminal) = if tr.bootstrap[k] != 0.0 {
+                (tr.bootstrap[k], 1.0)
+            } else if tr.terminal[k] {
+                (0.0, 0.0)
+            } else if k + 1 < n {
+                (tr.values[k + 1] as f64, 1.0)
+            } else {
+                (tr.last_value as f64, 1.0)
+            };
+            // An episode boundary stops the λ-accumulation too.
+            let cont = if tr.terminal[k] || tr.bootstrap[k] != 0.0 {
+                0.0
+            } else {
+                1.0
+            };
+            let delta = r + cfg.gamma * next_v * nonterminal - tr.values[k] as f64;
+            last = delta + cfg.gamma * cfg.gae_lambda * cont * last;
+            adv[w * steps + k] = last as f32;
+            target[w * steps + k] = (last + tr.values[k] as f64) as f32;
+        }
+    }
+    (adv, target)
+}
+
+/// The value targets' total squared deviation from their mean over the `samples`
+/// collected, and from the values (explained variance is one minus their ratio).
+fn target_variances(target: &[f32], vals: &[f32], samples: usize) -> (f64, f64) {
+    let mean_t = target.iter().map(|&v| v as f64).sum::<f64>() / samples.max(1) as f64;
+    let vy = target
+        .iter()
+        .map(|&v| (v as f64 - mean_t).powi(2))
+        .sum::<f64>();
+    let vr = target
+        .iter()
+        .zip(vals)
+        .map(|(&t, &v)| (t as f64 - v as f64).powi(2))
+        .sum::<f64>();
+    (vy, vr)
 }

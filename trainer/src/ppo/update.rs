@@ -84,52 +84,77 @@ impl Ppo {
         s: &Flat<'_>,
         lr: f64,
     ) -> Vec<[f64; 5]> {
+        if rayon::current_num_threads() < 2 {
+            self.minibatches_one_thread(minibatches, s, lr)
+        } else {
+            self.minibatches_two_threads(minibatches, s, lr)
+        }
+    }
+
+    /// [`Ppo::minibatches`] on this thread alone.
+    fn minibatches_one_thread(
+        &mut self,
+        minibatches: &[&[usize]],
+        s: &Flat<'_>,
+        lr: f64,
+    ) -> Vec<[f64; 5]> {
         let mut stats = Vec::with_capacity(minibatches.len());
         let (model, config, frozen) = (&self.model, &self.config, self.frozen.as_deref());
         let mut scratch = std::mem::take(&mut self.scratch);
-        if rayon::current_num_threads() < 2 {
-            let (mut grad, pool) = (Vec::new(), &mut scratch.pools[0]);
-            for idx in minibatches {
-                let parts: Vec<_> = chunks(idx)
-                    .map(|ids| {
-                        chunk_gradient(model, &self.learner.params, config, idx, ids, s, pool)
-                    })
-                    .collect();
-                let second = parts.get(1).map_or(&[][..], |p| &p.0[..]);
-                stats.push(chunk_stats(&parts[0].1, parts.get(1).map(|p| &p.1)));
-                Self::adam_step(
-                    &mut self.learner,
-                    model,
-                    config,
-                    frozen,
-                    (&parts[0].0, second),
-                    lr,
-                    &mut grad,
-                );
-                parts.into_iter().for_each(|p| pool.give(p.0));
-            }
-            self.scratch = scratch;
-            return stats;
+        let (mut grad, pool) = (Vec::new(), &mut scratch.pools[0]);
+        for idx in minibatches {
+            let parts: Vec<_> = chunks(idx)
+                .map(|ids| chunk_gradient(model, &self.learner.params, config, idx, ids, s, pool))
+                .collect();
+            let second = parts.get(1).map_or(&[][..], |p| &p.0[..]);
+            stats.push(chunk_stats(&parts[0].1, parts.get(1).map(|p| &p.1)));
+            Self::adam_step(
+                &mut self.learner,
+                model,
+                config,
+                frozen,
+                (&parts[0].0, second),
+                lr,
+                &mut grad,
+            );
+            parts.into_iter().for_each(|p| pool.give(p.0));
         }
-        type Slot = std::sync::RwLock<Option<(Vec<f32>, [f64; 5])>>;
-        type Half = std::sync::RwLock<Vec<f32>>;
-        // slots[side][minibatch parity]: a side overwrites its slot of parity i % 2 only
-        // after the partner has published minibatch i − 1, i.e. finished reading i − 2.
-        let slots: [[Slot; 2]; 2] = Default::default();
+        self.scratch = scratch;
+        stats
+    }
+
+    /// [`Ppo::minibatches`] on this thread and a helper in lockstep ([`Lockstep`]).
+    fn minibatches_two_threads(
+        &mut self,
+        minibatches: &[&[usize]],
+        s: &Flat<'_>,
+        lr: f64,
+    ) -> Vec<[f64; 5]> {
+        let mut stats = Vec::with_capacity(minibatches.len());
+        let mut scratch = std::mem::take(&mut self.scratch);
         // Each side sums, clips and steps Adam over its half of the parameters only, then
         // takes the other half's new values from the partner's mailbox.
         let n = self.learner.params.len();
         let split = (n / 2) & !15;
-        let halves = [0..split, split..n];
         let [s0, s1] = std::mem::take(&mut scratch.summed);
-        let summed: [Half; 2] = [s0.into(), s1.into()]; // each half of the summed gradient
         let [m0, m1] = std::mem::take(&mut scratch.mailbox);
-        let mailbox: [Half; 2] = [m0.into(), m1.into()]; // each half's new parameters
-        let estimates = [AtomicU64::new(0), AtomicU64::new(0)];
-        // Phases: part published, gradient half summed, parameter half stepped.
-        let ready: [[Flag; 2]; 3] = Default::default();
-        let ls = model.layout_log_std();
-        let log_std = ls..ls + model.spec.joints;
+        let ls = self.model.layout_log_std();
+        let shared = Lockstep {
+            model: &self.model,
+            config: &self.config,
+            frozen: self.frozen.as_deref(),
+            minibatches,
+            samples: s,
+            lr,
+            log_std: ls..ls + self.model.spec.joints,
+            timed: self.phase_times.is_some(),
+            halves: [0..split, split..n],
+            slots: Default::default(),
+            summed: [s0.into(), s1.into()],
+            mailbox: [m0.into(), m1.into()],
+            estimates: [AtomicU64::new(0), AtomicU64::new(0)],
+            ready: Default::default(),
+        };
         // The helper's copy: only the parameters, the moments and the step count are read.
         let mut mirror = scratch
             .mirror
@@ -140,102 +165,9 @@ impl Ppo {
         mirror.v.clone_from(&self.learner.v);
         mirror.t = self.learner.t;
         let [mut pool0, mut pool1] = std::mem::take(&mut scratch.pools);
-        let timed = self.phase_times.is_some();
-        let run = |side: usize,
-                   l: &mut Learner,
-                   mut stats: Option<&mut Vec<[f64; 5]>>,
-                   pool: &mut BufferPool<f32>| {
-            let mut laps = Laps::new(timed);
-            // Releases the partner if this side stops early, a panic included.
-            let guards = [
-                ready[0][side].stop_guard(),
-                ready[1][side].stop_guard(),
-                ready[2][side].stop_guard(),
-            ];
-            let (mine, theirs) = (halves[side].clone(), halves[1 - side].clone());
-            for (i, idx) in minibatches.iter().enumerate() {
-                let mut slot = slots[side][i % 2]
-                    .write()
-                    .unwrap_or_else(|e| e.into_inner());
-                if let Some((old, _)) = slot.take() {
-                    pool.give(old);
-                }
-                *slot = chunks(idx)
-                    .nth(side)
-                    .map(|ids| chunk_gradient(model, &l.params, config, idx, ids, s, pool));
-                drop(slot);
-                laps.lap(0);
-                ready[0][side].set(i + 1);
-                if !ready[0][1 - side].wait_past(i) {
-                    return laps.seconds; // the partner stopped; its panic surfaces below
-                }
-                laps.lap(1);
-                {
-                    let first = slots[0][i % 2].read().unwrap_or_else(|e| e.into_inner());
-                    let second = slots[1][i % 2].read().unwrap_or_else(|e| e.into_inner());
-                    let Some(first) = first.as_ref() else {
-                        return laps.seconds; // the partner failed before its chunk
-                    };
-                    if let Some(stats) = stats.as_deref_mut() {
-                        stats.push(chunk_stats(&first.1, second.as_ref().map(|p| &p.1)));
-                    }
-                    let second = second.as_ref().map_or(&[][..], |p| &p.0[mine.clone()]);
-                    let mut g = summed[side].write().unwrap_or_else(|e| e.into_inner());
-                    let estimate = Self::sum_gradient(
-                        config,
-                        frozen.map(|f| &f[mine.clone()]),
-                        (&first.0[mine.clone()], second),
-                        shifted(&log_std, &mine),
-                        &mut g,
-                    );
-                    estimates[side].store(estimate.to_bits(), Ordering::Relaxed);
-                }
-                laps.lap(2);
-                ready[1][side].set(i + 1);
-                if !ready[1][1 - side].wait_past(i) {
-                    return laps.seconds;
-                }
-                laps.lap(3);
-                // Both sides add the two estimates in the same order: the same factor.
-                let estimate = f64::from_bits(estimates[0].load(Ordering::Relaxed))
-                    + f64::from_bits(estimates[1].load(Ordering::Relaxed));
-                let scale = simd::certified_clip_factor(estimate, n, config.max_grad_norm)
-                    .unwrap_or_else(|| {
-                        let (a, b) = (summed[0].read(), summed[1].read());
-                        let (a, b) = (
-                            a.unwrap_or_else(|e| e.into_inner()),
-                            b.unwrap_or_else(|e| e.into_inner()),
-                        );
-                        simd::exact_clip_factor(a.iter().chain(b.iter()), config.max_grad_norm)
-                    });
-                {
-                    let g = summed[side].read().unwrap_or_else(|e| e.into_inner());
-                    Self::adam_on(l, mine.clone(), &g, scale, lr);
-                    let mut out = mailbox[side].write().unwrap_or_else(|e| e.into_inner());
-                    out.clear();
-                    out.extend_from_slice(&l.params[mine.clone()]);
-                }
-                laps.lap(4);
-                ready[2][side].set(i + 1);
-                if !ready[2][1 - side].wait_past(i) {
-                    return laps.seconds;
-                }
-                laps.lap(5);
-                let other = mailbox[1 - side].read().unwrap_or_else(|e| e.into_inner());
-                l.params[theirs.clone()].copy_from_slice(&other);
-                drop(other);
-                laps.lap(6);
-            }
-            // Done: the partner may still be waiting for this side's last counters, which
-            // must stay as they are (a "stopped" here would cut the partner's last step).
-            for g in guards {
-                g.finished();
-            }
-            laps.seconds
-        };
         let seconds = std::thread::scope(|scope| {
-            let helper = scope.spawn(|| run(1, &mut mirror, None, &mut pool1));
-            let main = run(0, &mut self.learner, Some(&mut stats), &mut pool0);
+            let helper = scope.spawn(|| shared.side(1, &mut mirror, None, &mut pool1));
+            let main = shared.side(0, &mut self.learner, Some(&mut stats), &mut pool0);
             let helper = helper
                 .join()
                 .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
@@ -255,7 +187,7 @@ impl Ppo {
             "the update's helper thread stopped early"
         );
         // This side's Adam moments cover its half; the helper's, the other.
-        let other = halves[1].clone();
+        let other = shared.halves[1].clone();
         self.learner.m[other.clone()].copy_from_slice(&mirror.m[other.clone()]);
         self.learner.v[other.clone()].copy_from_slice(&mirror.v[other]);
         debug_assert!(
@@ -266,23 +198,7 @@ impl Ppo {
                 .all(|(a, b)| a.to_bits() == b.to_bits()),
             "the two threads' parameter copies diverged"
         );
-        // Everything back for the next iteration.
-        for (side, pool) in [&mut pool0, &mut pool1].into_iter().enumerate() {
-            for slot in &slots[side] {
-                if let Some((v, _)) = slot.write().unwrap_or_else(|e| e.into_inner()).take() {
-                    pool.give(v);
-                }
-            }
-        }
-        let unlock = |h: Half| h.into_inner().unwrap_or_else(|e| e.into_inner());
-        let [s0, s1] = summed;
-        let [m0, m1] = mailbox;
-        self.scratch = UpdateScratch {
-            pools: [pool0, pool1],
-            summed: [unlock(s0), unlock(s1)],
-            mailbox: [unlock(m0), unlock(m1)],
-            mirror: Some(mirror),
-        };
+        self.scratch = shared.into_scratch([pool0, pool1], mirror);
         stats
     }
 
@@ -458,4 +374,168 @@ fn chunk_stats(first: &[f64; 5], second: Option<&[f64; 5]>) -> [f64; 5] {
         }
     }
     st
+}
+
+/// A two-thread update's shared state: what both sides read, and their handshake.
+struct Lockstep<'a> {
+    model: &'a Model,
+    config: &'a PpoConfig,
+    frozen: Option<&'a [bool]>,
+    minibatches: &'a [&'a [usize]],
+    samples: &'a Flat<'a>,
+    lr: f64,
+    log_std: std::ops::Range<usize>,
+    timed: bool,
+    /// Each side's half of the parameters.
+    halves: [std::ops::Range<usize>; 2],
+    /// `slots[side][minibatch parity]`: a side overwrites its slot of parity i % 2 only
+    /// after the partner has published minibatch i − 1, i.e. finished reading i − 2.
+    slots: [[ChunkSlot; 2]; 2],
+    /// Each half of the summed gradient.
+    summed: [Half; 2],
+    /// Each half's new parameters.
+    mailbox: [Half; 2],
+    /// Each half's estimate of its `Σ g²`.
+    estimates: [AtomicU64; 2],
+    /// Phases: part published, gradient half summed, parameter half stepped.
+    ready: [[Flag; 2]; 3],
+}
+
+/// A side's chunk gradient and statistics for one minibatch.
+type ChunkSlot = std::sync::RwLock<Option<(Vec<f32>, [f64; 5])>>;
+/// Half of the parameters' worth of floats, written by one side and read by the other.
+type Half = std::sync::RwLock<Vec<f32>>;
+
+impl Lockstep<'_> {
+    /// One side's whole update on its learner copy `l` (side 0 also collects the
+    /// minibatches' statistics); returns its seconds per phase ([`PHASES`], zeros untimed).
+    /// Stops early, releasing the partner, if the partner stopped.
+    fn side(
+        &self,
+        side: usize,
+        l: &mut Learner,
+        mut stats: Option<&mut Vec<[f64; 5]>>,
+        pool: &mut BufferPool<f32>,
+    ) -> [f64; PHASES.len()] {
+        let (model, config, s) = (self.model, self.config, self.samples);
+        let (ready, slots) = (&self.ready, &self.slots);
+        let n = l.params.len();
+        let mut laps = Laps::new(self.timed);
+        // Releases the partner if this side stops early, a panic included.
+        let guards = [
+            ready[0][side].stop_guard(),
+            ready[1][side].stop_guard(),
+            ready[2][side].stop_guard(),
+        ];
+        let (mine, theirs) = (self.halves[side].clone(), self.halves[1 - side].clone());
+        for (i, idx) in self.minibatches.iter().enumerate() {
+            let mut slot = slots[side][i % 2]
+                .write()
+                .unwrap_or_else(|e| e.into_inner());
+            if let Some((old, _)) = slot.take() {
+                pool.give(old);
+            }
+            *slot = chunks(idx)
+                .nth(side)
+                .map(|ids| chunk_gradient(model, &l.params, config, idx, ids, s, pool));
+            drop(slot);
+            laps.lap(0);
+            ready[0][side].set(i + 1);
+            if !ready[0][1 - side].wait_past(i) {
+                return laps.seconds; // the partner stopped; its panic surfaces below
+            }
+            laps.lap(1);
+            {
+                let first = slots[0][i % 2].read().unwrap_or_else(|e| e.into_inner());
+                let second = slots[1][i % 2].read().unwrap_or_else(|e| e.into_inner());
+                let Some(first) = first.as_ref() else {
+                    return laps.seconds; // the partner failed before its chunk
+                };
+                if let Some(stats) = stats.as_deref_mut() {
+                    stats.push(chunk_stats(&first.1, second.as_ref().map(|p| &p.1)));
+                }
+                let second = second.as_ref().map_or(&[][..], |p| &p.0[mine.clone()]);
+                let mut g = self.summed[side].write().unwrap_or_else(|e| e.into_inner());
+                let estimate = Ppo::sum_gradient(
+                    config,
+                    self.frozen.map(|f| &f[mine.clone()]),
+                    (&first.0[mine.clone()], second),
+                    shifted(&self.log_std, &mine),
+                    &mut g,
+                );
+                self.estimates[side].store(estimate.to_bits(), Ordering::Relaxed);
+            }
+            laps.lap(2);
+            ready[1][side].set(i + 1);
+            if !ready[1][1 - side].wait_past(i) {
+                return laps.seconds;
+            }
+            laps.lap(3);
+            let scale = self.clip_scale(n);
+            {
+                let g = self.summed[side].read().unwrap_or_else(|e| e.into_inner());
+                Ppo::adam_on(l, mine.clone(), &g, scale, self.lr);
+                let mut out = self.mailbox[side]
+                    .write()
+                    .unwrap_or_else(|e| e.into_inner());
+                out.clear();
+                out.extend_from_slice(&l.params[mine.clone()]);
+            }
+            laps.lap(4);
+            ready[2][side].set(i + 1);
+            if !ready[2][1 - side].wait_past(i) {
+                return laps.seconds;
+            }
+            laps.lap(5);
+            let other = self.mailbox[1 - side]
+                .read()
+                .unwrap_or_else(|e| e.into_inner());
+            l.params[theirs.clone()].copy_from_slice(&other);
+            drop(other);
+            laps.lap(6);
+        }
+        // Done: the partner may still be waiting for this side's last counters, which
+        // must stay as they are (a "stopped" here would cut the partner's last step).
+        for g in guards {
+            g.finished();
+        }
+        laps.seconds
+    }
+
+    /// The global-norm clip's factor of the summed gradient of `n` parameters, from both
+    /// halves' estimates (both sides add them in the same order: the same factor), or from
+    /// the exact chain over both halves when the estimate does not certify it.
+    fn clip_scale(&self, n: usize) -> Option<f32> {
+        let estimate = f64::from_bits(self.estimates[0].load(Ordering::Relaxed))
+            + f64::from_bits(self.estimates[1].load(Ordering::Relaxed));
+        let max = self.config.max_grad_norm;
+        simd::certified_clip_factor(estimate, n, max).unwrap_or_else(|| {
+            let (a, b) = (self.summed[0].read(), self.summed[1].read());
+            let (a, b) = (
+                a.unwrap_or_else(|e| e.into_inner()),
+                b.unwrap_or_else(|e| e.into_inner()),
+            );
+            simd::exact_clip_factor(a.iter().chain(b.iter()), max)
+        })
+    }
+
+    /// Everything back into the scratch for the next iteration.
+    fn into_scratch(self, mut pools: [BufferPool<f32>; 2], mirror: Learner) -> UpdateScratch {
+        for (side, pool) in pools.iter_mut().enumerate() {
+            for slot in &self.slots[side] {
+                if let Some((v, _)) = slot.write().unwrap_or_else(|e| e.into_inner()).take() {
+                    pool.give(v);
+                }
+            }
+        }
+        let unlock = |h: Half| h.into_inner().unwrap_or_else(|e| e.into_inner());
+        let [s0, s1] = self.summed;
+        let [m0, m1] = self.mailbox;
+        UpdateScratch {
+            pools,
+            summed: [unlock(s0), unlock(s1)],
+            mailbox: [unlock(m0), unlock(m1)],
+            mirror: Some(mirror),
+        }
+    }
 }
