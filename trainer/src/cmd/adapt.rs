@@ -20,6 +20,7 @@ use strider::tasks::load_pool;
 use strider::train::TrainConfig;
 use strider_runtime::blob::{ModelKind, Policy};
 use strider_sim::family::{RobotFamily, Task};
+use strider_sim::robot::RobotDesc;
 
 /// Options of `adapt`.
 #[derive(Args)]
@@ -138,22 +139,7 @@ pub fn run(a: AdaptArgs) -> Result<()> {
     let pool = load_pool(a.pool.as_deref())?;
     let family =
         RobotFamily::load(&a.robot).map_err(|e| anyhow::anyhow!("{}: {e}", a.robot.display()))?;
-    let robot = match &a.name {
-        Some(n) => family
-            .robots
-            .iter()
-            .find(|(_, r)| &r.name == n)
-            .map(|(_, r)| r.clone())
-            .with_context(|| format!("{}: no robot `{n}`", a.robot.display()))?,
-        None => match family.robots.as_slice() {
-            [(_, r)] => r.clone(),
-            _ => bail!(
-                "{}: {} robots; choose one with --name",
-                a.robot.display(),
-                family.robots.len()
-            ),
-        },
-    };
+    let robot = pick_robot(&a, &family)?;
     let m = &policy.manifest;
     if !m.arch.model.uses_robot() {
         bail!("{:?} has no robot embedding to adapt", m.arch.model);
@@ -180,25 +166,7 @@ pub fn run(a: AdaptArgs) -> Result<()> {
         Some(s) => s.split(',').map(str::to_owned).collect(),
         None => pool.file.pool_grounds.clone(),
     };
-    let mut tasks = Vec::new();
-    for g in &ground_names {
-        let ground = pool
-            .grounds
-            .iter()
-            .find(|x| &x.name == g)
-            .cloned()
-            .with_context(|| format!("unknown ground `{g}`"))?;
-        let ground_id = policy
-            .ground_id(g)
-            .with_context(|| format!("the blob has no ground `{g}`"))?;
-        tasks.push(Task {
-            name: format!("{}:{g}", robot.name),
-            robot_id: new_row as u32,
-            ground_id: ground_id as u32,
-            robot: robot.clone(),
-            ground,
-        });
-    }
+    let tasks = tasks_of(&robot, new_row, &ground_names, &pool, &policy)?;
     let marks: Vec<u64> = a
         .eval_at
         .split(',')
@@ -244,35 +212,7 @@ pub fn run(a: AdaptArgs) -> Result<()> {
         a.seed,
         a.steps,
     );
-    let p = &mut ppo.learner.params;
-    ppo.model.import_policy(p, &policy)?;
-    let re = m.arch.robot_embed as usize;
-    let old = ppo.model.robot_row(0).start;
-    for k in 0..re {
-        let mean = (0..new_row).map(|r| p[old + r * re + k]).sum::<f32>() / new_row.max(1) as f32;
-        p[ppo.model.robot_row(new_row).start + k] = mean;
-    }
-    let ls = ppo.model.layout_log_std();
-    for v in &mut p[ls..ls + spec.joints] {
-        *v = (a.init_std as f32).ln();
-    }
-    let (mean, var) = (
-        policy.tensor(strider_runtime::blob::Role::ObsMean),
-        policy.tensor(strider_runtime::blob::Role::ObsVar),
-    );
-    let (Some(mean), Some(var)) = (mean, var) else {
-        bail!("the blob has no observation normaliser");
-    };
-    let od = spec.obs_dim();
-    ppo.learner.obs_stat.mean = (0..od).map(|i| mean.get(i) as f64).collect();
-    ppo.learner.obs_stat.var = (0..od).map(|i| var.get(i) as f64).collect();
-    ppo.learner.obs_stat.count = 1e6;
-    ppo.freeze_obs_norm = true;
-    let mut frozen = ppo.model.policy_mask();
-    for i in ppo.model.robot_row(new_row) {
-        frozen[i] = false;
-    }
-    ppo.frozen = Some(frozen);
+    start_from_blob(&mut ppo, &policy, new_row, a.init_std)?;
     let (adapted, blob) = run_marks(
         &mut ppo,
         &marks,
@@ -309,17 +249,130 @@ pub fn run(a: AdaptArgs) -> Result<()> {
     } else {
         None
     };
-    let kind = match m.arch.model {
+    print_report(
+        &a,
+        &robot.name,
+        m.arch.model,
+        &ground_names,
+        &adapted,
+        scratch.as_deref(),
+        robots.len(),
+    )?;
+    Ok(())
+}
+
+/// The robot to adapt to: `--name` in the family file, or its only robot.
+fn pick_robot(a: &AdaptArgs, family: &RobotFamily) -> Result<RobotDesc> {
+    Ok(match &a.name {
+        Some(n) => family
+            .robots
+            .iter()
+            .find(|(_, r)| &r.name == n)
+            .map(|(_, r)| r.clone())
+            .with_context(|| format!("{}: no robot `{n}`", a.robot.display()))?,
+        None => match family.robots.as_slice() {
+            [(_, r)] => r.clone(),
+            _ => bail!(
+                "{}: {} robots; choose one with --name",
+                a.robot.display(),
+                family.robots.len()
+            ),
+        },
+    })
+}
+
+/// The new robot on each of `grounds`, its embedding at row `new_row`.
+fn tasks_of(
+    robot: &RobotDesc,
+    new_row: usize,
+    grounds: &[String],
+    pool: &strider_sim::family::Pool,
+    policy: &Policy<'_>,
+) -> Result<Vec<Task>> {
+    let mut tasks = Vec::new();
+    for g in grounds {
+        let ground = pool
+            .grounds
+            .iter()
+            .find(|x| &x.name == g)
+            .cloned()
+            .with_context(|| format!("unknown ground `{g}`"))?;
+        let ground_id = policy
+            .ground_id(g)
+            .with_context(|| format!("the blob has no ground `{g}`"))?;
+        tasks.push(Task {
+            name: format!("{}:{g}", robot.name),
+            robot_id: new_row as u32,
+            ground_id: ground_id as u32,
+            robot: robot.clone(),
+            ground,
+        });
+    }
+    Ok(tasks)
+}
+
+/// Loads the blob's policy and normaliser into `ppo`, starts the new robot's row at the
+/// mean of the others and the exploration noise at `init_std`, and freezes everything the
+/// blob holds but that row.
+fn start_from_blob(
+    ppo: &mut Ppo,
+    policy: &Policy<'_>,
+    new_row: usize,
+    init_std: f64,
+) -> Result<()> {
+    let p = &mut ppo.learner.params;
+    ppo.model.import_policy(p, policy)?;
+    let re = policy.manifest.arch.robot_embed as usize;
+    let old = ppo.model.robot_row(0).start;
+    for k in 0..re {
+        let mean = (0..new_row).map(|r| p[old + r * re + k]).sum::<f32>() / new_row.max(1) as f32;
+        p[ppo.model.robot_row(new_row).start + k] = mean;
+    }
+    let ls = ppo.model.layout_log_std();
+    for v in &mut p[ls..ls + ppo.model.spec.joints] {
+        *v = (init_std as f32).ln();
+    }
+    let (mean, var) = (
+        policy.tensor(strider_runtime::blob::Role::ObsMean),
+        policy.tensor(strider_runtime::blob::Role::ObsVar),
+    );
+    let (Some(mean), Some(var)) = (mean, var) else {
+        bail!("the blob has no observation normaliser");
+    };
+    let od = ppo.model.spec.obs_dim();
+    ppo.learner.obs_stat.mean = (0..od).map(|i| mean.get(i) as f64).collect();
+    ppo.learner.obs_stat.var = (0..od).map(|i| var.get(i) as f64).collect();
+    ppo.learner.obs_stat.count = 1e6;
+    ppo.freeze_obs_norm = true;
+    let mut frozen = ppo.model.policy_mask();
+    for i in ppo.model.robot_row(new_row) {
+        frozen[i] = false;
+    }
+    ppo.frozen = Some(frozen);
+    Ok(())
+}
+
+/// Prints the adapted (and from-scratch) returns at each mark, as text or JSON.
+fn print_report(
+    a: &AdaptArgs,
+    robot: &str,
+    model: ModelKind,
+    ground_names: &[String],
+    adapted: &[(u64, f64)],
+    scratch: Option<&[(u64, f64)]>,
+    robots: usize,
+) -> Result<()> {
+    let kind = match model {
         ModelKind::GnnEmbedding => "gnn-embedding",
         ModelKind::MlpRobotEmbedding => "hcp-i",
         ModelKind::MlpEmbedding => "mlp-embedding",
         ModelKind::Mlp => "mlp",
     };
     let report = json!({
-        "policy": a.policy, "robot": robot.name, "method": kind, "grounds": ground_names,
+        "policy": a.policy, "robot": robot, "method": kind, "grounds": ground_names,
         "steps": a.steps, "seed": a.seed, "eval_episodes": a.eval_episodes,
         "adapted": adapted.iter().map(|(s, r)| json!({"env_steps": s, "mean_return": r})).collect::<Vec<_>>(),
-        "scratch": scratch.as_ref().map(|c| c.iter().map(|(s, r)| json!({"env_steps": s, "mean_return": r})).collect::<Vec<_>>()),
+        "scratch": scratch.map(|c| c.iter().map(|(s, r)| json!({"env_steps": s, "mean_return": r})).collect::<Vec<_>>()),
         "out": a.out,
     });
     if a.json {
@@ -328,7 +381,7 @@ pub fn run(a: AdaptArgs) -> Result<()> {
         println!(
             "adapting `{}` ({kind}) to `{}` on {}: only its embedding row learns",
             a.policy.display(),
-            robot.name,
+            robot,
             ground_names.join(", ")
         );
         println!(
@@ -337,12 +390,11 @@ pub fn run(a: AdaptArgs) -> Result<()> {
         );
         for (k, (s, r)) in adapted.iter().enumerate() {
             let sc = scratch
-                .as_ref()
                 .and_then(|c| c.get(k))
                 .map_or("-".to_string(), |(_, v)| format!("{v:.1}"));
             println!("{s:>10} {r:>14.1} {sc:>14}");
         }
-        println!("wrote {} ({} robots)", a.out.display(), robots.len());
+        println!("wrote {} ({} robots)", a.out.display(), robots);
     }
     Ok(())
 }

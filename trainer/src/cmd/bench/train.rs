@@ -206,92 +206,13 @@ pub(super) fn bench_train(a: TrainBenchArgs) -> Result<()> {
         if !a.only.is_empty() && !a.only.iter().any(|k| k == key) {
             continue;
         }
-        // The paper-size GNN's is the shape measured above: reuse it.
-        let own_shape = if shape == (128, 128, 64) {
-            model_shape
-        } else {
-            sgemm_shape(shape.0, shape.1, shape.2, cores)
-        };
-        let trainer_shape = trainer_gemm_shape(shape.0, shape.1, shape.2, cores);
-        let (mut ones, mut alls) = (Vec::new(), Vec::new());
-        // Each all-threads run is bracketed by peak measurements: its ratio to the higher
-        // of the two says how the update compares with the machine's speed of that moment
-        // (this VM's two-thread speed drifts by up to 2× within minutes).
-        let (mut adjacent, mut phases) = (Vec::new(), Vec::new());
-        let mut before = sgemm_peak(512, cores);
-        for _ in 0..a.repeats.max(1) {
-            ones.push(train_config(method, compact, a.iterations, 1)?.0);
-            let (run, times) = train_config(method, compact, a.iterations, cores)?;
-            phases.extend(times);
-            let after = sgemm_peak(512, cores);
-            let peak = before.max(after);
-            peaks_all.extend([before, after]);
-            adjacent.push(run["update_gflops"].as_f64().unwrap_or(0.0) / peak);
-            alls.push(run);
-            before = after;
-        }
-        let runs_all: Vec<f64> = alls
-            .iter()
-            .filter_map(|r| r["env_steps_per_s"].as_f64())
-            .map(f64::round)
-            .collect();
-        let runs_one: Vec<f64> = ones
-            .iter()
-            .filter_map(|r| r["env_steps_per_s"].as_f64())
-            .map(f64::round)
-            .collect();
-        let (one, all) = (median_object(&ones), median_object(&alls));
-        let mut v = all.clone();
-        if let Some(o) = v.as_object_mut() {
-            o.insert(
-                "env_steps_per_s_1thread".into(),
-                one["env_steps_per_s"].clone(),
-            );
-            o.insert("update_gflops_1thread".into(), one["update_gflops"].clone());
-            o.insert(
-                "scaling_all_vs_1thread".into(),
-                json!(
-                    all["env_steps_per_s"].as_f64().unwrap_or(0.0)
-                        / one["env_steps_per_s"].as_f64().unwrap_or(1.0)
-                ),
-            );
-            o.insert(
-                "update_fraction_of_sgemm_at_model_shape".into(),
-                json!(all["update_gflops"].as_f64().unwrap_or(0.0) / model_shape),
-            );
-            o.insert("sgemm_gflops_at_own_shape".into(), json!(own_shape));
-            o.insert("sgemm_own_shape".into(), json!([shape.0, shape.1, shape.2]));
-            o.insert(
-                "update_fraction_of_sgemm_at_own_shape".into(),
-                json!(all["update_gflops"].as_f64().unwrap_or(0.0) / own_shape),
-            );
-            o.insert(
-                "update_fraction_of_adjacent_sgemm_peak".into(),
-                json!(median(adjacent.clone())),
-            );
-            o.insert(
-                "runs_update_fraction_of_adjacent_sgemm_peak".into(),
-                json!(adjacent),
-            );
-            o.insert("runs_env_steps_per_s".into(), json!(runs_all));
-            if !phases.is_empty() {
-                o.insert(
-                    "update_phases_us_per_minibatch".into(),
-                    phases_json(&phases),
-                );
-            }
-            o.insert("runs_env_steps_per_s_1thread".into(), json!(runs_one));
-        }
-        if let Some(o) = v.as_object_mut() {
-            o.insert(
-                "trainer_gemm_gflops_at_own_shape".into(),
-                json!(trainer_shape),
-            );
-            o.insert(
-                "trainer_gemm_vs_sgemm_at_own_shape".into(),
-                json!(trainer_shape / own_shape),
-            );
-        }
+        let (v, one, own_shape) = measure_config(
+            &a,
+            (method, compact, shape),
+            model_shape,
+            cores,
+            &mut peaks_all,
+        )?;
         measured.push((key, v, one, own_shape, shape));
     }
     let peak_1 = peak_1_before.max(sgemm_peak(512, 1));
@@ -309,36 +230,7 @@ pub(super) fn bench_train(a: TrainBenchArgs) -> Result<()> {
             );
         }
         if !a.json {
-            eprintln!(
-                "{key:<12} {:>8.0} env-steps/s on {cores} threads ({:.0} on 1), update {:.1} GFLOP/s ({:.0} % of the run's sgemm peak, {:.0} % of the peak around each run; {:.0} % of sgemm at its own {}×{}×{}; there the trainer's gemm {:.1} GFLOP/s, {:.2}× sgemm's)",
-                v["env_steps_per_s"].as_f64().unwrap_or(0.0),
-                one["env_steps_per_s"].as_f64().unwrap_or(0.0),
-                gflops,
-                100.0 * gflops / peak_all,
-                100.0 * v["update_fraction_of_adjacent_sgemm_peak"]
-                    .as_f64()
-                    .unwrap_or(0.0),
-                100.0 * gflops / own_shape,
-                shape.0,
-                shape.1,
-                shape.2,
-                v["trainer_gemm_gflops_at_own_shape"].as_f64().unwrap_or(0.0),
-                v["trainer_gemm_vs_sgemm_at_own_shape"].as_f64().unwrap_or(0.0),
-            );
-            if let Some(ph) = v["update_phases_us_per_minibatch"].as_object() {
-                let parts: Vec<String> = ph
-                    .iter()
-                    .map(|(name, sides)| {
-                        let at = |i: usize| sides[i].as_f64().unwrap_or(0.0);
-                        format!("{name} {:.1}/{:.1}", at(0), at(1))
-                    })
-                    .collect();
-                eprintln!(
-                    "{:<12} µs per minibatch, side 0/1: {}",
-                    "",
-                    parts.join(", ")
-                );
-            }
+            print_config(key, &v, &one, (own_shape, shape), peak_all, cores);
         }
         out.insert(key.into(), v);
     }
@@ -359,4 +251,146 @@ pub(super) fn bench_train(a: TrainBenchArgs) -> Result<()> {
         println!("sgemm peak (512³, matrixmultiply, same run, the highest of its measurements): {peak_all:.1} GFLOP/s on {cores} threads ({peak_all_before:.1} before, {peak_all_after:.1} after), {peak_1:.1} on 1; at the update's shape (128×128×64): {model_shape:.1}");
     }
     Ok(())
+}
+
+/// One model's runs (`repeats` alternating 1-thread and all-threads runs, each
+/// all-threads run bracketed by sgemm peaks, pushed to `peaks_all`): the all-threads
+/// medians with the ratios, the 1-thread medians, and sgemm's GFLOP/s at the model's own
+/// largest product.
+fn measure_config(
+    a: &TrainBenchArgs,
+    (method, compact, shape): (strider::train::Method, bool, (usize, usize, usize)),
+    model_shape: f64,
+    cores: usize,
+    peaks_all: &mut Vec<f64>,
+) -> Result<(serde_json::Value, serde_json::Value, f64)> {
+    // The paper-size GNN's is the shape measured above: reuse it.
+    let own_shape = if shape == (128, 128, 64) {
+        model_shape
+    } else {
+        sgemm_shape(shape.0, shape.1, shape.2, cores)
+    };
+    let trainer_shape = trainer_gemm_shape(shape.0, shape.1, shape.2, cores);
+    let (mut ones, mut alls) = (Vec::new(), Vec::new());
+    // Each all-threads run is bracketed by peak measurements: its ratio to the higher
+    // of the two says how the update compares with the machine's speed of that moment
+    // (this VM's two-thread speed drifts by up to 2× within minutes).
+    let (mut adjacent, mut phases) = (Vec::new(), Vec::new());
+    let mut before = sgemm_peak(512, cores);
+    for _ in 0..a.repeats.max(1) {
+        ones.push(train_config(method, compact, a.iterations, 1)?.0);
+        let (run, times) = train_config(method, compact, a.iterations, cores)?;
+        phases.extend(times);
+        let after = sgemm_peak(512, cores);
+        let peak = before.max(after);
+        peaks_all.extend([before, after]);
+        adjacent.push(run["update_gflops"].as_f64().unwrap_or(0.0) / peak);
+        alls.push(run);
+        before = after;
+    }
+    let runs_all: Vec<f64> = alls
+        .iter()
+        .filter_map(|r| r["env_steps_per_s"].as_f64())
+        .map(f64::round)
+        .collect();
+    let runs_one: Vec<f64> = ones
+        .iter()
+        .filter_map(|r| r["env_steps_per_s"].as_f64())
+        .map(f64::round)
+        .collect();
+    let (one, all) = (median_object(&ones), median_object(&alls));
+    let mut v = all.clone();
+    if let Some(o) = v.as_object_mut() {
+        o.insert(
+            "env_steps_per_s_1thread".into(),
+            one["env_steps_per_s"].clone(),
+        );
+        o.insert("update_gflops_1thread".into(), one["update_gflops"].clone());
+        o.insert(
+            "scaling_all_vs_1thread".into(),
+            json!(
+                all["env_steps_per_s"].as_f64().unwrap_or(0.0)
+                    / one["env_steps_per_s"].as_f64().unwrap_or(1.0)
+            ),
+        );
+        o.insert(
+            "update_fraction_of_sgemm_at_model_shape".into(),
+            json!(all["update_gflops"].as_f64().unwrap_or(0.0) / model_shape),
+        );
+        o.insert("sgemm_gflops_at_own_shape".into(), json!(own_shape));
+        o.insert("sgemm_own_shape".into(), json!([shape.0, shape.1, shape.2]));
+        o.insert(
+            "update_fraction_of_sgemm_at_own_shape".into(),
+            json!(all["update_gflops"].as_f64().unwrap_or(0.0) / own_shape),
+        );
+        o.insert(
+            "update_fraction_of_adjacent_sgemm_peak".into(),
+            json!(median(adjacent.clone())),
+        );
+        o.insert(
+            "runs_update_fraction_of_adjacent_sgemm_peak".into(),
+            json!(adjacent),
+        );
+        o.insert("runs_env_steps_per_s".into(), json!(runs_all));
+        if !phases.is_empty() {
+            o.insert(
+                "update_phases_us_per_minibatch".into(),
+                phases_json(&phases),
+            );
+        }
+        o.insert("runs_env_steps_per_s_1thread".into(), json!(runs_one));
+    }
+    if let Some(o) = v.as_object_mut() {
+        o.insert(
+            "trainer_gemm_gflops_at_own_shape".into(),
+            json!(trainer_shape),
+        );
+        o.insert(
+            "trainer_gemm_vs_sgemm_at_own_shape".into(),
+            json!(trainer_shape / own_shape),
+        );
+    }
+    Ok((v, one, own_shape))
+}
+
+/// One model's human-readable line (and its update's phases).
+fn print_config(
+    key: &str,
+    v: &serde_json::Value,
+    one: &serde_json::Value,
+    (own_shape, shape): (f64, (usize, usize, usize)),
+    peak_all: f64,
+    cores: usize,
+) {
+    let gflops = v["update_gflops"].as_f64().unwrap_or(0.0);
+    eprintln!(
+        "{key:<12} {:>8.0} env-steps/s on {cores} threads ({:.0} on 1), update {:.1} GFLOP/s ({:.0} % of the run's sgemm peak, {:.0} % of the peak around each run; {:.0} % of sgemm at its own {}×{}×{}; there the trainer's gemm {:.1} GFLOP/s, {:.2}× sgemm's)",
+        v["env_steps_per_s"].as_f64().unwrap_or(0.0),
+        one["env_steps_per_s"].as_f64().unwrap_or(0.0),
+        gflops,
+        100.0 * gflops / peak_all,
+        100.0 * v["update_fraction_of_adjacent_sgemm_peak"]
+            .as_f64()
+            .unwrap_or(0.0),
+        100.0 * gflops / own_shape,
+        shape.0,
+        shape.1,
+        shape.2,
+        v["trainer_gemm_gflops_at_own_shape"].as_f64().unwrap_or(0.0),
+        v["trainer_gemm_vs_sgemm_at_own_shape"].as_f64().unwrap_or(0.0),
+    );
+    if let Some(ph) = v["update_phases_us_per_minibatch"].as_object() {
+        let parts: Vec<String> = ph
+            .iter()
+            .map(|(name, sides)| {
+                let at = |i: usize| sides[i].as_f64().unwrap_or(0.0);
+                format!("{name} {:.1}/{:.1}", at(0), at(1))
+            })
+            .collect();
+        eprintln!(
+            "{:<12} µs per minibatch, side 0/1: {}",
+            "",
+            parts.join(", ")
+        );
+    }
 }
