@@ -10,6 +10,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use strider::hil::{default_firmware, env_schedule, run_inproc, run_qemu};
 use strider::tasks::load_pool;
+use strider_runtime::blob::Policy;
 use strider_runtime::controller::TickMode;
 use strider_sim::env::{Env, EnvConfig};
 use strider_sim::hil::capture::Capture;
@@ -119,62 +120,7 @@ pub fn run(a: HilArgs) -> Result<()> {
     let robot_id = policy
         .robot_id(&task.robot.name)
         .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
-    let schedule = if a.switch_env {
-        if a.env_ground.is_some() {
-            bail!("--switch-env and --env-ground exclude each other");
-        }
-        env_schedule(&policy, &pool, &task.ground)?
-    } else {
-        Vec::new()
-    };
-    let ground_id = match (&a.env_ground, schedule.first()) {
-        (_, Some(first)) => first.1,
-        (Some(name), None) => policy
-            .ground_id(name)
-            .with_context(|| format!("--env-ground: the blob has no ground `{name}`"))?,
-        (None, None) => policy.ground_id(&task.ground.name).with_context(|| {
-            format!(
-                "the blob has no ground `{}` (for a terrain course, pass --switch-env or --env-ground NAME)",
-                task.ground.name
-            )
-        })?,
-    };
-    let period_us = policy.manifest.control_period_us as u64;
-    let ms = |v: f64, name: &str| -> Result<u64> {
-        if !(v.is_finite() && v >= 0.0) {
-            bail!("--{name} must be a non-negative number of ms, got {v}");
-        }
-        Ok((v * 1000.0).round() as u64)
-    };
-    let faults = FaultConfig {
-        drop_pct: a.drop_pct,
-        corrupt_pct: a.corrupt_pct,
-        delay_us: ms(a.delay_ms, "delay-ms")?,
-        jitter_us: ms(a.jitter_ms, "jitter-ms")?,
-        seed: a.fault_seed,
-    };
-    faults.validate().map_err(anyhow::Error::msg)?;
-    if a.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
-    let config = HilConfig {
-        period_us,
-        deadline_us: match a.deadline_ms {
-            Some(d) => ms(d, "deadline-ms")?,
-            // QEMU's emulated UART is slower than the period (see the README): the robot
-            // waits for each cycle's commands, lock-step, instead of holding a deadline.
-            None if a.transport == TransportKind::Qemu => 100_000,
-            None => period_us * 3 / 4,
-        },
-        episodes: a.episodes,
-        seed: a.seed,
-        robot_id,
-        ground_id,
-        faults,
-        record_actions: false,
-        startup_timeout_us: 10_000_000,
-        ground_schedule: schedule,
-    };
+    let config = robot_config(&a, &policy, &pool, &task, robot_id)?;
     let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), a.seed);
     let mut capture = match &a.capture {
         Some(p) => {
@@ -192,51 +138,7 @@ pub fn run(a: HilArgs) -> Result<()> {
         }
     };
     let started = Instant::now();
-    let (result, extra) = match a.transport {
-        TransportKind::Inproc => run_inproc(
-            policy,
-            a.tick.into(),
-            &mut env,
-            &config,
-            capture.as_mut(),
-            progress,
-        ),
-        TransportKind::Tcp => {
-            let mut child = None;
-            let addr = match &a.connect {
-                Some(addr) => addr.clone(),
-                None => {
-                    let (c, addr) = spawn_controller(&a.policy, a.tick)?;
-                    child = Some(ChildGuard(c));
-                    addr
-                }
-            };
-            let stream = connect_retry(&addr, Duration::from_secs(10))?;
-            let mut t = Tcp::new(stream, Duration::from_secs(2))?;
-            let r = strider_sim::hil::run(&mut env, &mut t, &config, capture.as_mut(), progress);
-            drop(t);
-            let controller = match child {
-                Some(mut g) => g.finish()?,
-                None => serde_json::Value::Null,
-            };
-            (r, json!({ "controller": controller }))
-        }
-        TransportKind::Qemu => {
-            let firmware = match &a.firmware {
-                Some(f) => f.clone(),
-                None => default_firmware()?,
-            };
-            let (r, fw) = run_qemu(
-                &firmware,
-                &a.policy,
-                &mut env,
-                &config,
-                capture.as_mut(),
-                progress,
-            )?;
-            (r, json!({ "firmware": fw }))
-        }
-    };
+    let (result, extra) = run_transport(&a, policy, &mut env, &config, capture.as_mut(), progress)?;
     if let Some(c) = capture {
         c.finish().context("cannot write the capture")?;
     }
@@ -444,4 +346,114 @@ fn connect_retry(addr: &str, within: Duration) -> Result<TcpStream> {
             Err(_) => std::thread::sleep(Duration::from_millis(20)),
         }
     }
+}
+
+/// The robot stand-in's configuration from the flags: the embedding rows (or the course's
+/// ground schedule with `--switch-env`), the link's faults, the deadline.
+fn robot_config(
+    a: &HilArgs,
+    policy: &Policy<'_>,
+    pool: &strider_sim::family::Pool,
+    task: &strider_sim::family::Task,
+    robot_id: u16,
+) -> Result<HilConfig> {
+    let schedule = if a.switch_env {
+        if a.env_ground.is_some() {
+            bail!("--switch-env and --env-ground exclude each other");
+        }
+        env_schedule(policy, pool, &task.ground)?
+    } else {
+        Vec::new()
+    };
+    let ground_id = match (&a.env_ground, schedule.first()) {
+        (_, Some(first)) => first.1,
+        (Some(name), None) => policy
+            .ground_id(name)
+            .with_context(|| format!("--env-ground: the blob has no ground `{name}`"))?,
+        (None, None) => policy.ground_id(&task.ground.name).with_context(|| {
+            format!(
+                "the blob has no ground `{}` (for a terrain course, pass --switch-env or --env-ground NAME)",
+                task.ground.name
+            )
+        })?,
+    };
+    let period_us = policy.manifest.control_period_us as u64;
+    let ms = |v: f64, name: &str| -> Result<u64> {
+        if !(v.is_finite() && v >= 0.0) {
+            bail!("--{name} must be a non-negative number of ms, got {v}");
+        }
+        Ok((v * 1000.0).round() as u64)
+    };
+    let faults = FaultConfig {
+        drop_pct: a.drop_pct,
+        corrupt_pct: a.corrupt_pct,
+        delay_us: ms(a.delay_ms, "delay-ms")?,
+        jitter_us: ms(a.jitter_ms, "jitter-ms")?,
+        seed: a.fault_seed,
+    };
+    faults.validate().map_err(anyhow::Error::msg)?;
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    Ok(HilConfig {
+        period_us,
+        deadline_us: match a.deadline_ms {
+            Some(d) => ms(d, "deadline-ms")?,
+            // QEMU's emulated UART is slower than the period (see the README): the robot
+            // waits for each cycle's commands, lock-step, instead of holding a deadline.
+            None if a.transport == TransportKind::Qemu => 100_000,
+            None => period_us * 3 / 4,
+        },
+        episodes: a.episodes,
+        seed: a.seed,
+        robot_id,
+        ground_id,
+        faults,
+        record_actions: false,
+        startup_timeout_us: 10_000_000,
+        ground_schedule: schedule,
+    })
+}
+
+/// Runs the episodes over the chosen transport; returns the robot's result and what the
+/// other side reported (the controller's counters, or the firmware's footprint).
+fn run_transport(
+    a: &HilArgs,
+    policy: Policy<'_>,
+    env: &mut Env,
+    config: &HilConfig,
+    capture: Option<&mut Capture>,
+    progress: impl FnMut(usize, &strider_sim::hil::EpisodeReport),
+) -> Result<(Result<HilReport, HilError>, serde_json::Value)> {
+    Ok(match a.transport {
+        TransportKind::Inproc => run_inproc(policy, a.tick.into(), env, config, capture, progress),
+        TransportKind::Tcp => {
+            let mut child = None;
+            let addr = match &a.connect {
+                Some(addr) => addr.clone(),
+                None => {
+                    let (c, addr) = spawn_controller(&a.policy, a.tick)?;
+                    child = Some(ChildGuard(c));
+                    addr
+                }
+            };
+            let stream = connect_retry(&addr, Duration::from_secs(10))?;
+            let mut t = Tcp::new(stream, Duration::from_secs(2))?;
+            let r = strider_sim::hil::run(env, &mut t, config, capture, progress);
+            drop(t);
+            let controller = match child {
+                Some(mut g) => g.finish()?,
+                None => serde_json::Value::Null,
+            };
+            (r, json!({ "controller": controller }))
+        }
+        TransportKind::Qemu => {
+            let firmware = match &a.firmware {
+                Some(f) => f.clone(),
+                None => default_firmware()?,
+            };
+            let (r, fw) = run_qemu(&firmware, &a.policy, env, config, capture, progress)?;
+            (r, json!({ "firmware": fw }))
+        }
+    })
 }
