@@ -7,7 +7,7 @@
 //! Two ways to step: [`Batch::step`] moves every environment by one step in lock-step (one
 //! parallel region per step), and [`Batch::par_chunks`] hands each thread a contiguous
 //! chunk of [`Slot`]s to run for as long as the caller likes, which avoids waking the
-//! thread pool every step (on a 2-core VM a lock-step round of a few environments is too
+//! thread pool every step (on 2 cores a lock-step round of a few environments is too
 //! short to pay for it).
 
 use crate::env::{ActionError, EndReason, Env, EnvConfig, StepInfo};

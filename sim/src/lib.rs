@@ -6,7 +6,7 @@
 //! - [`mjcf`]: importing planar MuJoCo models into a robot description;
 //! - [`soft`]: MuJoCo's soft-constraint model (joint limits and ground contacts);
 //! - [`world`]: the physics of one robot on one ground (rapier multibody + soft constraints);
-//! - [`env`]: Hopper-v5 episodes — reset noise, observation, reward, termination;
+//! - [`env`](mod@env): Hopper-v5 episodes — reset noise, observation, reward, termination;
 //! - [`family`]: robot families, ground families and the task pool (TOML files);
 //! - [`rollout`]: the reference rollouts and their CSV layout;
 //! - [`batch`]: many environments stepped in parallel (rayon), deterministic per seed;

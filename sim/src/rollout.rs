@@ -1,9 +1,9 @@
 //! Reference rollouts: the fixed action sequences of the MuJoCo ground truth, and the CSV
 //! layout they are compared in.
 //!
-//! Owns the column layout shared with `shared/reference/mujoco/*.csv`
+//! Owns the column layout shared with the MuJoCo references (`sim/tests/data/*.csv`)
 //! (`t, a0.., obs0.., reward, terminated, x_velocity, qpos0.., qvel0.., ncon`; row `t = -1`
-//! is the reset observation) so that `compare_traj.py` and the fidelity tests read both alike.
+//! is the reset observation) so that the fidelity tests read both alike.
 
 use crate::env::Env;
 use std::fmt::Write as _;

@@ -25,7 +25,7 @@
 //! bar is 1e-3). rapier folds the velocity-product (Coriolis, centripetal) forces
 //! semi-implicitly into the mass matrix it inverts and its update is first order. So each
 //! step computes the acceleration itself, `a = M⁻¹ (Q − c(q, q̇) + Jᵀf)` with `M` from
-//! rapier's multibody at the current pose and `c` by the recursion of [`World::free_force`];
+//! rapier's multibody at the current pose and `c` by the recursion of `World::free_force`;
 //! after rapier's pass (which still resolves self-collisions) the velocity is moved by
 //! `dt·(a − a_rapier)`, made second order by Heun's end-of-step acceleration, and an active
 //! joint limit ends the step at the rate and distance of its own RK4 (MuJoCo's limit is

@@ -107,7 +107,7 @@ fn sine_rollout_matches_mujoco_until_contact_and_terminates_with_it() {
     for (t, row) in rows.iter().enumerate().take(contact_ref) {
         let dq = max_abs_diff(&row.qpos, &reference.qpos[t]);
         let dv = max_abs_diff(&row.qvel, &reference.qvel[t]);
-        // The bar is 1e-3 for the whole state; measured: 2.1e-6 and 3.2e-5. Held
+        // The tolerance is 1e-3 for the whole state; measured: 2.1e-6 and 3.2e-5. Held
         // at 1e-4: rapier's own integration (3.1e-3), a first-order update with exact
         // accelerations (3.2e-3) and Heun's without the limits' RK4 distance (9.4e-4) fail it.
         assert!(dq < 1e-4, "step {t}: qpos differs by {dq}");

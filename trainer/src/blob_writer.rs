@@ -28,7 +28,7 @@ pub struct Shape {
 }
 
 impl Shape {
-    /// The paper-size GNN-embedding: H 64, T 3, embeddings 16 + 16, head [64].
+    /// The paper-size GNN-embedding: H 64, T 3, embeddings 16 + 16, head `[64]`.
     pub fn gnn_paper() -> Self {
         Shape {
             kind: ModelKind::GnnEmbedding,
@@ -39,7 +39,7 @@ impl Shape {
             env_embed: 16,
         }
     }
-    /// The compact GNN-embedding: H 32, T 2, embeddings 16 + 16, head [32].
+    /// The compact GNN-embedding: H 32, T 2, embeddings 16 + 16, head `[32]`.
     pub fn gnn_compact() -> Self {
         Shape {
             kind: ModelKind::GnnEmbedding,

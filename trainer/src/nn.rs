@@ -53,7 +53,7 @@ impl Dense {
         self.forward_with(p, None, x, rows, y)
     }
 
-    /// [`Dense::forward`], given (optionally) `wt`: the parameters with every weight
+    /// `Dense::forward`, given (optionally) `wt`: the parameters with every weight
     /// transposed ([`crate::model::Model::transposed`]), so that the product reads `Wᵀ`'s
     /// rows directly instead of transposing `W` on each call — the same numbers, bit for
     /// bit. A rollout evaluates fixed parameters thousands of times.
@@ -345,7 +345,7 @@ pub(crate) fn worst_fd_error(
 #[cfg(test)]
 mod tests {
     //! Finite-difference gradient checks of every layer, in f64 (relative error ≤ 1e-6,
-    //! well inside the 1e-3).
+    //! well inside the 1e-3 a useful gradient needs).
     use super::*;
     use rand::{Rng, SeedableRng};
 
@@ -466,7 +466,7 @@ mod tests {
         }
     }
 
-    /// The GNN's gather and scatter loops against the plain element loops they replaced,
+    /// The GNN's gather and scatter loops against plain element loops,
     /// bit for bit: neighbour counts of 0 to 4 (powers of two: a multiply; 3: a division),
     /// a repeated edge, robots and grounds shared by several samples, widths with and
     /// without a ragged tail.

@@ -262,10 +262,12 @@ fn bench_sim_json_has_the_documented_keys() {
         "env_steps_per_s_1thread",
         "env_steps_per_s_all",
         "scaling_all_vs_1thread",
-        "ratio_1thread_vs_mujoco",
     ] {
         assert!(v[k].as_f64().is_some_and(|x| x > 0.0), "{k}: {}", v[k]);
     }
+    // No comparator measured in this run: no ratio.
+    assert!(v["ratio_1thread_vs_mujoco"].is_null(), "{}", v);
+    assert!(v["mujoco_env_steps_per_s_1thread"].is_null(), "{}", v);
 }
 
 #[test]

@@ -103,3 +103,51 @@ fn update_is_the_same_on_one_and_two_threads() {
         "losses"
     );
 }
+
+/// FNV-1a over the bits of `v`: a fingerprint of a parameter vector.
+fn fingerprint(v: &[f32]) -> u64 {
+    v.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, x| {
+        x.to_bits()
+            .to_le_bytes()
+            .iter()
+            .fold(h, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    })
+}
+
+/// Two iterations of a small GNN-embedding run and of an MLP run end in committed bits, on
+/// two threads, whichever paths the CPU takes: CI runs this once with the AVX-512F paths
+/// and once with `STRIDER_PORTABLE=1`, and both must give these fingerprints. (The
+/// fingerprints hold for x86-64 CPUs with FMA, where `matrixmultiply` — the portable
+/// product — takes its FMA kernel.)
+#[test]
+fn short_runs_give_the_committed_bits_on_every_path() {
+    #[cfg(target_arch = "x86_64")]
+    let fma =
+        std::arch::is_x86_feature_detected!("fma") && std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    let fma = false;
+    if !fma {
+        eprintln!("skipped: the committed fingerprints are those of an x86-64 CPU with FMA");
+        return;
+    }
+    for (method, want) in [
+        (Method::GnnEmbedding, 0xa0f2ac3b36ab8611u64),
+        (Method::Mlp, 0xb61a5af922794a1au64),
+    ] {
+        let mut cfg = TrainConfig {
+            method,
+            seed: 5,
+            ..TrainConfig::default()
+        };
+        cfg.ppo.num_envs = 20;
+        cfg.ppo.num_steps = 51;
+        cfg.net.hidden = 32;
+        cfg.net.rounds = 2;
+        cfg.net.head = vec![32];
+        cfg.steps = 1020 * 2;
+        let (learner, _) = iterate_on(2, &cfg, 2);
+        let got = fingerprint(&learner.params);
+        eprintln!("{method:?}: {got:#018x}");
+        assert_eq!(got, want, "{method:?}: parameters after two iterations");
+    }
+}

@@ -31,7 +31,7 @@ pub struct TrainArgs {
     #[arg(long)]
     resume: bool,
     /// Stop (with a checkpoint) after this many iterations of this invocation — to split a
-    /// long run across sessions; continue with `--resume`.
+    /// long run into pieces; continue with `--resume`.
     #[arg(long)]
     stop_after_iterations: Option<u64>,
     /// No progress bar.

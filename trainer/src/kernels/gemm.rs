@@ -1,17 +1,17 @@
 //! The update's f32 matrix products, for its small shapes (a minibatch chunk of 32 samples:
 //! 32–128 rows, 1–160 columns, k ≤ 160), without `matrixmultiply`'s packing.
 //!
-//! Why it exists: at these shapes `matrixmultiply` spent half as long packing its operands
-//! into panels (allocated per call) as multiplying them (`perf` of the update before this
-//! module: 14 % of the samples packing, 29 % in its kernel). Here the output tile is held
+//! Why it exists: at these shapes `matrixmultiply` spends half as long packing its operands
+//! into panels (allocated per call) as multiplying them (`perf` of the update on
+//! `matrixmultiply` alone: 14 % of the samples packing, 29 % in its kernel). Here the output tile is held
 //! in AVX-512 registers and both operands are read where they lie: `B`'s rows must be
 //! contiguous (a weight `W [o × i]` used as `Wᵀ` is transposed per call into a per-thread
 //! scratch buffer, unless the caller passes it pre-transposed), `A`'s elements are
 //! broadcast from any strides. Products of at most four columns are formed as their
-//! transpose ([`swapped`]), so that the rows fill the vectors.
+//! transpose (`swapped`), so that the rows fill the vectors.
 //!
 //! **Bit-identical to `matrixmultiply::sgemm`** for α = 1 and β ∈ {0, 1} (the only values
-//! the trainer uses), so every trained result stays what it was. That crate computes each
+//! the trainer uses), so a trained result does not depend on which path ran. That crate computes each
 //! element of C, for every block of [`KC`] along k, as a fused multiply-add chain started
 //! from zero in k order; the first block is stored (β = 0) or added to C (β = 1: its
 //! epilogue `fma(α, ab, β·c)` is one rounding of `ab + c`), later blocks are added. This
@@ -94,7 +94,7 @@ pub fn sgemm(
             return true;
         }
         let run = |b: &[f32], ldb: usize, c: &mut [f32]| {
-            // SAFETY: AVX-512F was detected above; the caller checked that A's (m × k), B's
+            // SAFETY: AVX-512F was detected above; `check_bounds` showed that A's (m × k), B's
             // (k × n, rows `ldb` apart, unit column stride) and C's (m × n, rows `rsc`
             // apart) elements lie inside their slices.
             unsafe {
@@ -353,10 +353,13 @@ mod avx512 {
                 }
                 let mut i0 = 0;
                 while i0 < m {
-                    // SAFETY (for every call below): the tile's rows i0.., columns j0.. and
-                    // k-range k0.. lie inside the product's shape; lanes past n are masked.
+                    // SAFETY: the tile's rows i0.., columns j0.. and k-range k0.. lie
+                    // inside the product's shape (the caller's contract); lanes past n are
+                    // masked.
                     let ap = unsafe { a.add(i0 * rsa + k0 * csa) };
+                    // SAFETY: as above.
                     let bp = unsafe { b.add(k0 * ldb + j0) };
+                    // SAFETY: as above.
                     let cp = unsafe { c.add(i0 * ldc + j0) };
                     let t = Tile {
                         kc,
@@ -372,12 +375,18 @@ mod avx512 {
                     let rows;
                     if vecs > 2 {
                         rows = (m - i0).min(MR4);
+                        // SAFETY: AVX-512F (this function's contract); `t` addresses
+                        // a tile of `rows` rows inside the operands (above).
                         unsafe { dispatch4(rows, &t, masks) };
                     } else if vecs == 2 {
                         rows = (m - i0).min(MR2);
+                        // SAFETY: AVX-512F (this function's contract); `t` addresses
+                        // a tile of `rows` rows inside the operands (above).
                         unsafe { dispatch2(rows, &t, [masks[0], masks[1]]) };
                     } else {
                         rows = (m - i0).min(MR2);
+                        // SAFETY: AVX-512F (this function's contract); `t` addresses
+                        // a tile of `rows` rows inside the operands (above).
                         unsafe { dispatch1(rows, &t, [masks[0]]) };
                     }
                     i0 += rows;
@@ -410,6 +419,7 @@ mod avx512 {
             #[target_feature(enable = "avx512f")]
             unsafe fn $name(rows: usize, t: &Tile, masks: [u16; $nv]) {
                 match rows {
+                    // SAFETY: as `tile` requires (this function's contract).
                     $($r => unsafe { tile::<$r, $nv>(t, masks) },)+
                     _ => unreachable!("tile height {rows}"),
                 }

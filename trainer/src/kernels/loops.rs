@@ -7,13 +7,13 @@ use super::real::Real;
 
 /// `y = tanh(x)` in place.
 #[inline(always)]
-pub(crate) fn tanh_inplace_body<R: Real>(x: &mut [R]) {
+pub fn tanh_inplace_body<R: Real>(x: &mut [R]) {
     x.iter_mut().for_each(|v| *v = v.tanh());
 }
 
 /// Backward of tanh given its output `y`: `dx = dy · (1 − y²)`, in place on `dy`.
 #[inline(always)]
-pub(crate) fn tanh_backward_body<R: Real>(y: &[R], dy: &mut [R]) {
+pub fn tanh_backward_body<R: Real>(y: &[R], dy: &mut [R]) {
     for (d, &v) in dy.iter_mut().zip(y) {
         *d *= R::ONE - v * v;
     }
@@ -24,7 +24,7 @@ pub const L2_EPS: f64 = 1e-12;
 
 /// Row-wise `y = x / max(‖x‖, ε)`; writes the norms into `norms`.
 #[inline(always)]
-pub(crate) fn l2norm_forward_body<R: Real>(x: &[R], width: usize, y: &mut [R], norms: &mut [R]) {
+pub fn l2norm_forward_body<R: Real>(x: &[R], width: usize, y: &mut [R], norms: &mut [R]) {
     R::row_dots(x, x, width, norms);
     // All the divisors first, then the divisions: no row waits on its own square root.
     for n in norms.iter_mut() {
@@ -73,13 +73,7 @@ fn by_sixteen<R: Real>(out: &mut [R], a: &[R], b: &[R], f: impl Fn(R, R) -> R) {
 
 /// Backward of L2 normalisation: `dx = (dy − y (y·dy)) / ‖x‖` (or `dy / ε` when clamped).
 #[inline(always)]
-pub(crate) fn l2norm_backward_body<R: Real>(
-    y: &[R],
-    norms: &[R],
-    width: usize,
-    dy: &[R],
-    dx: &mut [R],
-) {
+pub fn l2norm_backward_body<R: Real>(y: &[R], norms: &[R], width: usize, dy: &[R], dx: &mut [R]) {
     let mut dots = vec![R::ZERO; norms.len()];
     R::row_dots(y, dy, width, &mut dots);
     for ((((yr, dyr), dxr), &n), &dot) in y
@@ -101,7 +95,7 @@ pub(crate) fn l2norm_backward_body<R: Real>(
 /// order (as a fold over the row), eight rows at a time so that their chains of dependent
 /// additions overlap instead of waiting on each other.
 #[inline(always)]
-pub(crate) fn row_dots_body<R: Real>(a: &[R], b: &[R], width: usize, out: &mut [R]) {
+pub fn row_dots_body<R: Real>(a: &[R], b: &[R], width: usize, out: &mut [R]) {
     const G: usize = 8;
     let rows = out.len();
     fn row<R>(m: &[R], r: usize, width: usize) -> &[R] {
@@ -128,9 +122,9 @@ pub(crate) fn row_dots_body<R: Real>(a: &[R], b: &[R], width: usize, out: &mut [
     }
 }
 
-/// `acc[i] += x[i]`, sixteen at a time (see [`by_sixteen`]).
+/// `acc[i] += x[i]`, sixteen at a time (see `by_sixteen`).
 #[inline(always)]
-pub(crate) fn add_into<R: Real>(acc: &mut [R], x: &[R]) {
+pub fn add_into<R: Real>(acc: &mut [R], x: &[R]) {
     let mut a16 = acc.chunks_exact_mut(16);
     let mut x16 = x.chunks_exact(16);
     for (a, x) in (&mut a16).zip(&mut x16) {
@@ -147,7 +141,7 @@ pub(crate) fn add_into<R: Real>(acc: &mut [R], x: &[R]) {
 /// `out.copy_from_slice(x)` for short rows, inline and sixteen at a time (a call to
 /// `memcpy` per 32-float row cost more than the copy).
 #[inline(always)]
-pub(crate) fn copy16<R: Real>(out: &mut [R], x: &[R]) {
+pub fn copy16<R: Real>(out: &mut [R], x: &[R]) {
     assert_eq!(out.len(), x.len());
     let mut o16 = out.chunks_exact_mut(16);
     let mut x16 = x.chunks_exact(16);
@@ -164,7 +158,7 @@ pub(crate) fn copy16<R: Real>(out: &mut [R], x: &[R]) {
 /// the sums in registers; the same additions in the same order as adding each term into
 /// `dst` in turn.
 #[inline(always)]
-pub(crate) fn accumulate<'a, R: Real, I: Iterator<Item = (&'a [R], Option<R>)>>(
+pub fn accumulate<'a, R: Real, I: Iterator<Item = (&'a [R], Option<R>)>>(
     dst: &mut [R],
     terms: impl Fn() -> I,
 ) {

@@ -88,7 +88,7 @@ pub trait Real:
     /// Row-wise L2 normalisation ([`super::loops::l2norm_forward_body`]; f32: compiled for AVX-512F where present).
     fn l2norm_forward_rows(x: &[Self], width: usize, y: &mut [Self], norms: &mut [Self]);
 
-    /// One of the layers' row gathers, scatters and sums ([`super::rows::RowOp`]; f32: compiled for
+    /// One of the layers' row gathers, scatters and sums ([`super::graph::RowOp`]; f32: compiled for
     /// AVX-512F where present).
     fn row_op(op: RowOp<'_, Self>);
 

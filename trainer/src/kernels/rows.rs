@@ -192,7 +192,7 @@ fn joint_rows_backward_body<R: Real>(
 
 /// [`Real::row_op`]'s one definition, compiled per vector width.
 #[inline(always)]
-pub(crate) fn row_op_body<R: Real>(op: RowOp<'_, R>) {
+pub fn row_op_body<R: Real>(op: RowOp<'_, R>) {
     match op {
         RowOp::ConcatMeanForward {
             h,
@@ -234,7 +234,7 @@ pub(crate) fn row_op_body<R: Real>(op: RowOp<'_, R>) {
 #[inline(always)]
 fn add_row_sums_body<R: Real>(dy: &[R], width: usize, gb: &mut [R]) {
     // Sixteen columns at a time, their sums held in registers across the rows (summed
-    // through memory, each row's add waited on the previous row's store).
+    // through memory, each row's add waits on the previous row's store).
     let mut c0 = 0;
     while c0 + 16 <= width {
         let mut acc = [R::ZERO; 16];

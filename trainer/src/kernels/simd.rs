@@ -200,6 +200,7 @@ mod transposed {
             let tb = if std::ptr::eq(a, b) {
                 ta
             } else {
+                // SAFETY: as for `a`.
                 unsafe { transpose16(b.as_ptr().add(k0), width) }
             };
             for k in 0..16 {

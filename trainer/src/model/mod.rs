@@ -317,7 +317,7 @@ impl Model {
         self.forward_in(p, obs, robot, ground, &mut BufferPool::default())
     }
 
-    /// [`Model::forward`] with its buffers from `pool`.
+    /// `Model::forward` with its buffers from `pool`.
     pub fn forward_in<R: Real>(
         &self,
         p: &[R],
@@ -501,7 +501,7 @@ impl Model {
         self.backward_in(p, c, dmean, dvalue, g, &mut BufferPool::default())
     }
 
-    /// [`Model::backward`] with its buffers from `pool`.
+    /// `Model::backward` with its buffers from `pool`.
     pub fn backward_in<R: Real>(
         &self,
         p: &[R],

@@ -53,7 +53,7 @@ pub fn ppo_loss<R: Real>(
     ppo_loss_in(model, p, s, k, ent_coef, &mut BufferPool::default())
 }
 
-/// [`ppo_loss`] with the passes' buffers (and the returned gradient) from `pool`.
+/// `ppo_loss` with the passes' buffers (and the returned gradient) from `pool`.
 pub fn ppo_loss_in<R: Real>(
     model: &Model,
     p: &[R],

@@ -18,7 +18,7 @@ pub struct PhaseTimes {
     pub seconds: [[f64; PHASES.len()]; 2],
 }
 
-/// The phases of a minibatch on each side of the two-thread update ([`Ppo::minibatches`]):
+/// The phases of a minibatch on each side of the two-thread update (`Ppo::minibatches`):
 /// its chunk's gradient, the wait for the partner's, the sum of its half of the gradient
 /// (and the norm's estimate), the wait for the partner's estimate, the Adam step on its
 /// half (and the mailbox), the wait for the partner's half, the copy of that half.
@@ -76,8 +76,8 @@ impl Ppo {
     /// this one, and both then take the same Adam step, each on its own copy of the
     /// parameters and moments: no sleeping between minibatches (a minibatch is 30–600 µs of
     /// work, waking a parked worker costs tens of µs), and no parameter cache line written
-    /// by one core while the other reads it (one core writing parameters the other had read
-    /// made the step several times slower). Same code, same inputs: the copies stay equal.
+    /// by one core while the other reads it (one core writing parameters the other has read
+    /// makes the step several times slower). Same code, same inputs: the copies stay equal.
     pub(super) fn minibatches(
         &mut self,
         minibatches: &[&[usize]],

@@ -16,7 +16,7 @@ pub struct SimBenchArgs {
     #[arg(long, default_value_t = 40_000)]
     steps: usize,
     /// Alternating repetitions of the 1-thread and all-cores measurements; medians are
-    /// reported (this machine's speed drifts between runs).
+    /// reported (a machine's speed can drift between runs).
     #[arg(long, default_value_t = 5)]
     repeats: usize,
     /// Environments, split into one contiguous chunk per thread (as a rollout runs).
@@ -152,7 +152,6 @@ pub(super) fn bench_sim(a: SimBenchArgs) -> Result<()> {
     } else {
         Some(median(mujoco.clone()))
     };
-    let anchor = 14_000.0;
     let out = json!({
         "env_steps_per_s_1thread": one_m.round(),
         "env_steps_per_s_all": all_m.round(),
@@ -166,20 +165,22 @@ pub(super) fn bench_sim(a: SimBenchArgs) -> Result<()> {
         "envs": a.envs,
         "steps_per_run": a.steps,
         "mujoco_env_steps_per_s_1thread": mj.map(|m| m.round()),
-        "mujoco_source": if mj.is_some() { "measured in this run: python mujoco, mj_step x frame_skip 4, random controls, resets" } else { "not measured (no python mujoco): anchor 14000 from shared/reference/anchors.md" },
-        "ratio_1thread_vs_mujoco": one_m / mj.unwrap_or(anchor),
+        "mujoco_source": if mj.is_some() { "measured in this run: python mujoco, mj_step x frame_skip 4, random controls, resets" } else { "not measured: the python package mujoco is not installed (pip install mujoco)" },
+        "ratio_1thread_vs_mujoco": mj.map(|m| one_m / m),
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!(
-            "strider sim, Hopper-v5 random actions (median of {repeats}): {:.0} env-steps/s on 1 thread, {:.0} on {} threads ({:.2}x); MuJoCo {} → {:.2}x MuJoCo",
+            "strider sim, Hopper-v5 random actions (median of {repeats}): {:.0} env-steps/s on 1 thread, {:.0} on {} threads ({:.2}x); {}",
             one_m,
             all_m,
             cores,
             out["scaling_all_vs_1thread"].as_f64().unwrap_or(f64::NAN),
-            mj.map(|m| format!("{m:.0} env-steps/s (measured now)")).unwrap_or_else(|| "14000 env-steps/s (anchor, not measured)".into()),
-            one_m / mj.unwrap_or(anchor)
+            match mj {
+                Some(m) => format!("MuJoCo {m:.0} env-steps/s in the same run → {:.2}x MuJoCo", one_m / m),
+                None => "MuJoCo not measured (pip install mujoco to compare)".into(),
+            }
         );
     }
     Ok(())

@@ -13,8 +13,8 @@ pub struct TrainBenchArgs {
     /// Measured PPO iterations per configuration (after one warm-up iteration).
     #[arg(long, default_value_t = 3)]
     iterations: u64,
-    /// Alternating repetitions (1 thread, all threads); medians are reported (this machine's
-    /// speed drifts between runs).
+    /// Alternating repetitions (1 thread, all threads); medians are reported (a machine's
+    /// speed can drift between runs).
     #[arg(long, default_value_t = 3)]
     repeats: usize,
     /// Measure only these configurations (`mlp`, `gnn_paper`, `gnn_compact`; repeatable);
@@ -186,11 +186,11 @@ pub(super) fn bench_train(a: TrainBenchArgs) -> Result<()> {
         .map(|n| n.get())
         .unwrap_or(1);
     // The peak is measured before and after the configurations and the higher value kept:
-    // this shared machine's speed drifts within a run, and the ratio should not flatter.
+    // a shared machine's speed can drift within a run, and the ratio must not flatter.
     let peak_1_before = sgemm_peak(512, 1);
     let peak_all_before = sgemm_peak(512, cores);
     // The update's own largest product: a GNN round on a minibatch chunk (rows = 32 samples ×
-    // 4 nodes, k = 2H = 128, n = H = 64), as anchors.md's "at the model's shape".
+    // 4 nodes, k = 2H = 128, n = H = 64).
     let model_shape = sgemm_shape(128, 128, 64, cores);
     let mut out = serde_json::Map::new();
     let mut measured = Vec::new();
@@ -274,7 +274,7 @@ fn measure_config(
     let (mut ones, mut alls) = (Vec::new(), Vec::new());
     // Each all-threads run is bracketed by peak measurements: its ratio to the higher
     // of the two says how the update compares with the machine's speed of that moment
-    // (this VM's two-thread speed drifts by up to 2× within minutes).
+    // (a shared machine's two-thread speed can drift by 2× within minutes).
     let (mut adjacent, mut phases) = (Vec::new(), Vec::new());
     let mut before = sgemm_peak(512, cores);
     for _ in 0..a.repeats.max(1) {
