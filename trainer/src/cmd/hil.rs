@@ -399,7 +399,7 @@ fn robot_config(
         period_us,
         deadline_us: match a.deadline_ms {
             Some(d) => ms(d, "deadline-ms")?,
-            // QEMU's emulated UART is slower than the period (see the README): the robot
+            // QEMU's emulated UART is slower than the period (docs/hil.md): the robot
             // waits for each cycle's commands, lock-step, instead of holding a deadline.
             None if a.transport == TransportKind::Qemu => 100_000,
             None => period_us * 3 / 4,

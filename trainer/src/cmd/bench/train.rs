@@ -196,7 +196,7 @@ pub(super) fn bench_train(a: TrainBenchArgs) -> Result<()> {
     let mut measured = Vec::new();
     let mut peaks_all = Vec::new();
     // Each model's own largest product in its update, on a minibatch chunk of 32 samples
-    // (`Ppo::minibatch`): the MLP's 64 × 64 hidden layer; a GNN round's update on 32 × 4
+    // (`Ppo::minibatches`): the MLP's 64 × 64 hidden layer; a GNN round's update on 32 × 4
     // node rows, `[h ; mean] (2H) → H`.
     for (key, method, compact, shape) in [
         ("mlp", Method::Mlp, false, (32, 64, 64)),
