@@ -21,8 +21,8 @@
 //!   multibody's generalized coordinates: bit-identical whatever happened before.
 //!
 //! The integration is MuJoCo's RK4 where it matters, not rapier's semi-implicit Euler, which
-//! missed MuJoCo's velocities by 3.2e-3 within the Hopper's first 28 substeps (the fidelity
-//! bar is 1e-3). rapier folds the velocity-product (Coriolis, centripetal) forces
+//! is 3.2e-3 off MuJoCo's velocities within the Hopper's first 28 substeps (the fidelity
+//! tests allow 1e-3). rapier folds the velocity-product (Coriolis, centripetal) forces
 //! semi-implicitly into the mass matrix it inverts and its update is first order. So each
 //! step computes the acceleration itself, `a = M⁻¹ (Q − c(q, q̇) + Jᵀf)` with `M` from
 //! rapier's multibody at the current pose and `c` by the recursion of `World::free_force`;

@@ -10,6 +10,9 @@ use strider_runtime::blob::{
 };
 use strider_sim::robot::RobotDesc;
 
+/// The control period of the blobs strider writes, µs: Hopper-v5's frame skip of 4 × 2 ms.
+pub const CONTROL_PERIOD_US: u32 = 8000;
+
 /// A network shape.
 #[derive(Clone, Debug)]
 pub struct Shape {
@@ -240,7 +243,7 @@ pub fn random_blob(
         grounds,
         obs_clip: 10.0,
         obs_eps: 1e-8,
-        control_period_us: 8000,
+        control_period_us: CONTROL_PERIOD_US,
         note: "random weights",
     };
     build_blob(&arch, &GraphBytes::of(robot), &parts, &values)

@@ -40,7 +40,7 @@ pub fn save(
         &ppo.obs_norm(),
         robots,
         grounds,
-        8000,
+        crate::blob_writer::CONTROL_PERIOD_US,
         note,
     )?;
     write_atomic(&out.join("policy.blob"), &blob)?;

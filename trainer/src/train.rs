@@ -3,7 +3,7 @@
 //! the worlds, and the training loop ([`train`]) with its metrics, checkpoints
 //! ([`crate::checkpoint`]) and exported `policy.blob`.
 
-use crate::checkpoint::{self, Checkpoint};
+use crate::checkpoint;
 use crate::files::write_atomic;
 use crate::model::{Model, Spec};
 use crate::ppo::{Metrics, Ppo, PpoConfig, WorldTask};
@@ -90,6 +90,16 @@ pub struct TrainConfig {
     pub net: NetConfig,
     /// PPO hyper-parameters.
     pub ppo: PpoConfig,
+}
+
+impl TrainConfig {
+    /// Reads a configuration file; a parse error names the file and the line.
+    pub fn load(path: &Path) -> Result<TrainConfig> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        toml::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))
+    }
 }
 
 impl Default for TrainConfig {
@@ -330,10 +340,7 @@ fn one_world_per_task(cfg: &mut TrainConfig, tasks: usize) {
 /// Restores `ppo` from the checkpoint in `out`; returns the last returns per task.
 fn resume_from(out: &Path, ppo: &mut Ppo, tasks: usize) -> Result<Vec<f64>> {
     let p = out.join("checkpoint.json");
-    let bytes =
-        std::fs::read(&p).with_context(|| format!("--resume: cannot read {}", p.display()))?;
-    let ck: Checkpoint = serde_json::from_slice(&bytes)
-        .with_context(|| format!("{}: not a strider checkpoint", p.display()))?;
+    let ck = checkpoint::load(&p).context("--resume")?;
     if ck.learner.params.len() != ppo.model.layout.len || ck.last_returns.len() != tasks {
         bail!("{}: does not match the run's configuration", p.display());
     }

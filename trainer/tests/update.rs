@@ -11,6 +11,23 @@ fn iterate_on(threads: usize, cfg: &TrainConfig, iterations: usize) -> (Learner,
     (learner, metrics)
 }
 
+/// A two-iteration budget of `method` on the 20 training tasks, one world each running
+/// `steps_per_world` steps per iteration, the GNN `width` wide with 2 rounds.
+fn small_run(method: Method, seed: u64, steps_per_world: usize, width: usize) -> TrainConfig {
+    let mut cfg = TrainConfig {
+        method,
+        seed,
+        ..TrainConfig::default()
+    };
+    cfg.ppo.num_envs = 20;
+    cfg.ppo.num_steps = steps_per_world;
+    cfg.net.hidden = width;
+    cfg.net.rounds = 2;
+    cfg.net.head = vec![width];
+    cfg.steps = (20 * steps_per_world * 2) as u64;
+    cfg
+}
+
 /// [`iterate_on`] with the update's phases timed (two or more threads).
 fn iterate_timed(
     threads: usize,
@@ -68,17 +85,7 @@ fn lockstep_takes_every_minibatch_of_tiny_updates() {
 /// a last one-chunk minibatch (2040 = 31 × 64 + 56, 56 = 32 + 24) is part of it.
 #[test]
 fn update_is_the_same_on_one_and_two_threads() {
-    let mut cfg = TrainConfig {
-        method: Method::GnnEmbedding,
-        seed: 4,
-        ..TrainConfig::default()
-    };
-    cfg.ppo.num_envs = 20;
-    cfg.ppo.num_steps = 102;
-    cfg.net.hidden = 16;
-    cfg.net.rounds = 2;
-    cfg.net.head = vec![16];
-    cfg.steps = 2040 * 2;
+    let cfg = small_run(Method::GnnEmbedding, 4, 102, 16);
     // The two-thread run times its phases: the stopwatch must not change a bit.
     let run = |threads| {
         let (learner, m, times) = iterate_timed(threads, &cfg, 1);
@@ -134,17 +141,7 @@ fn short_runs_give_the_committed_bits_on_every_path() {
         (Method::GnnEmbedding, 0xa0f2ac3b36ab8611u64),
         (Method::Mlp, 0xb61a5af922794a1au64),
     ] {
-        let mut cfg = TrainConfig {
-            method,
-            seed: 5,
-            ..TrainConfig::default()
-        };
-        cfg.ppo.num_envs = 20;
-        cfg.ppo.num_steps = 51;
-        cfg.net.hidden = 32;
-        cfg.net.rounds = 2;
-        cfg.net.head = vec![32];
-        cfg.steps = 1020 * 2;
+        let cfg = small_run(method, 5, 51, 32);
         let (learner, _) = iterate_on(2, &cfg, 2);
         let got = fingerprint(&learner.params);
         eprintln!("{method:?}: {got:#018x}");

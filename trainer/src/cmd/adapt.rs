@@ -85,7 +85,7 @@ fn eval_now(
         &ppo.obs_norm(),
         robots,
         grounds,
-        8000,
+        strider::blob_writer::CONTROL_PERIOD_US,
         &format!("strider adapt, {} env steps", ppo.learner.env_steps),
     )?;
     let mean = {

@@ -88,11 +88,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     // 1. Train (or reuse a finished run in the same directory).
     let resume = a.out.join("checkpoint.json").exists();
     if resume {
-        let p = a.out.join("config.toml");
-        let text =
-            std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
-        let stored: TrainConfig = toml::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("{}: {}", p.display(), e.to_string().trim_end()))?;
+        let stored = TrainConfig::load(&a.out.join("config.toml"))?;
         if stored != cfg {
             bail!(
                 "{} holds another training run; pass another --out (nothing was changed)",

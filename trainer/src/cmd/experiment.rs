@@ -260,11 +260,10 @@ fn train_all(
 
 fn read_run_config(dir: &Path) -> Result<Option<TrainConfig>> {
     let p = dir.join("config.toml");
-    match std::fs::read_to_string(&p) {
-        Ok(text) => Ok(Some(toml::from_str(&text).map_err(|e| {
-            anyhow::anyhow!("{}: {}", p.display(), e.to_string().trim_end())
-        })?)),
-        Err(_) => Ok(None),
+    if p.exists() {
+        TrainConfig::load(&p).map(Some)
+    } else {
+        Ok(None)
     }
 }
 

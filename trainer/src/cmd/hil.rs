@@ -8,7 +8,7 @@ use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-use strider::hil::{default_firmware, env_schedule, run_inproc, run_qemu};
+use strider::hil::{default_firmware, env_schedule, hil_config_ids, run_inproc, run_qemu};
 use strider::tasks::load_pool;
 use strider_runtime::blob::Policy;
 use strider_runtime::controller::TickMode;
@@ -377,7 +377,6 @@ fn robot_config(
             )
         })?,
     };
-    let period_us = policy.manifest.control_period_us as u64;
     let ms = |v: f64, name: &str| -> Result<u64> {
         if !(v.is_finite() && v >= 0.0) {
             bail!("--{name} must be a non-negative number of ms, got {v}");
@@ -395,24 +394,17 @@ fn robot_config(
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    Ok(HilConfig {
-        period_us,
-        deadline_us: match a.deadline_ms {
-            Some(d) => ms(d, "deadline-ms")?,
-            // QEMU's emulated UART is slower than the period (docs/hil.md): the robot
-            // waits for each cycle's commands, lock-step, instead of holding a deadline.
-            None if a.transport == TransportKind::Qemu => 100_000,
-            None => period_us * 3 / 4,
-        },
-        episodes: a.episodes,
-        seed: a.seed,
-        robot_id,
-        ground_id,
-        faults,
-        record_actions: false,
-        startup_timeout_us: 10_000_000,
-        ground_schedule: schedule,
-    })
+    let mut config = hil_config_ids(policy, robot_id, ground_id, a.episodes, a.seed);
+    match a.deadline_ms {
+        Some(d) => config.deadline_us = ms(d, "deadline-ms")?,
+        // QEMU's emulated UART is slower than the period (docs/hil.md): the robot waits for
+        // each cycle's commands, lock-step, instead of holding a deadline.
+        None if a.transport == TransportKind::Qemu => config.deadline_us = 100_000,
+        None => {}
+    }
+    config.faults = faults;
+    config.ground_schedule = schedule;
+    Ok(config)
 }
 
 /// Runs the episodes over the chosen transport; returns the robot's result and what the

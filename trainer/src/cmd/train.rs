@@ -51,19 +51,10 @@ pub fn run(a: TrainArgs) -> Result<()> {
         {
             bail!("--resume takes the configuration from {}/config.toml; drop --config, --method, --steps, --seed and --tasks", a.out.display());
         }
-        let p = a.out.join("config.toml");
-        let text = std::fs::read_to_string(&p)
-            .with_context(|| format!("--resume: cannot read {}", p.display()))?;
-        toml::from_str::<TrainConfig>(&text)
-            .map_err(|e| anyhow::anyhow!("{}: {}", p.display(), e.to_string().trim_end()))?
+        TrainConfig::load(&a.out.join("config.toml")).context("--resume")?
     } else {
         let mut cfg = match &a.config {
-            Some(p) => {
-                let text = std::fs::read_to_string(p)
-                    .with_context(|| format!("cannot read {}", p.display()))?;
-                toml::from_str::<TrainConfig>(&text)
-                    .map_err(|e| anyhow::anyhow!("{}: {}", p.display(), e.to_string().trim_end()))?
-            }
+            Some(p) => TrainConfig::load(p)?,
             None => TrainConfig::default(),
         };
         if let Some(m) = a.method {

@@ -55,12 +55,7 @@ macro_rules! real_impl {
                 rsc: usize,
                 csc: usize,
             ) {
-                // The bounds the fast path will touch are checked first.
-                let shape = (m, k, n);
-                check_bounds(shape, a, (rsa, csa), b, (rsb, csb), c, (rsc, csc));
-                if m == 0 || n == 0 {
-                    return;
-                }
+                // Both paths check the bounds they touch (the fast one before it decides).
                 if $fast(
                     m,
                     k,

@@ -109,6 +109,17 @@ impl RunningStat {
         }
     }
 
+    /// The observation normaliser of these statistics, clipping at `clip` (as exported into
+    /// the blob).
+    pub fn normaliser(&self, clip: f64) -> ObsNorm {
+        ObsNorm {
+            mean: self.mean.iter().map(|&v| v as f32).collect(),
+            var: self.var.iter().map(|&v| v as f32).collect(),
+            clip: clip as f32,
+            eps: 1e-8,
+        }
+    }
+
     /// Merges a batch of rows.
     pub fn update(&mut self, rows: &[Vec<f64>]) {
         if rows.is_empty() {
@@ -286,24 +297,7 @@ impl Ppo {
 
     /// The observation normaliser to export.
     pub fn obs_norm(&self) -> ObsNorm {
-        ObsNorm {
-            mean: self
-                .learner
-                .obs_stat
-                .mean
-                .iter()
-                .map(|&v| v as f32)
-                .collect(),
-            var: self
-                .learner
-                .obs_stat
-                .var
-                .iter()
-                .map(|&v| v as f32)
-                .collect(),
-            clip: self.config.obs_clip as f32,
-            eps: 1e-8,
-        }
+        self.learner.obs_stat.normaliser(self.config.obs_clip)
     }
 
     /// One iteration: rollout, normaliser updates, GAE, and `update_epochs` epochs of

@@ -1,7 +1,7 @@
 //! Step 1 of an iteration, the rollout: every world runs `num_steps` steps with the current
 //! policy, its own seeded noise, in parallel over chunks of worlds.
 
-use super::{Ppo, RunningStat};
+use super::Ppo;
 use crate::model::{BufferPool, Cache, ObsNorm};
 use crate::nn;
 use rand::{Rng, SeedableRng};
@@ -21,16 +21,6 @@ pub(super) struct Trajectory {
     pub(super) bootstrap: Vec<f64>,
     pub(super) last_value: f32,
     pub(super) finished: Vec<(f64, usize)>,
-}
-
-/// The observation normaliser of the running statistics (as exported into the blob).
-fn obs_normaliser(stat: &RunningStat, clip: f64) -> ObsNorm {
-    ObsNorm {
-        mean: stat.mean.iter().map(|&v| v as f32).collect(),
-        var: stat.var.iter().map(|&v| v as f32).collect(),
-        clip: clip as f32,
-        eps: 1e-8,
-    }
 }
 
 /// `raw` (f64, from the simulator) normalised into `out`.
@@ -63,7 +53,7 @@ impl Ppo {
         // The parameters are fixed for the whole rollout: transpose the weights once, not
         // on every forward pass (the same numbers), and build the normaliser once.
         let wt = model.transposed(params);
-        let obs_norm = obs_normaliser(stat, cfg.obs_clip);
+        let obs_norm = stat.normaliser(cfg.obs_clip);
         let chunks = self.batch.par_chunks(|chunk: &mut [Slot]| {
             let mut pool = BufferPool::default();
             let mut out = Vec::with_capacity(chunk.len());
