@@ -33,7 +33,7 @@
 //! the first contact: velocities within 3.2e-5, positions within 2.1e-6.
 
 use crate::ground::GroundDesc;
-use crate::robot::RobotDesc;
+use crate::robot::{BodyDesc, MassProps, RobotDesc};
 use crate::soft::SoftConstraint;
 use rapier2d::na;
 use rapier2d::prelude::*;
@@ -112,6 +112,26 @@ struct Row {
     aref: f64,
     /// `A_ii + R`.
     a_plus_r: f64,
+}
+
+impl Row {
+    /// A row of distance `r`, with its Jacobian and the per-step terms still to fill.
+    fn new(r: f64, soft: SoftConstraint, weight: f64, kind: RowKind) -> Row {
+        Row {
+            jac: [0.0; MAX_DOFS],
+            minv_jt: [0.0; MAX_DOFS],
+            r,
+            soft,
+            weight,
+            kind,
+            force: 0.0,
+            a_ii: 0.0,
+            j_a0: 0.0,
+            u: 0.0,
+            aref: 0.0,
+            a_plus_r: 0.0,
+        }
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -227,99 +247,22 @@ fn v2(p: [f64; 2]) -> Vector {
 impl World {
     /// Builds the world; the robot must have passed [`RobotDesc::validate`].
     pub fn new(robot: &RobotDesc, ground: &GroundDesc) -> Self {
-        let mut bodies = RigidBodySet::new();
-        let mut colliders = ColliderSet::new();
-        let mut multibody_joints = MultibodyJointSet::new();
-
-        let props = robot.mass_props();
-        let mut body_handles = Vec::with_capacity(robot.bodies.len());
-        let mut body_origin: Vec<[f64; 2]> = Vec::with_capacity(robot.bodies.len());
-        let mut joint_sign = Vec::new();
-        let mut gear = Vec::new();
-        let mut damping = Vec::new();
-        let mut stiffness = Vec::new();
-        let mut ctrl_range = Vec::new();
-        let mut joint_handles = Vec::new();
-        let mut limits = Vec::new();
-        let mut spheres = Vec::new();
-        let mut parent_of_joint = Vec::new();
-        for (i, b) in robot.bodies.iter().enumerate() {
-            // Each body's frame sits at its hinge (the root's at the robot origin), unrotated
-            // at the reset pose, so that all hinge angles read zero there.
-            let origin = match &b.joint {
-                Some(j) => j.anchor,
-                None => robot.origin,
-            };
-            let handle = bodies.insert(
-                RigidBodyBuilder::dynamic()
-                    .translation(v2(origin))
-                    .can_sleep(false)
-                    .angular_damping(0.0)
-                    .linear_damping(0.0),
-            );
-            let rel = |p: [f64; 2]| [p[0] - origin[0], p[1] - origin[1]];
-            // One collider carries the body's mass properties; the others are massless shapes.
-            for (gi, g) in b.geoms.iter().enumerate() {
-                let mut cb = ColliderBuilder::capsule_from_endpoints(
-                    v2(rel(g.from)),
-                    v2(rel(g.to)),
-                    g.radius as f32,
-                )
-                .friction(g.friction as f32)
-                .collision_groups(groups(g.contype, g.conaffinity));
-                cb = if gi == 0 {
-                    let p = props[i];
-                    cb.mass_properties(MassProperties::new(
-                        v2(rel(p.com)),
-                        p.mass as f32,
-                        p.inertia as f32,
-                    ))
-                } else {
-                    cb.mass_properties(MassProperties::new(Vector::ZERO, 0.0, 0.0))
-                };
-                colliders.insert_with_parent(cb, handle, &mut bodies);
-                // The ground is geom type 1/1: a geom touches it if its contype or
-                // conaffinity has bit 0 set (MuJoCo's filter against contype = conaffinity = 1).
-                if (g.contype | g.conaffinity) & 1 != 0 {
-                    for end in [g.from, g.to] {
-                        spheres.push(ContactSphere {
-                            link: i,
-                            local: rel(end),
-                            radius: g.radius,
-                            friction: g.friction,
-                        });
-                    }
-                }
-            }
-            if let (Some(j), Some(p)) = (&b.joint, b.parent) {
-                let sign = -j.axis_y;
-                let parent_origin = body_origin[p];
-                let jb = RevoluteJointBuilder::new()
-                    .local_anchor1(v2([
-                        j.anchor[0] - parent_origin[0],
-                        j.anchor[1] - parent_origin[1],
-                    ]))
-                    .local_anchor2(Vector::ZERO)
-                    .contacts_enabled(false);
-                limits.push(j.range.map(|[lo, hi]| {
-                    let (lo, hi) = (lo * sign, hi * sign);
-                    (lo.min(hi), lo.max(hi), j.limit_softness)
-                }));
-                let jh = multibody_joints
-                    .insert(body_handles[p], handle, jb, true)
-                    .expect("a validated robot is a tree");
-                joint_handles.push(jh);
-                joint_sign.push(sign);
-                gear.push(j.gear);
-                damping.push(j.damping);
-                stiffness.push(j.stiffness);
-                ctrl_range.push(j.ctrl_range);
-                parent_of_joint.push(p);
-            }
-            body_handles.push(handle);
-            body_origin.push(origin);
-        }
-
+        let RobotParts {
+            bodies,
+            colliders,
+            mut multibody_joints,
+            body_handles,
+            body_origin: _,
+            joint_sign,
+            gear,
+            damping,
+            stiffness,
+            ctrl_range,
+            joint_handles,
+            limits,
+            spheres,
+            parent_of_joint,
+        } = RobotParts::build(robot);
         let mut link_ids = vec![0usize; body_handles.len()];
         if let Some(&first) = joint_handles.first() {
             let (mb, _) = multibody_joints.get_mut(first).expect("just inserted");
@@ -847,24 +790,12 @@ impl World {
             // tran the body's body_invweight0.
             let weight = 2.0 * mu * mu * (1.0 + mu * mu) * self.body_invweight0[s.link];
             for (tangent, w) in [(mu, weight), (-mu, weight), (0.0, 0.5 * weight)] {
-                let mut row = Row {
-                    jac: [0.0; MAX_DOFS],
-                    minv_jt: [0.0; MAX_DOFS],
-                    r: dist - CONTACT_MARGIN,
-                    soft,
-                    weight: w,
-                    kind: RowKind::Edge {
-                        body: s.link,
-                        point,
-                        tangent,
-                    },
-                    force: 0.0,
-                    a_ii: 0.0,
-                    j_a0: 0.0,
-                    u: 0.0,
-                    aref: 0.0,
-                    a_plus_r: 0.0,
+                let kind = RowKind::Edge {
+                    body: s.link,
+                    point,
+                    tangent,
                 };
+                let mut row = Row::new(dist - CONTACT_MARGIN, soft, w, kind);
                 for d in 0..n {
                     let jn = j[(1, d)] as f64 + dx * j[(2, d)] as f64;
                     let jt = j[(0, d)] as f64 - dy * j[(2, d)] as f64;
@@ -891,20 +822,8 @@ impl World {
             } else {
                 continue;
             };
-            let mut row = Row {
-                jac: [0.0; MAX_DOFS],
-                minv_jt: [0.0; MAX_DOFS],
-                r,
-                soft: *soft,
-                weight: self.dof_invweight0[dof],
-                kind: RowKind::Limit { dof, sgn },
-                force: 0.0,
-                a_ii: 0.0,
-                j_a0: 0.0,
-                u: 0.0,
-                aref: 0.0,
-                a_plus_r: 0.0,
-            };
+            let kind = RowKind::Limit { dof, sgn };
+            let mut row = Row::new(r, *soft, self.dof_invweight0[dof], kind);
             row.jac[dof] = sgn;
             solve(&row.jac, &mut row.minv_jt);
             self.rows.push(row);
@@ -912,7 +831,22 @@ impl World {
         if self.rows.is_empty() {
             return limit_torque;
         }
+        self.apply_rows(n, a0, vel, &mut limit_torque);
+        limit_torque
+    }
 
+    /// Solves the step's rows for their forces (projected Gauss–Seidel over the soft
+    /// constraints), then records what they do: the limits' RK4 displacement, the
+    /// generalized constraint force, hinge torques into `limit_torque` and contact forces at
+    /// points.
+    fn apply_rows(
+        &mut self,
+        n: usize,
+        a0: &[f64; MAX_DOFS],
+        vel: &[f64; MAX_DOFS],
+        limit_torque: &mut [f64; MAX_DOFS],
+    ) {
+        let dt = PHYSICS_DT;
         // Projected Gauss–Seidel. `extra` = M⁻¹ Jᵀ f of all rows: the acceleration they add.
         let dot = |a: &[f64; MAX_DOFS], b: &[f64; MAX_DOFS]| {
             a[..n].iter().zip(&b[..n]).map(|(x, y)| x * y).sum::<f64>()
@@ -980,7 +914,6 @@ impl World {
                     .push((*body, *point, [tangent * row.force, row.force])),
             }
         }
-        limit_torque
     }
 
     /// The generalized state in MuJoCo's layout and sign conventions.
@@ -1044,5 +977,142 @@ impl World {
                 None => [f64::NAN; 3],
             })
             .collect()
+    }
+}
+
+/// The rapier sets of a robot and the per-joint and per-contact tables built with them, in
+/// body order (each body's frame at its hinge, unrotated at the reset pose).
+struct RobotParts {
+    bodies: RigidBodySet,
+    colliders: ColliderSet,
+    multibody_joints: MultibodyJointSet,
+    body_handles: Vec<RigidBodyHandle>,
+    body_origin: Vec<[f64; 2]>,
+    joint_sign: Vec<f64>,
+    gear: Vec<f64>,
+    damping: Vec<f64>,
+    stiffness: Vec<f64>,
+    ctrl_range: Vec<[f64; 2]>,
+    joint_handles: Vec<MultibodyJointHandle>,
+    limits: Vec<Option<(f64, f64, SoftConstraint)>>,
+    spheres: Vec<ContactSphere>,
+    parent_of_joint: Vec<usize>,
+}
+
+impl RobotParts {
+    /// Every body of `robot` with its colliders and, but for the root, its hinge to its
+    /// parent.
+    fn build(robot: &RobotDesc) -> RobotParts {
+        let mut parts = RobotParts {
+            bodies: RigidBodySet::new(),
+            colliders: ColliderSet::new(),
+            multibody_joints: MultibodyJointSet::new(),
+            body_handles: Vec::with_capacity(robot.bodies.len()),
+            body_origin: Vec::with_capacity(robot.bodies.len()),
+            joint_sign: Vec::new(),
+            gear: Vec::new(),
+            damping: Vec::new(),
+            stiffness: Vec::new(),
+            ctrl_range: Vec::new(),
+            joint_handles: Vec::new(),
+            limits: Vec::new(),
+            spheres: Vec::new(),
+            parent_of_joint: Vec::new(),
+        };
+        let props = robot.mass_props();
+        for (i, b) in robot.bodies.iter().enumerate() {
+            // Each body's frame sits at its hinge (the root's at the robot origin), unrotated
+            // at the reset pose, so that all hinge angles read zero there.
+            let origin = match &b.joint {
+                Some(j) => j.anchor,
+                None => robot.origin,
+            };
+            let handle = parts.bodies.insert(
+                RigidBodyBuilder::dynamic()
+                    .translation(v2(origin))
+                    .can_sleep(false)
+                    .angular_damping(0.0)
+                    .linear_damping(0.0),
+            );
+            insert_colliders(b, props[i], i, origin, handle, &mut parts);
+            if let (Some(j), Some(p)) = (&b.joint, b.parent) {
+                let sign = -j.axis_y;
+                let parent_origin = parts.body_origin[p];
+                let jb = RevoluteJointBuilder::new()
+                    .local_anchor1(v2([
+                        j.anchor[0] - parent_origin[0],
+                        j.anchor[1] - parent_origin[1],
+                    ]))
+                    .local_anchor2(Vector::ZERO)
+                    .contacts_enabled(false);
+                parts.limits.push(j.range.map(|[lo, hi]| {
+                    let (lo, hi) = (lo * sign, hi * sign);
+                    (lo.min(hi), lo.max(hi), j.limit_softness)
+                }));
+                let jh = parts
+                    .multibody_joints
+                    .insert(parts.body_handles[p], handle, jb, true)
+                    .expect("a validated robot is a tree");
+                parts.joint_handles.push(jh);
+                parts.joint_sign.push(sign);
+                parts.gear.push(j.gear);
+                parts.damping.push(j.damping);
+                parts.stiffness.push(j.stiffness);
+                parts.ctrl_range.push(j.ctrl_range);
+                parts.parent_of_joint.push(p);
+            }
+            parts.body_handles.push(handle);
+            parts.body_origin.push(origin);
+        }
+        parts
+    }
+}
+
+/// Body `link`'s capsules as colliders of `handle` (the first carries the body's mass
+/// properties `mass`, the others are massless shapes), and their end spheres as ground
+/// contacts where the geom's collision bits allow.
+fn insert_colliders(
+    body: &BodyDesc,
+    mass: MassProps,
+    link: usize,
+    origin: [f64; 2],
+    handle: RigidBodyHandle,
+    parts: &mut RobotParts,
+) {
+    let rel = |p: [f64; 2]| [p[0] - origin[0], p[1] - origin[1]];
+    // One collider carries the body's mass properties; the others are massless shapes.
+    for (gi, g) in body.geoms.iter().enumerate() {
+        let mut cb = ColliderBuilder::capsule_from_endpoints(
+            v2(rel(g.from)),
+            v2(rel(g.to)),
+            g.radius as f32,
+        )
+        .friction(g.friction as f32)
+        .collision_groups(groups(g.contype, g.conaffinity));
+        cb = if gi == 0 {
+            let p = mass;
+            cb.mass_properties(MassProperties::new(
+                v2(rel(p.com)),
+                p.mass as f32,
+                p.inertia as f32,
+            ))
+        } else {
+            cb.mass_properties(MassProperties::new(Vector::ZERO, 0.0, 0.0))
+        };
+        parts
+            .colliders
+            .insert_with_parent(cb, handle, &mut parts.bodies);
+        // The ground is geom type 1/1: a geom touches it if its contype or
+        // conaffinity has bit 0 set (MuJoCo's filter against contype = conaffinity = 1).
+        if (g.contype | g.conaffinity) & 1 != 0 {
+            for end in [g.from, g.to] {
+                parts.spheres.push(ContactSphere {
+                    link,
+                    local: rel(end),
+                    radius: g.radius,
+                    friction: g.friction,
+                });
+            }
+        }
     }
 }
