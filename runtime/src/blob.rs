@@ -490,114 +490,37 @@ pub struct Policy<'a> {
 impl<'a> Policy<'a> {
     /// Validates `bytes` completely (see the module doc) and borrows them.
     pub fn from_bytes(bytes: &'a [u8]) -> Result<Policy<'a>, BlobError> {
-        let need = HEADER_LEN + 4;
-        if bytes.len() < need {
-            return Err(BlobError::Truncated {
-                len: bytes.len(),
-                need,
-            });
-        }
-        if bytes.get(0..4) != Some(&MAGIC[..]) {
-            return Err(BlobError::BadMagic);
-        }
-        let version = crate::le::u16_at(bytes, 4);
-        if version != FORMAT_VERSION {
-            return Err(BlobError::UnsupportedVersion { found: version });
-        }
-        let manifest_len = crate::le::u32_at(bytes, 8) as usize;
-        let data_offset = crate::le::u32_at(bytes, 12) as usize;
-        let total = crate::le::u32_at(bytes, 16) as usize;
-        if total != bytes.len() {
-            return Err(BlobError::LengthMismatch {
-                declared: total,
-                actual: bytes.len(),
-            });
-        }
-        let body = bytes.get(..total - 4).ok_or(BlobError::BadLayout)?;
-        let stored = crate::le::u32_at(bytes, total - 4);
-        let computed = crc32(body);
-        if stored != computed {
-            return Err(BlobError::CrcMismatch { stored, computed });
-        }
-        let manifest_end = HEADER_LEN
-            .checked_add(manifest_len)
-            .ok_or(BlobError::BadLayout)?;
-        if manifest_end > data_offset || data_offset > total - 4 || data_offset % TENSOR_ALIGN != 0
-        {
-            return Err(BlobError::BadLayout);
-        }
+        let layout = check_header(bytes)?;
         let mbytes = bytes
-            .get(HEADER_LEN..manifest_end)
+            .get(HEADER_LEN..layout.manifest_end)
             .ok_or(BlobError::BadLayout)?;
         let manifest: Manifest<'a> =
             postcard::from_bytes(mbytes).map_err(|_| BlobError::Manifest)?;
-        let arch = &manifest.arch;
-        check_architecture(arch, &manifest.graph)?;
-        for (list, what, max) in [
-            (manifest.robots.len(), "robots", MAX_ROBOTS),
-            (manifest.grounds.len(), "grounds", MAX_GROUNDS),
-        ] {
-            if list == 0
-                && ((what == "robots" && arch.model.uses_robot())
-                    || (what == "grounds" && arch.model.uses_env()))
-            {
-                return Err(BlobError::Architecture {
-                    what: "an embedding table has no entries",
-                });
-            }
-            if list > max {
-                return Err(BlobError::Capacity {
-                    what,
-                    value: list,
-                    max,
-                });
-            }
-        }
-        for (i, r) in manifest.robots.iter().enumerate() {
-            if r.id as usize != i {
-                return Err(BlobError::Architecture {
-                    what: "robot ids must be 0, 1, … in order",
-                });
-            }
-        }
-        for (i, g) in manifest.grounds.iter().enumerate() {
-            if g.id as usize != i {
-                return Err(BlobError::Architecture {
-                    what: "ground ids must be 0, 1, … in order",
-                });
-            }
-        }
-        if !(manifest.obs_clip > 0.0
-            && manifest.obs_eps >= 0.0
-            && manifest.obs_clip.is_finite()
-            && manifest.obs_eps.is_finite())
-        {
-            return Err(BlobError::Architecture {
-                what: "observation clip must be > 0 and eps ≥ 0",
-            });
-        }
-        if manifest.control_period_us == 0 {
-            return Err(BlobError::Architecture {
-                what: "the control period is zero",
-            });
-        }
+        check_manifest(&manifest)?;
         let policy = Policy {
             manifest,
             bytes,
-            crc: stored,
+            crc: layout.crc,
         };
+        policy.check_tensors(layout.data_offset, layout.total)?;
+        Ok(policy)
+    }
+
+    /// Every tensor the architecture requires is present, of its shape, aligned, inside the
+    /// data section and finite; the observation variances are non-negative.
+    fn check_tensors(&self, data_offset: usize, total: usize) -> Result<(), BlobError> {
         let required = required_tensors(
-            &policy.manifest.arch,
-            policy.manifest.robots.len(),
-            policy.manifest.grounds.len(),
+            &self.manifest.arch,
+            self.manifest.robots.len(),
+            self.manifest.grounds.len(),
         );
-        if required.len() != policy.manifest.tensors.len() {
+        if required.len() != self.manifest.tensors.len() {
             return Err(BlobError::Architecture {
                 what: "the tensor table does not match the architecture",
             });
         }
         for (role, rows, cols) in required {
-            let t = policy
+            let t = self
                 .tensor_ref(role)
                 .ok_or(BlobError::MissingTensor { role })?;
             if (t.rows, t.cols) != (rows, cols) {
@@ -614,13 +537,13 @@ impl<'a> Policy<'a> {
             if start % TENSOR_ALIGN != 0 || start < data_offset || end > total - 4 {
                 return Err(BlobError::OutOfBounds { role });
             }
-            let tensor = policy.tensor(role).ok_or(BlobError::OutOfBounds { role })?;
+            let tensor = self.tensor(role).ok_or(BlobError::OutOfBounds { role })?;
             if let Some(index) = (0..tensor.len()).find(|&i| !tensor.get(i).is_finite()) {
                 return Err(BlobError::NonFinite { role, index });
             }
         }
         // Variances must be non-negative for the normaliser's square root.
-        if let Some(var) = policy.tensor(Role::ObsVar) {
+        if let Some(var) = self.tensor(Role::ObsVar) {
             if let Some(index) = (0..var.len()).find(|&i| var.get(i) < 0.0) {
                 return Err(BlobError::NonFinite {
                     role: Role::ObsVar,
@@ -628,7 +551,7 @@ impl<'a> Policy<'a> {
                 });
             }
         }
-        Ok(policy)
+        Ok(())
     }
 
     fn tensor_ref(&self, role: Role) -> Option<&TensorRef> {
@@ -857,4 +780,112 @@ pub fn encode(
         s.copy_from_slice(&crc.to_le_bytes());
     }
     Ok(total)
+}
+
+/// Where a blob's parts lie, from its validated header.
+struct Layout {
+    manifest_end: usize,
+    data_offset: usize,
+    total: usize,
+    crc: u32,
+}
+
+/// The header's magic, version, lengths, offsets and the CRC over the whole blob.
+fn check_header(bytes: &[u8]) -> Result<Layout, BlobError> {
+    let need = HEADER_LEN + 4;
+    if bytes.len() < need {
+        return Err(BlobError::Truncated {
+            len: bytes.len(),
+            need,
+        });
+    }
+    if bytes.get(0..4) != Some(&MAGIC[..]) {
+        return Err(BlobError::BadMagic);
+    }
+    let version = crate::le::u16_at(bytes, 4);
+    if version != FORMAT_VERSION {
+        return Err(BlobError::UnsupportedVersion { found: version });
+    }
+    let manifest_len = crate::le::u32_at(bytes, 8) as usize;
+    let data_offset = crate::le::u32_at(bytes, 12) as usize;
+    let total = crate::le::u32_at(bytes, 16) as usize;
+    if total != bytes.len() {
+        return Err(BlobError::LengthMismatch {
+            declared: total,
+            actual: bytes.len(),
+        });
+    }
+    let body = bytes.get(..total - 4).ok_or(BlobError::BadLayout)?;
+    let stored = crate::le::u32_at(bytes, total - 4);
+    let computed = crc32(body);
+    if stored != computed {
+        return Err(BlobError::CrcMismatch { stored, computed });
+    }
+    let manifest_end = HEADER_LEN
+        .checked_add(manifest_len)
+        .ok_or(BlobError::BadLayout)?;
+    if manifest_end > data_offset || data_offset > total - 4 || data_offset % TENSOR_ALIGN != 0 {
+        return Err(BlobError::BadLayout);
+    }
+    Ok(Layout {
+        manifest_end,
+        data_offset,
+        total,
+        crc: stored,
+    })
+}
+
+/// The manifest's architecture, graph, embedding tables, normaliser and control period.
+fn check_manifest(manifest: &Manifest<'_>) -> Result<(), BlobError> {
+    let arch = &manifest.arch;
+    check_architecture(arch, &manifest.graph)?;
+    for (list, what, max) in [
+        (manifest.robots.len(), "robots", MAX_ROBOTS),
+        (manifest.grounds.len(), "grounds", MAX_GROUNDS),
+    ] {
+        if list == 0
+            && ((what == "robots" && arch.model.uses_robot())
+                || (what == "grounds" && arch.model.uses_env()))
+        {
+            return Err(BlobError::Architecture {
+                what: "an embedding table has no entries",
+            });
+        }
+        if list > max {
+            return Err(BlobError::Capacity {
+                what,
+                value: list,
+                max,
+            });
+        }
+    }
+    for (i, r) in manifest.robots.iter().enumerate() {
+        if r.id as usize != i {
+            return Err(BlobError::Architecture {
+                what: "robot ids must be 0, 1, … in order",
+            });
+        }
+    }
+    for (i, g) in manifest.grounds.iter().enumerate() {
+        if g.id as usize != i {
+            return Err(BlobError::Architecture {
+                what: "ground ids must be 0, 1, … in order",
+            });
+        }
+    }
+    if !(manifest.obs_clip > 0.0
+        && manifest.obs_eps >= 0.0
+        && manifest.obs_clip.is_finite()
+        && manifest.obs_eps.is_finite())
+    {
+        return Err(BlobError::Architecture {
+            what: "observation clip must be > 0 and eps ≥ 0",
+        });
+    }
+    if manifest.control_period_us == 0 {
+        return Err(BlobError::Architecture {
+            what: "the control period is zero",
+        });
+    }
+    Ok(())
 }
