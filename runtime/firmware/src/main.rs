@@ -237,17 +237,8 @@ fn main() -> ! {
     cp.SYST.enable_interrupt();
     cp.SYST.enable_counter();
 
-    // SAFETY: QEMU's loader wrote the blob here; flash is read-only for the program.
-    let flash: &'static [u8] = unsafe { core::slice::from_raw_parts(BLOB_ADDR as *const u8, 24) };
-    let len = match flash.get(16..20) {
-        Some(b) => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize,
-        None => 0,
-    };
-    if flash.get(..4) != Some(b"STRD") || len > BLOB_MAX {
-        halt(&mut log, "no policy blob in flash at 0x00100000");
-    }
-    // SAFETY: as above, `len` bounded by the flash region.
-    let blob: &'static [u8] = unsafe { core::slice::from_raw_parts(BLOB_ADDR as *const u8, len) };
+    let blob = load_blob(&mut log);
+    let len = blob.len();
     let policy = match Policy::from_bytes(blob) {
         Ok(p) => p,
         Err(e) => {
@@ -265,17 +256,10 @@ fn main() -> ! {
         strider_runtime::model::macs(&policy),
         policy.manifest.arch.model
     );
-    for n in [500_000u32, 500_000, 2_000_000] {
-        let t0 = systicks();
-        spin(n);
-        let t1 = systicks();
-        let _ = writeln!(log, "calib insns={} systicks={}", 2 * n as u64 + 1, t1 - t0);
-    }
+    calibrate(&mut log);
 
     let mut cfg = ControllerConfig::for_period(policy.manifest.control_period_us);
     cfg.tick = TickMode::SensorSet;
-    // A UART carries a sensor set in ~100 bytes, one at a time: wait up to half a period
-    // for a set to complete before ticking on what has arrived.
     // A UART carries a sensor set as ~100 bytes one at a time, and QEMU's emulated UART
     // moves a byte per ~85 µs here: wait up to 4 periods for a set to complete.
     cfg.set_wait_us = 4 * policy.manifest.control_period_us as u64;
@@ -285,8 +269,44 @@ fn main() -> ! {
         let slot = &mut *addr_of_mut!(CONTROLLER);
         slot.write(Controller::new(policy.clone(), cfg, now_us()))
     };
-    // Self-test: one tick on a synthetic standing pose must run the policy. It also warms
-    // QEMU's translation cache, so the first real cycle is not slow.
+    self_test(ctrl, &policy, &mut log);
+    probe(ctrl, &policy, &mut log);
+    // Start clean, with heartbeats (the first one tells the robot we are up).
+    cfg.heartbeat_us = ControllerConfig::for_period(policy.manifest.control_period_us).heartbeat_us;
+    *ctrl = Controller::new(policy, cfg, now_us());
+    serve(ctrl, &mut log)
+}
+
+/// The policy blob QEMU's loader wrote into flash at `BLOB_ADDR` (its header's magic and
+/// length checked); halts when there is none.
+fn load_blob(log: &mut Uart) -> &'static [u8] {
+    // SAFETY: QEMU's loader wrote the blob here; flash is read-only for the program.
+    let flash: &'static [u8] = unsafe { core::slice::from_raw_parts(BLOB_ADDR as *const u8, 24) };
+    let len = match flash.get(16..20) {
+        Some(b) => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize,
+        None => 0,
+    };
+    if flash.get(..4) != Some(b"STRD") || len > BLOB_MAX {
+        halt(log, "no policy blob in flash at 0x00100000");
+    }
+    // SAFETY: as above, `len` bounded by the flash region.
+    let blob: &'static [u8] = unsafe { core::slice::from_raw_parts(BLOB_ADDR as *const u8, len) };
+    blob
+}
+
+/// Logs instructions per SysTick count: loops of known instruction count, timed.
+fn calibrate(log: &mut Uart) {
+    for n in [500_000u32, 500_000, 2_000_000] {
+        let t0 = systicks();
+        spin(n);
+        let t1 = systicks();
+        let _ = writeln!(log, "calib insns={} systicks={}", 2 * n as u64 + 1, t1 - t0);
+    }
+}
+
+/// One tick on a synthetic standing pose must run the policy (halts otherwise). It also
+/// warms QEMU's translation cache, so the first real cycle is not slow.
+fn self_test(ctrl: &mut Controller<'static>, policy: &Policy<'static>, log: &mut Uart) {
     let t0 = systicks();
     let now = now_us();
     ctrl.on_message(
@@ -324,10 +344,13 @@ fn main() -> ! {
         systicks() - t0
     );
     if !passed {
-        halt(&mut log, "self-test failed");
+        halt(log, "self-test failed");
     }
-    // Probe vectors: the policy on fixed observations, every action's bits to the log, for
-    // the host to check against its own forward pass (`trainer/tests/hil.rs`).
+}
+
+/// Probe vectors: the policy on fixed observations, every action's bits to the log, for
+/// the host to check against its own forward pass (`trainer/tests/hil.rs`).
+fn probe(ctrl: &mut Controller<'static>, policy: &Policy<'static>, log: &mut Uart) {
     let (robots, grounds) = (policy.manifest.robots.len(), policy.manifest.grounds.len());
     let obs_dim = policy.manifest.arch.obs_dim as usize;
     for case in 0..PROBE_CASES {
@@ -349,9 +372,12 @@ fn main() -> ! {
         }
     }
     let _ = writeln!(log, "probe done");
-    // Start clean, with heartbeats (the first one tells the robot we are up).
-    cfg.heartbeat_us = ControllerConfig::for_period(policy.manifest.control_period_us).heartbeat_us;
-    *ctrl = Controller::new(policy, cfg, now_us());
+}
+
+/// Serves the bus forever: received bytes into the controller, its messages out, each tick
+/// logged; sleeps until the next byte or SysTick.
+#[inline(never)]
+fn serve(ctrl: &mut Controller<'static>, log: &mut Uart) -> ! {
     let mut decoder = SerialDecoder::new();
     let mut frame = [0u8; MAX_SERIAL_FRAME];
     nvic_enable(BUS_RX_IRQ as u16);
