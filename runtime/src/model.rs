@@ -304,6 +304,10 @@ pub fn macs(policy: &Policy<'_>) -> usize {
 
 /// Runs the policy: `obs` is the raw flat observation (`[z, pitch, q…, vx, vz, ω, q̇…]`),
 /// `robot`/`ground` the embedding rows; writes `action_dim` clamped actions into `action`.
+///
+/// One function of ~125 lines on purpose: it is the control step, and with its input checks
+/// and tensor lookup as helpers the Cortex-M4F firmware ran ~160 more instructions per
+/// step (`strider bench firmware`, all three policies).
 pub fn forward(
     policy: &Policy<'_>,
     ws: &mut Workspace,
