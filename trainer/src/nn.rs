@@ -466,12 +466,11 @@ mod tests {
         }
     }
 
-    /// The GNN's gather and scatter loops against plain element loops,
-    /// bit for bit: neighbour counts of 0 to 4 (powers of two: a multiply; 3: a division),
-    /// a repeated edge, robots and grounds shared by several samples, widths with and
-    /// without a ragged tail.
+    /// The mean aggregation's loops against plain element loops, bit for bit: neighbour
+    /// counts of 0 to 4 (powers of two: a multiply; 3: a division), a repeated edge, widths
+    /// with and without a ragged tail.
     #[test]
-    fn graph_loops_match_the_plain_loops() {
+    fn mean_aggregation_loops_match_the_plain_loops() {
         let bits = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| a.to_bits() == b.to_bits());
         let mut rng = rand::rngs::SmallRng::seed_from_u64(9);
         let nodes = 6;
@@ -532,6 +531,18 @@ mod tests {
                 }
             }
             assert!(bits(&got, &want), "concat_mean_backward, d = {d}");
+        }
+    }
+
+    /// The head rows' gathers and scatters and the bias sums against plain element loops,
+    /// bit for bit: robots and grounds shared by several samples, widths with and without a
+    /// ragged tail.
+    #[test]
+    fn head_row_loops_match_the_plain_loops() {
+        let bits = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| a.to_bits() == b.to_bits());
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(10);
+        let samples = 3;
+        for d in [10usize, 16, 32, 37] {
             // The head's rows: 3 joints (nodes 1..=3 of 4), embeddings of 5 and 7 floats.
             let (joints, n4) = (3, 4);
             let p: Vec<f32> = (0..100).map(|_| rng.random_range(-1.0f32..1.0)).collect();
@@ -543,7 +554,10 @@ mod tests {
                 env_emb: (40, 7),
             };
             let w = e.width(d);
-            let h4 = &h[..samples * n4 * d];
+            let h: Vec<f32> = (0..samples * n4 * d)
+                .map(|_| rng.random_range(-2.0f32..2.0))
+                .collect();
+            let h4 = &h[..];
             let mut got = vec![0.0; samples * joints * w];
             joint_rows_forward(h4, n4, d, &e, &p, &mut got);
             let mut want = Vec::new();

@@ -141,23 +141,7 @@ pub fn run(a: AdaptArgs) -> Result<()> {
         RobotFamily::load(&a.robot).map_err(|e| anyhow::anyhow!("{}: {e}", a.robot.display()))?;
     let robot = pick_robot(&a, &family)?;
     let m = &policy.manifest;
-    if !m.arch.model.uses_robot() {
-        bail!("{:?} has no robot embedding to adapt", m.arch.model);
-    }
-    if robot.num_joints() != m.arch.action_dim as usize {
-        bail!(
-            "`{}` has {} joints, the policy drives {}",
-            robot.name,
-            robot.num_joints(),
-            m.arch.action_dim
-        );
-    }
-    if policy.robot_id(&robot.name).is_some() {
-        bail!(
-            "the blob already has a robot `{}`; the new one needs a new name",
-            robot.name
-        );
-    }
+    check_new_robot(&policy, &robot)?;
     let mut robots: Vec<String> = m.robots.iter().map(|r| r.name.to_string()).collect();
     let grounds: Vec<String> = m.grounds.iter().map(|g| g.name.to_string()).collect();
     let new_row = robots.len();
@@ -173,20 +157,7 @@ pub fn run(a: AdaptArgs) -> Result<()> {
         .map(|v| v.trim().parse::<u64>())
         .collect::<Result<_, _>>()
         .context("--eval-at: comma-separated env-step counts")?;
-    let graph = robot.graph();
-    let spec = Spec {
-        kind: m.arch.model,
-        joints: robot.num_joints(),
-        hidden: m.arch.hidden as usize,
-        rounds: m.arch.rounds as usize,
-        layers: m.arch.layers.iter().map(|&l| l as usize).collect(),
-        robot_embed: m.arch.robot_embed as usize,
-        env_embed: m.arch.env_embed as usize,
-        robots: robots.len(),
-        grounds: grounds.len(),
-        edges: graph.edges.clone(),
-        slots: graph.slots.clone(),
-    };
+    let spec = spec_of(&policy, &robot, robots.len(), grounds.len());
     let mut tc = TrainConfig {
         method: strider::train::Method::GnnEmbedding,
         steps: a.steps,
@@ -397,4 +368,46 @@ fn print_report(
         println!("wrote {} ({} robots)", a.out.display(), robots);
     }
     Ok(())
+}
+
+/// Whether `policy` can take `robot` as a new embedding row.
+fn check_new_robot(policy: &Policy<'_>, robot: &RobotDesc) -> Result<()> {
+    let m = &policy.manifest;
+    if !m.arch.model.uses_robot() {
+        bail!("{:?} has no robot embedding to adapt", m.arch.model);
+    }
+    if robot.num_joints() != m.arch.action_dim as usize {
+        bail!(
+            "`{}` has {} joints, the policy drives {}",
+            robot.name,
+            robot.num_joints(),
+            m.arch.action_dim
+        );
+    }
+    if policy.robot_id(&robot.name).is_some() {
+        bail!(
+            "the blob already has a robot `{}`; the new one needs a new name",
+            robot.name
+        );
+    }
+    Ok(())
+}
+
+/// The blob's network for `robot`'s graph, with `robots` and `grounds` embedding rows.
+fn spec_of(policy: &Policy<'_>, robot: &RobotDesc, robots: usize, grounds: usize) -> Spec {
+    let m = &policy.manifest;
+    let graph = robot.graph();
+    Spec {
+        kind: m.arch.model,
+        joints: robot.num_joints(),
+        hidden: m.arch.hidden as usize,
+        rounds: m.arch.rounds as usize,
+        layers: m.arch.layers.iter().map(|&l| l as usize).collect(),
+        robot_embed: m.arch.robot_embed as usize,
+        env_embed: m.arch.env_embed as usize,
+        robots,
+        grounds,
+        edges: graph.edges.clone(),
+        slots: graph.slots.clone(),
+    }
 }
