@@ -3,23 +3,13 @@
 
 mod common;
 
-use common::{ok, strider, temp_dir};
+use common::{compact_gnn_blob, ok, strider};
 use strider_runtime::blob::{Policy, Role};
 
 #[test]
 fn adapt_learns_only_the_new_row_and_compares_with_scratch() {
-    let run = temp_dir("adapt");
-    ok(&strider(&[
-        "train",
-        "--config",
-        "configs/gnn-compact.toml",
-        "--steps",
-        "4096",
-        "--out",
-        run.to_str().expect("utf8"),
-        "--quiet",
-    ]));
-    let base = run.join("policy.blob");
+    let run = common::dir("adapt");
+    let base = compact_gnn_blob();
     let out = run.join("adapted.blob");
     let text = ok(&strider(&[
         "adapt",
@@ -47,7 +37,7 @@ fn adapt_learns_only_the_new_row_and_compares_with_scratch() {
     );
 
     let (a, b) = (
-        std::fs::read(&base).expect("base"),
+        std::fs::read(base).expect("base"),
         std::fs::read(&out).expect("out"),
     );
     let (pa, pb) = (

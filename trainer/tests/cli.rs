@@ -1,27 +1,10 @@
 //! The `strider` command line, run as a user would.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn strider(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_strider"))
-        .args(args)
-        .current_dir(root())
-        .output()
-        .expect("runs")
-}
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+use common::{root, stderr, stdout, strider, temp_dir};
+use std::path::PathBuf;
+use std::process::Command;
 
 #[test]
 fn import_mjcf_json_gives_mujoco_masses() {
@@ -355,9 +338,7 @@ fn bench_runtime_json_has_the_documented_keys() {
 }
 
 fn run_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("strider-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+    temp_dir(&format!("cli-{name}"))
 }
 
 fn returns(metrics: &std::path::Path) -> Vec<f64> {
@@ -622,7 +603,7 @@ fn bench_train_json_has_the_documented_keys() {
 #[test]
 fn ctrl_c_writes_a_checkpoint_that_resumes() {
     let out = run_dir("sigint");
-    let child = Command::new(env!("CARGO_BIN_EXE_strider"))
+    let child = Command::new(common::exe())
         .args([
             "train",
             "--method",

@@ -3,22 +3,16 @@
 
 mod common;
 
-use common::{exe, ok, root, strider, temp_dir};
+use common::{compact_gnn_blob, exe, json, root, strider};
 use serde_json::Value;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-fn json(o: &Output) -> Value {
-    serde_json::from_str(&ok(o)).expect("json")
-}
-
 fn dir(name: &str) -> PathBuf {
-    let d = temp_dir(&format!("hil-{name}"));
-    std::fs::create_dir_all(&d).expect("dir");
-    d
+    common::dir(&format!("hil-{name}"))
 }
 
 /// A policy that hops a little: a short MLP run on the reference Hopper (trained once).
@@ -45,25 +39,10 @@ fn mlp_blob() -> &'static Path {
     })
 }
 
-/// A compact GNN-embedding over the training split (a few iterations: the point is the
-/// forward pass, not the skill).
+/// A compact GNN-embedding over the training split (the point is the forward pass, not
+/// the skill).
 fn gnn_blob() -> &'static Path {
-    static BLOB: OnceLock<PathBuf> = OnceLock::new();
-    BLOB.get_or_init(|| {
-        let out = dir("gnn");
-        let o = strider(&[
-            "train",
-            "--config",
-            "configs/gnn-compact.toml",
-            "--steps",
-            "4096",
-            "--out",
-            out.to_str().expect("utf8"),
-            "--quiet",
-        ]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        out.join("policy.blob")
-    })
+    compact_gnn_blob()
 }
 
 fn hil(blob: &Path, extra: &[&str]) -> Value {

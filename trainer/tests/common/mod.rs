@@ -1,9 +1,11 @@
 //! What the command-line test files share: running `strider` as a user would, from the
-//! repository root, and fresh temporary directories.
+//! repository root, reading what it printed, fresh temporary directories, and one tiny
+//! trained policy blob.
 #![allow(dead_code)] // each test file uses its own subset
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use std::sync::OnceLock;
 
 /// The `strider` binary under test.
 pub fn exe() -> &'static str {
@@ -35,4 +37,46 @@ pub fn temp_dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("strider-test-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     d
+}
+
+/// Its stdout.
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Its stderr.
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Its stdout as JSON, after asserting success.
+pub fn json(o: &Output) -> serde_json::Value {
+    serde_json::from_str(&ok(o)).expect("json")
+}
+
+/// [`temp_dir`], created.
+pub fn dir(name: &str) -> PathBuf {
+    let d = temp_dir(name);
+    std::fs::create_dir_all(&d).expect("dir");
+    d
+}
+
+/// A compact GNN-embedding over the training split after two iterations (4,096 env steps),
+/// trained once per test binary: for tests of what runs a blob, not of what it learnt.
+pub fn compact_gnn_blob() -> &'static Path {
+    static BLOB: OnceLock<PathBuf> = OnceLock::new();
+    BLOB.get_or_init(|| {
+        let out = dir("compact-gnn");
+        ok(&strider(&[
+            "train",
+            "--config",
+            "configs/gnn-compact.toml",
+            "--steps",
+            "4096",
+            "--out",
+            out.to_str().expect("utf8"),
+            "--quiet",
+        ]));
+        out.join("policy.blob")
+    })
 }
