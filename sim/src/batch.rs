@@ -10,19 +10,11 @@
 //! thread pool every step (on 2 cores a lock-step round of a few environments is too
 //! short to pay for it).
 
+pub use crate::env::env_seed;
 use crate::env::{ActionError, EndReason, Env, EnvConfig, StepInfo};
 use crate::ground::GroundDesc;
 use crate::robot::RobotDesc;
 use rayon::prelude::*;
-
-/// The seed of environment `index` in a batch seeded with `seed` (SplitMix64 of both).
-pub fn env_seed(seed: u64, index: usize) -> u64 {
-    let mut z = seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
 
 /// One environment's outcome of a step.
 #[derive(Clone, Debug, PartialEq)]

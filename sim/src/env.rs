@@ -11,6 +11,16 @@ use crate::world::{State, World};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 
+/// The seed of stream `index` under `seed` (SplitMix64 of both): environment `index` of a
+/// batch, or episode `index` of an environment.
+pub fn env_seed(seed: u64, index: usize) -> u64 {
+    let mut z = seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
 /// The Hopper-v5 episode parameters (Gymnasium's defaults).
 #[derive(Clone, Debug, PartialEq)]
 pub struct EnvConfig {
@@ -222,8 +232,7 @@ impl Env {
     /// Resets with uniform noise of `reset_noise_scale` on every coordinate; returns the
     /// observation.
     pub fn reset(&mut self) -> Vec<f64> {
-        let mut rng =
-            SmallRng::seed_from_u64(crate::batch::env_seed(self.seed, self.episodes as usize));
+        let mut rng = SmallRng::seed_from_u64(env_seed(self.seed, self.episodes as usize));
         self.episodes += 1;
         let s = self.config.reset_noise_scale;
         let mut qpos = self.init_qpos.clone();
