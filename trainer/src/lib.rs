@@ -23,7 +23,7 @@
 //! runtime's (`strider_runtime`); the simulator is `strider_sim`.
 
 #![deny(unsafe_op_in_unsafe_fn)]
-#![warn(clippy::undocumented_unsafe_blocks)]
+#![deny(clippy::undocumented_unsafe_blocks)]
 
 pub mod blob_writer;
 pub mod checkpoint;
