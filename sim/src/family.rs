@@ -17,12 +17,12 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum FamilyError {
     /// The file could not be read.
-    #[error("{file}: cannot read: {source}")]
+    #[error("{file}: cannot read: {error}")]
     Io {
         /// The file.
         file: String,
-        /// Why.
-        source: std::io::Error,
+        /// Why (in the message, so not also the error's source: printed once).
+        error: std::io::Error,
     },
     /// Malformed TOML or a missing/unknown field (the message names line and field).
     #[error("{file}: {message}")]
@@ -46,9 +46,9 @@ pub enum FamilyError {
 }
 
 fn read(path: &Path) -> Result<String, FamilyError> {
-    std::fs::read_to_string(path).map_err(|source| FamilyError::Io {
+    std::fs::read_to_string(path).map_err(|error| FamilyError::Io {
         file: path.display().to_string(),
-        source,
+        error,
     })
 }
 

@@ -20,12 +20,12 @@ use std::path::Path;
 #[derive(Debug, thiserror::Error)]
 pub enum MjcfError {
     /// The file could not be read.
-    #[error("{file}: cannot read: {source}")]
+    #[error("{file}: cannot read: {error}")]
     Io {
         /// File path.
         file: String,
-        /// Underlying error.
-        source: std::io::Error,
+        /// Why (in the message, so not also the error's source: printed once).
+        error: std::io::Error,
     },
     /// The XML is malformed.
     #[error("{file}: malformed XML: {message}")]
@@ -73,9 +73,9 @@ pub struct Imported {
 /// Imports an MJCF file.
 pub fn import_file(path: &Path) -> Result<Imported, MjcfError> {
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| MjcfError::Io {
+    let text = std::fs::read_to_string(path).map_err(|error| MjcfError::Io {
         file: file.clone(),
-        source,
+        error,
     })?;
     let name = path
         .file_stem()
@@ -859,6 +859,11 @@ impl<'a> Ctx<'a> {
                     .filter_map(|b| b.joint.as_mut())
                     .find(|j| j.name == jname)
                 else {
+                    if !self.unsupported.is_empty() {
+                        // Most likely a joint listed as unsupported above (a free or ball
+                        // joint): report that list, not a missing name.
+                        continue;
+                    }
                     return Err(self.field_err(m, "joint", format!("no hinge named `{jname}`")));
                 };
                 j.gear = gear;

@@ -132,6 +132,49 @@ fn unsupported_mjcf_features_are_listed_not_skipped() {
     assert!(list.iter().all(|l| l.contains("line ")), "{all}");
 }
 
+/// A free root joint with a motor on it: the report is the unsupported joint, not a motor
+/// naming a joint that does not exist.
+#[test]
+fn a_motor_on_an_unsupported_joint_reports_the_joint() {
+    let free = r#"<mujoco>
+  <worldbody>
+    <geom type="plane" size="10 10 .1"/>
+    <body name="torso" pos="0 0 1">
+      <joint name="root" type="free"/>
+      <geom type="capsule" fromto="0 0 0 0 0 0.4" size="0.05"/>
+      <body name="leg" pos="0 0 0">
+        <joint name="hip" type="hinge" axis="0 -1 0"/>
+        <geom type="capsule" fromto="0 0 0 0 0 -0.4" size="0.05"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="root" gear="10"/>
+    <motor joint="hip" gear="10"/>
+  </actuator>
+</mujoco>"#;
+    let e = mjcf::import_str(free, "free.xml", "free").expect_err("a free joint");
+    let MjcfError::Unsupported { list, .. } = &e else {
+        panic!("wrong error: {e}");
+    };
+    assert!(
+        list.iter().any(|l| l.contains("joint type `free`")),
+        "{list:?}"
+    );
+}
+
+/// A file error says what it is once: the reason is in the message, not repeated as its
+/// source (`{:#}`-style printing shows both).
+#[test]
+fn file_errors_state_their_reason_once() {
+    use std::error::Error;
+    let e = Pool::load(Path::new("/nonexistent/pool.toml")).expect_err("missing");
+    assert!(e.source().is_none(), "{e}");
+    let e = mjcf::import_file(Path::new("/nonexistent/robot.xml")).expect_err("missing");
+    assert!(e.source().is_none(), "{e}");
+    assert_eq!(e.to_string().matches("No such file").count(), 1, "{e}");
+}
+
 #[test]
 fn walker_and_cheetah_import() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/mjcf");

@@ -56,7 +56,8 @@ enum Command {
     Controller(cmd::controller::ControllerArgs),
     /// Draw a policy's episode: links, joints, ground per segment, time (`.gif` or `.svg`).
     Render(cmd::render::RenderArgs),
-    /// The newcomer's tour: a short simulated episode of each ground of the pool.
+    /// The tour: train the compact GNN-embedding on four robot × ground combinations (3M env
+    /// steps, minutes), export it, run it hardware-in-the-loop and render an episode.
     Demo(cmd::demo::DemoArgs),
 }
 

@@ -82,10 +82,36 @@ pub fn render(
         title: format!("{} — return {ret:.0}", task.name),
     };
     let tmp = out.with_extension(format!("{}.tmp.{ext}", std::process::id()));
+    // The drawing backends report a failed file as a debug dump: try the file first, for an
+    // error that names it.
+    std::fs::File::create(&tmp).with_context(|| format!("cannot write {}", out.display()))?;
+    let drawn = draw(&scene, &frames, steps, dt, ext, &tmp);
+    if drawn.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    let written = drawn.with_context(|| format!("cannot draw {}", out.display()))?;
+    std::fs::rename(&tmp, out).with_context(|| format!("renaming into {}", out.display()))?;
+    Ok(Rendered {
+        ret,
+        steps,
+        frames: written,
+    })
+}
+
+/// Draws `frames` into `path`: every 5th as a `.gif` animation, or every 25th as an `.svg`
+/// still; returns how many were drawn.
+fn draw(
+    scene: &Scene<'_>,
+    frames: &[Frame],
+    steps: usize,
+    dt: f64,
+    ext: &str,
+    tmp: &Path,
+) -> Result<usize> {
     let written = if ext == "gif" {
         let every = 5;
         let picked: Vec<&Frame> = frames.iter().step_by(every).collect();
-        let root = BitMapBackend::gif(&tmp, (640, 360), (every as f64 * dt * 1000.0) as u32)
+        let root = BitMapBackend::gif(tmp, (640, 360), (every as f64 * dt * 1000.0) as u32)
             .map_err(|e| anyhow!("gif: {e}"))?
             .into_drawing_area();
         for f in &picked {
@@ -98,7 +124,7 @@ pub fn render(
         let last_x = frames.last().map_or(0.0, |f| f.poses[0][0]);
         let first_x = frames[0].poses[0][0];
         let width = ((last_x - first_x).abs() * 160.0 + 480.0).clamp(640.0, 4000.0) as u32;
-        let root = SVGBackend::new(&tmp, (width, 360)).into_drawing_area();
+        let root = SVGBackend::new(tmp, (width, 360)).into_drawing_area();
         let n = picked.len().max(1) as f64;
         let layers: Vec<(&Frame, f64)> = picked
             .iter()
@@ -109,12 +135,7 @@ pub fn render(
         root.present().map_err(|e| anyhow!("svg: {e}"))?;
         picked.len()
     };
-    std::fs::rename(&tmp, out).with_context(|| format!("renaming into {}", out.display()))?;
-    Ok(Rendered {
-        ret,
-        steps,
-        frames: written,
-    })
+    Ok(written)
 }
 
 /// Where a point given at the reference pose (`q`, body `r` there) is with the body at `p`.

@@ -31,6 +31,27 @@ pub enum Method {
 }
 
 impl Method {
+    /// The method's name on the command line and in files (`gnn-embedding`, `mlp`, `hcp-i`,
+    /// `mlp-embedding`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::GnnEmbedding => "gnn-embedding",
+            Method::Mlp => "mlp",
+            Method::HcpI => "hcp-i",
+            Method::MlpEmbedding => "mlp-embedding",
+        }
+    }
+
+    /// The method whose network a blob of `kind` holds.
+    pub fn of_kind(kind: ModelKind) -> Method {
+        match kind {
+            ModelKind::GnnEmbedding => Method::GnnEmbedding,
+            ModelKind::Mlp => Method::Mlp,
+            ModelKind::MlpRobotEmbedding => Method::HcpI,
+            ModelKind::MlpEmbedding => Method::MlpEmbedding,
+        }
+    }
+
     fn kind(self) -> ModelKind {
         match self {
             Method::GnnEmbedding => ModelKind::GnnEmbedding,
@@ -229,6 +250,18 @@ pub fn train(
         grounds,
     } = setup(&cfg)?;
     one_world_per_task(&mut cfg, tasks.len());
+    if cfg.steps == 0 {
+        bail!("steps must be at least 1");
+    }
+    let per_iteration = (cfg.ppo.num_envs * cfg.ppo.num_steps) as u64;
+    if !resume && !cfg.steps.is_multiple_of(per_iteration) {
+        let iterations = cfg.steps.div_ceil(per_iteration);
+        eprintln!(
+            "{} env steps rounded up to {iterations} whole iterations of {per_iteration}: {} env steps",
+            cfg.steps,
+            iterations * per_iteration
+        );
+    }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     if !resume {
         write_atomic(&out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
@@ -297,7 +330,7 @@ pub fn train(
         let interrupt = interrupted.load(std::sync::atomic::Ordering::SeqCst);
         if m.iteration.is_multiple_of(10) || m.iteration == total || stop || interrupt {
             let note = run_note(&cfg, ppo.learner.iteration);
-            let title = format!("{:?}, seed {}", cfg.method, cfg.seed);
+            let title = format!("{}, seed {}", cfg.method.name(), cfg.seed);
             checkpoint::save(out, &ppo, &last_returns, names, &note, &title)?;
         }
         if interrupt {
@@ -317,8 +350,8 @@ pub fn train(
     let secs = start.elapsed().as_secs_f64();
     let done = ppo.learner.env_steps - steps_at_start;
     eprintln!(
-        "trained {:?} for {} env steps in {:.1} s ({:.0} env-steps/s), now at iteration {}/{}; wrote {}",
-        cfg.method, done, secs, done as f64 / secs.max(1e-9), ppo.learner.iteration, total, out.display()
+        "trained {} for {} env steps in {:.1} s ({:.0} env-steps/s), now at iteration {}/{}; wrote {}",
+        cfg.method.name(), done, secs, done as f64 / secs.max(1e-9), ppo.learner.iteration, total, out.display()
     );
     Ok(())
 }

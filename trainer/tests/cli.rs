@@ -475,7 +475,11 @@ fn gnn_embedding_trains_on_the_split_and_evaluates_unseen_tasks() {
         out.to_str().expect("utf8"),
         "--resume",
     ]);
-    assert_eq!(o.status.code(), Some(1), "resume is refused, not faked");
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "resume with a configuration is a usage error, not faked"
+    );
     let _ = std::fs::remove_dir_all(out);
 }
 
@@ -564,7 +568,7 @@ fn stop_and_resume_continue_bit_for_bit() {
         std::fs::read(straight.join("policy.blob")).expect("a")
             == std::fs::read(split.join("policy.blob")).expect("b")
     );
-    // Resuming with a conflicting flag is refused.
+    // Resuming with a conflicting flag is refused (a usage error).
     let o = strider(&[
         "train",
         "--resume",
@@ -573,7 +577,7 @@ fn stop_and_resume_continue_bit_for_bit() {
         "--out",
         split.to_str().expect("utf8"),
     ]);
-    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(o.status.code(), Some(2));
     let _ = std::fs::remove_dir_all(straight);
     let _ = std::fs::remove_dir_all(split);
 }
@@ -665,4 +669,172 @@ fn ctrl_c_writes_a_checkpoint_that_resumes() {
         stderr(&o)
     );
     let _ = std::fs::remove_dir_all(out);
+}
+
+/// A directory holding a run is not trained over: refused, untouched, until `--overwrite`;
+/// budgets are never silently changed (zero refused, rounding said).
+#[test]
+fn train_refuses_to_overwrite_a_run_and_says_when_it_rounds() {
+    let out = run_dir("overwrite");
+    let train = |steps: &str, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "--method",
+            "mlp",
+            "--tasks",
+            "hopper-00:concrete",
+            "--steps",
+            steps,
+            "--out",
+            out.to_str().expect("utf8"),
+            "--quiet",
+        ];
+        args.extend_from_slice(extra);
+        strider(&args)
+    };
+    let o = train("4096", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // CleanRL's 8 worlds × 256 steps: 4096 is two whole iterations, nothing to say.
+    assert!(!stderr(&o).contains("rounded"), "{}", stderr(&o));
+    let before = std::fs::read(out.join("checkpoint.json")).expect("checkpoint");
+    let o = train("4096", &["--seed", "5"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("--resume") && stderr(&o).contains("--overwrite"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(std::fs::read(out.join("checkpoint.json")).expect("kept") == before);
+    let o = train("3000", &["--seed", "5", "--overwrite"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("3000 env steps rounded up to 2 whole iterations of 2048: 4096"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(std::fs::read(out.join("checkpoint.json")).expect("new") != before);
+    let _ = std::fs::remove_dir_all(out);
+}
+
+/// Zero budgets and out-of-range values are usage errors (exit 2), said in one line.
+#[test]
+fn zero_and_out_of_range_values_are_usage_errors() {
+    let blob = "docs/results/multitask/runs/gnn-embedding-s1/policy.blob";
+    for args in [
+        &["train", "--steps", "0", "--out", "/tmp/strider-never"][..],
+        &["eval", "--policy", blob, "--episodes", "0"],
+        &[
+            "hil",
+            "--policy",
+            blob,
+            "--task",
+            "hopper-00:ice",
+            "--drop-pct",
+            "150",
+        ],
+        &[
+            "hil",
+            "--policy",
+            blob,
+            "--task",
+            "hopper-00:ice",
+            "--delay-ms=-1",
+        ],
+        &[
+            "hil",
+            "--policy",
+            blob,
+            "--task",
+            "hopper-00:ice",
+            "--episodes",
+            "0",
+        ],
+        &[
+            "controller",
+            "--listen",
+            "127.0.0.1:0",
+            "--policy",
+            blob,
+            "--idle-timeout-s",
+            "0",
+        ],
+        &["bench", "sim", "--repeats", "0"],
+        &[
+            "render",
+            "--policy",
+            blob,
+            "--task",
+            "hopper-00:ice",
+            "--out",
+            "x.gif",
+            "--steps",
+            "0",
+        ],
+    ] {
+        let o = strider(args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        assert!(
+            stderr(&o).contains("error: invalid value"),
+            "{args:?}: {}",
+            stderr(&o)
+        );
+    }
+    assert!(!std::path::Path::new("/tmp/strider-never").exists());
+}
+
+/// Errors are one plain line each: no Rust debug dumps, no reason said twice.
+#[test]
+fn errors_carry_no_debug_text() {
+    let blob = "docs/results/multitask/runs/gnn-embedding-s1/policy.blob";
+    for args in [
+        &["sim", "import-mjcf", "/nonexistent/robot.xml"][..],
+        &["eval", "--policy", "/nonexistent/policy.blob"],
+        &[
+            "train",
+            "--config",
+            "/nonexistent/config.toml",
+            "--out",
+            "/tmp/strider-never",
+        ],
+        &[
+            "render",
+            "--policy",
+            blob,
+            "--task",
+            "hopper-00:ice",
+            "--out",
+            "/nonexistent/x.gif",
+        ],
+        &[
+            "render",
+            "--policy",
+            blob,
+            "--task",
+            "hopper-00:ice",
+            "--out",
+            "/nonexistent/x.svg",
+        ],
+        &[
+            "adapt",
+            "--policy",
+            blob,
+            "--robot",
+            "/nonexistent/robot.toml",
+            "--out",
+            "/tmp/x.blob",
+        ],
+    ] {
+        let o = strider(args);
+        assert_eq!(o.status.code(), Some(1), "{args:?}");
+        let err = stderr(&o);
+        assert!(
+            err.starts_with("error: ") && err.lines().count() == 1,
+            "{args:?}: {err}"
+        );
+        for debug in ["Os {", "kind:", "IOError(", "Error {"] {
+            assert!(!err.contains(debug), "{args:?}: {err}");
+        }
+        assert!(err.matches("No such file").count() <= 1, "{args:?}: {err}");
+        assert!(err.contains("/nonexistent/"), "{args:?}: {err}");
+    }
 }

@@ -472,8 +472,8 @@ fn terrain_course_switches_the_embedding_on_request_or_refuses_clearly() {
     args.push("--switch-env");
     assert_eq!(
         strider(&args).status.code(),
-        Some(1),
-        "the two exclude each other"
+        Some(2),
+        "the two exclude each other (a usage error)"
     );
     // A ground without segments has nothing to switch.
     let o = strider(&[

@@ -130,7 +130,7 @@ pub enum HilError {
     },
     /// The simulator rejected an action (cannot happen with a finite controller).
     #[error("the simulator rejected an action: {0}")]
-    Action(#[from] crate::env::ActionError),
+    Action(crate::env::ActionError),
     /// The capture file failed.
     #[error("capture: {0}")]
     Capture(std::io::Error),
@@ -407,7 +407,7 @@ fn cycles<T: Transport>(
                 report.actions.extend_from_slice(&held);
             }
             let action: Vec<f64> = held.iter().map(|&a| a as f64).collect();
-            let info = env.step(&action)?;
+            let info = env.step(&action).map_err(HilError::Action)?;
             ret += info.reward;
             cycle += 1;
             report.cycles = cycle;

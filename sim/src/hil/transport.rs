@@ -18,14 +18,20 @@ use strider_runtime::protocol::{encode_serial, SerialDecoder, MAX_SERIAL_FRAME};
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
     /// The other side closed the connection or went away.
-    #[error("the controller side closed the link: {0}")]
+    #[error("the other side closed the link: {0}")]
     Closed(String),
     /// Nothing arrived from the other side for too long.
-    #[error("the controller side has been silent for {0:?}")]
+    #[error("the other side has been silent for {0:?}")]
     Silent(Duration),
-    /// Another I/O error.
+    /// Another I/O error (in the message, so not also the error's source: printed once).
     #[error("link I/O error: {0}")]
-    Io(#[from] std::io::Error),
+    Io(std::io::Error),
+}
+
+impl From<std::io::Error> for LinkError {
+    fn from(e: std::io::Error) -> Self {
+        LinkError::Io(e)
+    }
 }
 
 /// One byte/frame interface: send a frame, wait for bytes, tell the time.

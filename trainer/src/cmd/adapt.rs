@@ -35,7 +35,7 @@ pub struct AdaptArgs {
     #[arg(long)]
     name: Option<String>,
     /// Env-step budget.
-    #[arg(long, default_value_t = 100_000)]
+    #[arg(long, value_parser = crate::cmd::positive::<u64>, default_value_t = 100_000)]
     steps: u64,
     /// The blob to write (the network with the new robot's row).
     #[arg(long)]
@@ -47,16 +47,21 @@ pub struct AdaptArgs {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Evaluate after these many env steps (comma-separated; the end is always evaluated).
-    #[arg(long, default_value = "25000,50000,100000")]
-    eval_at: String,
+    #[arg(
+        long,
+        value_delimiter = ',',
+        value_parser = crate::cmd::positive::<u64>,
+        default_value = "25000,50000,100000"
+    )]
+    eval_at: Vec<u64>,
     /// Evaluation episodes per ground.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 3)]
     eval_episodes: usize,
     /// Exploration noise σ of the adapted policy at the start (a blob has none).
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(long, value_parser = crate::cmd::positive_number, default_value_t = 0.3)]
     init_std: f64,
     /// Adam learning rate.
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, value_parser = crate::cmd::positive_number, default_value_t = 1e-3)]
     learning_rate: f64,
     /// Also train the same network from scratch on the same tasks, for comparison.
     #[arg(long)]
@@ -137,8 +142,8 @@ pub fn run(a: AdaptArgs) -> Result<()> {
     let bytes = read_blob(&a.policy)?;
     let policy = policy_of(&a.policy, &bytes)?;
     let pool = load_pool(a.pool.as_deref())?;
-    let family =
-        RobotFamily::load(&a.robot).map_err(|e| anyhow::anyhow!("{}: {e}", a.robot.display()))?;
+    // The family's errors name the file.
+    let family = RobotFamily::load(&a.robot)?;
     let robot = pick_robot(&a, &family)?;
     let m = &policy.manifest;
     check_new_robot(&policy, &robot)?;
@@ -151,12 +156,7 @@ pub fn run(a: AdaptArgs) -> Result<()> {
         None => pool.file.pool_grounds.clone(),
     };
     let tasks = tasks_of(&robot, new_row, &ground_names, &pool, &policy)?;
-    let marks: Vec<u64> = a
-        .eval_at
-        .split(',')
-        .map(|v| v.trim().parse::<u64>())
-        .collect::<Result<_, _>>()
-        .context("--eval-at: comma-separated env-step counts")?;
+    let marks = a.eval_at.clone();
     let spec = spec_of(&policy, &robot, robots.len(), grounds.len());
     let mut tc = TrainConfig {
         method: strider::train::Method::GnnEmbedding,
@@ -333,12 +333,7 @@ fn print_report(
     scratch: Option<&[(u64, f64)]>,
     robots: usize,
 ) -> Result<()> {
-    let kind = match model {
-        ModelKind::GnnEmbedding => "gnn-embedding",
-        ModelKind::MlpRobotEmbedding => "hcp-i",
-        ModelKind::MlpEmbedding => "mlp-embedding",
-        ModelKind::Mlp => "mlp",
-    };
+    let kind = strider::train::Method::of_kind(model).name();
     let report = json!({
         "policy": a.policy, "robot": robot, "method": kind, "grounds": ground_names,
         "steps": a.steps, "seed": a.seed, "eval_episodes": a.eval_episodes,
@@ -374,7 +369,10 @@ fn print_report(
 fn check_new_robot(policy: &Policy<'_>, robot: &RobotDesc) -> Result<()> {
     let m = &policy.manifest;
     if !m.arch.model.uses_robot() {
-        bail!("{:?} has no robot embedding to adapt", m.arch.model);
+        bail!(
+            "a {} policy has no robot embedding to adapt",
+            strider::train::Method::of_kind(m.arch.model).name()
+        );
     }
     if robot.num_joints() != m.arch.action_dim as usize {
         bail!(

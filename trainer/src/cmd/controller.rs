@@ -27,10 +27,10 @@ pub struct ControllerArgs {
     #[arg(long, value_enum, default_value = "sensor-set")]
     tick: Tick,
     /// Safe-state damping (effort = −damping × joint velocity).
-    #[arg(long, default_value_t = 0.0)]
-    safe_damping: f32,
+    #[arg(long, value_parser = crate::cmd::non_negative, default_value_t = 0.0)]
+    safe_damping: f64,
     /// Give up if no robot connects, or a connected one is silent, for this long (s).
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, value_parser = crate::cmd::positive_number, default_value_t = 30.0)]
     idle_timeout_s: f64,
     /// Print the closing report as JSON on stdout.
     #[arg(long)]
@@ -42,9 +42,6 @@ pub struct ControllerArgs {
 pub fn run(a: ControllerArgs) -> Result<()> {
     let bytes = strider::files::read_blob(&a.policy)?;
     let policy = strider::files::policy_of(&a.policy, &bytes)?;
-    if !(a.idle_timeout_s.is_finite() && a.idle_timeout_s > 0.0) {
-        bail!("--idle-timeout-s must be positive");
-    }
     let idle = Duration::from_secs_f64(a.idle_timeout_s);
     let listener =
         TcpListener::bind(&a.listen).with_context(|| format!("cannot listen on {}", a.listen))?;
@@ -67,7 +64,7 @@ pub fn run(a: ControllerArgs) -> Result<()> {
     let mut link = Tcp::new(stream, idle)?;
     let mut cfg = ControllerConfig::for_period(policy.manifest.control_period_us);
     cfg.tick = a.tick.into();
-    cfg.safe_damping = a.safe_damping;
+    cfg.safe_damping = a.safe_damping as f32;
     let start = Instant::now();
     let mut ctrl = Controller::new(policy, cfg, link.now());
     let mut decoder = SerialDecoder::new();

@@ -39,7 +39,7 @@ pub struct DemoArgs {
     #[arg(long, default_value = "runs/demo")]
     out: PathBuf,
     /// Training budget in env steps.
-    #[arg(long, default_value_t = 3_000_000)]
+    #[arg(long, value_parser = crate::cmd::positive::<u64>, default_value_t = 3_000_000)]
     steps: u64,
     /// Training seed.
     #[arg(long, default_value_t = 1)]

@@ -17,7 +17,7 @@ pub struct EvalArgs {
     #[arg(long, default_value = "train")]
     tasks: String,
     /// Episodes per task.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 10)]
     episodes: usize,
     /// Episode seed base.
     #[arg(long, default_value_t = EVAL_SEED)]

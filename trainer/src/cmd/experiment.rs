@@ -50,7 +50,7 @@ pub struct TerrainArgs {
     #[arg(long, default_value = "ice-grass-concrete")]
     course: String,
     /// Episodes per condition.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 5)]
     episodes: usize,
     /// Where `terrain.md` and `terrain.json` go.
     #[arg(long)]
@@ -150,10 +150,7 @@ impl Default for ExperimentConfig {
 
 /// A method's name as in configs and on the command line.
 fn method_name(m: Method) -> String {
-    serde_json::to_value(m)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_owned))
-        .unwrap_or_else(|| format!("{m:?}"))
+    m.name().to_owned()
 }
 
 /// Runs an experiment subcommand.
@@ -601,9 +598,6 @@ fn terrain(a: TerrainArgs) -> Result<()> {
     let pool = load_pool(a.pool.as_deref())?;
     let bytes = strider::files::read_blob(&a.policy)?;
     let policy = strider::files::policy_of(&a.policy, &bytes)?;
-    if a.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
     let course = pool
         .task(&format!("{}:{}", a.robot, a.course))
         .map_err(anyhow::Error::msg)?;

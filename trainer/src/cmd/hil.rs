@@ -60,29 +60,29 @@ pub struct HilArgs {
     #[arg(long, value_enum, default_value = "inproc")]
     transport: TransportKind,
     /// Episodes.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 1)]
     episodes: usize,
     /// Episode seed base (episode k uses SEED + k, as `strider eval`).
     #[arg(long, default_value_t = strider::eval::EVAL_SEED)]
     seed: u64,
     /// Percentage of frames dropped, each direction.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, value_parser = crate::cmd::percent, default_value_t = 0.0)]
     drop_pct: f64,
     /// Percentage of frames with one bit flipped, each direction.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, value_parser = crate::cmd::percent, default_value_t = 0.0)]
     corrupt_pct: f64,
     /// Extra delay of every frame, ms.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, value_parser = crate::cmd::non_negative, default_value_t = 0.0)]
     delay_ms: f64,
     /// Jitter on the delay, ± ms.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, value_parser = crate::cmd::non_negative, default_value_t = 0.0)]
     jitter_ms: f64,
     /// Seed of the fault injector.
     #[arg(long, default_value_t = 1)]
     fault_seed: u64,
     /// Commands must arrive within this long after the sensors, ms (default: 3/4 of a
     /// period; 100 for qemu, whose emulated UART is slower than real time).
-    #[arg(long)]
+    #[arg(long, value_parser = crate::cmd::non_negative)]
     deadline_ms: Option<f64>,
     /// When the controller ticks (inproc and the spawned tcp controller).
     #[arg(long, value_enum, default_value = "sensor-set")]
@@ -95,7 +95,7 @@ pub struct HilArgs {
     firmware: Option<PathBuf>,
     /// Terrain course: switch the ground embedding at each segment boundary (a TaskSelect
     /// with the segment's ground as the robot crosses it).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "env_ground")]
     switch_env: bool,
     /// Select this ground's embedding throughout, whatever the ground is.
     #[arg(long)]
@@ -358,9 +358,6 @@ fn robot_config(
     robot_id: u16,
 ) -> Result<HilConfig> {
     let schedule = if a.switch_env {
-        if a.env_ground.is_some() {
-            bail!("--switch-env and --env-ground exclude each other");
-        }
         env_schedule(policy, pool, &task.ground)?
     } else {
         Vec::new()
@@ -377,26 +374,19 @@ fn robot_config(
             )
         })?,
     };
-    let ms = |v: f64, name: &str| -> Result<u64> {
-        if !(v.is_finite() && v >= 0.0) {
-            bail!("--{name} must be a non-negative number of ms, got {v}");
-        }
-        Ok((v * 1000.0).round() as u64)
-    };
+    // Flag values are checked by their parsers (non-negative, finite).
+    let ms = |v: f64| (v * 1000.0).round() as u64;
     let faults = FaultConfig {
         drop_pct: a.drop_pct,
         corrupt_pct: a.corrupt_pct,
-        delay_us: ms(a.delay_ms, "delay-ms")?,
-        jitter_us: ms(a.jitter_ms, "jitter-ms")?,
+        delay_us: ms(a.delay_ms),
+        jitter_us: ms(a.jitter_ms),
         seed: a.fault_seed,
     };
     faults.validate().map_err(anyhow::Error::msg)?;
-    if a.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
     let mut config = hil_config_ids(policy, robot_id, ground_id, a.episodes, a.seed);
     match a.deadline_ms {
-        Some(d) => config.deadline_us = ms(d, "deadline-ms")?,
+        Some(d) => config.deadline_us = ms(d),
         // QEMU's emulated UART is slower than the period (docs/hil.md): the robot waits for
         // each cycle's commands, lock-step, instead of holding a deadline.
         None if a.transport == TransportKind::Qemu => config.deadline_us = 100_000,

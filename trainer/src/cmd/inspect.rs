@@ -69,6 +69,7 @@ pub fn run(a: InspectArgs) -> Result<()> {
         "size_bytes": p.size(),
         "tensor_bytes": p.tensor_bytes(),
         "model": format!("{:?}", m.arch.model),
+        "method": strider::train::Method::of_kind(m.arch.model).name(),
         "obs_dim": m.arch.obs_dim,
         "action_dim": m.arch.action_dim,
         "hidden": m.arch.hidden,
@@ -105,8 +106,8 @@ pub fn run(a: InspectArgs) -> Result<()> {
             out["crc32"].as_str().unwrap_or("")
         );
         println!(
-            "  model      {:?}: obs {} → actions {}, H {}, T {}, embeddings {} + {}, layers {:?}",
-            m.arch.model,
+            "  model      {}: obs {} → actions {}, H {}, T {}, embeddings {} + {}, layers {:?}",
+            strider::train::Method::of_kind(m.arch.model).name(),
             m.arch.obs_dim,
             m.arch.action_dim,
             m.arch.hidden,

@@ -21,7 +21,7 @@ pub struct RenderArgs {
     #[arg(long, default_value_t = strider::eval::EVAL_SEED)]
     seed: u64,
     /// At most this many control steps.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 1000)]
     steps: usize,
     /// Pool file (default: the shipped pool).
     #[arg(long)]

@@ -1,6 +1,6 @@
 //! `strider sim …`: the simulator's subcommands.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::{Subcommand, ValueEnum};
 use serde_json::json;
 use std::path::PathBuf;
@@ -33,7 +33,7 @@ pub enum SimCommand {
         #[arg(long)]
         csv: PathBuf,
         /// Steps (default: the reference file's length, 300 for sine, 200 for zero).
-        #[arg(long)]
+        #[arg(long, value_parser = crate::cmd::positive::<usize>)]
         steps: Option<usize>,
         /// A pool task `ROBOT:GROUND` instead of the reference Hopper-v5 on MuJoCo's floor.
         #[arg(long)]
@@ -52,7 +52,7 @@ pub enum SimCommand {
         #[arg(long, default_value = "mjcf/hopper.xml")]
         base_mjcf: PathBuf,
         /// Number of robots (robot 0 is the unmodified base).
-        #[arg(long, default_value_t = 20)]
+        #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 20)]
         count: usize,
         /// RNG seed (recorded in the file).
         #[arg(long, default_value_t = 2026)]
@@ -239,9 +239,6 @@ fn sample_robots(
     prefix: String,
     out: PathBuf,
 ) -> Result<()> {
-    if count == 0 {
-        bail!("--count must be at least 1");
-    }
     let sampling = hcp_hopper_sampling(seed);
     let file = RobotFamilyFile {
         family: prefix.clone(),

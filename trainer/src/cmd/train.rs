@@ -2,25 +2,28 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use strider::checkpoint;
 use strider::train::{train, Method, TrainConfig};
 
-/// Options of `train`.
+/// Options of `train`. Without `--config`, the defaults are gnn-embedding (H 64, T 3) on
+/// the training split, 1,000,000 env steps, seed 1, CleanRL's PPO settings
+/// (docs/trainer.md); flags override the file.
 #[derive(Args)]
 pub struct TrainArgs {
     /// Config file (TOML); flags override it.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Method.
+    /// Method [default: gnn-embedding].
     #[arg(long, value_enum)]
     method: Option<Method>,
-    /// Env-step budget.
-    #[arg(long)]
+    /// Env-step budget, rounded up to whole iterations [default: 1000000].
+    #[arg(long, value_parser = crate::cmd::positive::<u64>)]
     steps: Option<u64>,
-    /// Seed.
+    /// Seed [default: 1].
     #[arg(long)]
     seed: Option<u64>,
-    /// Tasks: `train`, `unseen` or `ROBOT:GROUND[,ROBOT:GROUND…]`.
+    /// Tasks: `train`, `unseen` or `ROBOT:GROUND[,ROBOT:GROUND…]` [default: train].
     #[arg(long)]
     tasks: Option<String>,
     /// Run directory.
@@ -28,13 +31,16 @@ pub struct TrainArgs {
     out: PathBuf,
     /// Continue the run in `--out` from its checkpoint, bit for bit (the configuration comes
     /// from the run directory).
-    #[arg(long)]
+    #[arg(long, conflicts_with_all = ["config", "method", "steps", "seed", "tasks", "overwrite"])]
     resume: bool,
+    /// Replace the run `--out` holds (without it, a directory holding a run is refused).
+    #[arg(long)]
+    overwrite: bool,
     /// Stop (with a checkpoint) after this many iterations of this invocation — to split a
     /// long run into pieces; continue with `--resume`.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::cmd::positive::<u64>)]
     stop_after_iterations: Option<u64>,
-    /// No progress bar.
+    /// No progress output.
     #[arg(long)]
     quiet: bool,
 }
@@ -43,16 +49,9 @@ pub struct TrainArgs {
 pub fn run(a: TrainArgs) -> Result<()> {
     let resume = a.resume;
     let cfg = if resume {
-        if a.config.is_some()
-            || a.method.is_some()
-            || a.steps.is_some()
-            || a.seed.is_some()
-            || a.tasks.is_some()
-        {
-            bail!("--resume takes the configuration from {}/config.toml; drop --config, --method, --steps, --seed and --tasks", a.out.display());
-        }
         TrainConfig::load(&a.out.join("config.toml")).context("--resume")?
     } else {
+        refuse_or_clear(&a.out, a.overwrite)?;
         let mut cfg = match &a.config {
             Some(p) => TrainConfig::load(p)?,
             None => TrainConfig::default(),
@@ -72,4 +71,27 @@ pub fn run(a: TrainArgs) -> Result<()> {
         cfg
     };
     train(cfg, &a.out, resume, a.stop_after_iterations, a.quiet)
+}
+
+/// A directory that holds a run's checkpoint is refused, untouched — unless `overwrite`,
+/// which removes the checkpoint first (so that a later `--resume` cannot mix two runs).
+fn refuse_or_clear(out: &Path, overwrite: bool) -> Result<()> {
+    let path = out.join("checkpoint.json");
+    if !path.exists() {
+        return Ok(());
+    }
+    if !overwrite {
+        let at = match checkpoint::load(&path) {
+            Ok(ck) => format!(
+                " (at iteration {}, {} env steps)",
+                ck.learner.iteration, ck.learner.env_steps
+            ),
+            Err(_) => String::new(),
+        };
+        bail!(
+            "{} holds a training run{at}; continue it with --resume, or replace it with --overwrite (nothing was changed)",
+            out.display()
+        );
+    }
+    std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))
 }

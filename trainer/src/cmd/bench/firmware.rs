@@ -12,7 +12,7 @@ pub struct FirmwareBenchArgs {
     #[arg(long)]
     firmware: Option<std::path::PathBuf>,
     /// HIL episodes per configuration (the policies are random, so episodes are short).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 3)]
     episodes: usize,
     /// Print JSON.
     #[arg(long)]

@@ -10,7 +10,7 @@ use std::time::Instant;
 #[derive(Args)]
 pub struct RuntimeBenchArgs {
     /// Control steps measured per configuration.
-    #[arg(long, default_value_t = 20_000)]
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 20_000)]
     steps: usize,
     /// Print JSON.
     #[arg(long)]

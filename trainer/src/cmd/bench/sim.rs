@@ -13,14 +13,14 @@ use strider_sim::env::EnvConfig;
 #[derive(Args)]
 pub struct SimBenchArgs {
     /// Env steps per measurement.
-    #[arg(long, default_value_t = 40_000)]
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 40_000)]
     steps: usize,
     /// Alternating repetitions of the 1-thread and all-cores measurements; medians are
     /// reported (a machine's speed can drift between runs).
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 5)]
     repeats: usize,
     /// Environments, split into one contiguous chunk per thread (as a rollout runs).
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 16)]
     envs: usize,
     /// Skip the MuJoCo comparator.
     #[arg(long)]

@@ -11,15 +11,16 @@ use std::time::Instant;
 #[derive(Args)]
 pub struct TrainBenchArgs {
     /// Measured PPO iterations per configuration (after one warm-up iteration).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, value_parser = crate::cmd::positive::<u64>, default_value_t = 3)]
     iterations: u64,
     /// Alternating repetitions (1 thread, all threads); medians are reported (a machine's
     /// speed can drift between runs).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 3)]
     repeats: usize,
-    /// Measure only these configurations (`mlp`, `gnn_paper`, `gnn_compact`; repeatable);
-    /// all three by default.
-    #[arg(long = "only", value_parser = ["mlp", "gnn_paper", "gnn_compact"])]
+    /// Measure only these configurations (`mlp`, `gnn-paper`, `gnn-compact`; repeatable);
+    /// all three by default. Their JSON keys are `mlp`, `gnn_paper`, `gnn_compact`
+    /// (accepted here too).
+    #[arg(long = "only", value_parser = ["mlp", "gnn-paper", "gnn-compact", "gnn_paper", "gnn_compact"])]
     only: Vec<String>,
     /// Print JSON.
     #[arg(long)]
@@ -203,7 +204,7 @@ pub(super) fn bench_train(a: TrainBenchArgs) -> Result<()> {
         ("gnn_paper", Method::GnnEmbedding, false, (128, 128, 64)),
         ("gnn_compact", Method::GnnEmbedding, true, (128, 64, 32)),
     ] {
-        if !a.only.is_empty() && !a.only.iter().any(|k| k == key) {
+        if !a.only.is_empty() && !a.only.iter().any(|k| k.replace('-', "_") == key) {
             continue;
         }
         let (v, one, own_shape) = measure_config(
