@@ -303,7 +303,7 @@ pub fn train(
         let _ = ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst));
     }
     let total = ppo.total_iterations();
-    let bar = progress_bar(cfg.steps, ppo.learner.env_steps, quiet);
+    let mut bar = Progress::new(cfg.steps, ppo.learner.env_steps, quiet);
     let start = std::time::Instant::now();
     let steps_at_start = ppo.learner.env_steps;
     let mut run_iterations = 0u64;
@@ -324,8 +324,7 @@ pub fn train(
             metrics_row(&m, start.elapsed().as_secs_f64(), mean_ret, &last_returns)
         )?;
         csv.flush()?;
-        bar.set_position(m.env_steps.min(cfg.steps));
-        bar.set_message(format!("return {mean_ret:.1}"));
+        bar.update(m.env_steps, mean_ret);
         let stop = stop_after_iterations.is_some_and(|k| run_iterations >= k);
         let interrupt = interrupted.load(std::sync::atomic::Ordering::SeqCst);
         if m.iteration.is_multiple_of(10) || m.iteration == total || stop || interrupt {
@@ -334,7 +333,7 @@ pub fn train(
             checkpoint::save(out, &ppo, &last_returns, names, &note, &title)?;
         }
         if interrupt {
-            bar.finish_and_clear();
+            bar.finish();
             eprintln!(
                 "interrupted: checkpoint at iteration {} written to {}; continue with --resume",
                 m.iteration,
@@ -346,7 +345,7 @@ pub fn train(
             break;
         }
     }
-    bar.finish_and_clear();
+    bar.finish();
     let secs = start.elapsed().as_secs_f64();
     let done = ppo.learner.env_steps - steps_at_start;
     eprintln!(
@@ -443,17 +442,55 @@ fn metrics_row(m: &Metrics, wall_s: f64, mean_ret: f64, last_returns: &[f64]) ->
     line
 }
 
-/// The env-step progress bar (hidden with `quiet`).
-fn progress_bar(steps: u64, done: u64, quiet: bool) -> indicatif::ProgressBar {
-    let bar = if quiet {
-        indicatif::ProgressBar::hidden()
-    } else {
-        indicatif::ProgressBar::new(steps)
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {human_pos}/{human_len} env steps, {per_sec}, ETA {eta} {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    bar.set_position(done.min(steps));
-    bar
+/// Training progress: a bar on a terminal; off one (a log file, CI, `nohup`), a line every
+/// 10 s with what is done, what is left and the expected time; nothing with `quiet`.
+struct Progress {
+    bar: indicatif::ProgressBar,
+    /// Off a terminal: the budget, when and where the run started, the last line's time.
+    lines: Option<(u64, std::time::Instant, u64, std::time::Instant)>,
+}
+
+impl Progress {
+    fn new(steps: u64, done: u64, quiet: bool) -> Progress {
+        use std::io::IsTerminal;
+        let terminal = std::io::stderr().is_terminal();
+        let bar = if quiet || !terminal {
+            indicatif::ProgressBar::hidden()
+        } else {
+            indicatif::ProgressBar::new(steps)
+        };
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {human_pos}/{human_len} env steps, {per_sec}, ETA {eta} {msg}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        bar.set_position(done.min(steps));
+        let now = std::time::Instant::now();
+        Progress {
+            bar,
+            lines: (!quiet && !terminal).then_some((steps, now, done, now)),
+        }
+    }
+
+    fn update(&mut self, env_steps: u64, mean_return: f64) {
+        self.bar
+            .set_position(env_steps.min(self.bar.length().unwrap_or(u64::MAX)));
+        self.bar.set_message(format!("return {mean_return:.1}"));
+        let Some((steps, start, at_start, last)) = self.lines.as_mut() else {
+            return;
+        };
+        if last.elapsed().as_secs_f64() < 10.0 && env_steps < *steps {
+            return;
+        }
+        *last = std::time::Instant::now();
+        let rate = (env_steps - *at_start) as f64 / start.elapsed().as_secs_f64().max(1e-9);
+        let left = steps.saturating_sub(env_steps) as f64 / rate.max(1e-9);
+        eprintln!(
+            "{env_steps}/{steps} env steps ({:.0} %), {rate:.0} env-steps/s, mean return {mean_return:.1}, about {left:.0} s left",
+            100.0 * env_steps.min(*steps) as f64 / (*steps).max(1) as f64
+        );
+    }
+
+    fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
 }

@@ -249,11 +249,32 @@ fn print_report(v: &serde_json::Value) {
             s["p50"], s["p99"], s["max"]
         );
     }
-    if let Some(c) = v.get("controller").filter(|c| !c.is_null()) {
-        println!("controller: {c}");
+    for key in ["controller", "firmware"] {
+        if let Some(c) = v.get(key).filter(|c| !c.is_null()) {
+            let mut fields = Vec::new();
+            flatten("", c, &mut fields);
+            println!("{key}: {}", fields.join(", "));
+        }
     }
-    if let Some(fw) = v.get("firmware").filter(|c| !c.is_null()) {
-        println!("firmware: {fw}");
+}
+
+/// `v`'s scalar fields as `name value` (nested names joined with dots), for the human
+/// report; the JSON report keeps the structure.
+fn flatten(prefix: &str, v: &serde_json::Value, out: &mut Vec<String>) {
+    match v {
+        serde_json::Value::Object(m) => {
+            for (k, x) in m {
+                let name = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                flatten(&name, x, out);
+            }
+        }
+        serde_json::Value::String(s) => out.push(format!("{prefix} {s}")),
+        serde_json::Value::Null => {}
+        x => out.push(format!("{prefix} {x}")),
     }
 }
 
