@@ -487,3 +487,48 @@ fn terrain_course_switches_the_embedding_on_request_or_refuses_clearly() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no terrain segments"));
 }
+
+/// Peak resident memory of process `pid`, kB (`VmHWM` of /proc; Linux).
+fn peak_rss_kb(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// 100 MiB without a frame delimiter: the controller's memory stays bounded (its reader
+/// queue drops and counts what overflows), and it ends cleanly with its report when the
+/// link closes.
+#[test]
+fn a_flood_without_delimiters_keeps_the_controller_bounded() {
+    use std::io::Write;
+    let (mut c, addr) = spawn_controller(gnn_blob());
+    let start = peak_rss_kb(c.id());
+    if start.is_none() {
+        eprintln!("skipped: no /proc/PID/status to read memory from");
+        let _ = c.kill();
+        return;
+    }
+    let mut s = std::net::TcpStream::connect(&addr).expect("connects");
+    let chunk = vec![0x55u8; 1 << 20];
+    for _ in 0..100 {
+        if s.write_all(&chunk).is_err() {
+            break;
+        }
+    }
+    let peak = peak_rss_kb(c.id()).expect("still running");
+    drop(s);
+    let status = wait_exit(&mut c, Duration::from_secs(20));
+    let mut out = String::new();
+    std::io::Read::read_to_string(c.stdout.as_mut().expect("stdout"), &mut out).expect("report");
+    assert!(status.success(), "{out}");
+    let v: Value = serde_json::from_str(&out).expect("json report");
+    assert!(
+        peak < start.unwrap_or(0) + 32 * 1024,
+        "peak RSS {peak} kB from {start:?} kB under a 100 MiB flood"
+    );
+    assert!(v["rx_overflow_bytes"].is_u64(), "{v}");
+    eprintln!(
+        "flood: peak RSS {peak} kB (from {start:?}), {} bytes dropped at the queue",
+        v["rx_overflow_bytes"]
+    );
+}

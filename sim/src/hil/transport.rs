@@ -9,7 +9,9 @@
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
-use std::sync::mpsc::{channel, Receiver, RecvTimeoutError};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, TrySendError};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use strider_runtime::controller::{Controller, Counters};
 use strider_runtime::protocol::{encode_serial, SerialDecoder, MAX_SERIAL_FRAME};
@@ -128,11 +130,16 @@ impl Transport for Inproc<'_> {
     }
 }
 
+/// Chunks (of up to 4 KiB) the reader thread may hold for the consumer: 256 KiB, over a
+/// second of a 125 Hz bus's traffic. Past that a peer is flooding; what overflows is
+/// dropped and counted ([`Tcp::overflow_bytes`]), so that memory stays bounded.
+pub const RX_QUEUE_CHUNKS: usize = 64;
+
 /// A TCP byte stream on the wall clock (time 0 = when it was made).
 ///
-/// A reader thread blocks on the socket and hands chunks over a channel, so waiting is
-/// `recv_timeout` on a futex (microsecond wake-ups) — a socket read timeout would round up
-/// to the kernel's tick (4 ms here), a whole half period.
+/// A reader thread blocks on the socket and hands chunks over a bounded channel
+/// ([`RX_QUEUE_CHUNKS`]), so waiting is `recv_timeout` on a futex (microsecond wake-ups) —
+/// a socket read timeout would round up to the kernel's tick (4 ms), a whole half period.
 pub struct Tcp {
     stream: TcpStream,
     start: Instant,
@@ -140,6 +147,7 @@ pub struct Tcp {
     last_rx: Instant,
     rx: Receiver<std::io::Result<Vec<u8>>>,
     closed: Option<String>,
+    overflow: Arc<AtomicU64>,
 }
 
 impl Tcp {
@@ -149,7 +157,9 @@ impl Tcp {
         stream.set_nodelay(true)?;
         stream.set_read_timeout(None)?;
         let mut reader = stream.try_clone()?;
-        let (tx, rx) = channel();
+        let (tx, rx) = sync_channel(RX_QUEUE_CHUNKS);
+        let overflow = Arc::new(AtomicU64::new(0));
+        let dropped = overflow.clone();
         std::thread::spawn(move || {
             let mut buf = [0u8; 4096];
             loop {
@@ -163,7 +173,20 @@ impl Tcp {
                     Err(e) => Err(e),
                 };
                 let end = r.is_err();
-                if tx.send(r).is_err() || end {
+                let sent = if end {
+                    // The end of the stream waits for room: it must not be lost.
+                    tx.send(r).is_ok()
+                } else {
+                    match tx.try_send(r) {
+                        Ok(()) => true,
+                        Err(TrySendError::Full(Ok(chunk))) => {
+                            dropped.fetch_add(chunk.len() as u64, Ordering::Relaxed);
+                            true
+                        }
+                        Err(_) => false,
+                    }
+                };
+                if !sent || end {
                     return;
                 }
             }
@@ -175,7 +198,13 @@ impl Tcp {
             last_rx: Instant::now(),
             rx,
             closed: None,
+            overflow,
         })
+    }
+
+    /// Bytes received but dropped because the consumer fell [`RX_QUEUE_CHUNKS`] behind.
+    pub fn overflow_bytes(&self) -> u64 {
+        self.overflow.load(Ordering::Relaxed)
     }
 }
 

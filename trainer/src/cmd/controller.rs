@@ -113,6 +113,7 @@ pub fn run(a: ControllerArgs) -> Result<()> {
         "tick_rate_hz": c.ticks as f64 / elapsed.max(1e-9),
         "counters": counters_json(&c),
         "tick_us": {"p50": p50, "p99": p99, "max": max},
+        "rx_overflow_bytes": link.overflow_bytes(),
     });
     eprintln!("controller: {reason} after {} ticks", c.ticks);
     if a.json {
