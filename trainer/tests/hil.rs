@@ -288,24 +288,12 @@ fn killing_the_robot_ends_the_controller_cleanly() {
     assert!(u(&v, &["counters", "policy_ticks"]) > 10);
 }
 
-/// Builds the firmware (a no-op when it is fresh) and returns the ELF.
+/// Builds the firmware (a no-op when it is fresh) and returns the ELF, where `strider`
+/// itself finds it (`CARGO_TARGET_DIR` honoured).
 fn firmware() -> PathBuf {
     static ELF: OnceLock<PathBuf> = OnceLock::new();
-    ELF.get_or_init(|| {
-        let fw = root().join("runtime/firmware");
-        let o = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
-            .args(["build", "--release"])
-            .current_dir(&fw)
-            .output()
-            .expect("cargo runs");
-        assert!(
-            o.status.success(),
-            "cannot build the firmware (needs `rustup target add thumbv7em-none-eabihf`): {}",
-            String::from_utf8_lossy(&o.stderr)
-        );
-        root().join("target/firmware/thumbv7em-none-eabihf/release/strider-firmware")
-    })
-    .clone()
+    ELF.get_or_init(|| strider::hil::default_firmware().unwrap_or_else(|e| panic!("{e:#}")))
+        .clone()
 }
 
 /// Command frames (id and data, no time) of a capture, in order.

@@ -78,3 +78,21 @@ fn unknown_tasks_are_errors_not_panics() {
     };
     assert!(err.contains("hopper-99"), "{err}");
 }
+
+/// The firmware is looked for where `cargo build --release` in `runtime/firmware` puts it:
+/// the workspace's `target/firmware/`, or under `CARGO_TARGET_DIR` when that is set.
+#[test]
+fn the_firmware_is_found_where_cargo_builds_it() {
+    use std::path::Path;
+    use strider::hil::firmware_elf;
+    let dir = Path::new("/repo/runtime/firmware");
+    let tail = "thumbv7em-none-eabihf/release/strider-firmware";
+    assert_eq!(
+        firmware_elf(dir, None),
+        dir.join("../../target/firmware").join(tail)
+    );
+    assert_eq!(
+        firmware_elf(dir, Some(Path::new("/elsewhere/target"))),
+        Path::new("/elsewhere/target").join(tail)
+    );
+}

@@ -90,7 +90,8 @@ pub struct HilArgs {
     /// tcp: connect to a running `strider controller` at this address instead of spawning one.
     #[arg(long)]
     connect: Option<String>,
-    /// qemu: the firmware ELF (default: the one `cargo build` puts under target/firmware).
+    /// qemu: the firmware ELF (default: this source tree's, built first if needed; it honours
+    /// CARGO_TARGET_DIR).
     #[arg(long)]
     firmware: Option<PathBuf>,
     /// Terrain course: switch the ground embedding at each segment boundary (a TaskSelect

@@ -11,6 +11,7 @@ pub mod qemu;
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::time::Duration;
 use strider_runtime::blob::Policy;
 use strider_runtime::controller::{Controller, ControllerConfig, TickMode};
@@ -142,15 +143,53 @@ pub fn run_qemu(
     Ok((r, fw))
 }
 
-/// The firmware `cargo build --release` in `runtime/firmware` writes.
+/// Where `cargo build --release` in `firmware_dir` puts the firmware ELF: under
+/// `target_dir` (`CARGO_TARGET_DIR`) when set, else in the workspace's `target/firmware/`
+/// (the firmware's own `.cargo/config.toml`).
+pub fn firmware_elf(firmware_dir: &Path, target_dir: Option<&Path>) -> PathBuf {
+    let target = match target_dir {
+        Some(t) => t.to_path_buf(),
+        None => firmware_dir.join("../../target/firmware"),
+    };
+    target.join("thumbv7em-none-eabihf/release/strider-firmware")
+}
+
+/// The firmware of this source tree, built first (`cargo build --release` in
+/// `runtime/firmware`, a no-op when it is fresh; it needs the `thumbv7em-none-eabihf`
+/// target). Honours `CARGO_TARGET_DIR`.
 pub fn default_firmware() -> Result<PathBuf> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let f = root.join("target/firmware/thumbv7em-none-eabihf/release/strider-firmware");
-    if !f.exists() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../runtime/firmware");
+    if !dir.join("Cargo.toml").exists() {
         bail!(
-            "no firmware at {}: build it with `cargo build --release` in runtime/firmware, or pass --firmware",
-            f.display()
+            "no firmware source at {}: pass --firmware ELF",
+            dir.display()
         );
     }
-    Ok(f)
+    // A relative target directory would be taken relative to the firmware's directory.
+    let target_dir = match std::env::var_os("CARGO_TARGET_DIR") {
+        Some(t) if !t.is_empty() => Some(std::path::absolute(PathBuf::from(t))?),
+        _ => None,
+    };
+    let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+    let mut build = Command::new(cargo);
+    build.args(["build", "--release"]).current_dir(&dir);
+    if let Some(t) = &target_dir {
+        build.env("CARGO_TARGET_DIR", t);
+    }
+    let out = build
+        .output()
+        .context("cannot run cargo to build the firmware")?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        bail!(
+            "cannot build the firmware in {} (it needs `rustup target add thumbv7em-none-eabihf`): {}",
+            dir.display(),
+            err.lines().find(|l| l.starts_with("error")).unwrap_or("cargo failed")
+        );
+    }
+    let elf = firmware_elf(&dir, target_dir.as_deref());
+    if !elf.exists() {
+        bail!("the firmware build wrote no {}", elf.display());
+    }
+    Ok(elf)
 }

@@ -8,7 +8,8 @@ use serde_json::json;
 /// Options of `bench firmware`.
 #[derive(Args)]
 pub struct FirmwareBenchArgs {
-    /// The firmware ELF (default: the one `cargo build --release` in runtime/firmware writes).
+    /// The firmware ELF (default: this source tree's, built first if needed; it honours
+    /// CARGO_TARGET_DIR).
     #[arg(long)]
     firmware: Option<std::path::PathBuf>,
     /// HIL episodes per configuration (the policies are random, so episodes are short).
