@@ -1,5 +1,6 @@
-//! Learning curves: `curves.png` from a run's `metrics.csv` — the mean return (thick) and
-//! every task's return (thin) against env steps. Written atomically (temp file + rename).
+//! Learning curves: `curves.png` from a run's `metrics.csv` — the smoothed mean return over
+//! tasks with the tasks' interquartile band, and a small panel per task, against env steps;
+//! and the experiments' panel figures. Written atomically (temp file + rename).
 
 use anyhow::{anyhow, Context, Result};
 use plotters::prelude::*;
@@ -68,31 +69,80 @@ pub fn write_curves(dir: &Path, title: &str) -> Result<()> {
     Ok(())
 }
 
+/// A trailing moving average over the last `window` finite values (NaN until the first).
+pub fn smooth(v: &[f64], window: usize) -> Vec<f64> {
+    let window = window.max(1);
+    let mut out = Vec::with_capacity(v.len());
+    let mut recent: std::collections::VecDeque<f64> = Default::default();
+    for &x in v {
+        if x.is_finite() {
+            recent.push_back(x);
+            if recent.len() > window {
+                recent.pop_front();
+            }
+        }
+        out.push(if recent.is_empty() {
+            f64::NAN
+        } else {
+            recent.iter().sum::<f64>() / recent.len() as f64
+        });
+    }
+    out
+}
+
+/// An axis tick as a reader of an RL paper expects it: `0`, `500k`, `1M`, `2.5M`.
+pub fn tick(x: &f64) -> String {
+    let a = x.abs();
+    let (v, unit) = if a >= 1e6 {
+        (x / 1e6, "M")
+    } else if a >= 1e3 {
+        (x / 1e3, "k")
+    } else {
+        (*x, "")
+    };
+    let s = format!("{v:.1}");
+    format!("{}{unit}", s.strip_suffix(".0").unwrap_or(&s))
+}
+
+/// The `q`-quantile of the finite values (linear between order statistics).
+fn quantile(values: &[f64], q: f64) -> f64 {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let at = q * (v.len() - 1) as f64;
+    let (lo, hi) = (at.floor() as usize, at.ceil() as usize);
+    v[lo] + (v[hi] - v[lo]) * (at - lo as f64)
+}
+
+/// `curves.png`: on top, the mean over tasks of each task's smoothed return with the band
+/// of the tasks' interquartile range; below, one small panel per task. Every curve is a
+/// moving average (a twentieth of the run), the axes span the smoothed data, ticks read
+/// `1M`.
 fn draw(c: &Curves, title: &str, path: &Path) -> Result<()> {
-    let finite = |v: &&f64| v.is_finite();
-    let max_x = c.steps.iter().filter(finite).cloned().fold(1.0, f64::max);
-    let all = c
-        .mean
+    let window = (c.steps.len() / 20).max(1);
+    let tasks: Vec<(&str, Vec<f64>)> = c
+        .tasks
         .iter()
-        .chain(c.tasks.iter().flat_map(|t| t.1.iter()))
-        .filter(finite);
-    let (lo, hi) = all.fold((0.0f64, 1.0f64), |(a, b), &v| (a.min(v), b.max(v)));
-    let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow!("plot: {e}"))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0.0..max_x, lo..hi * 1.05)
-        .map_err(|e| anyhow!("plot: {e}"))?;
-    chart
-        .configure_mesh()
-        .x_desc("env steps")
-        .y_desc("episode return")
-        .draw()
-        .map_err(|e| anyhow!("plot: {e}"))?;
-    let series = |v: &[f64]| -> Vec<(f64, f64)> {
+        .map(|(n, v)| (n.as_str(), smooth(v, window)))
+        .collect();
+    let rows = c.steps.len();
+    let at = |k: usize| -> Vec<f64> { tasks.iter().map(|t| t.1[k]).collect() };
+    let mean: Vec<f64> = (0..rows)
+        .map(|k| {
+            let v: Vec<f64> = at(k).into_iter().filter(|x| x.is_finite()).collect();
+            if v.is_empty() {
+                f64::NAN
+            } else {
+                v.iter().sum::<f64>() / v.len() as f64
+            }
+        })
+        .collect();
+    let band: Vec<(f64, f64)> = (0..rows)
+        .map(|k| (quantile(&at(k), 0.25), quantile(&at(k), 0.75)))
+        .collect();
+    let points = |v: &[f64]| -> Vec<(f64, f64)> {
         c.steps
             .iter()
             .zip(v)
@@ -100,23 +150,99 @@ fn draw(c: &Curves, title: &str, path: &Path) -> Result<()> {
             .map(|(x, y)| (*x, *y))
             .collect()
     };
-    for (i, (_, v)) in c.tasks.iter().enumerate() {
-        let color = Palette99::pick(i).mix(0.45);
+    let max_x = c
+        .steps
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .fold(1.0, f64::max);
+    let span = |vals: &mut dyn Iterator<Item = f64>| {
+        let (lo, hi) = vals
+            .filter(|v| v.is_finite())
+            .fold((0.0f64, 1.0f64), |(a, b), v| (a.min(v), b.max(v)));
+        lo..hi + 0.05 * (hi - lo)
+    };
+    let cols = 5;
+    let panel_rows = tasks.len().div_ceil(cols);
+    let size = (1000, 440 + 150 * panel_rows as u32);
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("plot: {e}"))?;
+    let (top, bottom) = root.split_vertically(440);
+    let y = span(
+        &mut mean
+            .iter()
+            .copied()
+            .chain(band.iter().flat_map(|b| [b.0, b.1])),
+    );
+    let mut chart = ChartBuilder::on(&top)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..max_x, y)
+        .map_err(|e| anyhow!("plot: {e}"))?;
+    chart
+        .configure_mesh()
+        .x_desc("env steps")
+        .y_desc("episode return")
+        .x_label_formatter(&tick)
+        .y_label_formatter(&|v| format!("{v:.0}"))
+        .light_line_style(WHITE)
+        .draw()
+        .map_err(|e| anyhow!("plot: {e}"))?;
+    let band_pts: Vec<(f64, f64)> = {
+        let lo: Vec<f64> = band.iter().map(|b| b.0).collect();
+        let hi: Vec<f64> = band.iter().map(|b| b.1).collect();
+        let mut v = points(&hi);
+        v.extend(points(&lo).into_iter().rev());
+        v
+    };
+    if tasks.len() > 1 {
         chart
-            .draw_series(LineSeries::new(series(v), color.stroke_width(1)))
-            .map_err(|e| anyhow!("plot: {e}"))?;
+            .draw_series(std::iter::once(Polygon::new(band_pts, BLUE.mix(0.15))))
+            .map_err(|e| anyhow!("plot: {e}"))?
+            .label("tasks' interquartile range")
+            .legend(|(x, y)| {
+                Rectangle::new([(x, y - 5), (x + 20, y + 5)], BLUE.mix(0.15).filled())
+            });
     }
     chart
-        .draw_series(LineSeries::new(series(&c.mean), BLACK.stroke_width(3)))
+        .draw_series(LineSeries::new(points(&mean), BLUE.stroke_width(2)))
         .map_err(|e| anyhow!("plot: {e}"))?
-        .label("mean over tasks")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(3)));
+        .label(format!("mean over {} task(s)", tasks.len()))
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE.stroke_width(2)));
     chart
         .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
         .background_style(WHITE.mix(0.8))
         .border_style(BLACK)
         .draw()
         .map_err(|e| anyhow!("plot: {e}"))?;
+    if panel_rows > 0 {
+        let areas = bottom.split_evenly((panel_rows, cols));
+        for ((name, v), area) in tasks.iter().zip(areas.iter()) {
+            let mut chart = ChartBuilder::on(area)
+                .caption(*name, ("sans-serif", 12))
+                .margin(4)
+                .x_label_area_size(18)
+                .y_label_area_size(36)
+                .build_cartesian_2d(0.0..max_x, span(&mut v.iter().copied()))
+                .map_err(|e| anyhow!("plot: {e}"))?;
+            chart
+                .configure_mesh()
+                .x_labels(3)
+                .y_labels(3)
+                .x_label_formatter(&tick)
+                .y_label_formatter(&|v| format!("{v:.0}"))
+                .light_line_style(WHITE)
+                .label_style(("sans-serif", 10))
+                .draw()
+                .map_err(|e| anyhow!("plot: {e}"))?;
+            chart
+                .draw_series(LineSeries::new(points(v), BLUE.stroke_width(1)))
+                .map_err(|e| anyhow!("plot: {e}"))?;
+        }
+    }
     root.present().map_err(|e| anyhow!("plot: {e}"))?;
     Ok(())
 }
@@ -171,6 +297,7 @@ pub fn write_panels(
                 .y_desc(if small { "" } else { y_desc })
                 .x_labels(4)
                 .y_labels(4)
+                .x_label_formatter(&tick)
                 .label_style(("sans-serif", if small { 10 } else { 14 }))
                 .draw()
                 .map_err(|e| anyhow!("plot: {e}"))?;
@@ -205,4 +332,25 @@ pub fn write_panels(
     }
     std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ticks_read_as_in_a_paper() {
+        let t = |x: f64| tick(&x);
+        assert_eq!(
+            [t(0.0), t(500.0), t(2_500.0), t(1e6), t(2e6), t(1.5e6)],
+            ["0", "500", "2.5k", "1M", "2M", "1.5M"]
+        );
+    }
+
+    #[test]
+    fn smoothing_averages_the_last_finite_values() {
+        let s = smooth(&[f64::NAN, 1.0, 3.0, f64::NAN, 5.0], 2);
+        assert!(s[0].is_nan());
+        assert_eq!(&s[1..], &[1.0, 2.0, 2.0, 4.0]);
+    }
 }

@@ -111,11 +111,14 @@ fn draw(
     let written = if ext == "gif" {
         let every = 5;
         let picked: Vec<&Frame> = frames.iter().step_by(every).collect();
+        // One zoom for the whole animation: the highest the robot gets, with room for the
+        // title line above it.
+        let z_top = picked.iter().map(|f| scene.top(f)).fold(0.0f64, f64::max) + 0.35;
         let root = BitMapBackend::gif(tmp, (640, 360), (every as f64 * dt * 1000.0) as u32)
             .map_err(|e| anyhow!("gif: {e}"))?
             .into_drawing_area();
         for f in &picked {
-            scene.draw(&root, &[(f, 1.0)], f.poses[0][0], Some(f.t))?;
+            scene.draw(&root, &[(f, 1.0)], f.poses[0][0], z_top, Some(f.t))?;
             root.present().map_err(|e| anyhow!("gif: {e}"))?;
         }
         picked.len()
@@ -170,15 +173,35 @@ struct Scene<'a> {
 }
 
 impl Scene<'_> {
-    /// One view centred at `cx` (4 m wide).
+    /// One view following the torso at `cx`: 4 m wide, or wider so that the view (of the
+    /// area's aspect) reaches `z_top` — the whole body stays in frame when it is airborne.
     fn draw<DB: DrawingBackend>(
         &self,
         root: &DrawingArea<DB, Shift>,
         layers: &[(&Frame, f64)],
         cx: f64,
+        z_top: f64,
         t: Option<f64>,
     ) -> Result<()> {
-        self.draw_range(root, layers, cx - 1.5, cx + 2.5, t)
+        let (w, h) = root.dim_in_pixel();
+        let width = 4.0f64.max((z_top + 0.3) * w as f64 / h as f64);
+        self.draw_range(root, layers, cx - 0.375 * width, cx + 0.625 * width, t)
+    }
+
+    /// The highest point of the robot's capsules in `frame`, m.
+    fn top(&self, frame: &Frame) -> f64 {
+        let mut top = f64::NEG_INFINITY;
+        for (b, body) in self.task.robot.bodies.iter().enumerate() {
+            let (Some(p), Some(r)) = (frame.poses.get(b), self.ref_poses.get(b)) else {
+                continue;
+            };
+            for g in &body.geoms {
+                for q in [g.from, g.to] {
+                    top = top.max(place(q, *r, *p).1 + g.radius);
+                }
+            }
+        }
+        top
     }
 
     /// A view spanning the whole run.
