@@ -838,3 +838,27 @@ fn errors_carry_no_debug_text() {
         assert!(err.contains("/nonexistent/"), "{args:?}: {err}");
     }
 }
+
+/// Off a terminal (here: stderr is a pipe) training reports its progress in plain lines.
+#[test]
+fn training_off_a_terminal_prints_progress_lines() {
+    let out = run_dir("progress");
+    let o = strider(&[
+        "train",
+        "--method",
+        "mlp",
+        "--tasks",
+        "hopper-00:concrete",
+        "--steps",
+        "4096",
+        "--out",
+        out.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(err.contains("4096/4096 env steps (100 %)"), "{err}");
+    assert!(err.contains("env-steps/s") && err.contains("left"), "{err}");
+    // No terminal control codes in a log.
+    assert!(!err.contains('\u{1b}'), "{err:?}");
+    let _ = std::fs::remove_dir_all(out);
+}
