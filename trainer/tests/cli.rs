@@ -677,20 +677,9 @@ fn ctrl_c_writes_a_checkpoint_that_resumes() {
 fn train_refuses_to_overwrite_a_run_and_says_when_it_rounds() {
     let out = run_dir("overwrite");
     let train = |steps: &str, extra: &[&str]| {
-        let mut args = vec![
-            "train",
-            "--method",
-            "mlp",
-            "--tasks",
-            "hopper-00:concrete",
-            "--steps",
-            steps,
-            "--out",
-            out.to_str().expect("utf8"),
-            "--quiet",
-        ];
+        let mut args = vec!["--quiet"];
         args.extend_from_slice(extra);
-        strider(&args)
+        train_mlp(&out, steps, &args)
     };
     let o = train("4096", &[]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -843,17 +832,7 @@ fn errors_carry_no_debug_text() {
 #[test]
 fn training_off_a_terminal_prints_progress_lines() {
     let out = run_dir("progress");
-    let o = strider(&[
-        "train",
-        "--method",
-        "mlp",
-        "--tasks",
-        "hopper-00:concrete",
-        "--steps",
-        "4096",
-        "--out",
-        out.to_str().expect("utf8"),
-    ]);
+    let o = train_mlp(&out, "4096", &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let err = stderr(&o);
     assert!(err.contains("4096/4096 env steps (100 %)"), "{err}");
@@ -861,4 +840,21 @@ fn training_off_a_terminal_prints_progress_lines() {
     // No terminal control codes in a log.
     assert!(!err.contains('\u{1b}'), "{err:?}");
     let _ = std::fs::remove_dir_all(out);
+}
+
+/// `strider train` of the MLP on hopper-00:concrete for `steps` into `out`, with `extra`.
+fn train_mlp(out: &std::path::Path, steps: &str, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "train",
+        "--method",
+        "mlp",
+        "--tasks",
+        "hopper-00:concrete",
+        "--steps",
+        steps,
+        "--out",
+        out.to_str().expect("utf8"),
+    ];
+    args.extend_from_slice(extra);
+    strider(&args)
 }

@@ -139,13 +139,7 @@ impl Model {
         if s.kind.uses_env() {
             values.push(p[self.layout.env_emb..self.layout.env_emb + s.grounds * ee].to_vec());
         }
-        for d in self
-            .layout
-            .policy
-            .rounds
-            .iter()
-            .chain(&self.layout.policy.head)
-        {
+        for d in self.layout.policy_layers() {
             values.push(d.weight(p).to_vec());
             values.push(d.bias(p).to_vec());
         }

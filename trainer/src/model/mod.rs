@@ -91,6 +91,14 @@ pub struct Layout {
     value: Trunk,
 }
 
+impl Layout {
+    /// The policy trunk's dense layers, GNN rounds first, then the head (what a blob holds
+    /// of the network, in the blob's order).
+    fn policy_layers(&self) -> impl Iterator<Item = &Dense> {
+        self.policy.rounds.iter().chain(&self.policy.head)
+    }
+}
+
 /// A model: spec, layout and graph.
 #[derive(Clone, Debug)]
 pub struct Model {
@@ -281,13 +289,7 @@ impl Model {
         let mut set = |from: usize, n: usize| m[from..from + n].iter_mut().for_each(|v| *v = true);
         set(self.layout.robot_emb, s.robots * s.re());
         set(self.layout.env_emb, s.grounds * s.ee());
-        for d in self
-            .layout
-            .policy
-            .rounds
-            .iter()
-            .chain(&self.layout.policy.head)
-        {
+        for d in self.layout.policy_layers() {
             set(d.w, d.inputs * d.outputs);
             set(d.b, d.outputs);
         }
