@@ -162,3 +162,52 @@ fn a_foreign_run_directory_is_refused_untouched() {
     let _ = std::fs::remove_file(other);
     let _ = std::fs::remove_dir_all(d);
 }
+
+/// Specialists, quick, on the unseen split: one run per task and seed, the tables, and a
+/// second invocation that trains nothing (every run finished, every evaluation cached).
+#[test]
+fn specialists_quick_train_one_policy_per_task_and_resume() {
+    let sp = dir("specialists");
+    let sps = sp.to_str().expect("utf8");
+    let args = [
+        "experiment",
+        "specialists",
+        "--config",
+        "configs/specialists.toml",
+        "--out",
+        sps,
+        "--split",
+        "unseen",
+        "--quick",
+        "--quiet",
+    ];
+    let table = ok(&strider(&args));
+    assert!(table.contains("hopper-00:grass"), "{table}");
+    let v = json(&sp.join("specialists.json"));
+    let tasks = v["tasks"].as_array().expect("tasks");
+    assert_eq!(tasks.len(), 20);
+    for t in tasks {
+        assert_eq!(t["split"], "unseen", "{t}");
+        assert_eq!(t["seeds"].as_array().expect("seeds").len(), 2, "{t}");
+        assert!(
+            t["mean_return"]["mean"]
+                .as_f64()
+                .is_some_and(f64::is_finite),
+            "{t}"
+        );
+    }
+    assert_eq!(v["meta"]["quick"], true);
+    let again = strider(&args);
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(again.status.success(), "{err}");
+    assert!(
+        !err.lines()
+            .any(|l| l.starts_with("trained") && !l.contains("for 0 env steps")),
+        "a finished run was trained again: {err}"
+    );
+    assert!(
+        json(&sp.join("specialists.json"))["tasks"] == v["tasks"],
+        "the same evaluations"
+    );
+    let _ = std::fs::remove_dir_all(sp);
+}

@@ -13,6 +13,8 @@
 //! - transfer: Table II — zero-shot return and episode length on the unseen robot × ground
 //!   combinations against the training ones, from the exported blobs.
 
+mod specialists;
+
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use serde_json::json;
@@ -31,6 +33,9 @@ pub enum ExperimentCommand {
     Multitask(ExperimentArgs),
     /// Table II: zero-shot transfer to the unseen robot × ground combinations.
     Transfer(ExperimentArgs),
+    /// Specialists: one single-task PPO run per task and seed, each evaluated as the
+    /// multitask policies are — what training one policy per robot and ground reaches.
+    Specialists(specialists::SpecialistsArgs),
     /// Terrain transitions: a course of ground segments, the ground embedding switched at
     /// each boundary by the task-select message, against one embedding throughout and
     /// against each ground alone (in-process HIL).
@@ -158,12 +163,13 @@ pub fn run(cmd: ExperimentCommand) -> Result<()> {
     match cmd {
         ExperimentCommand::Multitask(a) => multitask(a),
         ExperimentCommand::Transfer(a) => transfer(a),
+        ExperimentCommand::Specialists(a) => specialists::run(a),
         ExperimentCommand::Terrain(a) => terrain(a),
     }
 }
 
 /// What a configuration resolves to, with `--quick` applied.
-fn load(a: &ExperimentArgs) -> Result<ExperimentConfig> {
+pub(crate) fn load(a: &ExperimentArgs) -> Result<ExperimentConfig> {
     let text = std::fs::read_to_string(&a.config)
         .with_context(|| format!("cannot read {}", a.config.display()))?;
     let mut cfg: ExperimentConfig = toml::from_str(&text)
@@ -200,9 +206,24 @@ fn run_config(cfg: &ExperimentConfig, method: Method, seed: u64) -> TrainConfig 
 
 /// Progress of an experiment, kept in `DIR/progress.json`: wall time spent per run.
 #[derive(Default, serde::Serialize, serde::Deserialize)]
-struct Progress {
+pub(crate) struct Progress {
     /// Seconds of training per run directory name, summed over invocations.
     wall_s: std::collections::BTreeMap<String, f64>,
+}
+
+impl Progress {
+    /// `DIR/progress.json`, or none yet.
+    pub(crate) fn load(out: &Path) -> Progress {
+        std::fs::read(out.join("progress.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok())
+            .unwrap_or_default()
+    }
+
+    /// Seconds of training recorded, over all runs.
+    pub(crate) fn total_s(&self) -> f64 {
+        self.wall_s.values().sum()
+    }
 }
 
 /// Trains (or continues, or reuses) every (method, seed); returns the run directories.
@@ -217,42 +238,65 @@ fn train_all(
         &a.out.join("experiment.toml"),
         toml::to_string(cfg)?.as_bytes(),
     )?;
-    let progress_path = a.out.join("progress.json");
-    let mut progress: Progress = std::fs::read(&progress_path)
-        .ok()
-        .and_then(|b| serde_json::from_slice(&b).ok())
-        .unwrap_or_default();
+    let mut progress = Progress::load(&a.out);
     let total = methods.len() * cfg.seeds.len();
     let mut out = Vec::new();
     for (k, &method) in methods.iter().enumerate() {
         for (s, &seed) in cfg.seeds.iter().enumerate() {
             let name = format!("{}-s{seed}", method_name(method));
             let tc = run_config(cfg, method, seed);
-            let reused = a
-                .runs_from
-                .as_ref()
-                .map(|d| d.join("runs").join(&name))
-                .filter(|d| same_run(d, &tc));
-            let dir = reused.unwrap_or_else(|| runs.join(&name));
             let index = k * cfg.seeds.len() + s + 1;
-            eprintln!("[{index}/{total}] {name}: {}", dir.display());
-            if let Some(existing) = read_run_config(&dir)? {
-                if !same_config(&existing, &tc) {
-                    bail!(
-                        "{} holds a run with another configuration; use another --out (nothing was changed)",
-                        dir.display()
-                    );
-                }
-            }
-            let resume = dir.join("checkpoint.json").exists();
-            let t = std::time::Instant::now();
-            train(tc, &dir, resume, None, a.quiet)?;
-            *progress.wall_s.entry(name).or_default() += t.elapsed().as_secs_f64();
-            write_atomic(&progress_path, &serde_json::to_vec_pretty(&progress)?)?;
+            let dir = train_run(a, &name, tc, (index, total), &mut progress)?;
             out.push((method, seed, dir));
         }
     }
     Ok(out)
+}
+
+/// Trains (or continues, or reuses from `--runs-from`) the run `name` of configuration
+/// `tc` under `DIR/runs/`, the `index`-th of `total`; adds its wall time to `progress`
+/// (saved). Returns its directory.
+pub(crate) fn train_run(
+    a: &ExperimentArgs,
+    name: &str,
+    tc: TrainConfig,
+    (index, total): (usize, usize),
+    progress: &mut Progress,
+) -> Result<PathBuf> {
+    let reused = a
+        .runs_from
+        .as_ref()
+        .map(|d| d.join("runs").join(name))
+        .filter(|d| same_run(d, &tc));
+    let dir = reused.unwrap_or_else(|| a.out.join("runs").join(name));
+    let done = progress.total_s();
+    let eta = if index > 1 && done > 0.0 {
+        let per_run = done / (index - 1) as f64;
+        format!(
+            ", about {:.0} min left",
+            per_run * (total - index + 1) as f64 / 60.0
+        )
+    } else {
+        String::new()
+    };
+    eprintln!("[{index}/{total}] {name}: {}{eta}", dir.display());
+    if let Some(existing) = read_run_config(&dir)? {
+        if !same_config(&existing, &tc) {
+            bail!(
+                "{} holds a run with another configuration; use another --out (nothing was changed)",
+                dir.display()
+            );
+        }
+    }
+    let resume = dir.join("checkpoint.json").exists();
+    let t = std::time::Instant::now();
+    train(tc, &dir, resume, None, a.quiet)?;
+    *progress.wall_s.entry(name.to_owned()).or_default() += t.elapsed().as_secs_f64();
+    write_atomic(
+        &a.out.join("progress.json"),
+        &serde_json::to_vec_pretty(progress)?,
+    )?;
+    Ok(dir)
 }
 
 fn read_run_config(dir: &Path) -> Result<Option<TrainConfig>> {
@@ -282,7 +326,7 @@ fn same_run(dir: &Path, tc: &TrainConfig) -> bool {
 }
 
 /// Evaluates a run's final blob on `split`, cached in the run directory.
-fn eval_run(
+pub(crate) fn eval_run(
     dir: &Path,
     split: &str,
     cfg: &ExperimentConfig,
@@ -316,7 +360,7 @@ fn eval_run(
 }
 
 /// Mean and sample standard deviation.
-fn mean_std(v: &[f64]) -> (f64, f64) {
+pub(crate) fn mean_std(v: &[f64]) -> (f64, f64) {
     let n = v.len().max(1) as f64;
     let m = v.iter().sum::<f64>() / n;
     let s = if v.len() > 1 {
@@ -339,7 +383,7 @@ pub fn bottom_top(returns: &[f64]) -> (f64, f64, f64) {
     (bottom, top, bottom / top)
 }
 
-fn pm(m: f64, s: f64, digits: usize) -> String {
+pub(crate) fn pm(m: f64, s: f64, digits: usize) -> String {
     format!("{m:.digits$} ± {s:.digits$}")
 }
 
