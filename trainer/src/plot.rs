@@ -69,25 +69,24 @@ pub fn write_curves(dir: &Path, title: &str) -> Result<()> {
     Ok(())
 }
 
-/// A trailing moving average over the last `window` finite values (NaN until the first).
+/// A trailing moving average: each value the mean of the finite ones among the last
+/// `window` (NaN where there are none).
 pub fn smooth(v: &[f64], window: usize) -> Vec<f64> {
-    let window = window.max(1);
-    let mut out = Vec::with_capacity(v.len());
-    let mut recent: std::collections::VecDeque<f64> = Default::default();
-    for &x in v {
-        if x.is_finite() {
-            recent.push_back(x);
-            if recent.len() > window {
-                recent.pop_front();
+    (0..v.len())
+        .map(|i| {
+            let from = (i + 1).saturating_sub(window.max(1));
+            let vals: Vec<f64> = v[from..=i]
+                .iter()
+                .copied()
+                .filter(|x| x.is_finite())
+                .collect();
+            if vals.is_empty() {
+                f64::NAN
+            } else {
+                vals.iter().sum::<f64>() / vals.len() as f64
             }
-        }
-        out.push(if recent.is_empty() {
-            f64::NAN
-        } else {
-            recent.iter().sum::<f64>() / recent.len() as f64
-        });
-    }
-    out
+        })
+        .collect()
 }
 
 /// An axis tick as a reader of an RL paper expects it: `0`, `500k`, `1M`, `2.5M`.
@@ -247,8 +246,16 @@ fn draw(c: &Curves, title: &str, path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// One named line: (x, y) points.
-pub type Line = (String, Vec<(f64, f64)>);
+/// One named line of a panel: (x, y) points, and optionally a band around it, (x, low,
+/// high) per point (empty: none).
+pub struct Line {
+    /// The legend's label.
+    pub label: String,
+    /// The points.
+    pub points: Vec<(f64, f64)>,
+    /// The band (drawn under the line, in its colour, faint).
+    pub band: Vec<(f64, f64, f64)>,
+}
 
 /// Writes a PNG with one chart per panel (`cols` across), each panel a title and lines;
 /// lines with the same index share a colour across panels and the first panel carries the
@@ -274,13 +281,17 @@ pub fn write_panels(
             .map_err(|e| anyhow!("plot: {e}"))?;
         let areas = root.split_evenly((rows, cols));
         for (k, ((name, lines), area)) in panels.iter().zip(areas.iter()).enumerate() {
-            let pts = || lines.iter().flat_map(|l| l.1.iter());
+            let pts = || lines.iter().flat_map(|l| l.points.iter());
             let max_x = pts()
                 .map(|p| p.0)
                 .filter(|v| v.is_finite())
                 .fold(1.0, f64::max);
+            let bands = lines
+                .iter()
+                .flat_map(|l| l.band.iter().flat_map(|b| [b.1, b.2]));
             let (lo, hi) = pts()
                 .map(|p| p.1)
+                .chain(bands)
                 .filter(|v| v.is_finite())
                 .fold((0.0f64, 1.0f64), |(a, b), v| (a.min(v), b.max(v)));
             let small = panels.len() > 1;
@@ -298,10 +309,31 @@ pub fn write_panels(
                 .x_labels(4)
                 .y_labels(4)
                 .x_label_formatter(&tick)
+                .y_label_formatter(&|v| format!("{v:.0}"))
+                .light_line_style(WHITE)
                 .label_style(("sans-serif", if small { 10 } else { 14 }))
                 .draw()
                 .map_err(|e| anyhow!("plot: {e}"))?;
-            for (i, (label, points)) in lines.iter().enumerate() {
+            for (i, line) in lines.iter().enumerate() {
+                let band: Vec<(f64, f64, f64)> = line
+                    .band
+                    .iter()
+                    .copied()
+                    .filter(|b| b.0.is_finite() && b.1.is_finite() && b.2.is_finite())
+                    .collect();
+                if !band.is_empty() {
+                    let mut poly: Vec<(f64, f64)> = band.iter().map(|b| (b.0, b.2)).collect();
+                    poly.extend(band.iter().rev().map(|b| (b.0, b.1)));
+                    chart
+                        .draw_series(std::iter::once(Polygon::new(
+                            poly,
+                            Palette99::pick(i).mix(0.15),
+                        )))
+                        .map_err(|e| anyhow!("plot: {e}"))?;
+                }
+            }
+            for (i, line) in lines.iter().enumerate() {
+                let (label, points) = (&line.label, &line.points);
                 let color = Palette99::pick(i);
                 let pts: Vec<(f64, f64)> = points
                     .iter()
@@ -348,9 +380,9 @@ mod tests {
     }
 
     #[test]
-    fn smoothing_averages_the_last_finite_values() {
+    fn smoothing_is_a_trailing_mean_of_the_finite_values() {
         let s = smooth(&[f64::NAN, 1.0, 3.0, f64::NAN, 5.0], 2);
         assert!(s[0].is_nan());
-        assert_eq!(&s[1..], &[1.0, 2.0, 2.0, 4.0]);
+        assert_eq!(&s[1..], &[1.0, 2.0, 3.0, 5.0]);
     }
 }

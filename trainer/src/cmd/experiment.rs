@@ -21,6 +21,7 @@ use serde_json::json;
 use std::path::{Path, PathBuf};
 use strider::eval::{evaluate, TaskEval, EVAL_SEED};
 use strider::files::write_atomic;
+use strider::plot::{smooth, Line};
 use strider::ppo::PpoConfig;
 use strider::tasks::load_pool;
 use strider::tasks::resolve_tasks;
@@ -466,8 +467,10 @@ fn multitask(a: ExperimentArgs) -> Result<()> {
     Ok(())
 }
 
-/// Mean over seeds of a metrics column, per iteration.
-fn seed_mean(runs: &[&PathBuf], column: &str) -> Result<Vec<(f64, f64)>> {
+/// The curve of `column` (`mean` or a task) over the seeds' runs, against iteration: the
+/// mean over seeds, and the band from the lowest to the highest seed, each a moving
+/// average over `SMOOTH` iterations.
+fn seed_curve(label: String, runs: &[&PathBuf], column: &str) -> Result<Line> {
     let mut per: Vec<Vec<f64>> = Vec::new();
     for dir in runs {
         let c = strider::plot::read_metrics(&dir.join("metrics.csv"))?;
@@ -480,37 +483,29 @@ fn seed_mean(runs: &[&PathBuf], column: &str) -> Result<Vec<(f64, f64)>> {
                 .map(|t| t.1)
                 .unwrap_or_default()
         };
-        per.push(v);
+        per.push(smooth(&v, SMOOTH));
     }
     let n = per.iter().map(Vec::len).min().unwrap_or(0);
-    Ok((0..n)
-        .map(|i| {
-            let vals: Vec<f64> = per.iter().map(|v| v[i]).filter(|x| x.is_finite()).collect();
-            let m = if vals.is_empty() {
-                f64::NAN
-            } else {
-                vals.iter().sum::<f64>() / vals.len() as f64
-            };
-            ((i + 1) as f64, m)
-        })
-        .collect())
-}
-
-/// A trailing moving average over `window` points (the curves are per-iteration and noisy).
-fn smooth(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
-    let mut out = Vec::with_capacity(points.len());
-    for i in 0..points.len() {
-        let from = (i + 1).saturating_sub(window.max(1));
-        let vals: Vec<f64> = points[from..=i]
-            .iter()
-            .map(|p| p.1)
-            .filter(|v| v.is_finite())
-            .collect();
-        if !vals.is_empty() {
-            out.push((points[i].0, vals.iter().sum::<f64>() / vals.len() as f64));
+    let mut points = Vec::new();
+    let mut band = Vec::new();
+    for i in 0..n {
+        let vals: Vec<f64> = per.iter().map(|v| v[i]).filter(|x| x.is_finite()).collect();
+        if vals.is_empty() {
+            continue;
+        }
+        let x = (i + 1) as f64;
+        points.push((x, vals.iter().sum::<f64>() / vals.len() as f64));
+        if per.len() > 1 {
+            let lo = vals.iter().copied().fold(f64::INFINITY, f64::min);
+            let hi = vals.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            band.push((x, lo, hi));
         }
     }
-    out
+    Ok(Line {
+        label,
+        points,
+        band,
+    })
 }
 
 /// Iterations averaged in the figures.
@@ -522,15 +517,12 @@ fn curves(out: &Path, cfg: &ExperimentConfig, runs: &[(Method, u64, PathBuf)]) -
         |m: Method| -> Vec<&PathBuf> { runs.iter().filter(|r| r.0 == m).map(|r| &r.2).collect() };
     let mut lines = Vec::new();
     for &m in &cfg.methods {
-        lines.push((
-            method_name(m),
-            smooth(&seed_mean(&by_method(m), "mean")?, SMOOTH),
-        ));
+        lines.push(seed_curve(method_name(m), &by_method(m), "mean")?);
     }
     strider::plot::write_panels(
         &out.join("fig4.png"),
         &format!(
-            "Mean return over the training tasks (mean of {} seeds, {SMOOTH}-iteration moving average)",
+            "Mean return over the training tasks: mean of {} seeds and their range ({SMOOTH}-iteration average)",
             cfg.seeds.len()
         ),
         "iteration",
@@ -552,16 +544,13 @@ fn curves(out: &Path, cfg: &ExperimentConfig, runs: &[(Method, u64, PathBuf)]) -
     for t in &tasks {
         let mut lines = Vec::new();
         for &m in &cfg.methods {
-            lines.push((
-                method_name(m),
-                smooth(&seed_mean(&by_method(m), t)?, SMOOTH),
-            ));
+            lines.push(seed_curve(method_name(m), &by_method(m), t)?);
         }
         panels.push((t.clone(), lines));
     }
     strider::plot::write_panels(
         &out.join("fig5.png"),
-        "Return per training task against iteration (mean over seeds, moving average)",
+        "Return per training task: mean over seeds and their range (moving average)",
         "iteration",
         "return",
         &panels,
@@ -753,15 +742,6 @@ fn terrain(a: TerrainArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn smoothing_is_a_trailing_mean() {
-        let p = [(1.0, 2.0), (2.0, f64::NAN), (3.0, 4.0), (4.0, 6.0)];
-        assert_eq!(
-            smooth(&p, 2),
-            vec![(1.0, 2.0), (2.0, 2.0), (3.0, 4.0), (4.0, 5.0)]
-        );
-    }
 
     #[test]
     fn bottom_top_follows_the_paper() {
