@@ -209,5 +209,16 @@ fn specialists_quick_train_one_policy_per_task_and_resume() {
         json(&sp.join("specialists.json"))["tasks"] == v["tasks"],
         "the same evaluations"
     );
+    // A committed result has no checkpoint: its final blob says it is finished.
+    let run = sp.join("runs").join("hopper-00_grass-s1");
+    std::fs::remove_file(run.join("checkpoint.json")).expect("checkpoint");
+    let blob = std::fs::read(run.join("policy.blob")).expect("blob");
+    let o = ok(&strider(&args));
+    assert!(o.contains("hopper-00:grass"), "{o}");
+    assert!(
+        std::fs::read(run.join("policy.blob")).expect("blob") == blob,
+        "retrained"
+    );
+    assert!(!run.join("checkpoint.json").exists(), "retrained");
     let _ = std::fs::remove_dir_all(sp);
 }

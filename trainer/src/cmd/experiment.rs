@@ -290,6 +290,11 @@ pub(crate) fn train_run(
         }
     }
     let resume = dir.join("checkpoint.json").exists();
+    if !resume && finished(&dir) {
+        // A committed result (checkpoints are not committed): its blob is the final one.
+        eprintln!("{name}: finished (its blob is the last iteration's), not trained again");
+        return Ok(dir);
+    }
     let t = std::time::Instant::now();
     train(tc, &dir, resume, None, a.quiet)?;
     *progress.wall_s.entry(name.to_owned()).or_default() += t.elapsed().as_secs_f64();
@@ -298,6 +303,21 @@ pub(crate) fn train_run(
         &serde_json::to_vec_pretty(progress)?,
     )?;
     Ok(dir)
+}
+
+/// Whether the run in `dir` finished: its `policy.blob` is the one its configuration's last
+/// iteration writes (the blob's note names the iteration).
+fn finished(dir: &Path) -> bool {
+    let (Ok(Some(cfg)), Ok(bytes)) = (read_run_config(dir), std::fs::read(dir.join("policy.blob")))
+    else {
+        return false;
+    };
+    let Ok(policy) = strider_runtime::blob::Policy::from_bytes(&bytes) else {
+        return false;
+    };
+    let per_iteration = (cfg.ppo.num_envs * cfg.ppo.num_steps).max(1) as u64;
+    let last = cfg.steps.div_ceil(per_iteration).max(1);
+    policy.manifest.note == strider::train::run_note(&cfg, last)
 }
 
 fn read_run_config(dir: &Path) -> Result<Option<TrainConfig>> {
@@ -339,7 +359,8 @@ pub(crate) fn eval_run(
         .get(bytes.len().saturating_sub(4)..)
         .unwrap_or(&[])
         .to_vec();
-    let cache = dir.join(format!("eval-{split}.json"));
+    // A task selector may be `ROBOT:GROUND`: no colon in a file name.
+    let cache = dir.join(format!("eval-{}.json", split.replace(':', "_")));
     let key = json!({"episodes": cfg.eval_episodes, "seed": EVAL_SEED, "blob_crc": crc});
     if let Ok(b) = std::fs::read(&cache) {
         if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&b) {
