@@ -17,7 +17,8 @@
 //! 5. [`train`], [`checkpoint`], [`eval`], [`hil`] — a training run in a directory,
 //!    its checkpoints, deterministic evaluation with the runtime's forward pass, and
 //!    hardware-in-the-loop runs; [`tasks`] and [`files`] serve them.
-//! 6. [`plot`] and [`render`] — learning curves and drawings of episodes.
+//! 6. [`score`] — the specialist-normalised score and its intervals; [`plot`] and
+//!    [`render`] — learning curves and drawings of episodes.
 //!
 //! The blob format, the observation layout and the deployed forward pass are the
 //! runtime's (`strider_runtime`); the simulator is `strider_sim`.
@@ -36,5 +37,6 @@ pub mod nn;
 pub mod plot;
 pub mod ppo;
 pub mod render;
+pub mod score;
 pub mod tasks;
 pub mod train;

@@ -222,3 +222,71 @@ fn specialists_quick_train_one_policy_per_task_and_resume() {
     assert!(!run.join("checkpoint.json").exists(), "retrained");
     let _ = std::fs::remove_dir_all(sp);
 }
+
+fn refs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
+#[test]
+fn ablations_quick_score_every_variant_against_the_specialists_and_the_baseline() {
+    let ab = dir("ablations");
+    let abs = ab.to_str().expect("utf8");
+    let args = |extra: &[&str]| {
+        let mut v = vec![
+            "experiment",
+            "ablations",
+            "--config",
+            "configs/ablations.toml",
+            "--out",
+            abs,
+            "--quick",
+            "--quiet",
+        ];
+        v.extend_from_slice(extra);
+        v.into_iter().map(str::to_owned).collect::<Vec<_>>()
+    };
+    // An unknown variant is refused before anything is trained.
+    let bad = strider(&refs(&args(&["--only", "no-such-variant"])));
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("no such variant"));
+    assert!(!ab.join("runs").exists());
+    // One iteration of the first run, then the same command finishes it and the rest.
+    let first = strider(&refs(&args(&["--stop-after-iterations", "1"])));
+    let err = String::from_utf8_lossy(&first.stderr);
+    assert!(first.status.success(), "{err}");
+    assert!(err.contains("run the same command again"), "{err}");
+    assert!(!ab.join("ablations.json").exists());
+    let table = ok(&strider(&refs(&args(&[]))));
+    assert!(table.contains("sns_iqm"), "{table}");
+    let v = json(&ab.join("ablations.json"));
+    let variants = v["variants"].as_array().expect("variants");
+    assert_eq!(variants.len(), 5, "{v}");
+    for row in variants {
+        let sns = &row["sns"];
+        for key in ["sns_iqm", "sns_worst", "sns_coverage_80"] {
+            assert!(
+                sns[key].as_f64().is_some_and(f64::is_finite),
+                "{key}: {row}"
+            );
+        }
+        let m = sns["sns_mean"]["mean"].as_f64().expect("sns_mean");
+        assert!(m > 0.0 && m <= 1.2, "{row}");
+        assert_eq!(sns["per_task"].as_array().expect("per task").len(), 20);
+        assert!(
+            sns["per_ground"]["ice"]["sns_mean"]["mean"].is_f64(),
+            "{row}"
+        );
+        if row["variant"] == "paper-5m" {
+            assert!(row["vs_baseline"].is_null());
+        } else {
+            let d = &row["vs_baseline"];
+            let (lo, hi) = (
+                d["ci95"][0].as_f64().unwrap(),
+                d["ci95"][1].as_f64().unwrap(),
+            );
+            let mean = d["mean_diff"].as_f64().expect("mean_diff");
+            assert!(lo <= mean && mean <= hi, "{d}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(ab);
+}

@@ -148,3 +148,48 @@ fn short_runs_give_the_committed_bits_on_every_path() {
         assert_eq!(got, want, "{method:?}: parameters after two iterations");
     }
 }
+
+/// The KL-adaptive learning rate: each iteration's rate is the previous one's, divided or
+/// multiplied by 1.5 as its mean approximate KL left [target / 2, 2 × target], clamped.
+#[test]
+fn kl_adaptive_rate_follows_the_iterations_kl() {
+    let mut cfg = small_run(Method::Mlp, 4, 16, 16);
+    cfg.ppo.kl_target = 0.004;
+    cfg.ppo.learning_rate = 1e-3;
+    cfg.steps = 20 * 16 * 6;
+    let s = strider::train::setup(&cfg).unwrap();
+    let mut ppo = strider::train::fresh_learner(&s, &cfg);
+    let mut expected = 1e-3;
+    let mut moved = 0;
+    for _ in 0..6 {
+        let m = ppo.iterate();
+        assert_eq!(m.learning_rate, expected, "iteration {}", m.iteration);
+        let next = if m.approx_kl > 2.0 * 0.004 {
+            expected / 1.5
+        } else if m.approx_kl < 0.5 * 0.004 {
+            expected * 1.5
+        } else {
+            expected
+        };
+        moved += usize::from(next != expected);
+        expected = f64::clamp(next, 1e-5, 1e-2);
+    }
+    assert!(moved > 0, "the rate never adapted");
+    assert_eq!(ppo.learner.adaptive_lr, Some(expected));
+}
+
+/// Per-task advantage normalisation changes the update and keeps it the same on one and
+/// two threads.
+#[test]
+fn per_task_advantages_are_the_same_on_one_and_two_threads() {
+    let mut cfg = small_run(Method::GnnEmbedding, 5, 24, 16);
+    cfg.ppo.task_adv_norm = true;
+    cfg.ppo.norm_adv = false;
+    let (one, _) = iterate_on(1, &cfg, 2);
+    let (two, _) = iterate_on(2, &cfg, 2);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&one.params), bits(&two.params));
+    cfg.ppo.task_adv_norm = false;
+    let (plain, _) = iterate_on(1, &cfg, 2);
+    assert_ne!(bits(&one.params), bits(&plain.params));
+}

@@ -13,6 +13,7 @@
 //! - transfer: Table II — zero-shot return and episode length on the unseen robot × ground
 //!   combinations against the training ones, from the exported blobs.
 
+mod ablations;
 mod specialists;
 
 use anyhow::{bail, Context, Result};
@@ -23,6 +24,7 @@ use strider::eval::{evaluate, TaskEval, EVAL_SEED};
 use strider::files::write_atomic;
 use strider::plot::{smooth, Line};
 use strider::ppo::PpoConfig;
+use strider::score::{ground_of, paired, Scores, Specialists, Summary, TaskReturns};
 use strider::tasks::load_pool;
 use strider::tasks::resolve_tasks;
 use strider::train::{train, Method, NetConfig, TrainConfig};
@@ -37,6 +39,9 @@ pub enum ExperimentCommand {
     /// Specialists: one single-task PPO run per task and seed, each evaluated as the
     /// multitask policies are — what training one policy per robot and ground reaches.
     Specialists(specialists::SpecialistsArgs),
+    /// Training-recipe ablations: variants of one configuration on the same seeds, scored
+    /// against the specialists and compared with a baseline variant by paired differences.
+    Ablations(ablations::AblationArgs),
     /// Terrain transitions: a course of ground segments, the ground embedding switched at
     /// each boundary by the task-select message, against one embedding throughout and
     /// against each ground alone (in-process HIL).
@@ -85,6 +90,10 @@ pub struct ExperimentArgs {
     /// No progress bars.
     #[arg(long)]
     quiet: bool,
+    /// End this invocation after this many training iterations of the current run (its
+    /// checkpoint is written); the same command continues it.
+    #[arg(long, value_parser = crate::cmd::positive::<u64>)]
+    stop_after_iterations: Option<u64>,
 }
 
 /// The `[quick]` overrides.
@@ -125,6 +134,9 @@ pub struct ExperimentConfig {
     pub eval_episodes: usize,
     /// Pool file (default: the shipped pool).
     pub pool: Option<PathBuf>,
+    /// `specialists.json` files (`strider experiment specialists`) covering the evaluated
+    /// tasks: the tables then give the specialist-normalised score.
+    pub specialists: Vec<PathBuf>,
     /// Network sizes.
     pub net: NetConfig,
     /// PPO hyper-parameters.
@@ -147,6 +159,7 @@ impl Default for ExperimentConfig {
             tasks: vec!["train".into()],
             eval_episodes: 5,
             pool: None,
+            specialists: Vec::new(),
             net: NetConfig::default(),
             ppo: PpoConfig::default(),
             quick: QuickConfig::default(),
@@ -165,6 +178,7 @@ pub fn run(cmd: ExperimentCommand) -> Result<()> {
         ExperimentCommand::Multitask(a) => multitask(a),
         ExperimentCommand::Transfer(a) => transfer(a),
         ExperimentCommand::Specialists(a) => specialists::run(a),
+        ExperimentCommand::Ablations(a) => ablations::run(a),
         ExperimentCommand::Terrain(a) => terrain(a),
     }
 }
@@ -209,7 +223,7 @@ fn run_config(cfg: &ExperimentConfig, method: Method, seed: u64) -> TrainConfig 
 #[derive(Default, serde::Serialize, serde::Deserialize)]
 pub(crate) struct Progress {
     /// Seconds of training per run directory name, summed over invocations.
-    wall_s: std::collections::BTreeMap<String, f64>,
+    pub(crate) wall_s: std::collections::BTreeMap<String, f64>,
 }
 
 impl Progress {
@@ -247,28 +261,29 @@ fn train_all(
             let name = format!("{}-s{seed}", method_name(method));
             let tc = run_config(cfg, method, seed);
             let index = k * cfg.seeds.len() + s + 1;
-            let dir = train_run(a, &name, tc, (index, total), &mut progress)?;
+            let reuse = a.runs_from.as_ref().map(|d| d.join("runs").join(&name));
+            let dir = train_run(a, &name, tc, reuse, (index, total), &mut progress)?;
+            if !finished(&dir) {
+                bail!("{name} stopped before its last iteration (--stop-after-iterations); run the same command again to continue");
+            }
             out.push((method, seed, dir));
         }
     }
     Ok(out)
 }
 
-/// Trains (or continues, or reuses from `--runs-from`) the run `name` of configuration
-/// `tc` under `DIR/runs/`, the `index`-th of `total`; adds its wall time to `progress`
-/// (saved). Returns its directory.
+/// Trains (or continues, or reuses the finished run in `reuse` when it holds the same
+/// configuration) the run `name` of configuration `tc` under `DIR/runs/`, the `index`-th
+/// of `total`; adds its wall time to `progress` (saved). Returns its directory.
 pub(crate) fn train_run(
     a: &ExperimentArgs,
     name: &str,
     tc: TrainConfig,
+    reuse: Option<PathBuf>,
     (index, total): (usize, usize),
     progress: &mut Progress,
 ) -> Result<PathBuf> {
-    let reused = a
-        .runs_from
-        .as_ref()
-        .map(|d| d.join("runs").join(name))
-        .filter(|d| same_run(d, &tc));
+    let reused = reuse.filter(|d| same_run(d, &tc) && finished(d));
     let dir = reused.unwrap_or_else(|| a.out.join("runs").join(name));
     let done = progress.total_s();
     let eta = if index > 1 && done > 0.0 {
@@ -296,8 +311,13 @@ pub(crate) fn train_run(
         return Ok(dir);
     }
     let t = std::time::Instant::now();
-    train(tc, &dir, resume, None, a.quiet)?;
-    *progress.wall_s.entry(name.to_owned()).or_default() += t.elapsed().as_secs_f64();
+    train(tc, &dir, resume, a.stop_after_iterations, a.quiet)?;
+    // Another invocation may have recorded its runs meanwhile (`--only` on other cores).
+    let spent = progress.wall_s.get(name).copied().unwrap_or(0.0);
+    *progress = Progress::load(&a.out);
+    progress
+        .wall_s
+        .insert(name.to_owned(), spent + t.elapsed().as_secs_f64());
     write_atomic(
         &a.out.join("progress.json"),
         &serde_json::to_vec_pretty(progress)?,
@@ -307,7 +327,7 @@ pub(crate) fn train_run(
 
 /// Whether the run in `dir` finished: its `policy.blob` is the one its configuration's last
 /// iteration writes (the blob's note names the iteration).
-fn finished(dir: &Path) -> bool {
+pub(crate) fn finished(dir: &Path) -> bool {
     let (Ok(Some(cfg)), Ok(bytes)) = (read_run_config(dir), std::fs::read(dir.join("policy.blob")))
     else {
         return false;
@@ -341,7 +361,7 @@ fn same_config(stored: &TrainConfig, tc: &TrainConfig) -> bool {
     a == b
 }
 
-fn same_run(dir: &Path, tc: &TrainConfig) -> bool {
+pub(crate) fn same_run(dir: &Path, tc: &TrainConfig) -> bool {
     matches!(read_run_config(dir), Ok(Some(c)) if same_config(&c, tc))
         && dir.join("policy.blob").exists()
 }
@@ -405,6 +425,112 @@ pub fn bottom_top(returns: &[f64]) -> (f64, f64, f64) {
     (bottom, top, bottom / top)
 }
 
+/// Per task, its mean return.
+fn task_returns(ev: &[TaskEval]) -> TaskReturns {
+    ev.iter().map(|e| (e.task.clone(), e.mean_return)).collect()
+}
+
+/// Adds the keys of `extra` (an object) to `row` (an object).
+fn merge_json(row: &mut serde_json::Value, extra: serde_json::Value) {
+    if let (Some(r), serde_json::Value::Object(e)) = (row.as_object_mut(), extra) {
+        r.extend(e);
+    }
+}
+
+/// The specialist-normalised score of each method's per-seed evaluations `[(method,
+/// [seed] → [(task, return)])]`, every pair of methods compared: the Markdown tables and,
+/// per method, the JSON keys; `None` when the configuration names no specialists.
+fn sns_section(
+    cfg: &ExperimentConfig,
+    evaluated: &[(String, Vec<TaskReturns>)],
+) -> Result<Option<(String, Vec<serde_json::Value>)>> {
+    if cfg.specialists.is_empty() {
+        return Ok(None);
+    }
+    let specialists = Specialists::load(&cfg.specialists)?;
+    let scores: Vec<Scores> = evaluated
+        .iter()
+        .map(|(_, r)| Scores::new(r, &specialists))
+        .collect::<Result<_>>()?;
+    let mut md = String::from(
+        "\nSpecialist-normalised score (s = return / the task's specialist's return; \
+         `docs/results.md` defines each column):\n\n\
+         | method | sns_mean | sns_iqm [95 % CI] | sns_worst (task) | sns_coverage_80 |\n|---|---|---|---|---|\n",
+    );
+    for ((name, _), s) in evaluated.iter().zip(&scores) {
+        md.push_str(&format!("| {name} | {} |\n", sns_cells(&s.summary())));
+    }
+    md.push_str(
+        "\nPaired difference of min(s, 1.2), row − column, over (task, seed) [95 % CI]:\n\n|  |",
+    );
+    for (name, _) in evaluated {
+        md.push_str(&format!(" {name} |"));
+    }
+    md.push_str(&format!("\n|---|{}\n", "---|".repeat(evaluated.len())));
+    let mut rows = Vec::new();
+    for ((name, _), s) in evaluated.iter().zip(&scores) {
+        md.push_str(&format!("| {name} |"));
+        let mut vs = serde_json::Map::new();
+        for ((other, _), o) in evaluated.iter().zip(&scores) {
+            if other == name {
+                md.push_str(" — |");
+                continue;
+            }
+            let p = paired(s, o)?;
+            md.push_str(&format!(
+                " {:+.3} [{:+.3}, {:+.3}] |",
+                p.mean_diff, p.ci95[0], p.ci95[1]
+            ));
+            vs.insert(
+                other.clone(),
+                json!({"mean_diff": p.mean_diff, "ci95": p.ci95}),
+            );
+        }
+        md.push('\n');
+        let mut row = sns_json(s);
+        row["paired_sns"] = serde_json::Value::Object(vs);
+        rows.push(row);
+    }
+    Ok(Some((md, rows)))
+}
+
+/// The specialist-normalised summary of `s` as JSON: over all its tasks, and per ground.
+pub(crate) fn sns_json(s: &Scores) -> serde_json::Value {
+    let mut grounds: Vec<&str> = s.tasks.iter().map(|t| ground_of(t)).collect();
+    grounds.sort_unstable();
+    grounds.dedup();
+    let per_ground: serde_json::Map<String, serde_json::Value> = grounds
+        .iter()
+        .map(|&g| {
+            let sub = s.subset(|t| ground_of(t) == g).summary();
+            (g.to_owned(), json!(sub))
+        })
+        .collect();
+    let mut v = json!(s.summary());
+    v["per_ground"] = serde_json::Value::Object(per_ground);
+    v["per_task"] = json!(s
+        .tasks
+        .iter()
+        .zip(s.task_means())
+        .map(|(t, m)| json!({"task": t, "s": m}))
+        .collect::<Vec<_>>());
+    v
+}
+
+/// The table cells `sns_mean | sns_iqm [CI] | sns_worst | sns_coverage_80`.
+pub(crate) fn sns_cells(sum: &Summary) -> String {
+    format!(
+        "{} | {:.3} [{:.3}, {:.3}] | {:.3} ({}) | {:.2}",
+        pm(sum.sns_mean.mean, sum.sns_mean.std, 3),
+        sum.sns_iqm,
+        sum.sns_ci95[0],
+        sum.sns_ci95[1],
+        sum.sns_worst,
+        sum.worst_task,
+        sum.sns_coverage_80
+    )
+}
+
 pub(crate) fn pm(m: f64, s: f64, digits: usize) -> String {
     format!("{m:.digits$} ± {s:.digits$}")
 }
@@ -416,6 +542,7 @@ fn multitask(a: ExperimentArgs) -> Result<()> {
     let runs = train_all(&a, &cfg, &cfg.methods)?;
     let split = cfg.tasks.join(",");
     let mut rows = Vec::new();
+    let mut evaluated = Vec::new();
     let mut md = String::from(
         "| method | Avg.Bottom5 | Avg.Top5 | Ratio.Avg | mean return |\n|---|---|---|---|---|\n",
     );
@@ -425,8 +552,10 @@ fn multitask(a: ExperimentArgs) -> Result<()> {
         let mut ratio = Vec::new();
         let mut mean = Vec::new();
         let mut per_seed = Vec::new();
+        let mut returns = Vec::new();
         for (_, seed, dir) in runs.iter().filter(|r| r.0 == method) {
             let ev = eval_run(dir, &split, &cfg, &pool)?;
+            returns.push(task_returns(&ev));
             let rets: Vec<f64> = ev.iter().map(|e| e.mean_return).collect();
             let (b, t, r) = bottom_top(&rets);
             b5.push(b);
@@ -457,6 +586,13 @@ fn multitask(a: ExperimentArgs) -> Result<()> {
             "mean_return": {"mean": mm, "std": ms},
             "seeds": per_seed,
         }));
+        evaluated.push((method_name(method), returns));
+    }
+    if let Some((sns_md, sns_rows)) = sns_section(&cfg, &evaluated)? {
+        md.push_str(&sns_md);
+        for (row, extra) in rows.iter_mut().zip(sns_rows) {
+            merge_json(row, extra);
+        }
     }
     let meta = json!({
         "experiment": "multitask",
@@ -481,7 +617,7 @@ fn multitask(a: ExperimentArgs) -> Result<()> {
     curves(&a.out, &cfg, &runs)?;
     println!("{header}{md}");
     eprintln!(
-        "wrote {}/table1.md, table1.json, fig4.png, fig5.png ({:.0} s this invocation)",
+        "wrote {}/table1.md, table1.json ({:.0} s this invocation)",
         a.out.display(),
         started.elapsed().as_secs_f64()
     );
@@ -534,6 +670,14 @@ const SMOOTH: usize = 25;
 
 /// Fig. 4 (mean return per method against iteration) and Fig. 5 (one panel per task).
 fn curves(out: &Path, cfg: &ExperimentConfig, runs: &[(Method, u64, PathBuf)]) -> Result<()> {
+    if let Some(r) = runs.iter().find(|r| !r.2.join("metrics.csv").exists()) {
+        // Per-iteration metrics are not committed with the results (their size).
+        eprintln!(
+            "{} has no metrics.csv: fig4.png and fig5.png are left as they are",
+            r.2.display()
+        );
+        return Ok(());
+    }
     let by_method =
         |m: Method| -> Vec<&PathBuf> { runs.iter().filter(|r| r.0 == m).map(|r| &r.2).collect() };
     let mut lines = Vec::new();
@@ -586,6 +730,7 @@ fn transfer(a: ExperimentArgs) -> Result<()> {
     let runs = train_all(&a, &cfg, &cfg.methods)?;
     let seen = cfg.tasks.join(",");
     let mut rows = Vec::new();
+    let mut evaluated: [Vec<_>; 2] = [Vec::new(), Vec::new()];
     let mut md = String::from(
         "| method | seen return | seen length | unseen return | unseen length |\n|---|---|---|---|---|\n",
     );
@@ -596,8 +741,10 @@ fn transfer(a: ExperimentArgs) -> Result<()> {
             let mut rets = Vec::new();
             let mut lens = Vec::new();
             let mut per_seed = Vec::new();
+            let mut returns = Vec::new();
             for (_, seed, dir) in runs.iter().filter(|r| r.0 == method) {
                 let ev = eval_run(dir, split, &cfg, &pool)?;
+                returns.push(task_returns(&ev));
                 let n = ev.len().max(1) as f64;
                 let r = ev.iter().map(|e| e.mean_return).sum::<f64>() / n;
                 let l = ev.iter().map(|e| e.mean_length).sum::<f64>() / n;
@@ -611,6 +758,7 @@ fn transfer(a: ExperimentArgs) -> Result<()> {
             cells.push(pm(rm, rs, 1));
             cells.push(pm(lm, ls, 1));
             let key = if split == "unseen" { "unseen" } else { "seen" };
+            evaluated[usize::from(key == "unseen")].push((method_name(method), returns));
             js.insert(
                 key.into(),
                 json!({"tasks": split, "mean_return": {"mean": rm, "std": rs}, "mean_length": {"mean": lm, "std": ls}, "seeds": per_seed}),
@@ -623,6 +771,14 @@ fn transfer(a: ExperimentArgs) -> Result<()> {
         ));
         js.insert("method".into(), json!(method_name(method)));
         rows.push(serde_json::Value::Object(js));
+    }
+    for (k, key) in ["seen", "unseen"].into_iter().enumerate() {
+        if let Some((sns_md, sns_rows)) = sns_section(&cfg, &evaluated[k])? {
+            md.push_str(&format!("\n### {key} tasks\n{sns_md}"));
+            for (row, extra) in rows.iter_mut().zip(sns_rows) {
+                merge_json(&mut row[key], extra);
+            }
+        }
     }
     let meta = json!({
         "experiment": "transfer",

@@ -63,6 +63,14 @@ pub struct PpoConfig {
     pub obs_clip: f64,
     /// Scaled-reward clip.
     pub reward_clip: f64,
+    /// Normalise advantages per task over the whole iteration (before the minibatches), so
+    /// that every task weighs the same in the policy gradient whatever its return scale.
+    pub task_adv_norm: bool,
+    /// KL-adaptive learning rate when positive: after each iteration the rate is divided by
+    /// 1.5 if the iteration's mean approximate KL exceeded twice this target and multiplied
+    /// by 1.5 if it stayed below half of it, within [1e-5, 1e-2]; `anneal_lr` is then
+    /// ignored. 0 keeps CleanRL's schedule.
+    pub kl_target: f64,
 }
 
 impl Default for PpoConfig {
@@ -84,6 +92,8 @@ impl Default for PpoConfig {
             max_grad_norm: 0.5,
             obs_clip: 10.0,
             reward_clip: 10.0,
+            task_adv_norm: false,
+            kl_target: 0.0,
         }
     }
 }
@@ -174,6 +184,10 @@ pub struct Learner {
     pub env_steps: u64,
     /// Seed of the minibatch permutations and action noise.
     pub seed: u64,
+    /// The KL-adaptive learning rate for the next iteration (`kl_target` > 0; none before
+    /// the first iteration).
+    #[serde(default)]
+    pub adaptive_lr: Option<f64>,
 }
 
 /// One world's assignment.
@@ -276,6 +290,7 @@ impl Ppo {
                 iteration: 0,
                 env_steps: 0,
                 seed,
+                adaptive_lr: None,
             },
             total_iterations: total_steps.div_ceil(per_iter).max(1),
             scratch: UpdateScratch::default(),
@@ -317,17 +332,15 @@ impl Ppo {
         if !self.freeze_obs_norm {
             self.learner.obs_stat.update(&rows);
         }
-        let (adv, target) = gae(&mut trajs, rscale, &cfg);
+        let (mut adv, target) = gae(&mut trajs, rscale, &cfg);
+        if cfg.task_adv_norm {
+            self.normalise_per_task(&mut adv);
+        }
         let rollout = self.flatten(&trajs);
         let total = rollout.logp.len();
 
         // 3. The minibatch loop.
-        let frac = 1.0 - self.learner.iteration as f64 / self.total_iterations as f64;
-        let lr = if cfg.anneal_lr {
-            cfg.learning_rate * frac.max(0.0)
-        } else {
-            cfg.learning_rate
-        };
+        let lr = self.learning_rate();
         let perms = self.permutations(total);
         let mb = (total / cfg.num_minibatches.max(1)).max(1);
         let minibatches: Vec<&[usize]> = perms.iter().flat_map(|p| p.chunks(mb)).collect();
@@ -349,6 +362,7 @@ impl Ppo {
             }
         }
         let count = stats.len() as f64;
+        self.adapt_learning_rate(lr, sums[3] / count);
         let (var_y, var_res) = target_variances(&target, &rollout.vals, total);
         let episodes = self.finished_episodes(&trajs);
         self.learner.iteration += 1;
@@ -370,6 +384,63 @@ impl Ppo {
             episodes,
             rollout_s,
             update_s: t1.elapsed().as_secs_f64(),
+        }
+    }
+
+    /// This iteration's learning rate: CleanRL's (constant or annealed linearly to 0), or
+    /// the KL-adaptive one.
+    fn learning_rate(&self) -> f64 {
+        let cfg = &self.config;
+        if cfg.kl_target > 0.0 {
+            return self.learner.adaptive_lr.unwrap_or(cfg.learning_rate);
+        }
+        let frac = 1.0 - self.learner.iteration as f64 / self.total_iterations as f64;
+        if cfg.anneal_lr {
+            cfg.learning_rate * frac.max(0.0)
+        } else {
+            cfg.learning_rate
+        }
+    }
+
+    /// The KL-adaptive rule (`kl_target`): the next iteration's rate from this one's `lr`
+    /// and mean approximate KL.
+    fn adapt_learning_rate(&mut self, lr: f64, approx_kl: f64) {
+        let target = self.config.kl_target;
+        if target <= 0.0 {
+            return;
+        }
+        let next = if approx_kl > 2.0 * target {
+            lr / 1.5
+        } else if approx_kl < 0.5 * target {
+            lr * 1.5
+        } else {
+            lr
+        };
+        self.learner.adaptive_lr = Some(next.clamp(1e-5, 1e-2));
+    }
+
+    /// Advantages normalised to zero mean and unit variance over each task's samples of
+    /// the iteration (`adv` is `[worlds × num_steps]`).
+    fn normalise_per_task(&self, adv: &mut [f32]) {
+        let steps = self.config.num_steps;
+        for name in &self.task_names {
+            let worlds: Vec<usize> = (0..self.tasks.len())
+                .filter(|&w| &self.tasks[w].name == name)
+                .collect();
+            let values = || {
+                worlds
+                    .iter()
+                    .flat_map(|&w| adv[w * steps..(w + 1) * steps].iter().map(|&a| a as f64))
+            };
+            let n = (worlds.len() * steps).max(1) as f64;
+            let mean = values().sum::<f64>() / n;
+            let var = values().map(|a| (a - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+            let scale = 1.0 / (var.sqrt() + 1e-8);
+            for &w in &worlds {
+                for a in &mut adv[w * steps..(w + 1) * steps] {
+                    *a = ((*a as f64 - mean) * scale) as f32;
+                }
+            }
         }
     }
 

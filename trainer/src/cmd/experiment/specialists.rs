@@ -90,7 +90,11 @@ pub fn run(args: SpecialistsArgs) -> Result<()> {
             // A task name is `ROBOT:GROUND`; a run directory avoids the colon.
             let name = format!("{}-s{seed}", task.replace(':', "_"));
             let index = k * cfg.seeds.len() + s + 1;
-            let dir = train_run(a, &name, tc, (index, total), &mut progress)?;
+            let reuse = a.runs_from.as_ref().map(|d| d.join("runs").join(&name));
+            let dir = train_run(a, &name, tc, reuse, (index, total), &mut progress)?;
+            if !super::finished(&dir) {
+                bail!("{name} stopped before its last iteration (--stop-after-iterations); run the same command again to continue");
+            }
             let e = eval_run(&dir, task, &cfg, &pool)?;
             let e = e
                 .first()

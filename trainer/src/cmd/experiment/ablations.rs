@@ -1,0 +1,340 @@
+//! `strider experiment ablations`: training-recipe variants of one method, each trained on
+//! the same seeds and evaluated on the same tasks, scored against the specialists
+//! ([`strider::score`]) and compared with the baseline variant by paired per-(task, seed)
+//! differences with a bootstrap interval. A variant is the base configuration with some
+//! keys set (`configs/ablations.toml`); every (variant, seed) is an ordinary training run
+//! under `DIR/runs/VARIANT-sSEED`, resumable, so the experiment runs in pieces: `--only`
+//! trains some variants (two invocations can share the machine's cores), and
+//! `--stop-after-iterations` ends each invocation early.
+
+use super::{eval_run, mean_std, sns_cells, sns_json, train_run, ExperimentArgs, Progress};
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde_json::json;
+use std::path::PathBuf;
+use strider::files::write_atomic;
+use strider::score::{paired, Scores, Specialists, TaskReturns};
+use strider::tasks::load_pool;
+use strider::train::TrainConfig;
+
+/// Options of `experiment ablations`.
+#[derive(Args)]
+pub struct AblationArgs {
+    #[command(flatten)]
+    common: ExperimentArgs,
+    /// Train only these variants (comma-separated names); the tables still list every
+    /// variant whose runs are finished.
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
+}
+
+/// `configs/ablations.toml`.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AblationConfig {
+    /// The variant every other one is compared with.
+    pub baseline: String,
+    /// Seeds, the same for every variant.
+    pub seeds: Vec<u64>,
+    /// Evaluation episodes per task.
+    #[serde(default = "ten")]
+    pub eval_episodes: usize,
+    /// `specialists.json` files covering the evaluated tasks.
+    pub specialists: Vec<PathBuf>,
+    /// The configuration a variant starts from (`strider train`'s format; its seed is
+    /// replaced by each of `seeds`).
+    pub base: TrainConfig,
+    /// The variants.
+    pub variants: Vec<Variant>,
+    /// `--quick` (CI): the step budget of every variant and the seeds.
+    #[serde(default)]
+    pub quick: Option<AblationQuick>,
+}
+
+fn ten() -> usize {
+    10
+}
+
+/// The `[quick]` overrides of an ablation.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AblationQuick {
+    /// Env steps per run.
+    pub steps: u64,
+    /// Seeds.
+    pub seeds: Vec<u64>,
+    /// Evaluation episodes per task.
+    pub eval_episodes: usize,
+}
+
+/// One recipe variant.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Variant {
+    /// Run-directory prefix and table row.
+    pub name: String,
+    /// What it changes, in words.
+    #[serde(default)]
+    pub about: String,
+    /// Keys set on the base configuration (`{ steps = …, ppo = { … }, net = { … } }`).
+    #[serde(default)]
+    pub set: toml::Table,
+    /// Runs elsewhere to use instead of training, `PREFIX-sSEED` (e.g. the multitask
+    /// experiment's `docs/results/multitask/runs/gnn-embedding`), when they hold this
+    /// variant's configuration.
+    #[serde(default)]
+    pub reuse: Option<PathBuf>,
+}
+
+/// Sets every key of `set` on `base`, recursing into tables.
+fn merge(base: &mut toml::Table, set: &toml::Table) {
+    for (k, v) in set {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(s)) => merge(b, s),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+impl AblationConfig {
+    /// Reads `path`, applying `[quick]` when asked; checks the variants.
+    fn load(path: &std::path::Path, quick: bool) -> Result<AblationConfig> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let mut cfg: AblationConfig = toml::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))?;
+        if quick {
+            let q = cfg
+                .quick
+                .clone()
+                .with_context(|| format!("{}: --quick needs a [quick] table", path.display()))?;
+            cfg.base.steps = q.steps;
+            cfg.seeds = q.seeds;
+            cfg.eval_episodes = q.eval_episodes;
+            for v in &mut cfg.variants {
+                v.set.remove("steps");
+                v.reuse = None;
+            }
+        }
+        if cfg.seeds.is_empty() || cfg.eval_episodes == 0 {
+            bail!("{}: needs seeds and eval_episodes ≥ 1", path.display());
+        }
+        let mut names = std::collections::BTreeSet::new();
+        for v in &cfg.variants {
+            if !names.insert(v.name.as_str()) {
+                bail!("{}: variant {:?} is named twice", path.display(), v.name);
+            }
+            cfg.variant_config(v, 0)
+                .with_context(|| format!("{}: variant {:?}", path.display(), v.name))?;
+        }
+        if !names.contains(cfg.baseline.as_str()) {
+            bail!(
+                "{}: the baseline {:?} is not a variant",
+                path.display(),
+                cfg.baseline
+            );
+        }
+        Ok(cfg)
+    }
+
+    /// The training configuration of variant `v` at `seed`.
+    fn variant_config(&self, v: &Variant, seed: u64) -> Result<TrainConfig> {
+        let mut table = toml::Table::try_from(&self.base)?;
+        merge(&mut table, &v.set);
+        let mut tc: TrainConfig = table
+            .try_into()
+            .map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
+        tc.seed = seed;
+        Ok(tc)
+    }
+}
+
+/// One variant's evaluations: per seed, per task, the mean return.
+struct Evaluated {
+    variant: Variant,
+    steps: u64,
+    per_seed: Vec<TaskReturns>,
+    wall_s: f64,
+}
+
+/// Runs `experiment ablations`.
+pub fn run(args: AblationArgs) -> Result<()> {
+    let a = &args.common;
+    let cfg = AblationConfig::load(&a.config, a.quick)?;
+    for name in &args.only {
+        if !cfg.variants.iter().any(|v| &v.name == name) {
+            bail!("--only {name}: no such variant in {}", a.config.display());
+        }
+    }
+    let specialists = Specialists::load(&cfg.specialists)?;
+    let pool = load_pool(cfg.base.pool.as_deref())?;
+    let split = cfg.base.tasks.join(",");
+    std::fs::create_dir_all(a.out.join("runs"))?;
+    write_atomic(
+        &a.out.join("experiment.toml"),
+        toml::to_string(&cfg)?.as_bytes(),
+    )?;
+    let mut progress = Progress::load(&a.out);
+    let chosen: Vec<&Variant> = cfg
+        .variants
+        .iter()
+        .filter(|v| args.only.is_empty() || args.only.contains(&v.name))
+        .collect();
+    let total = chosen.len() * cfg.seeds.len();
+    let mut index = 0;
+    for v in &chosen {
+        for &seed in &cfg.seeds {
+            index += 1;
+            let tc = cfg.variant_config(v, seed)?;
+            let name = format!("{}-s{seed}", v.name);
+            let reuse = v
+                .reuse
+                .as_ref()
+                .map(|p| PathBuf::from(format!("{}-s{seed}", p.display())));
+            let dir = train_run(a, &name, tc, reuse, (index, total), &mut progress)?;
+            if !super::finished(&dir) {
+                eprintln!(
+                    "{name}: stopped before its last iteration; run the same command again to continue"
+                );
+                return Ok(());
+            }
+        }
+    }
+    let eval_cfg = super::ExperimentConfig {
+        eval_episodes: cfg.eval_episodes,
+        ..Default::default()
+    };
+    let mut done = Vec::new();
+    'variants: for v in &cfg.variants {
+        let mut per_seed = Vec::new();
+        let mut wall_s = 0.0;
+        let mut steps = 0;
+        for &seed in &cfg.seeds {
+            let tc = cfg.variant_config(v, seed)?;
+            steps = tc.steps;
+            let name = format!("{}-s{seed}", v.name);
+            let own = a.out.join("runs").join(&name);
+            let reused = v
+                .reuse
+                .as_ref()
+                .map(|p| PathBuf::from(format!("{}-s{seed}", p.display())))
+                .filter(|d| super::same_run(d, &tc));
+            let dir = reused.unwrap_or(own);
+            if !super::same_run(&dir, &tc) || !super::finished(&dir) {
+                continue 'variants;
+            }
+            let ev = eval_run(&dir, &split, &eval_cfg, &pool)?;
+            per_seed.push(ev.into_iter().map(|e| (e.task, e.mean_return)).collect());
+            wall_s += progress.wall_s.get(&name).copied().unwrap_or(0.0);
+        }
+        done.push(Evaluated {
+            variant: v.clone(),
+            steps,
+            per_seed,
+            wall_s,
+        });
+    }
+    write_tables(a, &cfg, &split, &done, &specialists)
+}
+
+/// `ablations.md` and `ablations.json` from the finished variants.
+fn write_tables(
+    a: &ExperimentArgs,
+    cfg: &AblationConfig,
+    split: &str,
+    done: &[Evaluated],
+    specialists: &Specialists,
+) -> Result<()> {
+    let scores: Vec<Scores> = done
+        .iter()
+        .map(|e| Scores::new(&e.per_seed, specialists))
+        .collect::<Result<_>>()?;
+    let base = done
+        .iter()
+        .position(|e| e.variant.name == cfg.baseline)
+        .map(|k| &scores[k]);
+    let mut md = format!(
+        "# Recipe ablations of {}\n\nEvery variant trained with seeds {:?} on `{split}`, its final blob \
+         evaluated with the runtime's deterministic forward pass, {} episodes per task; s = return / \
+         specialist's return per task. Δ: the paired difference of min(s, 1.2) against `{}` over \
+         (task, seed), with a two-level bootstrap 95 % interval.\n\n\
+         | variant | env steps | mean return | sns_mean | sns_iqm [95 % CI] | sns_worst | sns_coverage_80 | Δ sns vs baseline [95 % CI] | train s |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
+        cfg.base.method.name(),
+        cfg.seeds,
+        cfg.eval_episodes,
+        cfg.baseline
+    );
+    let mut rows = Vec::new();
+    for (e, s) in done.iter().zip(&scores) {
+        let means: Vec<f64> = e
+            .per_seed
+            .iter()
+            .map(|r| r.iter().map(|t| t.1).sum::<f64>() / r.len().max(1) as f64)
+            .collect();
+        let (rm, rs) = mean_std(&means);
+        let diff = match base {
+            Some(b) if e.variant.name != cfg.baseline => Some(paired(s, b)?),
+            _ => None,
+        };
+        let diff_cell = diff.as_ref().map_or("—".to_string(), |d| {
+            format!("{:+.3} [{:+.3}, {:+.3}]", d.mean_diff, d.ci95[0], d.ci95[1])
+        });
+        md.push_str(&format!(
+            "| {} | {} | {rm:.1} ± {rs:.1} | {} | {diff_cell} | {:.0} |\n",
+            e.variant.name,
+            e.steps,
+            sns_cells(&s.summary()),
+            e.wall_s
+        ));
+        rows.push(json!({
+            "variant": e.variant.name,
+            "about": e.variant.about,
+            "set": e.variant.set,
+            "env_steps": e.steps,
+            "mean_return": {"mean": rm, "std": rs},
+            "sns": sns_json(s),
+            "vs_baseline": diff,
+            "train_wall_s": e.wall_s,
+            "seeds": e.per_seed.iter().zip(&cfg.seeds).map(|(r, seed)| json!({
+                "seed": seed,
+                "tasks": r.iter().map(|(t, v)| json!({"task": t, "mean_return": v})).collect::<Vec<_>>(),
+            })).collect::<Vec<_>>(),
+        }));
+    }
+    let pending: Vec<&str> = cfg
+        .variants
+        .iter()
+        .filter(|v| !done.iter().any(|e| e.variant.name == v.name))
+        .map(|v| v.name.as_str())
+        .collect();
+    md.push('\n');
+    for v in &cfg.variants {
+        md.push_str(&format!("- `{}`: {}\n", v.name, v.about));
+    }
+    if !pending.is_empty() {
+        md.push_str(&format!("\nNot finished yet: {}.\n", pending.join(", ")));
+    }
+    let out = json!({
+        "meta": {
+            "method": cfg.base.method.name(),
+            "baseline": cfg.baseline,
+            "seeds": cfg.seeds,
+            "tasks": split,
+            "eval_episodes": cfg.eval_episodes,
+            "eval_seed": strider::eval::EVAL_SEED,
+            "quick": a.quick,
+            "pending": pending,
+        },
+        "variants": rows,
+    });
+    write_atomic(
+        &a.out.join("ablations.json"),
+        &serde_json::to_vec_pretty(&out)?,
+    )?;
+    write_atomic(&a.out.join("ablations.md"), md.as_bytes())?;
+    print!("{md}");
+    Ok(())
+}
