@@ -231,6 +231,42 @@ pub fn worlds(tasks: &[strider_sim::family::Task], cfg: &TrainConfig) -> (Batch,
     )
 }
 
+/// Set by Ctrl-C (SIGINT): the training loop writes its checkpoint and stops.
+static INTERRUPTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Installs the process's one Ctrl-C handler (later runs in the same process, e.g. an
+/// experiment's, share it: an interrupt stops whichever run is training).
+fn watch_interrupts() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // Fails only if the embedding program installed its own handler; then that one
+        // decides what Ctrl-C does.
+        let _ = ctrlc::set_handler(|| INTERRUPTED.store(true, std::sync::atomic::Ordering::SeqCst));
+    });
+}
+
+/// The error [`train`] returns when Ctrl-C stopped it; its checkpoint is written.
+#[derive(Debug)]
+pub struct Interrupted {
+    /// The checkpoint's iteration.
+    pub iteration: u64,
+    /// The run directory.
+    pub dir: PathBuf,
+}
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "interrupted: checkpoint at iteration {} written to {}; continue with --resume",
+            self.iteration,
+            self.dir.display()
+        )
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
 /// Trains `cfg` into the run directory `out` (or continues it from its checkpoint, bit for
 /// bit, with `resume`), stopping early after `stop_after_iterations` if given.
 pub fn train(
@@ -296,12 +332,7 @@ pub fn train(
         .open(&metrics_path)
         .with_context(|| format!("opening {}", metrics_path.display()))?;
 
-    let interrupted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    {
-        let flag = interrupted.clone();
-        // A second handler registration (tests call run twice in one process) is harmless.
-        let _ = ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst));
-    }
+    watch_interrupts();
     let total = ppo.total_iterations();
     let mut bar = Progress::new(cfg.steps, ppo.learner.env_steps, quiet);
     let start = std::time::Instant::now();
@@ -326,7 +357,7 @@ pub fn train(
         csv.flush()?;
         bar.update(m.env_steps, mean_ret);
         let stop = stop_after_iterations.is_some_and(|k| run_iterations >= k);
-        let interrupt = interrupted.load(std::sync::atomic::Ordering::SeqCst);
+        let interrupt = INTERRUPTED.load(std::sync::atomic::Ordering::SeqCst);
         if m.iteration.is_multiple_of(10) || m.iteration == total || stop || interrupt {
             let note = run_note(&cfg, ppo.learner.iteration);
             let title = format!("{}, seed {}", cfg.method.name(), cfg.seed);
@@ -334,12 +365,11 @@ pub fn train(
         }
         if interrupt {
             bar.finish();
-            eprintln!(
-                "interrupted: checkpoint at iteration {} written to {}; continue with --resume",
-                m.iteration,
-                out.display()
-            );
-            std::process::exit(130);
+            return Err(Interrupted {
+                iteration: m.iteration,
+                dir: out.to_path_buf(),
+            }
+            .into());
         }
         if stop {
             break;

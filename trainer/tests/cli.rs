@@ -584,10 +584,18 @@ fn stop_and_resume_continue_bit_for_bit() {
 
 #[test]
 fn bench_train_json_has_the_documented_keys() {
-    let o = strider(&["bench", "train", "--json", "--iterations", "1"]);
+    let o = strider(&[
+        "bench",
+        "train",
+        "--json",
+        "--iterations",
+        "1",
+        "--repeats",
+        "1",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
-    for k in ["mlp", "gnn_paper", "gnn_compact"] {
+    for k in ["mlp", "gnn_paper", "gnn_compact", "recipe"] {
         for f in [
             "env_steps_per_s",
             "env_steps_per_s_1thread",
@@ -602,6 +610,18 @@ fn bench_train_json_has_the_documented_keys() {
         }
     }
     assert!(v["sgemm_peak_gflops"].as_f64().is_some_and(|x| x > 0.0));
+    if v["threads"].as_u64().is_some_and(|t| t > 1) {
+        let l = &v["loaded"];
+        assert_eq!(l["config"], "mlp", "{l}");
+        for f in [
+            "env_steps_per_s",
+            "env_steps_per_s_1thread",
+            "env_steps_per_s_lockstep",
+            "all_vs_1thread",
+        ] {
+            assert!(l[f].as_f64().is_some_and(|x| x > 0.0), "loaded.{f}: {l}");
+        }
+    }
 }
 
 #[test]

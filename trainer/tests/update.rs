@@ -42,6 +42,8 @@ fn iterate_timed(
     pool.install(|| {
         let mut ppo = strider::train::fresh_learner(&s, cfg);
         ppo.phase_times = (threads > 1).then(PhaseTimes::default);
+        // The lockstep itself, whatever would measure faster here.
+        ppo.update_path = strider::ppo::UpdatePath::TwoThreads;
         let mut last = None;
         for _ in 0..iterations {
             last = Some(ppo.iterate());
@@ -192,4 +194,34 @@ fn per_task_advantages_are_the_same_on_one_and_two_threads() {
     cfg.ppo.task_adv_norm = false;
     let (plain, _) = iterate_on(1, &cfg, 2);
     assert_ne!(bits(&one.params), bits(&plain.params));
+}
+
+/// The default update path on two threads measures both paths and switches between them
+/// as they measure: the run's bits are the one-thread run's.
+#[test]
+fn the_measured_path_choice_keeps_the_bits() {
+    let mut cfg = small_run(Method::Mlp, 6, 8, 16);
+    cfg.steps = 20 * 8 * 20;
+    let s = strider::train::setup(&cfg).unwrap();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut ppo = strider::train::fresh_learner(&s, &cfg);
+            for _ in 0..20 {
+                ppo.iterate();
+            }
+            (ppo.learner.params, ppo.path_times.seconds())
+        })
+    };
+    let (one, _) = run(1);
+    let (auto, seconds) = run(2);
+    assert!(
+        seconds.iter().all(Option::is_some),
+        "both paths measured: {seconds:?}"
+    );
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&one), bits(&auto));
 }

@@ -25,7 +25,7 @@ use rollout::Trajectory;
 use strider_sim::batch::Batch;
 use update::{Flat, UpdateScratch};
 
-pub use update::{PhaseTimes, PHASES};
+pub use update::{PathTimes, PhaseTimes, UpdatePath, PHASES};
 
 /// PPO hyper-parameters (defaults: CleanRL's).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -255,6 +255,10 @@ pub struct Ppo {
     scratch: UpdateScratch,
     /// When `Some`, the two-thread update adds where its time goes to it (`bench train`).
     pub phase_times: Option<PhaseTimes>,
+    /// Which update path runs on two or more threads (default: the faster, measured).
+    pub update_path: UpdatePath,
+    /// The paths' measured times.
+    pub path_times: PathTimes,
 }
 
 impl Ppo {
@@ -295,6 +299,8 @@ impl Ppo {
             total_iterations: total_steps.div_ceil(per_iter).max(1),
             scratch: UpdateScratch::default(),
             phase_times: None,
+            update_path: UpdatePath::Auto,
+            path_times: PathTimes::default(),
             frozen: None,
             freeze_obs_norm: false,
             model,

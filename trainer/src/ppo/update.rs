@@ -66,6 +66,65 @@ pub(super) struct UpdateScratch {
     mirror: Option<Learner>,
 }
 
+/// How the minibatch loop runs on a pool of two or more threads (the numbers are the same
+/// either way).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum UpdatePath {
+    /// Whichever measures faster, re-measured as the run goes ([`PathTimes`]).
+    #[default]
+    Auto,
+    /// This thread alone.
+    OneThread,
+    /// This thread and a helper in lockstep.
+    TwoThreads,
+}
+
+/// The measured update time of each path, for [`UpdatePath::Auto`]. The lockstep needs
+/// both its threads on a core at once: beside another CPU-bound process a descheduled
+/// partner stalls both, and one thread alone is faster. So the update takes the path that
+/// measured faster and tries the other one every [`PathTimes::PROBE_EVERY`] iterations, as
+/// the machine's load changes. Each iteration has the same minibatches: their times compare.
+#[derive(Debug, Default)]
+pub struct PathTimes {
+    /// Seconds per iteration's update, one thread and two (a moving average).
+    seconds: [Option<f64>; 2],
+    /// Updates so far.
+    updates: u64,
+}
+
+impl PathTimes {
+    /// Iterations between two measurements of the slower path.
+    pub const PROBE_EVERY: u64 = 16;
+
+    /// Whether the next update runs on two threads.
+    fn pick(&mut self) -> bool {
+        self.updates += 1;
+        match self.seconds {
+            // Two threads first: the first update (paging the buffers in, not recorded) and
+            // the first measured one; then one thread once.
+            [_, None] => true,
+            [None, _] => false,
+            [Some(one), Some(two)] => {
+                (two <= one) != self.updates.is_multiple_of(Self::PROBE_EVERY)
+            }
+        }
+    }
+
+    /// Records an update's wall time on its path.
+    fn record(&mut self, two: bool, seconds: f64) {
+        if self.updates <= 1 {
+            return;
+        }
+        let slot = &mut self.seconds[usize::from(two)];
+        *slot = Some(slot.map_or(seconds, |old| 0.5 * old + 0.5 * seconds));
+    }
+
+    /// The averaged seconds per update of one thread and of two, where measured.
+    pub fn seconds(&self) -> [Option<f64>; 2] {
+        self.seconds
+    }
+}
+
 impl Ppo {
     /// Losses and one Adam step per minibatch, in order; returns each one's (policy loss,
     /// value loss, 0, approx KL, clip fraction).
@@ -78,6 +137,9 @@ impl Ppo {
     /// work, waking a parked worker costs tens of µs), and no parameter cache line written
     /// by one core while the other reads it (one core writing parameters the other has read
     /// makes the step several times slower). Same code, same inputs: the copies stay equal.
+    ///
+    /// Which of the two runs on a pool of two or more threads is [`Ppo::update_path`]'s
+    /// choice: by default the one measured faster ([`PathTimes`]).
     pub(super) fn minibatches(
         &mut self,
         minibatches: &[&[usize]],
@@ -85,10 +147,21 @@ impl Ppo {
         lr: f64,
     ) -> Vec<[f64; 5]> {
         if rayon::current_num_threads() < 2 {
-            self.minibatches_one_thread(minibatches, s, lr)
-        } else {
-            self.minibatches_two_threads(minibatches, s, lr)
+            return self.minibatches_one_thread(minibatches, s, lr);
         }
+        let two = match self.update_path {
+            UpdatePath::Auto => self.path_times.pick(),
+            UpdatePath::OneThread => false,
+            UpdatePath::TwoThreads => true,
+        };
+        let t = std::time::Instant::now();
+        let stats = if two {
+            self.minibatches_two_threads(minibatches, s, lr)
+        } else {
+            self.minibatches_one_thread(minibatches, s, lr)
+        };
+        self.path_times.record(two, t.elapsed().as_secs_f64());
+        stats
     }
 
     /// [`Ppo::minibatches`] on this thread alone.

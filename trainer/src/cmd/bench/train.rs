@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use serde_json::json;
 use std::time::Instant;
+use strider::ppo::UpdatePath;
 
 /// Options of `bench train`.
 #[derive(Args)]
@@ -17,10 +18,12 @@ pub struct TrainBenchArgs {
     /// speed can drift between runs).
     #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 3)]
     repeats: usize,
-    /// Measure only these configurations (`mlp`, `gnn-paper`, `gnn-compact`; repeatable);
-    /// all three by default. Their JSON keys are `mlp`, `gnn_paper`, `gnn_compact`
-    /// (accepted here too).
-    #[arg(long = "only", value_parser = ["mlp", "gnn-paper", "gnn-compact", "gnn_paper", "gnn_compact"])]
+    /// Measure only these configurations (`mlp`, `gnn-paper`, `gnn-compact`, `recipe`;
+    /// repeatable); all four by default. Their JSON keys are `mlp`, `gnn_paper`,
+    /// `gnn_compact`, `recipe` (accepted here too). `recipe` is `strider train`'s default
+    /// configuration on the training tasks. The first one measured is measured again
+    /// beside a CPU-bound thread the bench starts (`loaded`).
+    #[arg(long = "only", value_parser = ["mlp", "gnn-paper", "gnn-compact", "gnn_paper", "gnn_compact", "recipe"])]
     only: Vec<String>,
     /// Print JSON.
     #[arg(long)]
@@ -103,29 +106,48 @@ fn gemm_shape_once(trainer: bool, m: usize, k: usize, n: usize, threads: usize) 
     })
 }
 
-fn train_config(
-    method: strider::train::Method,
-    compact: bool,
-    iterations: u64,
-    threads: usize,
-) -> Result<(serde_json::Value, Option<strider::ppo::PhaseTimes>)> {
-    use strider::train::{setup, Method, TrainConfig};
+/// The configurations measured, by JSON key: CleanRL's MLP on one task, the paper-size and
+/// the compact GNN-embedding on the paper's batch shape, and `strider train`'s default.
+fn bench_config(key: &str) -> strider::train::TrainConfig {
+    use strider::train::{Method, TrainConfig};
     let mut cfg = TrainConfig {
-        method,
         seed: 1,
         ..TrainConfig::default()
     };
-    if method == Method::Mlp {
+    if key == "recipe" {
+        return cfg;
+    }
+    cfg.method = if key == "mlp" {
+        Method::Mlp
+    } else {
+        Method::GnnEmbedding
+    };
+    cfg.ppo = strider::ppo::PpoConfig::default();
+    cfg.net = strider::train::NetConfig::default();
+    if key == "mlp" {
         cfg.tasks = vec!["hopper-00:concrete".into()];
     } else {
         cfg.ppo.num_envs = 20;
         cfg.ppo.num_steps = 102;
-        if compact {
+        if key == "gnn_compact" {
             cfg.net.hidden = 32;
             cfg.net.rounds = 2;
             cfg.net.head = vec![32];
         }
     }
+    cfg
+}
+
+/// `iterations` measured PPO iterations of `cfg` (after a warm-up one) on `threads`
+/// threads, the update taking `path`.
+fn train_config(
+    cfg: &strider::train::TrainConfig,
+    iterations: u64,
+    threads: usize,
+    path: strider::ppo::UpdatePath,
+) -> Result<(serde_json::Value, Option<strider::ppo::PhaseTimes>)> {
+    use strider::train::setup;
+    let mut cfg = cfg.clone();
     let per_iter = (cfg.ppo.num_envs * cfg.ppo.num_steps) as u64;
     cfg.steps = per_iter * (iterations + 1);
     let s = setup(&cfg)?;
@@ -136,6 +158,7 @@ fn train_config(
         .context("thread pool")?;
     tp.install(|| {
         let mut ppo = strider::train::fresh_learner(&s, &cfg);
+        ppo.update_path = path;
         ppo.iterate(); // warm-up
                        // The two-thread update's phases, timed over the measured iterations.
         ppo.phase_times = (threads > 1).then(strider::ppo::PhaseTimes::default);
@@ -182,7 +205,6 @@ fn phases_json(runs: &[strider::ppo::PhaseTimes]) -> serde_json::Value {
 }
 
 pub(super) fn bench_train(a: TrainBenchArgs) -> Result<()> {
-    use strider::train::Method;
     let cores = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
@@ -199,23 +221,33 @@ pub(super) fn bench_train(a: TrainBenchArgs) -> Result<()> {
     // Each model's own largest product in its update, on a minibatch chunk of 32 samples
     // (`Ppo::minibatches`): the MLP's 64 × 64 hidden layer; a GNN round's update on 32 × 4
     // node rows, `[h ; mean] (2H) → H`.
-    for (key, method, compact, shape) in [
-        ("mlp", Method::Mlp, false, (32, 64, 64)),
-        ("gnn_paper", Method::GnnEmbedding, false, (128, 128, 64)),
-        ("gnn_compact", Method::GnnEmbedding, true, (128, 64, 32)),
+    // The recipe's: a GNN round on one chunk (half a minibatch) of its node rows.
+    let recipe = bench_config("recipe");
+    let p = &recipe.ppo;
+    let minibatch = p.num_envs * p.num_steps / p.num_minibatches.max(1);
+    let recipe_shape = (
+        minibatch.div_ceil(2).max(32) * 4,
+        2 * recipe.net.hidden,
+        recipe.net.hidden,
+    );
+    for (key, shape) in [
+        ("mlp", (32, 64, 64)),
+        ("gnn_paper", (128, 128, 64)),
+        ("gnn_compact", (128, 64, 32)),
+        ("recipe", recipe_shape),
     ] {
         if !a.only.is_empty() && !a.only.iter().any(|k| k.replace('-', "_") == key) {
             continue;
         }
-        let (v, one, own_shape) = measure_config(
-            &a,
-            (method, compact, shape),
-            model_shape,
-            cores,
-            &mut peaks_all,
-        )?;
+        let cfg = bench_config(key);
+        let (v, one, own_shape) =
+            measure_config(&a, (&cfg, shape), model_shape, cores, &mut peaks_all)?;
         measured.push((key, v, one, own_shape, shape));
     }
+    let loaded = match measured.first() {
+        Some((key, ..)) if cores > 1 => Some(loaded_row(&a, key, cores)?),
+        _ => None,
+    };
     let peak_1 = peak_1_before.max(sgemm_peak(512, 1));
     let peak_all_after = sgemm_peak(512, cores);
     // The run's peak: the highest of every measurement in it (the strictest comparator).
@@ -243,6 +275,12 @@ pub(super) fn bench_train(a: TrainBenchArgs) -> Result<()> {
     out.insert("sgemm_peak_gflops_1thread".into(), json!(peak_1));
     out.insert("sgemm_gflops_at_model_shape".into(), json!(model_shape));
     out.insert("threads".into(), json!(cores));
+    if let Some(l) = loaded {
+        if !a.json {
+            print_loaded(&l);
+        }
+        out.insert("loaded".into(), l);
+    }
     if a.json {
         println!(
             "{}",
@@ -260,7 +298,7 @@ pub(super) fn bench_train(a: TrainBenchArgs) -> Result<()> {
 /// largest product.
 fn measure_config(
     a: &TrainBenchArgs,
-    (method, compact, shape): (strider::train::Method, bool, (usize, usize, usize)),
+    (cfg, shape): (&strider::train::TrainConfig, (usize, usize, usize)),
     model_shape: f64,
     cores: usize,
     peaks_all: &mut Vec<f64>,
@@ -279,8 +317,8 @@ fn measure_config(
     let (mut adjacent, mut phases) = (Vec::new(), Vec::new());
     let mut before = sgemm_peak(512, cores);
     for _ in 0..a.repeats.max(1) {
-        ones.push(train_config(method, compact, a.iterations, 1)?.0);
-        let (run, times) = train_config(method, compact, a.iterations, cores)?;
+        ones.push(train_config(cfg, a.iterations, 1, UpdatePath::Auto)?.0);
+        let (run, times) = train_config(cfg, a.iterations, cores, UpdatePath::TwoThreads)?;
         phases.extend(times);
         let after = sgemm_peak(512, cores);
         let peak = before.max(after);
@@ -352,6 +390,71 @@ fn measure_config(
         );
     }
     Ok((v, one, own_shape))
+}
+
+/// Configuration `key` beside one CPU-bound thread of this process (a shared machine):
+/// env-steps/s on one thread, on every core with the lockstep update, and on every core
+/// with the default path choice; medians over `repeats`.
+fn loaded_row(a: &TrainBenchArgs, key: &str, cores: usize) -> Result<serde_json::Value> {
+    let cfg = bench_config(key);
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let runs = std::thread::scope(|s| -> Result<[Vec<f64>; 3]> {
+        s.spawn(|| {
+            let mut x = 1.0f64;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                for _ in 0..10_000 {
+                    x = std::hint::black_box(x * 1.000_000_1 + 1e-9);
+                }
+            }
+        });
+        let mut runs: [Vec<f64>; 3] = Default::default();
+        let result = (|| {
+            for _ in 0..a.repeats.max(1) {
+                for (k, (threads, path)) in [
+                    (1, UpdatePath::Auto),
+                    (cores, UpdatePath::TwoThreads),
+                    (cores, UpdatePath::Auto),
+                ]
+                .into_iter()
+                .enumerate()
+                {
+                    let v = train_config(&cfg, a.iterations, threads, path)?.0;
+                    runs[k].push(v["env_steps_per_s"].as_f64().unwrap_or(0.0).round());
+                }
+            }
+            Ok(())
+        })();
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        result.map(|()| runs)
+    })?;
+    let [one, lockstep, auto] = runs.map(|r| (median(r.clone()), r));
+    Ok(json!({
+        "config": key,
+        "background": "one CPU-bound thread",
+        "env_steps_per_s_1thread": one.0,
+        "env_steps_per_s_lockstep": lockstep.0,
+        "env_steps_per_s": auto.0,
+        "all_vs_1thread": auto.0 / one.0.max(1e-9),
+        "lockstep_vs_1thread": lockstep.0 / one.0.max(1e-9),
+        "threads": cores,
+        "runs_env_steps_per_s_1thread": one.1,
+        "runs_env_steps_per_s_lockstep": lockstep.1,
+        "runs_env_steps_per_s": auto.1,
+    }))
+}
+
+fn print_loaded(l: &serde_json::Value) {
+    eprintln!(
+        "loaded ({}, beside {}): {:.0} env-steps/s on {} threads with the measured path choice, {:.0} with the lockstep always, {:.0} on 1 thread ({:.2}× and {:.2}× the 1-thread speed)",
+        l["config"].as_str().unwrap_or(""),
+        l["background"].as_str().unwrap_or(""),
+        l["env_steps_per_s"].as_f64().unwrap_or(0.0),
+        l["threads"],
+        l["env_steps_per_s_lockstep"].as_f64().unwrap_or(0.0),
+        l["env_steps_per_s_1thread"].as_f64().unwrap_or(0.0),
+        l["all_vs_1thread"].as_f64().unwrap_or(0.0),
+        l["lockstep_vs_1thread"].as_f64().unwrap_or(0.0),
+    );
 }
 
 /// One model's human-readable line (and its update's phases).
