@@ -12,8 +12,10 @@ use serde::{Deserialize, Serialize};
 
 /// The four magic bytes that start every blob.
 pub const MAGIC: [u8; 4] = *b"STRD";
-/// The format version this runtime reads and writes.
-pub const FORMAT_VERSION: u16 = 1;
+/// The newest format version this runtime reads and writes. It reads every version from 1
+/// up; [`encode`] writes the lowest one that holds the policy (1 unless its feature update
+/// has more than one layer), so a version-1 policy's blob is the same bytes as before.
+pub const FORMAT_VERSION: u16 = 2;
 /// Size of the fixed header.
 pub const HEADER_LEN: usize = 24;
 /// Alignment of every tensor (bytes, relative to the blob start).
@@ -23,6 +25,8 @@ pub const TENSOR_ALIGN: usize = 16;
 pub const MAX_HIDDEN: usize = 128;
 /// Most message-passing rounds.
 pub const MAX_ROUNDS: usize = 4;
+/// Most dense layers in one round's feature update.
+pub const MAX_UPDATE_LAYERS: usize = 3;
 /// Widest embedding.
 pub const MAX_EMBED: usize = 32;
 /// Most robots in an embedding table.
@@ -36,7 +40,7 @@ pub const MAX_OBS: usize = 2 * (MAX_NODES - 1) + 5;
 /// Most actions (one per hinge).
 pub const MAX_ACTIONS: usize = MAX_NODES - 1;
 /// Most tensors in a blob.
-pub const MAX_TENSORS: usize = 32;
+pub const MAX_TENSORS: usize = 48;
 
 const CRC: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
 
@@ -108,6 +112,11 @@ pub enum Role {
     ActionLow,
     /// Upper action limit, `[action_dim]`.
     ActionHigh,
+    /// GNN round `t`'s feature-update layer `k ≥ 1` weight, `[hidden][hidden]` (blocked;
+    /// version 2).
+    RoundLayerWeight(u8, u8),
+    /// GNN round `t`'s feature-update layer `k ≥ 1` bias, `[hidden]` (version 2).
+    RoundLayerBias(u8, u8),
 }
 
 /// Where a tensor sits and its logical shape.
@@ -135,7 +144,10 @@ impl TensorRef {
 }
 
 fn is_weight(r: Role) -> bool {
-    matches!(r, Role::RoundWeight(_) | Role::LayerWeight(_))
+    matches!(
+        r,
+        Role::RoundWeight(_) | Role::LayerWeight(_) | Role::RoundLayerWeight(..)
+    )
 }
 
 /// The robot graph as stored: node kinds (0 torso, 1 joint), edges as node pairs, and each
@@ -171,6 +183,30 @@ pub struct Architecture {
     pub env_embed: u16,
     /// Hidden layer widths of the head (GNN) or of the MLP; the output layer is implied.
     pub layers: heapless::Vec<u16, MAX_LAYERS>,
+    /// Dense tanh layers of each round's feature update (eq. 3's MLP, all `hidden` wide):
+    /// 1 is GraphSAGE's single layer. Version 1 has no field for it (always 1); version 2
+    /// stores it in the manifest's extension, after the manifest ([`ManifestExtension`]).
+    #[serde(skip)]
+    pub update_layers: u8,
+}
+
+/// What a version-2 manifest section holds after the [`Manifest`] (postcard, in field
+/// order).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ManifestExtension {
+    /// [`Architecture::update_layers`].
+    pub update_layers: u8,
+}
+
+impl Architecture {
+    /// The format version a blob of this architecture is written in.
+    pub fn format_version(&self) -> u16 {
+        if self.update_layers > 1 {
+            2
+        } else {
+            1
+        }
+    }
 }
 
 /// Everything in a blob besides the tensor bytes. Serialized with postcard.
@@ -281,7 +317,7 @@ impl core::fmt::Display for BlobError {
         match self {
             BlobError::Truncated { len, need } => write!(f, "blob truncated: {len} bytes, at least {need} needed — the file was cut short"),
             BlobError::BadMagic => write!(f, "not a strider policy blob (bad magic, expected \"STRD\")"),
-            BlobError::UnsupportedVersion { found } => write!(f, "blob format version {found}; this runtime reads version {FORMAT_VERSION}"),
+            BlobError::UnsupportedVersion { found } => write!(f, "blob format version {found}; this runtime reads versions 1 to {FORMAT_VERSION}"),
             BlobError::LengthMismatch { declared, actual } => write!(f, "blob declares {declared} bytes but {actual} were given — the file was cut short or has trailing data"),
             BlobError::CrcMismatch { stored, computed } => write!(f, "blob CRC mismatch: stored 0x{stored:08x}, computed 0x{computed:08x} — the file is corrupt"),
             BlobError::BadLayout => write!(f, "blob header offsets are inconsistent"),
@@ -362,6 +398,10 @@ pub fn required_tensors(
             for t in 0..arch.rounds {
                 push(Role::RoundWeight(t), arch.hidden, 2 * d);
                 push(Role::RoundBias(t), 1, arch.hidden);
+                for k in 1..arch.update_layers {
+                    push(Role::RoundLayerWeight(t, k), arch.hidden, arch.hidden);
+                    push(Role::RoundLayerBias(t, k), 1, arch.hidden);
+                }
                 d = arch.hidden;
             }
             (2 * arch.hidden + arch.robot_embed + arch.env_embed, 1)
@@ -403,6 +443,17 @@ pub fn check_architecture(arch: &Architecture, graph: &GraphSpec<'_>) -> Result<
     cap("actions", arch.action_dim as usize, MAX_ACTIONS)?;
     cap("hidden units", arch.hidden as usize, MAX_HIDDEN)?;
     cap("rounds", arch.rounds as usize, MAX_ROUNDS)?;
+    cap(
+        "feature-update layers",
+        arch.update_layers as usize,
+        MAX_UPDATE_LAYERS,
+    )?;
+    if arch.update_layers == 0 || (arch.update_layers > 1 && arch.model != ModelKind::GnnEmbedding)
+    {
+        return Err(BlobError::Architecture {
+            what: "the feature update needs 1 layer or more, and only a GNN has one",
+        });
+    }
     cap(
         "robot embedding values",
         arch.robot_embed as usize,
@@ -494,8 +545,15 @@ impl<'a> Policy<'a> {
         let mbytes = bytes
             .get(HEADER_LEN..layout.manifest_end)
             .ok_or(BlobError::BadLayout)?;
-        let manifest: Manifest<'a> =
-            postcard::from_bytes(mbytes).map_err(|_| BlobError::Manifest)?;
+        let (mut manifest, rest): (Manifest<'a>, _) =
+            postcard::take_from_bytes(mbytes).map_err(|_| BlobError::Manifest)?;
+        manifest.arch.update_layers = if layout.version >= 2 {
+            let ext: ManifestExtension =
+                postcard::from_bytes(rest).map_err(|_| BlobError::Manifest)?;
+            ext.update_layers
+        } else {
+            1
+        };
         check_manifest(&manifest)?;
         let policy = Policy {
             manifest,
@@ -552,6 +610,11 @@ impl<'a> Policy<'a> {
             }
         }
         Ok(())
+    }
+
+    /// The blob's format version (from its header).
+    pub fn format_version(&self) -> u16 {
+        crate::le::u16_at(self.bytes, 4)
     }
 
     fn tensor_ref(&self, role: Role) -> Option<&TensorRef> {
@@ -687,6 +750,25 @@ fn fill_table(m: &mut Manifest<'_>, data_offset: usize) -> usize {
     at
 }
 
+/// The manifest section of `m` into `out` (version 2: the manifest, then its extension);
+/// returns its length.
+fn write_manifest(m: &Manifest<'_>, out: &mut [u8]) -> Result<usize, EncodeError> {
+    let used = postcard::to_slice(m, out)
+        .map_err(|_| EncodeError::Manifest)?
+        .len();
+    if m.arch.format_version() < 2 {
+        return Ok(used);
+    }
+    let ext = ManifestExtension {
+        update_layers: m.arch.update_layers,
+    };
+    let rest = out.get_mut(used..).ok_or(EncodeError::Manifest)?;
+    let more = postcard::to_slice(&ext, rest)
+        .map_err(|_| EncodeError::Manifest)?
+        .len();
+    Ok(used + more)
+}
+
 /// Lays out the tensor table in `m` (the manifest's size depends on the offsets, varints, so
 /// iterate to a fixed point); returns the total blob length.
 fn layout(m: &mut Manifest<'_>, scratch: &mut [u8]) -> Result<usize, EncodeError> {
@@ -694,9 +776,7 @@ fn layout(m: &mut Manifest<'_>, scratch: &mut [u8]) -> Result<usize, EncodeError
     let mut data_offset = align(HEADER_LEN + 256);
     for _ in 0..8 {
         let end = fill_table(m, data_offset);
-        let used = postcard::to_slice(&*m, scratch)
-            .map_err(|_| EncodeError::Manifest)?
-            .len();
+        let used = write_manifest(m, scratch)?;
         let want = align(HEADER_LEN + used);
         if want == data_offset {
             return Ok(end + 4);
@@ -744,9 +824,7 @@ pub fn encode(
     };
     out.fill(0);
     let mlen = match out.get_mut(HEADER_LEN..) {
-        Some(rest) => postcard::to_slice(&m, rest)
-            .map_err(|_| EncodeError::Manifest)?
-            .len(),
+        Some(rest) => write_manifest(&m, rest)?,
         None => return Err(EncodeError::BufferTooSmall { need: total }),
     };
     let data_offset = align(HEADER_LEN + mlen);
@@ -756,7 +834,7 @@ pub fn encode(
         }
     };
     put_bytes(0, &MAGIC);
-    put_bytes(4, &FORMAT_VERSION.to_le_bytes());
+    put_bytes(4, &m.arch.format_version().to_le_bytes());
     put_bytes(8, &(mlen as u32).to_le_bytes());
     put_bytes(12, &(data_offset as u32).to_le_bytes());
     put_bytes(16, &(total as u32).to_le_bytes());
@@ -784,6 +862,7 @@ pub fn encode(
 
 /// Where a blob's parts lie, from its validated header.
 struct Layout {
+    version: u16,
     manifest_end: usize,
     data_offset: usize,
     total: usize,
@@ -803,7 +882,7 @@ fn check_header(bytes: &[u8]) -> Result<Layout, BlobError> {
         return Err(BlobError::BadMagic);
     }
     let version = crate::le::u16_at(bytes, 4);
-    if version != FORMAT_VERSION {
+    if version == 0 || version > FORMAT_VERSION {
         return Err(BlobError::UnsupportedVersion { found: version });
     }
     let manifest_len = crate::le::u32_at(bytes, 8) as usize;
@@ -828,6 +907,7 @@ fn check_header(bytes: &[u8]) -> Result<Layout, BlobError> {
         return Err(BlobError::BadLayout);
     }
     Ok(Layout {
+        version,
         manifest_end,
         data_offset,
         total,

@@ -7,7 +7,9 @@
 //! ([`crate::graph`]):
 //! - `h_i⁰ = o_i`;
 //! - for `t = 1…T`: `h_N(i) = mean_{j ∈ N(i)} h_j^{t−1}` (eq. 2),
-//!   `h_i^t = tanh(W_t [h_i^{t−1} ; h_N(i)] + b_t)` (eq. 3, GraphSAGE's update),
+//!   `h_i^t = tanh(W_t [h_i^{t−1} ; h_N(i)] + b_t)` (eq. 3, GraphSAGE's update), or with
+//!   `update_layers` L > 1 the paper's FeatureUpdate MLP: that layer, then L − 1 tanh
+//!   layers `H → H`,
 //!   `h_i^t ← h_i^t / ‖h_i^t‖₂` (eq. 4);
 //! - per joint node `i`: `a_i = MLP([h_i^T ; h_torso^T ; e_robot ; e_env])` (eq. 5), tanh
 //!   hidden layers and a linear output, then `a = a_1 ⊕ … ⊕ a_J` (eq. 6), clamped to the
@@ -22,6 +24,7 @@
 
 use crate::blob::{
     ModelKind, Policy, Role, Tensor, MAX_EMBED, MAX_HIDDEN, MAX_LAYERS, MAX_OBS, MAX_ROUNDS,
+    MAX_UPDATE_LAYERS,
 };
 use crate::graph::{MAX_NODES, NODE_OBS_DIM};
 
@@ -123,6 +126,8 @@ struct Params<'a> {
     robot: Tensor<'a>,
     env: Tensor<'a>,
     rounds: [Layer<'a>; MAX_ROUNDS],
+    /// Each round's feature-update layers after its first.
+    update: [[Layer<'a>; MAX_UPDATE_LAYERS - 1]; MAX_ROUNDS],
     mlp: [Layer<'a>; MAX_LAYERS + 1],
     low: Tensor<'a>,
     high: Tensor<'a>,
@@ -263,9 +268,10 @@ pub fn macs(policy: &Policy<'_>) -> usize {
     let mut width = match a.model {
         ModelKind::GnnEmbedding => {
             let mut d = NODE_OBS_DIM;
+            let h = a.hidden as usize;
             for _ in 0..a.rounds {
-                total += nodes * (a.hidden as usize) * 2 * d;
-                d = a.hidden as usize;
+                total += nodes * h * (2 * d + (a.update_layers.max(1) as usize - 1) * h);
+                d = h;
             }
             2 * a.hidden as usize + a.robot_embed as usize + a.env_embed as usize
         }
@@ -305,7 +311,7 @@ pub fn macs(policy: &Policy<'_>) -> usize {
 /// Runs the policy: `obs` is the raw flat observation (`[z, pitch, q…, vx, vz, ω, q̇…]`),
 /// `robot`/`ground` the embedding rows; writes `action_dim` clamped actions into `action`.
 ///
-/// One function of ~125 lines on purpose: it is the control step, and with its input checks
+/// One function of ~140 lines on purpose: it is the control step, and with its input checks
 /// and tensor lookup as helpers the Cortex-M4F firmware ran ~160 more instructions per
 /// step (`strider bench firmware`, all three policies).
 pub fn forward(
@@ -354,6 +360,16 @@ pub fn forward(
             Role::LayerBias(l) => set(&mut p.mlp, l, |x| x.b = t),
             Role::ActionLow => p.low = t,
             Role::ActionHigh => p.high = t,
+            Role::RoundLayerWeight(r, k) => {
+                if let Some(u) = p.update.get_mut(r as usize) {
+                    set(u, k.wrapping_sub(1), |l| l.w = t);
+                }
+            }
+            Role::RoundLayerBias(r, k) => {
+                if let Some(u) = p.update.get_mut(r as usize) {
+                    set(u, k.wrapping_sub(1), |l| l.b = t);
+                }
+            }
         }
     }
 
@@ -397,8 +413,10 @@ pub fn forward(
             }
             let mut d = NODE_OBS_DIM;
             let mut cur = 0;
+            let update_layers = a.update_layers as usize;
             for round in 0..a.rounds {
                 let layer = p.rounds[round as usize];
+                let inner = &p.update[round as usize];
                 let (first, second) = ws.h.split_at_mut(1);
                 let (src, dst) = if cur == 0 {
                     (&first[0], &mut second[0])
@@ -409,7 +427,21 @@ pub fn forward(
                     // [h_i ; mean of neighbours] (eq. 2–3), then L2 normalisation (eq. 4).
                     aggregate(src, d, i, m.graph.edges, &mut ws.agg);
                     let x: [&[f32]; 2] = [&src[i][..d], &ws.agg[..d]];
-                    dense(&layer, h_dim, &x, &mut dst[i], true);
+                    if update_layers <= 1 {
+                        dense(&layer, h_dim, &x, &mut dst[i], true);
+                    } else {
+                        // The FeatureUpdate MLP: through layer_a / layer_b, the last into h.
+                        let (mut from, mut to) = (&mut *layer_a, &mut *layer_b);
+                        dense(&layer, h_dim, &x, &mut from[..], true);
+                        for (k, l) in inner.iter().enumerate().take(update_layers - 1) {
+                            if k + 2 == update_layers {
+                                dense(l, h_dim, &[&from[..h_dim]], &mut dst[i], true);
+                            } else {
+                                dense(l, h_dim, &[&from[..h_dim]], &mut to[..], true);
+                                core::mem::swap(&mut from, &mut to);
+                            }
+                        }
+                    }
                     crate::kernel::l2_normalise(&mut dst[i][..h_dim]);
                 }
                 cur = 1 - cur;

@@ -300,3 +300,78 @@ mod postcard {
         buf
     }
 }
+
+/// The paper's FeatureUpdate MLP (two and three layers per round): a version-2 blob whose
+/// forward pass matches the f64 reference; a single-layer update stays version 1.
+#[test]
+fn multi_layer_feature_update_is_version_2_and_matches_the_reference() {
+    use common::random_policy_with_update;
+    let mut ws = Workspace::new();
+    for update_layers in [1u8, 2, 3] {
+        let r = random_policy_with_update(
+            ModelKind::GnnEmbedding,
+            3,
+            16,
+            2,
+            &[16],
+            4,
+            false,
+            40 + update_layers as u64,
+            update_layers,
+        );
+        let p = Policy::from_bytes(&r.blob).expect("valid");
+        let version = u16::from_le_bytes([r.blob[4], r.blob[5]]);
+        assert_eq!(version, if update_layers > 1 { 2 } else { 1 });
+        assert_eq!(p.format_version(), version);
+        assert_eq!(p.manifest.arch.update_layers, update_layers);
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(9);
+        for _ in 0..8 {
+            let obs: Vec<f32> = (0..r.arch.obs_dim)
+                .map(|_| rng.random_range(-3.0..3.0))
+                .collect();
+            let mut act = [0.0f32; 16];
+            let n = forward(&p, &mut ws, &obs, 1, 2, &mut act).expect("forward");
+            let want = r.reference(&obs, 1, 2);
+            for k in 0..n {
+                let d = (act[k] as f64 - want[k]).abs();
+                assert!(d < 1e-5, "{update_layers} layers, action {k}: Δ {d}");
+            }
+        }
+        // Each extra layer is H × H per node per round.
+        let one = random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 1);
+        let base = macs(&Policy::from_bytes(&one.blob).expect("valid"));
+        assert_eq!(
+            macs(&p),
+            base + 2 * 4 * 16 * 16 * (update_layers as usize - 1)
+        );
+    }
+}
+
+/// A version-2 blob's extension is checked like the rest: an update depth of 0 or past the
+/// capacity is refused with its own error, not run.
+#[test]
+fn a_bad_feature_update_depth_is_refused() {
+    use strider_runtime::blob::Manifest;
+    let r =
+        common::random_policy_with_update(ModelKind::GnnEmbedding, 3, 8, 1, &[8], 4, false, 3, 2);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    let m: Manifest<'_> = p.manifest.clone();
+    let mut arch = m.arch.clone();
+    for bad in [0u8, 4] {
+        arch.update_layers = bad;
+        let e = strider_runtime::blob::check_architecture(&arch, &m.graph).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                BlobError::Architecture { .. } | BlobError::Capacity { .. }
+            ),
+            "{e:?}"
+        );
+    }
+    // An MLP has no feature update.
+    let mlp = random_policy(ModelKind::Mlp, 3, 0, 0, &[8], 0, false, 4);
+    let mp = Policy::from_bytes(&mlp.blob).expect("valid");
+    let mut a = mp.manifest.arch.clone();
+    a.update_layers = 2;
+    assert!(strider_runtime::blob::check_architecture(&a, &mp.manifest.graph).is_err());
+}

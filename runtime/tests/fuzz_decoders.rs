@@ -24,8 +24,21 @@ fn load_and_run(b: &[u8]) {
     }
 }
 
-fn valid_blob() -> Vec<u8> {
-    common::random_policy(ModelKind::GnnEmbedding, 3, 8, 2, &[8], 4, false, 99).blob
+/// A valid blob: version 1, or version 2 (a two-layer feature update).
+fn valid_blob(v2: bool) -> Vec<u8> {
+    let update_layers = if v2 { 2 } else { 1 };
+    common::random_policy_with_update(
+        ModelKind::GnnEmbedding,
+        3,
+        8,
+        2,
+        &[8],
+        4,
+        false,
+        99,
+        update_layers,
+    )
+    .blob
 }
 
 proptest! {
@@ -56,11 +69,33 @@ proptest! {
 proptest! {
     #![proptest_config(ProptestConfig { cases: cases() / 10, failure_persistence: None, ..ProptestConfig::default() })]
 
+    /// Mutations inside the manifest section (its extension included) with the CRC fixed
+    /// up, so that they reach the manifest decoder and the checks after it: rejected with an
+    /// error or valid, never a panic.
+    #[test]
+    fn manifest_mutations_with_a_valid_crc_never_panic(edits in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..4), v2 in any::<bool>()) {
+        let mut b = valid_blob(v2);
+        let mlen = u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize;
+        for (i, v) in edits {
+            b[24 + i % mlen] = v;
+        }
+        let n = b.len();
+        let crc = strider_runtime::blob::crc32(&b[..n - 4]);
+        b[n - 4..].copy_from_slice(&crc.to_le_bytes());
+        let decoded = Policy::from_bytes(&b);
+        if let Ok(p) = &decoded {
+            let mut ws = Workspace::new();
+            let mut a = [0.0f32; 16];
+            let obs = vec![0.5f32; p.manifest.arch.obs_dim as usize];
+            let _ = forward(p, &mut ws, &obs, 0, 0, &mut a);
+        }
+    }
+
     /// Mutated valid blobs: rejected, or (if the mutation kept the CRC valid, which a random
     /// mutation practically never does) runnable without panicking.
     #[test]
     fn mutated_blobs_are_rejected_or_run(edits in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..4), cut in any::<usize>()) {
-        let mut b = valid_blob();
+        let mut b = valid_blob(cut % 2 == 1);
         for (i, v) in edits {
             let n = b.len();
             b[i % n] = v;

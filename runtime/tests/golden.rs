@@ -25,10 +25,31 @@ pub fn golden_input(case: usize, obs_dim: usize) -> (Vec<f32>, u16, u16) {
 }
 
 fn check(name: &str, kind: ModelKind, hidden: u16, rounds: u8, layers: &[u16], embed: u16) {
+    check_with_update(name, kind, (hidden, rounds, 1), layers, embed)
+}
+
+/// [`check`] of a GNN whose rounds' feature update has `update_layers` layers.
+fn check_with_update(
+    name: &str,
+    kind: ModelKind,
+    (hidden, rounds, update_layers): (u16, u8, u8),
+    layers: &[u16],
+    embed: u16,
+) {
     let blob_path = data(&format!("golden-{name}.blob"));
     let txt_path = data(&format!("golden-{name}.txt"));
     if std::env::var("STRIDER_REGEN_GOLDEN").is_ok() {
-        let r = common::random_policy(kind, 3, hidden, rounds, layers, embed, false, 2026);
+        let r = common::random_policy_with_update(
+            kind,
+            3,
+            hidden,
+            rounds,
+            layers,
+            embed,
+            false,
+            2026,
+            update_layers,
+        );
         std::fs::write(&blob_path, &r.blob).expect("write blob");
     }
     let blob =
@@ -69,4 +90,16 @@ fn golden_gnn_compact() {
 #[test]
 fn golden_mlp() {
     check("mlp", ModelKind::Mlp, 0, 0, &[64, 64], 0);
+}
+
+/// The paper's FeatureUpdate MLP (two layers per round): a version-2 blob.
+#[test]
+fn golden_gnn_feature_mlp() {
+    check_with_update(
+        "gnn-feature-mlp",
+        ModelKind::GnnEmbedding,
+        (32, 2, 2),
+        &[32],
+        16,
+    );
 }

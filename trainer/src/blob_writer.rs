@@ -28,6 +28,8 @@ pub struct Shape {
     pub robot_embed: u16,
     /// Ground embedding width.
     pub env_embed: u16,
+    /// Dense layers of each GNN round's feature update (1: GraphSAGE's single layer).
+    pub update_layers: u8,
 }
 
 impl Shape {
@@ -40,6 +42,7 @@ impl Shape {
             layers: vec![64],
             robot_embed: 16,
             env_embed: 16,
+            update_layers: 1,
         }
     }
     /// The compact GNN-embedding: H 32, T 2, embeddings 16 + 16, head `[32]`.
@@ -51,6 +54,7 @@ impl Shape {
             layers: vec![32],
             robot_embed: 16,
             env_embed: 16,
+            update_layers: 1,
         }
     }
     /// CleanRL's PPO MLP: 64 × 64 tanh.
@@ -62,6 +66,7 @@ impl Shape {
             layers: vec![64, 64],
             robot_embed: 0,
             env_embed: 0,
+            update_layers: 1,
         }
     }
 }
@@ -149,6 +154,7 @@ pub fn architecture(shape: &Shape, joints: usize) -> Result<Architecture> {
             0
         },
         layers,
+        update_layers: if gnn { shape.update_layers.max(1) } else { 1 },
     })
 }
 

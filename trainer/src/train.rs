@@ -78,6 +78,10 @@ pub struct NetConfig {
     pub robot_embed: usize,
     /// Ground embedding width.
     pub env_embed: usize,
+    /// Dense tanh layers of each GNN round's feature update (eq. 3): 1 is GraphSAGE's
+    /// single layer, more the paper's FeatureUpdate MLP (each `hidden` wide; blob format
+    /// version 2).
+    pub update_layers: usize,
 }
 
 impl Default for NetConfig {
@@ -89,6 +93,7 @@ impl Default for NetConfig {
             mlp: vec![64, 64],
             robot_embed: 16,
             env_embed: 16,
+            update_layers: 1,
         }
     }
 }
@@ -176,6 +181,7 @@ pub fn setup(cfg: &TrainConfig) -> Result<Setup> {
         },
         robot_embed: cfg.net.robot_embed,
         env_embed: cfg.net.env_embed,
+        update_layers: cfg.net.update_layers,
         robots: robots.len(),
         grounds: grounds.len(),
         edges: g.edges.clone(),

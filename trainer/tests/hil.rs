@@ -404,9 +404,10 @@ fn qemu_firmware_probe_vectors_are_the_host_runtimes_bits() {
     use strider_runtime::model::{forward, probe_input, Workspace, PROBE_CASES};
     let elf = firmware();
     let d = dir("probe");
-    // Random policies of the three shapes (the golden blobs): half the probe cases drive
-    // pre-activations past tanh's clamp, the assembly's rarer path.
-    for name in ["gnn-compact", "gnn-paper", "mlp"] {
+    // Random policies of the golden blobs (the last a version-2 blob with a two-layer
+    // feature update): half the probe cases drive pre-activations past tanh's clamp, the
+    // assembly's rarer path.
+    for name in ["gnn-compact", "gnn-paper", "mlp", "gnn-feature-mlp"] {
         let blob = root().join(format!("runtime/tests/data/golden-{name}.blob"));
         let got = firmware_probes(&elf, &blob, &d.join(format!("{name}.log")));
         let bytes = std::fs::read(&blob).expect("blob");

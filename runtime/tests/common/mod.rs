@@ -35,6 +35,22 @@ pub fn random_policy(
     tree: bool,
     seed: u64,
 ) -> Random {
+    random_policy_with_update(kind, joints, hidden, rounds, layers, embed, tree, seed, 1)
+}
+
+/// [`random_policy`] with `update_layers` dense layers in each round's feature update.
+#[allow(clippy::too_many_arguments)]
+pub fn random_policy_with_update(
+    kind: ModelKind,
+    joints: usize,
+    hidden: u16,
+    rounds: u8,
+    layers: &[u16],
+    embed: u16,
+    tree: bool,
+    seed: u64,
+    update_layers: u8,
+) -> Random {
     let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
     let nodes = joints + 1;
     let edges: Vec<(usize, usize)> = (1..nodes)
@@ -64,6 +80,7 @@ pub fn random_policy(
         robot_embed: if kind.uses_robot() { embed } else { 0 },
         env_embed: if kind.uses_env() { embed } else { 0 },
         layers: heapless::Vec::from_slice(layers).expect("layers"),
+        update_layers,
     };
     let mut robots = heapless::Vec::new();
     for (i, n) in ROBOT_NAMES.iter().enumerate() {
@@ -108,7 +125,7 @@ pub fn random_policy(
                 Role::ActionLow => vec![-1.0; n],
                 Role::ActionHigh => vec![1.0; n],
                 Role::ObsMean => (0..n).map(|_| rng.random_range(-0.5..0.5)).collect(),
-                Role::LayerBias(_) | Role::RoundBias(_) => {
+                Role::LayerBias(_) | Role::RoundBias(_) | Role::RoundLayerBias(..) => {
                     (0..n).map(|_| rng.random_range(-0.1..0.1)).collect()
                 }
                 Role::LayerWeight(l) if l as usize == layers.len() => {
@@ -232,7 +249,16 @@ impl Random {
                             }
                             let mut x = h[i].clone();
                             x.extend(agg);
-                            let y = self.dense(Role::RoundWeight(t), Role::RoundBias(t), &x, true);
+                            let mut y =
+                                self.dense(Role::RoundWeight(t), Role::RoundBias(t), &x, true);
+                            for k in 1..a.update_layers {
+                                y = self.dense(
+                                    Role::RoundLayerWeight(t, k),
+                                    Role::RoundLayerBias(t, k),
+                                    &y,
+                                    true,
+                                );
+                            }
                             let n = y.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
                             y.iter().map(|v| v / n).collect()
                         })

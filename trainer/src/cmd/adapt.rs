@@ -403,6 +403,7 @@ fn spec_of(policy: &Policy<'_>, robot: &RobotDesc, robots: usize, grounds: usize
         layers: m.arch.layers.iter().map(|&l| l as usize).collect(),
         robot_embed: m.arch.robot_embed as usize,
         env_embed: m.arch.env_embed as usize,
+        update_layers: m.arch.update_layers as usize,
         robots,
         grounds,
         edges: graph.edges.clone(),

@@ -63,7 +63,7 @@ pub fn run(a: InspectArgs) -> Result<()> {
     let out = json!({
         "file": a.file.display().to_string(),
         "valid": true,
-        "format_version": blob::FORMAT_VERSION,
+        "format_version": p.format_version(),
         "crc32": format!("0x{:08x}", p.crc()),
         "crc_ok": true,
         "size_bytes": p.size(),
@@ -74,6 +74,7 @@ pub fn run(a: InspectArgs) -> Result<()> {
         "action_dim": m.arch.action_dim,
         "hidden": m.arch.hidden,
         "rounds": m.arch.rounds,
+        "update_layers": m.arch.update_layers,
         "robot_embed": m.arch.robot_embed,
         "env_embed": m.arch.env_embed,
         "layers": m.arch.layers.iter().collect::<Vec<_>>(),
@@ -93,7 +94,7 @@ pub fn run(a: InspectArgs) -> Result<()> {
             "max_nodes": strider_runtime::graph::MAX_NODES, "max_hidden": blob::MAX_HIDDEN,
             "max_rounds": blob::MAX_ROUNDS, "max_embed": blob::MAX_EMBED, "max_robots": blob::MAX_ROBOTS,
             "max_grounds": blob::MAX_GROUNDS, "max_layers": blob::MAX_LAYERS, "max_obs": blob::MAX_OBS,
-            "max_actions": blob::MAX_ACTIONS,
+            "max_actions": blob::MAX_ACTIONS, "max_update_layers": blob::MAX_UPDATE_LAYERS,
         },
     });
     if a.json {
@@ -102,16 +103,17 @@ pub fn run(a: InspectArgs) -> Result<()> {
         println!(
             "{}: valid strider policy blob, format v{}, CRC-32 {} OK",
             a.file.display(),
-            blob::FORMAT_VERSION,
+            p.format_version(),
             out["crc32"].as_str().unwrap_or("")
         );
         println!(
-            "  model      {}: obs {} → actions {}, H {}, T {}, embeddings {} + {}, layers {:?}",
+            "  model      {}: obs {} → actions {}, H {}, T {} (feature update: {} layer(s)), embeddings {} + {}, layers {:?}",
             strider::train::Method::of_kind(m.arch.model).name(),
             m.arch.obs_dim,
             m.arch.action_dim,
             m.arch.hidden,
             m.arch.rounds,
+            m.arch.update_layers,
             m.arch.robot_embed,
             m.arch.env_embed,
             m.arch.layers

@@ -41,7 +41,9 @@ impl Model {
         anyhow::ensure!(
             a.model == s.kind
                 && (s.kind != ModelKind::GnnEmbedding
-                    || (a.hidden as usize == s.hidden && a.rounds as usize == s.rounds))
+                    || (a.hidden as usize == s.hidden
+                        && a.rounds as usize == s.rounds
+                        && a.update_layers as usize == s.update_layers))
                 && a.layers.iter().map(|&l| l as usize).eq(s.layers.iter().copied())
                 && a.action_dim as usize == s.joints
                 && (!s.kind.uses_robot() || a.robot_embed as usize == s.robot_embed)
@@ -69,13 +71,21 @@ impl Model {
                 p[self.layout.env_emb + i] = t.get(i);
             }
         }
-        let layers = self
-            .layout
-            .policy
+        let trunk = &self.layout.policy;
+        let layers = trunk
             .rounds
             .iter()
+            .zip(&trunk.update)
             .enumerate()
-            .map(|(r, d)| (Role::RoundWeight(r as u8), Role::RoundBias(r as u8), d))
+            .flat_map(|(r, (first, rest))| {
+                let r = r as u8;
+                std::iter::once((Role::RoundWeight(r), Role::RoundBias(r), first)).chain(
+                    rest.iter().enumerate().map(move |(k, d)| {
+                        let k = k as u8 + 1;
+                        (Role::RoundLayerWeight(r, k), Role::RoundLayerBias(r, k), d)
+                    }),
+                )
+            })
             .chain(
                 self.layout
                     .policy
@@ -129,6 +139,7 @@ impl Model {
             layers: s.layers.iter().map(|&l| l as u16).collect(),
             robot_embed: s.robot_embed as u16,
             env_embed: s.env_embed as u16,
+            update_layers: s.update_layers as u8,
         };
         let arch = architecture(&shape, s.joints)?;
         let mut values: Vec<Vec<f32>> = vec![norm.mean.clone(), norm.var.clone()];

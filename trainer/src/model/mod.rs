@@ -38,6 +38,8 @@ pub struct Spec {
     pub robot_embed: usize,
     /// Ground embedding width.
     pub env_embed: usize,
+    /// Dense layers of each GNN round's feature update (1: GraphSAGE's).
+    pub update_layers: usize,
     /// Robots in the table.
     pub robots: usize,
     /// Grounds in the table.
@@ -75,8 +77,23 @@ impl Spec {
 /// One network (policy or value) inside the flat parameters.
 #[derive(Clone, Debug)]
 struct Trunk {
+    /// Each GNN round's first feature-update layer, `[h ; mean h_N] → H`.
     rounds: Vec<Dense>,
+    /// Each round's further feature-update layers, `H → H` (none for GraphSAGE's form).
+    update: Vec<Vec<Dense>>,
     head: Vec<Dense>,
+}
+
+impl Trunk {
+    /// Every dense layer: each round's feature update in order, then the head (the
+    /// blob's order).
+    fn layers(&self) -> impl Iterator<Item = &Dense> {
+        self.rounds
+            .iter()
+            .zip(&self.update)
+            .flat_map(|(first, rest)| std::iter::once(first).chain(rest))
+            .chain(&self.head)
+    }
 }
 
 /// Where everything sits in the flat parameter vector.
@@ -95,7 +112,7 @@ impl Layout {
     /// The policy trunk's dense layers, GNN rounds first, then the head (what a blob holds
     /// of the network, in the blob's order).
     fn policy_layers(&self) -> impl Iterator<Item = &Dense> {
-        self.policy.rounds.iter().chain(&self.policy.head)
+        self.policy.layers()
     }
 }
 
@@ -114,6 +131,8 @@ pub struct Model {
 struct TrunkCache<R> {
     /// GNN: round inputs `[h ; mean h_N]`, tanh outputs, norms, normalised outputs.
     round_in: Vec<Vec<R>>,
+    /// Per round, the tanh outputs of its feature update's layers before the last.
+    round_hidden: Vec<Vec<Vec<R>>>,
     round_tanh: Vec<Vec<R>>,
     round_norm: Vec<Vec<R>>,
     round_out: Vec<Vec<R>>,
@@ -152,6 +171,9 @@ impl<R: Real> TrunkCache<R> {
             self.round_out,
             self.head_out,
         ];
+        for v in self.round_hidden.into_iter().flatten() {
+            pool.give(v);
+        }
         for v in lists.into_iter().flatten() {
             pool.give(v);
         }
@@ -183,12 +205,18 @@ impl Model {
         len += spec.joints;
         let trunk = |value: bool, len: &mut usize| {
             let mut rounds = Vec::new();
+            let mut update = Vec::new();
             let mut width;
             let outputs;
             if spec.kind == ModelKind::GnnEmbedding {
                 let mut d = NODE_OBS_DIM;
                 for _ in 0..spec.rounds {
                     rounds.push(Dense::alloc(2 * d, spec.hidden, len));
+                    update.push(
+                        (1..spec.update_layers)
+                            .map(|_| Dense::alloc(spec.hidden, spec.hidden, len))
+                            .collect(),
+                    );
                     d = spec.hidden;
                 }
                 width = 2 * spec.hidden + spec.re() + spec.ee();
@@ -203,7 +231,11 @@ impl Model {
                 width = h;
             }
             head.push(Dense::alloc(width, outputs, len));
-            Trunk { rounds, head }
+            Trunk {
+                rounds,
+                update,
+                head,
+            }
         };
         let policy = trunk(false, &mut len);
         let value = trunk(true, &mut len);
@@ -237,8 +269,10 @@ impl Model {
         };
         for (trunk, out_gain) in [(&self.layout.policy, 0.01), (&self.layout.value, 1.0)] {
             let n = trunk.head.len();
-            for d in &trunk.rounds {
-                fill(d, 2f64.sqrt(), &mut p, &mut rng);
+            for (first, rest) in trunk.rounds.iter().zip(&trunk.update) {
+                for d in std::iter::once(first).chain(rest) {
+                    fill(d, 2f64.sqrt(), &mut p, &mut rng);
+                }
             }
             for (i, d) in trunk.head.iter().enumerate() {
                 fill(
@@ -269,6 +303,7 @@ impl Model {
             .map(|t| {
                 t.rounds
                     .iter()
+                    .chain(t.update.iter().flatten())
                     .map(|d| nodes * d.inputs * d.outputs)
                     .sum::<usize>()
                     + heads * t.head.iter().map(|d| d.inputs * d.outputs).sum::<usize>()
@@ -336,7 +371,7 @@ impl Model {
     pub fn transposed<R: Real>(&self, p: &[R]) -> Vec<R> {
         let mut wt = p.to_vec();
         for t in [&self.layout.policy, &self.layout.value] {
-            for d in t.rounds.iter().chain(&t.head) {
+            for d in t.layers() {
                 d.transpose_into(p, &mut wt);
             }
         }
@@ -436,7 +471,7 @@ impl Model {
         if s.kind == ModelKind::GnnEmbedding {
             let n = s.nodes();
             let mut d = NODE_OBS_DIM;
-            for layer in &t.rounds {
+            for (layer, rest) in t.rounds.iter().zip(&t.update) {
                 // Every buffer below is written in full before it is read. The first
                 // round's input, the observations', is shared by both trunks
                 // (`Cache::node_x`); an empty entry stands for it in `round_in`.
@@ -450,6 +485,15 @@ impl Model {
                 layer.forward_with(p, wt, x.as_deref().unwrap_or(&c.node_x), batch * n, &mut y);
                 let x = x.unwrap_or_default();
                 nn::tanh_inplace(&mut y);
+                // The FeatureUpdate MLP's further layers, H → H each.
+                let mut hidden = Vec::with_capacity(rest.len());
+                for l in rest {
+                    let mut z = pool.take(batch * n * hd);
+                    l.forward_with(p, wt, &y, batch * n, &mut z);
+                    nn::tanh_inplace(&mut z);
+                    hidden.push(std::mem::replace(&mut y, z));
+                }
+                tc.round_hidden.push(hidden);
                 let mut norms = pool.take(batch * n);
                 let mut out = pool.take(batch * n * hd);
                 nn::l2norm_forward(&y, hd, &mut out, &mut norms);
@@ -602,6 +646,14 @@ impl Model {
                 let mut dy = pool.take(batch * n * hd);
                 nn::l2norm_backward(&tc.round_out[ti], &tc.round_norm[ti], hd, &dh, &mut dy);
                 nn::tanh_backward(&tc.round_tanh[ti], &mut dy);
+                // Back through the feature update's further layers, last first.
+                let hidden = &tc.round_hidden[ti];
+                for (k, l) in t.update[ti].iter().enumerate().rev() {
+                    let mut dz = pool.take(batch * n * hd);
+                    l.backward(p, &hidden[k], &dy, batch * n, g, Some(&mut dz));
+                    nn::tanh_backward(&hidden[k], &mut dz);
+                    pool.give(std::mem::replace(&mut dy, dz));
+                }
                 if ti == 0 {
                     // The first round's input is the observation: no gradient to pass on.
                     layer.backward(p, &c.node_x, &dy, batch * n, g, None);
@@ -669,14 +721,23 @@ pub(crate) mod tests {
     use rand::{Rng, SeedableRng};
     use strider_runtime::blob::Policy;
 
+    /// Every kind with GraphSAGE's one-layer feature update, and the GNN with the paper's
+    /// two- and three-layer FeatureUpdate MLP.
+    fn variants() -> Vec<(ModelKind, usize)> {
+        let mut v: Vec<_> = KINDS.iter().map(|&k| (k, 1)).collect();
+        v.extend([(ModelKind::GnnEmbedding, 2), (ModelKind::GnnEmbedding, 3)]);
+        v
+    }
+
     /// The trainer's forward and the runtime's forward on the exported blob agree within
     /// 1e-5 (actions before clamping are inside ±1 here).
     #[test]
     fn exported_blob_matches_the_trainer_forward() {
         use strider_runtime::blob::Policy;
         use strider_runtime::model::{forward, Workspace};
-        for kind in KINDS {
+        for (kind, update_layers) in variants() {
             let mut sp = spec(kind);
+            sp.update_layers = update_layers;
             sp.hidden = 64;
             sp.rounds = 3;
             sp.layers = vec![64];
@@ -735,6 +796,7 @@ pub(crate) mod tests {
             layers: vec![5],
             robot_embed: 3,
             env_embed: 2,
+            update_layers: 1,
             robots: 4,
             grounds: 3,
             edges: vec![(0, 1), (1, 2), (2, 3)],
@@ -782,8 +844,11 @@ pub(crate) mod tests {
 
     #[test]
     fn import_inverts_export_for_every_kind() {
-        for kind in KINDS {
-            let m = Model::new(spec(kind));
+        for (kind, update_layers) in variants() {
+            let m = Model::new(Spec {
+                update_layers,
+                ..spec(kind)
+            });
             let p = m.init::<f32>(3);
             let norm = ObsNorm {
                 mean: vec![0.0; 11],
@@ -867,8 +932,11 @@ pub(crate) mod tests {
     /// embedding tables) against central differences, in f64.
     #[test]
     fn full_model_gradients_match_finite_differences() {
-        for kind in KINDS {
-            let m = Model::new(spec(kind));
+        for (kind, update_layers) in variants() {
+            let m = Model::new(Spec {
+                update_layers,
+                ..spec(kind)
+            });
             let mut p: Vec<f64> = m.init(1);
             let mut rng = rand::rngs::SmallRng::seed_from_u64(2);
             // Larger output weights than the init, so every path carries gradient.
