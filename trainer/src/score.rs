@@ -116,9 +116,9 @@ pub struct Summary {
     /// Share of tasks with seed-averaged s ≥ 0.8.
     pub sns_coverage_80: f64,
     /// Tasks scored.
-    pub tasks: usize,
+    pub n_tasks: usize,
     /// Seeds scored.
-    pub seeds: usize,
+    pub n_seeds: usize,
 }
 
 /// A paired comparison of two methods on the same tasks and seeds.
@@ -208,8 +208,8 @@ impl Scores {
             sns_worst: worst,
             worst_task: self.tasks.get(worst_k).cloned().unwrap_or_default(),
             sns_coverage_80: covered as f64 / self.tasks.len().max(1) as f64,
-            tasks: self.tasks.len(),
-            seeds: self.s.len(),
+            n_tasks: self.tasks.len(),
+            n_seeds: self.s.len(),
         }
     }
 }
@@ -374,7 +374,7 @@ mod tests {
         assert!((sum.sns_iqm - 0.8375).abs() < 1e-12);
         assert!(sum.sns_ci95[0] <= sum.sns_iqm && sum.sns_iqm <= sum.sns_ci95[1]);
         let ice = s.subset(|t| ground_of(t) == "ice").summary();
-        assert_eq!(ice.tasks, 2);
+        assert_eq!(ice.n_tasks, 2);
         assert!((ice.sns_worst - 0.85).abs() < 1e-12);
     }
 

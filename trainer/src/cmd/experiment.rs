@@ -460,6 +460,7 @@ fn sns_section(
     for ((name, _), s) in evaluated.iter().zip(&scores) {
         md.push_str(&format!("| {name} | {} |\n", sns_cells(&s.summary())));
     }
+    md.push_str(&per_ground_table(evaluated, &scores));
     md.push_str(
         "\nPaired difference of min(s, 1.2), row − column, over (task, seed) [95 % CI]:\n\n|  |",
     );
@@ -492,6 +493,35 @@ fn sns_section(
         rows.push(row);
     }
     Ok(Some((md, rows)))
+}
+
+/// Per ground (in the order the tasks first name them), each method's `sns_mean` and
+/// worst task.
+fn per_ground_table(evaluated: &[(String, Vec<TaskReturns>)], scores: &[Scores]) -> String {
+    let mut grounds: Vec<&str> = Vec::new();
+    for t in scores.first().map_or(&[][..], |s| &s.tasks[..]) {
+        if !grounds.contains(&ground_of(t)) {
+            grounds.push(ground_of(t));
+        }
+    }
+    let mut md = format!(
+        "\nPer ground, sns_mean (sns_worst):\n\n| method |{}\n|---|{}\n",
+        grounds.iter().map(|g| format!(" {g} |")).collect::<String>(),
+        "---|".repeat(grounds.len())
+    );
+    for ((name, _), s) in evaluated.iter().zip(scores) {
+        md.push_str(&format!("| {name} |"));
+        for &g in &grounds {
+            let sum = s.subset(|t| ground_of(t) == g).summary();
+            md.push_str(&format!(
+                " {} ({:.3}) |",
+                pm(sum.sns_mean.mean, sum.sns_mean.std, 3),
+                sum.sns_worst
+            ));
+        }
+        md.push('\n');
+    }
+    md
 }
 
 /// The specialist-normalised summary of `s` as JSON: over all its tasks, and per ground.
