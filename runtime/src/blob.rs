@@ -16,6 +16,9 @@ pub const MAGIC: [u8; 4] = *b"STRD";
 /// up; [`encode`] writes the lowest one that holds the policy (1 unless its feature update
 /// has more than one layer), so a version-1 policy's blob is the same bytes as before.
 pub const FORMAT_VERSION: u16 = 2;
+/// The flash address at which strider's Cortex-M4F firmware (`runtime/firmware`) reads its
+/// policy blob, in place; `strider export --format ihex` places the blob there by default.
+pub const FIRMWARE_BLOB_ADDRESS: u32 = 0x0010_0000;
 /// Size of the fixed header.
 pub const HEADER_LEN: usize = 24;
 /// Alignment of every tensor (bytes, relative to the blob start).

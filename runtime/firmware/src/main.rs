@@ -42,7 +42,7 @@ use strider_runtime::model::{probe_input, PROBE_CASES};
 use strider_runtime::protocol::{encode_serial, Message, SerialDecoder, MAX_SERIAL_FRAME};
 
 /// Where the policy blob sits in flash.
-const BLOB_ADDR: usize = 0x0010_0000;
+const BLOB_ADDR: usize = strider_runtime::blob::FIRMWARE_BLOB_ADDRESS as usize;
 /// Most bytes a blob may take there (to the end of the board's code memory).
 const BLOB_MAX: usize = 0x0030_0000;
 /// SysTick's clock on mps2-an386 (the board's SYSCLK), Hz.

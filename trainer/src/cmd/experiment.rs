@@ -506,7 +506,10 @@ fn per_ground_table(evaluated: &[(String, Vec<TaskReturns>)], scores: &[Scores])
     }
     let mut md = format!(
         "\nPer ground, sns_mean (sns_worst):\n\n| method |{}\n|---|{}\n",
-        grounds.iter().map(|g| format!(" {g} |")).collect::<String>(),
+        grounds
+            .iter()
+            .map(|g| format!(" {g} |"))
+            .collect::<String>(),
         "---|".repeat(grounds.len())
     );
     for ((name, _), s) in evaluated.iter().zip(scores) {

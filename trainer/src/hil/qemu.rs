@@ -14,9 +14,6 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use strider_sim::hil::percentiles;
 
-/// Where QEMU's loader writes the blob (the firmware reads it there).
-pub const BLOB_ADDR: &str = "0x00100000";
-
 /// A running QEMU with the firmware.
 pub struct Qemu {
     child: Child,
@@ -43,8 +40,9 @@ impl Qemu {
             .arg(firmware)
             .arg("-device")
             .arg(format!(
-                "loader,file={},addr={BLOB_ADDR},force-raw=on",
-                blob.display()
+                "loader,file={},addr={:#010x},force-raw=on",
+                blob.display(),
+                strider_runtime::blob::FIRMWARE_BLOB_ADDRESS
             ))
             .arg("-serial")
             // nodelay: without it Nagle holds each command frame until our next ACK.
