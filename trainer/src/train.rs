@@ -82,6 +82,10 @@ pub struct NetConfig {
     /// single layer, more the paper's FeatureUpdate MLP (each `hidden` wide; blob format
     /// version 2).
     pub update_layers: usize,
+    /// Hidden layers of a separate MLP critic on the flat observation and the embeddings
+    /// (e.g. `[256, 256]`; it is trained, never exported); empty: the critic is the
+    /// policy's architecture.
+    pub critic: Vec<usize>,
 }
 
 impl Default for NetConfig {
@@ -94,6 +98,7 @@ impl Default for NetConfig {
             robot_embed: 16,
             env_embed: 16,
             update_layers: 1,
+            critic: Vec::new(),
         }
     }
 }
@@ -182,6 +187,7 @@ pub fn setup(cfg: &TrainConfig) -> Result<Setup> {
         robot_embed: cfg.net.robot_embed,
         env_embed: cfg.net.env_embed,
         update_layers: cfg.net.update_layers,
+        critic: cfg.net.critic.clone(),
         robots: robots.len(),
         grounds: grounds.len(),
         edges: g.edges.clone(),

@@ -404,6 +404,7 @@ fn spec_of(policy: &Policy<'_>, robot: &RobotDesc, robots: usize, grounds: usize
         robot_embed: m.arch.robot_embed as usize,
         env_embed: m.arch.env_embed as usize,
         update_layers: m.arch.update_layers as usize,
+        critic: Vec::new(),
         robots,
         grounds,
         edges: graph.edges.clone(),

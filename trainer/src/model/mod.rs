@@ -40,6 +40,9 @@ pub struct Spec {
     pub env_embed: usize,
     /// Dense layers of each GNN round's feature update (1: GraphSAGE's).
     pub update_layers: usize,
+    /// Hidden layer widths of a separate MLP critic on `[o ; e_robot ; e_env]` (the
+    /// embeddings the policy uses); empty: the critic has the policy's architecture.
+    pub critic: Vec<usize>,
     /// Robots in the table.
     pub robots: usize,
     /// Grounds in the table.
@@ -77,6 +80,9 @@ impl Spec {
 /// One network (policy or value) inside the flat parameters.
 #[derive(Clone, Debug)]
 struct Trunk {
+    /// A graph network (rounds, then one head per joint node), or an MLP on the flat
+    /// observation and the embeddings.
+    gnn: bool,
     /// Each GNN round's first feature-update layer, `[h ; mean h_N] → H`.
     rounds: Vec<Dense>,
     /// Each round's further feature-update layers, `H → H` (none for GraphSAGE's form).
@@ -208,7 +214,9 @@ impl Model {
             let mut update = Vec::new();
             let mut width;
             let outputs;
-            if spec.kind == ModelKind::GnnEmbedding {
+            let critic_mlp = value && !spec.critic.is_empty();
+            let gnn = spec.kind == ModelKind::GnnEmbedding && !critic_mlp;
+            if gnn {
                 let mut d = NODE_OBS_DIM;
                 for _ in 0..spec.rounds {
                     rounds.push(Dense::alloc(2 * d, spec.hidden, len));
@@ -226,12 +234,18 @@ impl Model {
                 outputs = if value { 1 } else { spec.joints };
             }
             let mut head = Vec::new();
-            for &h in &spec.layers {
+            let hidden = if critic_mlp {
+                &spec.critic
+            } else {
+                &spec.layers
+            };
+            for &h in hidden {
                 head.push(Dense::alloc(width, h, len));
                 width = h;
             }
             head.push(Dense::alloc(width, outputs, len));
             Trunk {
+                gnn,
                 rounds,
                 update,
                 head,
@@ -293,14 +307,10 @@ impl Model {
     /// Multiply-accumulates of one sample's forward pass through policy and value.
     pub fn macs_per_sample(&self) -> usize {
         let s = &self.spec;
-        let (nodes, heads) = if s.kind == ModelKind::GnnEmbedding {
-            (s.nodes(), s.joints)
-        } else {
-            (0, 1)
-        };
         [&self.layout.policy, &self.layout.value]
             .iter()
             .map(|t| {
+                let (nodes, heads) = if t.gnn { (s.nodes(), s.joints) } else { (0, 1) };
                 t.rounds
                     .iter()
                     .chain(t.update.iter().flatten())
@@ -419,7 +429,7 @@ impl Model {
         c.value_cache = self.trunk_forward(p, wt, &self.layout.value, &c, pool);
         // Outputs.
         c.mean = pool.copy_of(&c.policy.out);
-        if s.kind == ModelKind::GnnEmbedding {
+        if self.layout.value.gnn {
             let mut value = pool.take(batch);
             for (o, v) in value
                 .iter_mut()
@@ -468,7 +478,7 @@ impl Model {
         let mut tc = TrunkCache::default();
         let (re, ee) = (s.re(), s.ee());
         let rows;
-        if s.kind == ModelKind::GnnEmbedding {
+        if t.gnn {
             let n = s.nodes();
             let mut d = NODE_OBS_DIM;
             for (layer, rest) in t.rounds.iter().zip(&t.update) {
@@ -558,7 +568,7 @@ impl Model {
         pool: &mut BufferPool<R>,
     ) {
         let s = &self.spec;
-        if s.kind == ModelKind::GnnEmbedding {
+        if self.layout.value.gnn {
             let inv = R::ONE / R::of(s.joints as f64);
             let dv: Vec<R> = dvalue
                 .iter()
@@ -602,14 +612,10 @@ impl Model {
     ) {
         let s = &self.spec;
         let batch = c.batch;
-        let rows = if s.kind == ModelKind::GnnEmbedding {
-            batch * s.joints
-        } else {
-            batch
-        };
+        let rows = if t.gnn { batch * s.joints } else { batch };
         let nl = t.head.len();
         let (re, ee) = (s.re(), s.ee());
-        let gnn = s.kind == ModelKind::GnnEmbedding;
+        let gnn = t.gnn;
         let mut dy = pool.copy_of(dout);
         for i in (1..nl).rev() {
             let layer = &t.head[i];
@@ -729,6 +735,69 @@ pub(crate) mod tests {
         v
     }
 
+    /// Every kind with a separate MLP critic: its gradient against finite differences, and
+    /// the exported blob unchanged by it (the critic is not in the blob).
+    #[test]
+    fn a_separate_critic_trains_and_stays_out_of_the_blob() {
+        for kind in KINDS {
+            let m = Model::new(Spec {
+                critic: vec![7, 5],
+                ..spec(kind)
+            });
+            let plain = Model::new(spec(kind));
+            let mut p: Vec<f64> = m.init(1);
+            let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
+            p.iter_mut().for_each(|v| *v += rng.random_range(-0.3..0.3));
+            let batch = 3;
+            let obs: Vec<f64> = (0..batch * 11)
+                .map(|_| rng.random_range(-2.0..2.0))
+                .collect();
+            let (robot, ground) = (vec![1, 0, 3], vec![2, 2, 0]);
+            let wm: Vec<f64> = (0..batch * 3)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let wv: Vec<f64> = (0..batch).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let loss = |p: &[f64]| {
+                let c = m.forward(p, &obs, &robot, &ground);
+                c.mean.iter().zip(&wm).map(|(a, b)| a * b).sum::<f64>()
+                    + c.value.iter().zip(&wv).map(|(a, b)| a * b).sum::<f64>()
+            };
+            let c = m.forward(&p, &obs, &robot, &ground);
+            assert_eq!(c.value.len(), batch);
+            let mut g = vec![0.0; p.len()];
+            m.backward(&p, &c, &wm, &wv, &mut g);
+            let worst = crate::nn::worst_fd_error(&p, &g, 1e-4, &loss);
+            assert!(
+                worst < 1e-5,
+                "{kind:?}: worst relative gradient error {worst}"
+            );
+            // The policy's parameters sit where the plain model has them (the critic comes
+            // after): with the same policy values, the same blob.
+            let plain_p: Vec<f32> = plain.init(2);
+            let mut pf: Vec<f32> = m.init(2);
+            let n = plain_p.len().min(pf.len());
+            assert_eq!(m.policy_mask()[..n], plain.policy_mask()[..n]);
+            for (i, keep) in plain.policy_mask().into_iter().enumerate() {
+                if keep {
+                    pf[i] = plain_p[i];
+                }
+            }
+            let norm = ObsNorm {
+                mean: vec![0.0; 11],
+                var: vec![1.0; 11],
+                clip: 10.0,
+                eps: 1e-8,
+            };
+            let names = |n: usize, p: &str| (0..n).map(|i| format!("{p}{i}")).collect::<Vec<_>>();
+            let (robots, grounds) = (names(4, "r"), names(3, "g"));
+            let a = m.export(&pf, &norm, &robots, &grounds, 8000, "t").unwrap();
+            let b = plain
+                .export(&plain_p, &norm, &robots, &grounds, 8000, "t")
+                .unwrap();
+            assert!(a == b, "{kind:?}: the critic changed the blob");
+        }
+    }
+
     /// The trainer's forward and the runtime's forward on the exported blob agree within
     /// 1e-5 (actions before clamping are inside ±1 here).
     #[test]
@@ -797,6 +866,7 @@ pub(crate) mod tests {
             robot_embed: 3,
             env_embed: 2,
             update_layers: 1,
+            critic: Vec::new(),
             robots: 4,
             grounds: 3,
             edges: vec![(0, 1), (1, 2), (2, 3)],
