@@ -21,6 +21,11 @@ pub fn env_seed(seed: u64, index: usize) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The default episode seed base of evaluations (`strider eval`, `strider hil`, the
+/// experiments, the Python package), so that they are comparable: episode `k` is an
+/// [`Env`] seeded `EVAL_SEED + k`.
+pub const EVAL_SEED: u64 = 20_261_214;
+
 /// The Hopper-v5 episode parameters (Gymnasium's defaults).
 #[derive(Clone, Debug, PartialEq)]
 pub struct EnvConfig {

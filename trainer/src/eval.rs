@@ -7,9 +7,7 @@ use strider_runtime::blob::Policy;
 use strider_runtime::model::{forward, Workspace};
 use strider_sim::env::{Env, EnvConfig};
 
-/// The default episode seed base, shared with `strider hil` so the two are comparable:
-/// episode `k` is seeded with `EVAL_SEED + k`.
-pub const EVAL_SEED: u64 = 20_261_214;
+pub use strider_sim::env::EVAL_SEED;
 
 /// One episode with the runtime's forward pass: (return, length).
 pub fn episode(
