@@ -357,7 +357,10 @@ impl Policy {
             "grounds",
             m.grounds.iter().map(|g| g.name).collect::<Vec<_>>(),
         )?;
-        d.set_item("edges", m.graph.edges.to_vec())?;
+        // Lists of ints (a Vec<u8> would become Python bytes).
+        let ints = |b: &[u8]| b.iter().map(|&v| u16::from(v)).collect::<Vec<_>>();
+        d.set_item("edges", ints(m.graph.edges))?;
+        d.set_item("slots", ints(m.graph.slots))?;
         d.set_item("obs_clip", m.obs_clip)?;
         d.set_item("obs_eps", m.obs_eps)?;
         d.set_item("control_period_us", m.control_period_us)?;

@@ -9,6 +9,8 @@ through strider's runtime.
 - ``strider.Policy("policy.blob")`` — ``act(obs, task)`` through the runtime's forward pass
   (the controller's f32 arithmetic, bit for bit), the manifest and the tensors as numpy
   arrays.
+- ``strider.export_onnx("policy.blob", "policy.onnx")`` — the deployable policy as a
+  standard ONNX model (needs the ``onnx`` package).
 
 Seeding follows Gymnasium: ``reset(seed=s)`` seeds the environment's ``np_random`` and its
 reset noise; ``reset(seed=strider.EVAL_SEED + k)`` starts exactly the episode ``k`` of
@@ -27,7 +29,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from . import _strider
 
-__all__ = ["EVAL_SEED", "StriderEnv", "VecEnv", "Policy", "make", "make_vec"]
+__all__ = ["EVAL_SEED", "StriderEnv", "VecEnv", "Policy", "make", "make_vec", "export_onnx"]
 
 #: Episode ``k`` of ``strider eval`` is the reset seeded ``EVAL_SEED + k``.
 EVAL_SEED: int = _strider.EVAL_SEED
@@ -171,3 +173,12 @@ def make(task: str, pool: Optional[str] = None) -> StriderEnv:
 def make_vec(tasks: Union[str, Sequence[str]], num_envs: int, pool: Optional[str] = None) -> VecEnv:
     """``num_envs`` worlds over ``tasks`` (selectors), stepped in parallel in Rust."""
     return VecEnv(tasks, num_envs, pool)
+
+
+def export_onnx(policy: Union[str, "Policy"], path: str, opset: int = 17) -> None:
+    """Writes a policy (a ``Policy`` or a blob's path) as an ONNX model: inputs ``obs``
+    ``[N, obs_dim]`` float32, ``robot`` and ``ground`` ``[N]`` int64 (embedding rows);
+    output ``action`` ``[N, action_dim]``. Needs the ``onnx`` package."""
+    from .onnx_export import export_onnx as _export
+
+    _export(policy if isinstance(policy, Policy) else Policy(policy), path, opset)
