@@ -881,23 +881,22 @@ fn train_mlp(out: &std::path::Path, steps: &str, extra: &[&str]) -> std::process
 
 /// `export --format ihex` of a committed blob: binutils' `objcopy -I ihex -O binary` gives
 /// the blob back bit for bit, and the HEX places it at the firmware's address; `bin` is the
-/// blob's bytes; a bad address or two inputs are usage errors.
+/// blob's bytes; a bad address or two inputs are usage errors; a corrupted blob is refused.
 #[test]
 fn export_writes_intel_hex_and_raw_images_of_a_blob() {
     let out = run_dir("ihex");
     std::fs::create_dir_all(&out).expect("dir");
+    let path = |p: &std::path::Path| p.to_str().expect("utf8").to_owned();
+    let export = |blob: &std::path::Path, to: &std::path::Path, extra: &[&str]| {
+        let (blob, to) = (path(blob), path(to));
+        let mut args = vec!["export", "--policy", &blob, "--out", &to];
+        args.extend_from_slice(extra);
+        strider(&args)
+    };
     let blob_path = root().join("runtime/tests/data/golden-gnn-feature-mlp.blob");
     let blob = std::fs::read(&blob_path).expect("blob");
     let hex = out.join("policy.hex");
-    let o = strider(&[
-        "export",
-        "--policy",
-        blob_path.to_str().expect("utf8"),
-        "--format",
-        "ihex",
-        "--out",
-        hex.to_str().expect("utf8"),
-    ]);
+    let o = export(&blob_path, &hex, &["--format", "ihex"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let text = std::fs::read_to_string(&hex).expect("hex");
     // Extended linear address 0x0010, then data from offset 0.
@@ -916,59 +915,28 @@ fn export_writes_intel_hex_and_raw_images_of_a_blob() {
         Err(e) => eprintln!("objcopy not run ({e}); HEX checked by the unit tests only"),
     }
     let raw = out.join("policy.bin");
-    let o = strider(&[
-        "export",
-        "--policy",
-        blob_path.to_str().expect("utf8"),
-        "--format",
-        "bin",
-        "--out",
-        raw.to_str().expect("utf8"),
-    ]);
+    let o = export(&blob_path, &raw, &["--format", "bin"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(std::fs::read(&raw).expect("raw") == blob);
-    let o = strider(&[
-        "export",
-        "--policy",
-        blob_path.to_str().expect("utf8"),
-        "--format",
-        "ihex",
-        "--address",
-        "flash",
-        "--out",
-        hex.to_str().expect("utf8"),
-    ]);
+    let o = export(
+        &blob_path,
+        &hex,
+        &["--format", "ihex", "--address", "flash"],
+    );
     assert_eq!(o.status.code(), Some(2));
     assert!(
         stderr(&o).contains("not a 32-bit address"),
         "{}",
         stderr(&o)
     );
-    let o = strider(&[
-        "export",
-        "--policy",
-        blob_path.to_str().expect("utf8"),
-        "--checkpoint",
-        out.to_str().expect("utf8"),
-        "--out",
-        hex.to_str().expect("utf8"),
-    ]);
+    let o = export(&blob_path, &hex, &["--checkpoint", &path(&out)]);
     assert_eq!(o.status.code(), Some(2));
-    // A corrupted blob is refused and nothing is written.
     let bad = out.join("bad.blob");
     let mut b = blob.clone();
     b[40] ^= 1;
     std::fs::write(&bad, &b).expect("write");
     let target = out.join("never.hex");
-    let o = strider(&[
-        "export",
-        "--policy",
-        bad.to_str().expect("utf8"),
-        "--format",
-        "ihex",
-        "--out",
-        target.to_str().expect("utf8"),
-    ]);
+    let o = export(&bad, &target, &["--format", "ihex"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(!target.exists());
     let _ = std::fs::remove_dir_all(out);

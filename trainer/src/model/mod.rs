@@ -745,28 +745,7 @@ pub(crate) mod tests {
                 ..spec(kind)
             });
             let plain = Model::new(spec(kind));
-            let mut p: Vec<f64> = m.init(1);
-            let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
-            p.iter_mut().for_each(|v| *v += rng.random_range(-0.3..0.3));
-            let batch = 3;
-            let obs: Vec<f64> = (0..batch * 11)
-                .map(|_| rng.random_range(-2.0..2.0))
-                .collect();
-            let (robot, ground) = (vec![1, 0, 3], vec![2, 2, 0]);
-            let wm: Vec<f64> = (0..batch * 3)
-                .map(|_| rng.random_range(-1.0..1.0))
-                .collect();
-            let wv: Vec<f64> = (0..batch).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let loss = |p: &[f64]| {
-                let c = m.forward(p, &obs, &robot, &ground);
-                c.mean.iter().zip(&wm).map(|(a, b)| a * b).sum::<f64>()
-                    + c.value.iter().zip(&wv).map(|(a, b)| a * b).sum::<f64>()
-            };
-            let c = m.forward(&p, &obs, &robot, &ground);
-            assert_eq!(c.value.len(), batch);
-            let mut g = vec![0.0; p.len()];
-            m.backward(&p, &c, &wm, &wv, &mut g);
-            let worst = crate::nn::worst_fd_error(&p, &g, 1e-4, &loss);
+            let worst = worst_gradient_error(&m, 5, &[1, 0, 3], &[2, 2, 0]);
             assert!(
                 worst < 1e-5,
                 "{kind:?}: worst relative gradient error {worst}"
@@ -998,8 +977,36 @@ pub(crate) mod tests {
         }
     }
 
-    /// The whole network's gradient (policy mean and value, all parameters including the
-    /// embedding tables) against central differences, in f64.
+    /// The worst relative error of `m`'s whole gradient (policy mean and value, every
+    /// parameter including the embedding tables) against central differences, in f64, on a
+    /// random batch of `robot.len()` samples.
+    fn worst_gradient_error(m: &Model, seed: u64, robot: &[usize], ground: &[usize]) -> f64 {
+        let mut p: Vec<f64> = m.init(1);
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+        // Larger output weights than the init, so every path carries gradient.
+        p.iter_mut().for_each(|v| *v += rng.random_range(-0.3..0.3));
+        let batch = robot.len();
+        let obs: Vec<f64> = (0..batch * 11)
+            .map(|_| rng.random_range(-2.0..2.0))
+            .collect();
+        let wm: Vec<f64> = (0..batch * 3)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let wv: Vec<f64> = (0..batch).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let loss = |p: &[f64]| {
+            let c = m.forward(p, &obs, robot, ground);
+            c.mean.iter().zip(&wm).map(|(a, b)| a * b).sum::<f64>()
+                + c.value.iter().zip(&wv).map(|(a, b)| a * b).sum::<f64>()
+        };
+        let c = m.forward(&p, &obs, robot, ground);
+        assert_eq!(c.value.len(), batch);
+        let mut g = vec![0.0; p.len()];
+        m.backward(&p, &c, &wm, &wv, &mut g);
+        crate::nn::worst_fd_error(&p, &g, 1e-4, &loss)
+    }
+
+    /// The whole network's gradient against central differences, every kind and feature
+    /// update depth.
     #[test]
     fn full_model_gradients_match_finite_differences() {
         for (kind, update_layers) in variants() {
@@ -1007,29 +1014,7 @@ pub(crate) mod tests {
                 update_layers,
                 ..spec(kind)
             });
-            let mut p: Vec<f64> = m.init(1);
-            let mut rng = rand::rngs::SmallRng::seed_from_u64(2);
-            // Larger output weights than the init, so every path carries gradient.
-            p.iter_mut().for_each(|v| *v += rng.random_range(-0.3..0.3));
-            let batch = 4;
-            let obs: Vec<f64> = (0..batch * 11)
-                .map(|_| rng.random_range(-2.0..2.0))
-                .collect();
-            let robot = vec![0, 3, 1, 3];
-            let ground = vec![2, 0, 1, 1];
-            let wm: Vec<f64> = (0..batch * 3)
-                .map(|_| rng.random_range(-1.0..1.0))
-                .collect();
-            let wv: Vec<f64> = (0..batch).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let loss = |p: &[f64]| {
-                let c = m.forward(p, &obs, &robot, &ground);
-                c.mean.iter().zip(&wm).map(|(a, b)| a * b).sum::<f64>()
-                    + c.value.iter().zip(&wv).map(|(a, b)| a * b).sum::<f64>()
-            };
-            let c = m.forward(&p, &obs, &robot, &ground);
-            let mut g = vec![0.0; p.len()];
-            m.backward(&p, &c, &wm, &wv, &mut g);
-            let worst = crate::nn::worst_fd_error(&p, &g, 1e-4, &loss);
+            let worst = worst_gradient_error(&m, 2, &[0, 3, 1, 3], &[2, 0, 1, 1]);
             assert!(
                 worst < 1e-5,
                 "{kind:?}: worst relative gradient error {worst}"
