@@ -290,3 +290,52 @@ fn ablations_quick_score_every_variant_against_the_specialists_and_the_baseline(
     }
     let _ = std::fs::remove_dir_all(ab);
 }
+
+#[test]
+fn robustness_runs_every_link_condition_and_never_emits_a_bad_command() {
+    let out = dir("robustness");
+    let gnn = common::root().join("docs/results/multitask/runs/gnn-embedding-s1/policy.blob");
+    let mlp = common::root().join("docs/results/multitask/runs/mlp-s1/policy.blob");
+    let table = ok(&strider(&[
+        "experiment",
+        "robustness",
+        "--policy",
+        gnn.to_str().expect("utf8"),
+        "--policy",
+        mlp.to_str().expect("utf8"),
+        "--tasks",
+        "hopper-03:concrete",
+        "--episodes",
+        "1",
+        "--out",
+        out.to_str().expect("utf8"),
+    ]));
+    assert!(table.contains("fraction of clean"), "{table}");
+    let v = json(&out.join("robustness.json"));
+    let rows = v["conditions"].as_array().expect("conditions");
+    assert_eq!(rows.len(), 2 * 14);
+    for method in ["gnn-embedding", "mlp"] {
+        let mine: Vec<&Value> = rows.iter().filter(|r| r["method"] == method).collect();
+        assert_eq!(mine.len(), 14);
+        assert_eq!(mine[0]["drop_pct"], 0.0);
+        assert_eq!(mine[0]["fraction_of_clean"], 1.0);
+        assert!(mine.iter().any(|r| r["delay_ms"].as_f64() > Some(0.0)));
+    }
+    for r in rows {
+        for key in [
+            "method",
+            "drop_pct",
+            "corrupt_pct",
+            "delay_ms",
+            "jitter_ms",
+            "mean_return",
+            "fraction_of_clean",
+        ] {
+            assert!(!r[key].is_null(), "{key}: {r}");
+        }
+        assert_eq!(r["bad_commands"], 0, "{r}");
+        assert!(r["commands"].as_u64() > Some(0), "{r}");
+    }
+    assert!(out.join("robustness.png").exists());
+    let _ = std::fs::remove_dir_all(out);
+}

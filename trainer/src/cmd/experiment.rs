@@ -14,6 +14,7 @@
 //!   combinations against the training ones, from the exported blobs.
 
 mod ablations;
+mod robustness;
 mod specialists;
 
 use anyhow::{bail, Context, Result};
@@ -42,6 +43,9 @@ pub enum ExperimentCommand {
     /// Training-recipe ablations: variants of one configuration on the same seeds, scored
     /// against the specialists and compared with a baseline variant by paired differences.
     Ablations(ablations::AblationArgs),
+    /// Policies over a lossy bus: in-process HIL under a grid of dropped, corrupted,
+    /// delayed and jittered frames, each return against the clean link's.
+    Robustness(robustness::RobustnessArgs),
     /// Terrain transitions: a course of ground segments, the ground embedding switched at
     /// each boundary by the task-select message, against one embedding throughout and
     /// against each ground alone (in-process HIL).
@@ -179,6 +183,7 @@ pub fn run(cmd: ExperimentCommand) -> Result<()> {
         ExperimentCommand::Transfer(a) => transfer(a),
         ExperimentCommand::Specialists(a) => specialists::run(a),
         ExperimentCommand::Ablations(a) => ablations::run(a),
+        ExperimentCommand::Robustness(a) => robustness::run(a),
         ExperimentCommand::Terrain(a) => terrain(a),
     }
 }
