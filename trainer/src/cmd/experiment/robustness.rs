@@ -81,7 +81,7 @@ struct Cell {
 /// Runs `experiment robustness`.
 pub fn run(a: RobustnessArgs) -> Result<()> {
     let pool = load_pool(a.pool.as_deref())?;
-    let tasks = resolve_tasks(&pool, &[a.tasks.clone()])?;
+    let tasks = resolve_tasks(&pool, std::slice::from_ref(&a.tasks))?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut rows = Vec::new();
     let mut lines = Vec::new();
