@@ -227,7 +227,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
             }
             let ev = eval_run(&dir, &split, &eval_cfg, &pool)?;
             per_seed.push(ev.into_iter().map(|e| (e.task, e.mean_return)).collect());
-            wall_s += progress.wall_s.get(&name).copied().unwrap_or(0.0);
+            wall_s += run_wall_s(&progress, &name, &dir);
         }
         done.push(Evaluated {
             variant: v.clone(),
@@ -237,6 +237,20 @@ pub fn run(args: AblationArgs) -> Result<()> {
         });
     }
     write_tables(a, &cfg, &split, &done, &specialists)
+}
+
+/// A run's training seconds: from this experiment's progress, or for a reused run from the
+/// progress of the experiment it belongs to (`DIR/runs/NAME` → `DIR/progress.json`).
+fn run_wall_s(progress: &Progress, name: &str, dir: &std::path::Path) -> f64 {
+    if let Some(&s) = progress.wall_s.get(name) {
+        return s;
+    }
+    let own = dir.file_name().and_then(|n| n.to_str()).unwrap_or("");
+    dir.parent()
+        .and_then(|runs| runs.parent())
+        .map(Progress::load)
+        .and_then(|p| p.wall_s.get(own).copied())
+        .unwrap_or(0.0)
 }
 
 /// `ablations.md` and `ablations.json` from the finished variants.
