@@ -309,7 +309,7 @@ pub fn write_panels(
                 .x_labels(4)
                 .y_labels(4)
                 .x_label_formatter(&tick)
-                .y_label_formatter(&|v| format!("{v:.0}"))
+                .y_label_formatter(&tick)
                 .light_line_style(WHITE)
                 .label_style(("sans-serif", if small { 10 } else { 14 }))
                 .draw()

@@ -84,7 +84,8 @@ pub fn run(a: RobustnessArgs) -> Result<()> {
     let tasks = resolve_tasks(&pool, std::slice::from_ref(&a.tasks))?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut rows = Vec::new();
-    let mut lines = Vec::new();
+    // Per method, per corruption (0, 1 %): each blob's (drop %, fraction of clean) points.
+    let mut curves: Vec<(&'static str, [Vec<Vec<(f64, f64)>>; 2])> = Vec::new();
     let mut md = format!(
         "# Policies over a lossy bus\n\nIn-process HIL (the controller on virtual time), {} episode(s) per task on `{}` seeded {EVAL_SEED} + k, faults injected in both directions (seed {}). `fraction of clean`: the mean over tasks of the return divided by the same task's clean-link return.\n\n\
          | method | drop % | corrupt % | delay ms | jitter ms | mean return | fraction of clean | episode length | deadline misses | safe cycles | SafeStops | bad commands |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
@@ -125,12 +126,13 @@ pub fn run(a: RobustnessArgs) -> Result<()> {
                 "tasks": tasks.iter().zip(&c.per_task).map(|(t, r)| json!({"task": t.name, "mean_return": r.0, "mean_length": r.1})).collect::<Vec<_>>(),
             }));
         }
-        for (k, corrupt) in ["", ", 1 % corrupted"].iter().enumerate() {
-            lines.push(Line {
-                label: format!("{method}{corrupt}"),
-                points: std::mem::take(&mut drop_lines[k]),
-                band: Vec::new(),
-            });
+        match curves.iter_mut().find(|c| c.0 == method) {
+            Some(c) => {
+                for (k, l) in drop_lines.into_iter().enumerate() {
+                    c.1[k].push(l);
+                }
+            }
+            None => curves.push((method, drop_lines.map(|l| vec![l]))),
         }
     }
     let out = json!({
@@ -142,17 +144,45 @@ pub fn run(a: RobustnessArgs) -> Result<()> {
         &serde_json::to_vec_pretty(&out)?,
     )?;
     write_atomic(&a.out.join("robustness.md"), md.as_bytes())?;
+    let panels: Vec<(String, Vec<Line>)> = ["no frame corrupted", "1 % of frames corrupted"]
+        .iter()
+        .enumerate()
+        .map(|(k, title)| {
+            let lines = curves.iter().map(|(m, c)| mean_line(m, &c[k])).collect();
+            (title.to_string(), lines)
+        })
+        .collect();
     write_panels(
         &a.out.join("robustness.png"),
-        "Return over a lossy bus, as a fraction of the clean link's",
+        "Return over a lossy bus / clean-link return: each method's mean over its blobs, their range as a band",
         "frames dropped (%)",
         "fraction of clean return",
-        &[("in-process HIL".into(), lines)],
-        1,
-        (900, 520),
+        &panels,
+        2,
+        (560, 420),
     )?;
     print!("{md}");
     Ok(())
+}
+
+/// The mean over `blobs` (each a list of (x, y) at the same x) with their range as the band.
+fn mean_line(label: &str, blobs: &[Vec<(f64, f64)>]) -> Line {
+    let n = blobs.first().map_or(0, Vec::len);
+    let at = |i: usize| blobs.iter().map(move |b| b[i].1);
+    let mut line = Line {
+        label: label.to_owned(),
+        points: Vec::new(),
+        band: Vec::new(),
+    };
+    for i in 0..n {
+        let x = blobs[0][i].0;
+        let mean = at(i).sum::<f64>() / blobs.len() as f64;
+        let lo = at(i).fold(f64::INFINITY, f64::min);
+        let hi = at(i).fold(f64::NEG_INFINITY, f64::max);
+        line.points.push((x, mean));
+        line.band.push((x, lo, hi));
+    }
+    line
 }
 
 /// The mean over tasks of each task's return divided by its clean-link return (tasks whose
