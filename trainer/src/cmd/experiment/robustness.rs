@@ -66,6 +66,10 @@ fn conditions(period_us: u64) -> Vec<FaultConfig> {
     v
 }
 
+/// One blob's (drop %, fraction of clean) points at one corruption rate; a method's
+/// curves are kept per corruption rate (0 and 1 %).
+type Curve = Vec<(f64, f64)>;
+
 /// One (policy, condition) over every task.
 struct Cell {
     faults: FaultConfig,
@@ -84,8 +88,7 @@ pub fn run(a: RobustnessArgs) -> Result<()> {
     let tasks = resolve_tasks(&pool, std::slice::from_ref(&a.tasks))?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut rows = Vec::new();
-    // Per method, per corruption (0, 1 %): each blob's (drop %, fraction of clean) points.
-    let mut curves: Vec<(&'static str, [Vec<Vec<(f64, f64)>>; 2])> = Vec::new();
+    let mut curves: Vec<(&'static str, [Vec<Curve>; 2])> = Vec::new();
     let mut md = format!(
         "# Policies over a lossy bus\n\nIn-process HIL (the controller on virtual time), {} episode(s) per task on `{}` seeded {EVAL_SEED} + k, faults injected in both directions (seed {}). `fraction of clean`: the mean over tasks of the return divided by the same task's clean-link return.\n\n\
          | method | drop % | corrupt % | delay ms | jitter ms | mean return | fraction of clean | episode length | deadline misses | safe cycles | SafeStops | bad commands |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
@@ -166,7 +169,7 @@ pub fn run(a: RobustnessArgs) -> Result<()> {
 }
 
 /// The mean over `blobs` (each a list of (x, y) at the same x) with their range as the band.
-fn mean_line(label: &str, blobs: &[Vec<(f64, f64)>]) -> Line {
+fn mean_line(label: &str, blobs: &[Curve]) -> Line {
     let n = blobs.first().map_or(0, Vec::len);
     let at = |i: usize| blobs.iter().map(move |b| b[i].1);
     let mut line = Line {
