@@ -260,9 +260,13 @@ fn ablations_quick_score_every_variant_against_the_specialists_and_the_baseline(
     assert!(table.contains("sns_iqm"), "{table}");
     let v = json(&ab.join("ablations.json"));
     let variants = v["variants"].as_array().expect("variants");
-    let config = std::fs::read_to_string(common::root().join("configs/ablations.toml"))
-        .expect("config");
-    assert_eq!(variants.len(), config.matches("[[variants]]").count(), "{v}");
+    let config =
+        std::fs::read_to_string(common::root().join("configs/ablations.toml")).expect("config");
+    assert_eq!(
+        variants.len(),
+        config.matches("[[variants]]").count(),
+        "{v}"
+    );
     for row in variants {
         let sns = &row["sns"];
         for key in ["sns_iqm", "sns_worst", "sns_coverage_80"] {
