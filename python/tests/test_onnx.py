@@ -43,13 +43,13 @@ def test_onnx_matches_the_runtime_on_recorded_observations(tmp_path, method):
     path = tmp_path / "policy.onnx"
     strider.export_onnx(policy, str(path))
     onnx.checker.check_model(onnx.load(str(path)))
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    model = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     worst = 0.0
     for task in TRAIN_TASKS:
         obs = recorded(policy, task)
         want = np.stack([policy.act(o, task) for o in obs])
         r, g = rows(policy, task)
-        got = session.run(
+        got = model.run(
             None,
             {
                 "obs": obs.astype(np.float32),
@@ -67,7 +67,7 @@ def test_onnx_of_a_feature_mlp_blob(tmp_path):
     assert policy.manifest["update_layers"] == 2 and policy.manifest["format_version"] == 2
     path = tmp_path / "policy.onnx"
     strider.export_onnx(blob, str(path))
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    model = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(1)
     obs = rng.uniform(-3, 3, size=(500, policy.manifest["obs_dim"]))
     robots = rng.integers(0, len(policy.manifest["robots"]), size=500)
@@ -76,5 +76,5 @@ def test_onnx_of_a_feature_mlp_blob(tmp_path):
         policy.act(o, f"{policy.manifest['robots'][r]}:{policy.manifest['grounds'][g]}")
         for o, r, g in zip(obs, robots, grounds)
     ])
-    got = session.run(None, {"obs": obs.astype(np.float32), "robot": robots, "ground": grounds})[0]
+    got = model.run(None, {"obs": obs.astype(np.float32), "robot": robots, "ground": grounds})[0]
     assert np.abs(got - want).max() < 1e-5

@@ -1,6 +1,7 @@
 """The Python package against Gymnasium's checker and against strider's own command line:
 the same episodes, the same actions, the runtime's errors as Python exceptions."""
 
+import functools
 import json
 import os
 import subprocess
@@ -26,7 +27,7 @@ KNOWN_WARNINGS = (
 )
 
 
-@pytest.fixture(scope="session")
+@functools.lru_cache(maxsize=None)
 def strider_bin() -> Path:
     """The `strider` binary: $STRIDER_BIN, or the release build (built if missing)."""
     if os.environ.get("STRIDER_BIN"):
@@ -77,10 +78,10 @@ def run_episode(policy, task, seed):
 
 
 @pytest.mark.parametrize("blob", [BLOB, MLP_BLOB], ids=["gnn-embedding", "mlp"])
-def test_episodes_match_strider_eval_exactly(strider_bin, blob):
+def test_episodes_match_strider_eval_exactly(blob):
     tasks = ["hopper-03:concrete", "hopper-06:grass"]
     out = subprocess.run(
-        [str(strider_bin), "eval", "--policy", str(blob), "--tasks", ",".join(tasks),
+        [str(strider_bin()), "eval", "--policy", str(blob), "--tasks", ",".join(tasks),
          "--episodes", "2", "--json"],
         cwd=ROOT, check=True, capture_output=True, text=True,
     ).stdout

@@ -86,6 +86,15 @@ pub struct Variant {
     pub reuse: Option<PathBuf>,
 }
 
+impl Variant {
+    /// The run of `reuse` for `seed`, `PREFIX-sSEED`, if the variant names one.
+    fn reuse_dir(&self, seed: u64) -> Option<PathBuf> {
+        self.reuse
+            .as_ref()
+            .map(|p| PathBuf::from(format!("{}-s{seed}", p.display())))
+    }
+}
+
 /// Sets every key of `set` on `base`, recursing into tables.
 fn merge(base: &mut toml::Table, set: &toml::Table) {
     for (k, v) in set {
@@ -189,11 +198,14 @@ pub fn run(args: AblationArgs) -> Result<()> {
             index += 1;
             let tc = cfg.variant_config(v, seed)?;
             let name = format!("{}-s{seed}", v.name);
-            let reuse = v
-                .reuse
-                .as_ref()
-                .map(|p| PathBuf::from(format!("{}-s{seed}", p.display())));
-            let dir = train_run(a, &name, tc, reuse, (index, total), &mut progress)?;
+            let dir = train_run(
+                a,
+                &name,
+                tc,
+                v.reuse_dir(seed),
+                (index, total),
+                &mut progress,
+            )?;
             if !super::finished(&dir) {
                 eprintln!(
                     "{name}: stopped before its last iteration; run the same command again to continue"
@@ -216,11 +228,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
             steps = tc.steps;
             let name = format!("{}-s{seed}", v.name);
             let own = a.out.join("runs").join(&name);
-            let reused = v
-                .reuse
-                .as_ref()
-                .map(|p| PathBuf::from(format!("{}-s{seed}", p.display())))
-                .filter(|d| super::same_run(d, &tc));
+            let reused = v.reuse_dir(seed).filter(|d| super::same_run(d, &tc));
             let dir = reused.unwrap_or(own);
             if !super::same_run(&dir, &tc) || !super::finished(&dir) {
                 continue 'variants;
