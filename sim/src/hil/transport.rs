@@ -45,6 +45,10 @@ pub trait Transport {
     /// Waits until the clock reaches `until` or bytes arrive, whichever is first, and
     /// appends what arrived to `rx`.
     fn wait(&mut self, until: u64, rx: &mut Vec<u8>) -> Result<(), LinkError>;
+    /// Bytes received but dropped because the consumer fell behind (bounded queues).
+    fn overflow_bytes(&self) -> u64 {
+        0
+    }
 }
 
 /// The controller in this process, on virtual time: a frame sent at `t` is decoded and
@@ -130,18 +134,16 @@ impl Transport for Inproc<'_> {
     }
 }
 
-/// Chunks (of up to 4 KiB) the reader thread may hold for the consumer: 256 KiB, over a
-/// second of a 125 Hz bus's traffic. Past that a peer is flooding; what overflows is
-/// dropped and counted ([`Tcp::overflow_bytes`]), so that memory stays bounded.
+/// Chunks the reader thread may hold for the consumer (a TCP chunk is up to 4 KiB: 256 KiB,
+/// over a second of a 125 Hz bus's traffic). Past that a peer is flooding; what overflows is
+/// dropped and counted ([`Inbox::overflow_bytes`]), so that memory stays bounded.
 pub const RX_QUEUE_CHUNKS: usize = 64;
 
-/// A TCP byte stream on the wall clock (time 0 = when it was made).
-///
-/// A reader thread blocks on the socket and hands chunks over a bounded channel
-/// ([`RX_QUEUE_CHUNKS`]), so waiting is `recv_timeout` on a futex (microsecond wake-ups) —
-/// a socket read timeout would round up to the kernel's tick (4 ms), a whole half period.
-pub struct Tcp {
-    stream: TcpStream,
+/// What a wall-clock link received: a reader thread blocks on the device and hands chunks of
+/// serial-framed bytes over a bounded channel ([`RX_QUEUE_CHUNKS`]), so waiting is
+/// `recv_timeout` on a futex (microsecond wake-ups) — a device read timeout would round up
+/// to the kernel's tick (4 ms), a whole half period. Shared by [`Tcp`] and the CAN links.
+pub struct Inbox {
     start: Instant,
     silence: Duration,
     last_rx: Instant,
@@ -150,89 +152,69 @@ pub struct Tcp {
     overflow: Arc<AtomicU64>,
 }
 
-impl Tcp {
-    /// Wraps a connected stream. If nothing arrives for `silence`, `wait` fails with
-    /// [`LinkError::Silent`] — a hung peer never hangs this side.
-    pub fn new(stream: TcpStream, silence: Duration) -> std::io::Result<Tcp> {
-        stream.set_nodelay(true)?;
-        stream.set_read_timeout(None)?;
-        let mut reader = stream.try_clone()?;
+impl Inbox {
+    /// Starts the reader thread: `read` blocks until it has bytes (an empty chunk is
+    /// skipped) and returns an error at the end of the stream, which ends the thread. If
+    /// nothing arrives for `silence`, [`Inbox::wait`] fails with [`LinkError::Silent`] — a
+    /// hung peer never hangs this side. The clock starts now.
+    pub fn spawn(
+        mut read: impl FnMut() -> std::io::Result<Vec<u8>> + Send + 'static,
+        silence: Duration,
+    ) -> Inbox {
         let (tx, rx) = sync_channel(RX_QUEUE_CHUNKS);
         let overflow = Arc::new(AtomicU64::new(0));
         let dropped = overflow.clone();
-        std::thread::spawn(move || {
-            let mut buf = [0u8; 4096];
-            loop {
-                let r = match reader.read(&mut buf) {
-                    Ok(0) => Err(std::io::Error::new(
-                        std::io::ErrorKind::UnexpectedEof,
-                        "end of stream",
-                    )),
-                    Ok(n) => Ok(buf[..n].to_vec()),
-                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
-                    Err(e) => Err(e),
-                };
-                let end = r.is_err();
-                let sent = if end {
-                    // The end of the stream waits for room: it must not be lost.
-                    tx.send(r).is_ok()
-                } else {
-                    match tx.try_send(r) {
-                        Ok(()) => true,
-                        Err(TrySendError::Full(Ok(chunk))) => {
-                            dropped.fetch_add(chunk.len() as u64, Ordering::Relaxed);
-                            true
-                        }
-                        Err(_) => false,
+        std::thread::spawn(move || loop {
+            let r = match read() {
+                Ok(chunk) if chunk.is_empty() => continue,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                r => r,
+            };
+            let end = r.is_err();
+            let sent = if end {
+                // The end of the stream waits for room: it must not be lost.
+                tx.send(r).is_ok()
+            } else {
+                match tx.try_send(r) {
+                    Ok(()) => true,
+                    Err(TrySendError::Full(Ok(chunk))) => {
+                        dropped.fetch_add(chunk.len() as u64, Ordering::Relaxed);
+                        true
                     }
-                };
-                if !sent || end {
-                    return;
+                    Err(_) => false,
                 }
+            };
+            if !sent || end {
+                return;
             }
         });
-        Ok(Tcp {
-            stream,
+        Inbox {
             start: Instant::now(),
             silence,
             last_rx: Instant::now(),
             rx,
             closed: None,
             overflow,
-        })
+        }
+    }
+
+    /// µs since the inbox was made.
+    pub fn now(&self) -> u64 {
+        self.start.elapsed().as_micros() as u64
+    }
+
+    /// Why the stream ended, once it has.
+    pub fn closed(&self) -> Option<&str> {
+        self.closed.as_deref()
     }
 
     /// Bytes received but dropped because the consumer fell [`RX_QUEUE_CHUNKS`] behind.
     pub fn overflow_bytes(&self) -> u64 {
         self.overflow.load(Ordering::Relaxed)
     }
-}
 
-impl Drop for Tcp {
-    fn drop(&mut self) {
-        // Wakes the reader thread, which then ends.
-        let _ = self.stream.shutdown(std::net::Shutdown::Both);
-    }
-}
-
-impl Transport for Tcp {
-    fn now(&self) -> u64 {
-        self.start.elapsed().as_micros() as u64
-    }
-
-    fn send(&mut self, frame: &[u8]) -> Result<(), LinkError> {
-        if let Some(c) = &self.closed {
-            return Err(LinkError::Closed(c.clone()));
-        }
-        self.stream.write_all(frame).map_err(|e| match e.kind() {
-            std::io::ErrorKind::BrokenPipe
-            | std::io::ErrorKind::ConnectionReset
-            | std::io::ErrorKind::ConnectionAborted => LinkError::Closed(e.to_string()),
-            _ => LinkError::Io(e),
-        })
-    }
-
-    fn wait(&mut self, until: u64, rx: &mut Vec<u8>) -> Result<(), LinkError> {
+    /// [`Transport::wait`] on this inbox's clock.
+    pub fn wait(&mut self, until: u64, rx: &mut Vec<u8>) -> Result<(), LinkError> {
         if let Some(c) = &self.closed {
             return Err(LinkError::Closed(c.clone()));
         }
@@ -260,5 +242,68 @@ impl Transport for Tcp {
                 Err(LinkError::Closed("reader ended".into()))
             }
         }
+    }
+}
+
+/// A TCP byte stream on the wall clock (time 0 = when it was made), its reads in an
+/// [`Inbox`].
+pub struct Tcp {
+    stream: TcpStream,
+    inbox: Inbox,
+}
+
+impl Tcp {
+    /// Wraps a connected stream. If nothing arrives for `silence`, `wait` fails with
+    /// [`LinkError::Silent`].
+    pub fn new(stream: TcpStream, silence: Duration) -> std::io::Result<Tcp> {
+        stream.set_nodelay(true)?;
+        stream.set_read_timeout(None)?;
+        let mut reader = stream.try_clone()?;
+        let mut buf = vec![0u8; 4096];
+        let inbox = Inbox::spawn(
+            move || match reader.read(&mut buf) {
+                Ok(0) => Err(std::io::Error::new(
+                    std::io::ErrorKind::UnexpectedEof,
+                    "end of stream",
+                )),
+                Ok(n) => Ok(buf[..n].to_vec()),
+                Err(e) => Err(e),
+            },
+            silence,
+        );
+        Ok(Tcp { stream, inbox })
+    }
+}
+
+impl Drop for Tcp {
+    fn drop(&mut self) {
+        // Wakes the reader thread, which then ends.
+        let _ = self.stream.shutdown(std::net::Shutdown::Both);
+    }
+}
+
+impl Transport for Tcp {
+    fn now(&self) -> u64 {
+        self.inbox.now()
+    }
+
+    fn send(&mut self, frame: &[u8]) -> Result<(), LinkError> {
+        if let Some(c) = self.inbox.closed() {
+            return Err(LinkError::Closed(c.to_owned()));
+        }
+        self.stream.write_all(frame).map_err(|e| match e.kind() {
+            std::io::ErrorKind::BrokenPipe
+            | std::io::ErrorKind::ConnectionReset
+            | std::io::ErrorKind::ConnectionAborted => LinkError::Closed(e.to_string()),
+            _ => LinkError::Io(e),
+        })
+    }
+
+    fn wait(&mut self, until: u64, rx: &mut Vec<u8>) -> Result<(), LinkError> {
+        self.inbox.wait(until, rx)
+    }
+
+    fn overflow_bytes(&self) -> u64 {
+        self.inbox.overflow_bytes()
     }
 }

@@ -1,4 +1,4 @@
-//! `strider controller`: the runtime as a controller on a TCP port, at the blob's control rate on the wall clock.
+//! `strider controller`: the runtime as a controller on a TCP port or a CAN bus, at the blob's control rate on the wall clock.
 
 use super::hil::Tick;
 use anyhow::{bail, Context, Result};
@@ -7,8 +7,9 @@ use serde_json::json;
 use std::net::TcpListener;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
+use strider::hil::can::{CanLink, CanSpec};
 use strider::hil::counters_json;
-use strider_runtime::controller::{Controller, ControllerConfig};
+use strider_runtime::controller::{Controller, ControllerConfig, Counters};
 use strider_runtime::protocol::{encode_serial, SerialDecoder, MAX_SERIAL_FRAME};
 use strider_sim::hil::percentiles;
 use strider_sim::hil::transport::{LinkError, Tcp, Transport};
@@ -16,16 +17,29 @@ use strider_sim::hil::transport::{LinkError, Tcp, Transport};
 /// Options of `controller`.
 #[derive(Args)]
 pub struct ControllerArgs {
-    /// Address to listen on, `127.0.0.1:PORT` (port 0 = any free port; the chosen address
-    /// is printed on stderr as `listening on ADDR`).
+    /// TCP address to listen on, `127.0.0.1:PORT` (port 0 = any free port; the chosen
+    /// address is printed on stderr as `listening on ADDR`).
+    #[arg(long, required_unless_present = "can", conflicts_with = "can")]
+    listen: Option<String>,
+    /// A CAN bus instead: `slcan:PORT[@BITRATE]` (a Lawicel USB-CAN adapter; bit rate
+    /// default 500000) or `socketcan:IFACE` (Linux SocketCAN). `on bus LINK` is printed on
+    /// stderr once it is open.
     #[arg(long)]
-    listen: String,
+    can: Option<CanSpec>,
     /// The policy blob.
     #[arg(long)]
     policy: PathBuf,
     /// When the controller ticks.
     #[arg(long, value_enum, default_value = "sensor-set")]
     tick: Tick,
+    /// `--tick sensor-set`: give up on an incomplete sensor set this long after its first
+    /// frame, ms (default: a quarter period). Raise it on a link slower than a quarter period.
+    #[arg(long, value_parser = crate::cmd::positive_number)]
+    set_wait_ms: Option<f64>,
+    /// A sensor reading older than this is stale and stops the robot, ms (default: 1.5
+    /// periods). Raise it with `--set-wait-ms` for lock-step runs on a slow link.
+    #[arg(long, value_parser = crate::cmd::positive_number)]
+    sensor_timeout_ms: Option<f64>,
     /// Safe-state damping (effort = −damping × joint velocity).
     #[arg(long, value_parser = crate::cmd::non_negative, default_value_t = 0.0)]
     safe_damping: f64,
@@ -37,14 +51,62 @@ pub struct ControllerArgs {
     json: bool,
 }
 
-/// Runs `controller`: serves one robot connection at the blob's control rate on the wall
-/// clock, then prints its counters.
+/// Runs `controller`: serves one robot at the blob's control rate on the wall clock, then
+/// prints its counters.
 pub fn run(a: ControllerArgs) -> Result<()> {
     let bytes = strider::files::read_blob(&a.policy)?;
     let policy = strider::files::policy_of(&a.policy, &bytes)?;
     let idle = Duration::from_secs_f64(a.idle_timeout_s);
-    let listener =
-        TcpListener::bind(&a.listen).with_context(|| format!("cannot listen on {}", a.listen))?;
+    let mut cfg = ControllerConfig::for_period(policy.manifest.control_period_us);
+    cfg.tick = a.tick.into();
+    cfg.safe_damping = a.safe_damping as f32;
+    let us = |ms: f64| (ms * 1000.0).round() as u64;
+    if let Some(ms) = a.set_wait_ms {
+        cfg.set_wait_us = us(ms);
+    }
+    if let Some(ms) = a.sensor_timeout_ms {
+        cfg.sensor_timeout_us = us(ms);
+    }
+    let (served, peer, link_report) = match (&a.listen, &a.can) {
+        (_, Some(spec)) => {
+            let mut link = CanLink::open(spec, idle)?;
+            eprintln!("on bus {spec}");
+            let ctrl = Controller::new(policy, cfg, link.now());
+            let served = serve(&mut link, ctrl);
+            (served, spec.to_string(), link.report())
+        }
+        (Some(addr), None) => {
+            let (mut link, peer) = accept(addr, idle)?;
+            let ctrl = Controller::new(policy, cfg, link.now());
+            let served = serve(&mut link, ctrl);
+            (served, peer, serde_json::Value::Null)
+        }
+        (None, None) => bail!("name the link: --listen ADDR or --can LINK"),
+    };
+    let c = served.counters;
+    let (p50, p99, max) = percentiles(&served.tick_us);
+    let report = json!({
+        "peer": peer,
+        "ended": served.reason,
+        "seconds": served.seconds,
+        "tick_rate_hz": c.ticks as f64 / served.seconds.max(1e-9),
+        "counters": counters_json(&c),
+        "tick_us": {"p50": p50, "p99": p99, "max": max},
+        "rx_overflow_bytes": served.overflow_bytes,
+        "can": link_report,
+    });
+    eprintln!("controller: {} after {} ticks", served.reason, c.ticks);
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
+    Ok(())
+}
+
+/// Waits (up to `idle`) for one robot to connect on `addr`; returns its link and address.
+fn accept(addr: &str, idle: Duration) -> Result<(Tcp, String)> {
+    let listener = TcpListener::bind(addr).with_context(|| format!("cannot listen on {addr}"))?;
     eprintln!("listening on {}", listener.local_addr()?);
     listener.set_nonblocking(true)?;
     let waited = Instant::now();
@@ -61,12 +123,21 @@ pub fn run(a: ControllerArgs) -> Result<()> {
         }
     };
     stream.set_nonblocking(false)?;
-    let mut link = Tcp::new(stream, idle)?;
-    let mut cfg = ControllerConfig::for_period(policy.manifest.control_period_us);
-    cfg.tick = a.tick.into();
-    cfg.safe_damping = a.safe_damping as f32;
+    Ok((Tcp::new(stream, idle)?, peer.to_string()))
+}
+
+/// How a served link ended.
+struct Served {
+    reason: String,
+    seconds: f64,
+    counters: Counters,
+    tick_us: Vec<u64>,
+    overflow_bytes: u64,
+}
+
+/// Runs `ctrl` on `link` until the link closes or falls silent.
+fn serve(link: &mut impl Transport, mut ctrl: Controller<'_>) -> Served {
     let start = Instant::now();
-    let mut ctrl = Controller::new(policy, cfg, link.now());
     let mut decoder = SerialDecoder::new();
     let mut tick_us: Vec<u64> = Vec::new();
     let mut rx = Vec::new();
@@ -103,23 +174,11 @@ pub fn run(a: ControllerArgs) -> Result<()> {
             Err(e) => break e.to_string(),
         }
     };
-    let c = ctrl.counters();
-    let (p50, p99, max) = percentiles(&tick_us);
-    let elapsed = start.elapsed().as_secs_f64();
-    let report = json!({
-        "peer": peer.to_string(),
-        "ended": reason,
-        "seconds": elapsed,
-        "tick_rate_hz": c.ticks as f64 / elapsed.max(1e-9),
-        "counters": counters_json(&c),
-        "tick_us": {"p50": p50, "p99": p99, "max": max},
-        "rx_overflow_bytes": link.overflow_bytes(),
-    });
-    eprintln!("controller: {reason} after {} ticks", c.ticks);
-    if a.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+    Served {
+        reason,
+        seconds: start.elapsed().as_secs_f64(),
+        counters: ctrl.counters(),
+        tick_us,
+        overflow_bytes: link.overflow_bytes(),
     }
-    Ok(())
 }

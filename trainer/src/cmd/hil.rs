@@ -8,6 +8,7 @@ use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
+use strider::hil::can::{CanLink, CanSpec};
 use strider::hil::{default_firmware, env_schedule, hil_config_ids, run_inproc, run_qemu};
 use strider::tasks::load_pool;
 use strider_runtime::blob::Policy;
@@ -19,7 +20,7 @@ use strider_sim::hil::transport::Tcp;
 use strider_sim::hil::{percentiles, HilConfig, HilError, HilReport};
 
 /// Where the controller runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub enum TransportKind {
     /// In this process, lock-step on virtual time (deterministic).
     Inproc,
@@ -27,6 +28,37 @@ pub enum TransportKind {
     Tcp,
     /// The firmware on an emulated Cortex-M4F (qemu-system-arm, mps2-an386), over its UART.
     Qemu,
+    /// A controller on a CAN bus (`slcan:PORT[@BITRATE]` or `socketcan:IFACE`; wall clock).
+    Can(CanSpec),
+}
+
+impl std::str::FromStr for TransportKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "inproc" => Ok(TransportKind::Inproc),
+            "tcp" => Ok(TransportKind::Tcp),
+            "qemu" => Ok(TransportKind::Qemu),
+            _ if s.starts_with("slcan:") || s.starts_with("socketcan:") => {
+                s.parse().map(TransportKind::Can)
+            }
+            _ => Err(format!(
+                "`{s}`: expected inproc, tcp, qemu, slcan:PORT[@BITRATE] or socketcan:IFACE"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for TransportKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            TransportKind::Inproc => f.write_str("inproc"),
+            TransportKind::Tcp => f.write_str("tcp"),
+            TransportKind::Qemu => f.write_str("qemu"),
+            TransportKind::Can(c) => write!(f, "{c}"),
+        }
+    }
 }
 
 /// When the controller ticks (see `strider_runtime::controller::TickMode`).
@@ -56,8 +88,11 @@ pub struct HilArgs {
     /// The task, `ROBOT:GROUND`.
     #[arg(long)]
     task: String,
-    /// Where the controller runs.
-    #[arg(long, value_enum, default_value = "inproc")]
+    /// Where the controller runs: `inproc` (in this process, lock-step on virtual time),
+    /// `tcp` (a `strider controller` child, or `--connect`), `qemu` (the firmware on an
+    /// emulated Cortex-M4F), `slcan:PORT[@BITRATE]` (a Lawicel USB-CAN adapter; bit rate
+    /// default 500000) or `socketcan:IFACE` (Linux SocketCAN) with a controller on that bus.
+    #[arg(long, default_value = "inproc")]
     transport: TransportKind,
     /// Episodes.
     #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 1)]
@@ -182,7 +217,7 @@ fn report_json(
     let rate = r.cycles as f64 / wall_s.max(1e-9);
     let mut v = json!({
         "task": a.task,
-        "transport": format!("{:?}", a.transport).to_lowercase(),
+        "transport": a.transport.to_string(),
         "episodes": r.episodes,
         "mean_return": mean,
         "mean_length": len,
@@ -250,7 +285,7 @@ fn print_report(v: &serde_json::Value) {
             s["p50"], s["p99"], s["max"]
         );
     }
-    for key in ["controller", "firmware"] {
+    for key in ["controller", "firmware", "can"] {
         if let Some(c) = v.get(key).filter(|c| !c.is_null()) {
             let mut fields = Vec::new();
             flatten("", c, &mut fields);
@@ -429,7 +464,7 @@ fn run_transport(
     capture: Option<&mut Capture>,
     progress: impl FnMut(usize, &strider_sim::hil::EpisodeReport),
 ) -> Result<(Result<HilReport, HilError>, serde_json::Value)> {
-    Ok(match a.transport {
+    Ok(match &a.transport {
         TransportKind::Inproc => run_inproc(policy, a.tick.into(), env, config, capture, progress),
         TransportKind::Tcp => {
             let mut child = None;
@@ -450,6 +485,11 @@ fn run_transport(
                 None => serde_json::Value::Null,
             };
             (r, json!({ "controller": controller }))
+        }
+        TransportKind::Can(spec) => {
+            let mut link = CanLink::open(spec, Duration::from_secs(2))?;
+            let r = strider_sim::hil::run(env, &mut link, config, capture, progress);
+            (r, json!({ "can": link.report() }))
         }
         TransportKind::Qemu => {
             let firmware = match &a.firmware {

@@ -6,6 +6,7 @@
 //! the simulator does not need: the runtime's controller, child processes (QEMU) and the
 //! firmware image. The robot's side of the bus stays in `strider_sim::hil`.
 
+pub mod can;
 pub mod qemu;
 
 use anyhow::{bail, Context, Result};
