@@ -4,6 +4,8 @@
 //! environments and a `Policy` class. Every error is a Python exception carrying the Rust
 //! side's message.
 
+mod bus;
+
 use pyo3::exceptions::{PyIOError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -14,7 +16,7 @@ use strider_runtime::model::{forward, Workspace};
 use strider_sim::env::{Env as SimEnv, EnvConfig, StepInfo};
 use strider_sim::family::{Pool, Task};
 
-fn value_error(e: impl std::fmt::Display) -> PyErr {
+pub(crate) fn value_error(e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(e.to_string())
 }
 
@@ -103,6 +105,15 @@ impl Env {
     /// The actuators' control ranges, `[[low, high], …]`.
     fn ctrl_ranges(&self) -> Vec<[f64; 2]> {
         self.env.world().ctrl_ranges().to_vec()
+    }
+
+    /// The sensor messages of the current state (one per joint, then the base), as a
+    /// robot sends them each control period: dicts for `encode_can`.
+    fn sensor_messages<'py>(&self, py: Python<'py>) -> PyResult<Vec<Bound<'py, PyDict>>> {
+        strider_sim::hil::sensor_frames(&self.env)
+            .iter()
+            .map(|m| bus::message_dict(py, m))
+            .collect()
     }
 
     #[getter]
@@ -324,6 +335,12 @@ impl Policy {
         Ok(a)
     }
 
+    /// The embedding rows `(robot, ground)` of `task` (`ROBOT:GROUND`), as a TaskSelect
+    /// message carries them.
+    fn rows(&self, task: &str) -> PyResult<(u16, u16)> {
+        rows_of(&self.policy()?, task)
+    }
+
     /// The manifest as a dict.
     fn manifest<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let p = self.policy()?;
@@ -405,6 +422,9 @@ fn _strider(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Env>()?;
     m.add_class::<Batch>()?;
     m.add_class::<Policy>()?;
+    m.add_class::<bus::Controller>()?;
+    m.add_function(wrap_pyfunction!(bus::py_encode_can, m)?)?;
+    m.add_function(wrap_pyfunction!(bus::py_decode_can, m)?)?;
     m.add("EVAL_SEED", strider_sim::env::EVAL_SEED)?;
     Ok(())
 }

@@ -11,6 +11,10 @@ through strider's runtime.
   arrays.
 - ``strider.export_onnx("policy.blob", "policy.onnx")`` — the deployable policy as a
   standard ONNX model (needs the ``onnx`` package).
+- ``strider.encode_can(msg)`` / ``strider.decode_can(can_id, data)`` — the bus protocol's
+  CAN frames to and from message dicts; ``env.sensor_messages()`` — a robot's sensor frames
+  of its current state; ``strider.Controller("policy.blob")`` — the runtime's controller,
+  sans-IO, for python-can or any other CAN library to carry.
 
 Seeding follows Gymnasium: ``reset(seed=s)`` seeds the environment's ``np_random`` and its
 reset noise; ``reset(seed=strider.EVAL_SEED + k)`` starts exactly the episode ``k`` of
@@ -29,7 +33,18 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from . import _strider
 
-__all__ = ["EVAL_SEED", "StriderEnv", "VecEnv", "Policy", "make", "make_vec", "export_onnx"]
+__all__ = [
+    "EVAL_SEED",
+    "StriderEnv",
+    "VecEnv",
+    "Policy",
+    "Controller",
+    "make",
+    "make_vec",
+    "export_onnx",
+    "encode_can",
+    "decode_can",
+]
 
 #: Episode ``k`` of ``strider eval`` is the reset seeded ``EVAL_SEED + k``.
 EVAL_SEED: int = _strider.EVAL_SEED
@@ -75,6 +90,12 @@ class StriderEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         obs, reward, terminated, truncated, info = self._env.step(a.tolist())
         return np.asarray(obs, dtype=np.float64), float(reward), terminated, truncated, info
+
+    def sensor_messages(self) -> list[dict]:
+        """The sensor messages of the current state, as the robot sends them each control
+        period (one ``JointSensor`` per joint, ``BasePose``, ``BaseVelocity``, ``BaseRate``);
+        ``encode_can`` turns each into a CAN frame."""
+        return self._env.sensor_messages()
 
 
 class VecEnv(VectorEnv):
@@ -163,6 +184,28 @@ class Policy:
         ``obs`` of ``task`` (``ROBOT:GROUND``), in float32 as on the controller."""
         o = np.asarray(obs, dtype=np.float64).reshape(-1)
         return np.asarray(self._p.act(o.tolist(), task), dtype=np.float32)
+
+    def rows(self, task: str) -> tuple[int, int]:
+        """The embedding rows ``(robot, ground)`` of ``task``, as a ``TaskSelect`` carries them."""
+        return self._p.rows(task)
+
+
+#: The runtime's controller, sans-IO on the caller's clock (µs):
+#: ``Controller(path, tick="sensor-set", set_wait_us=None, sensor_timeout_us=None,
+#: safe_damping=0.0, now_us=0)``; ``on_frame(can_id, data, now_us) -> bool`` (False: not a
+#: protocol frame, left alone), ``poll(now_us) -> [(can_id, data), …]`` (everything due:
+#: commands, status, heartbeats), ``poll_at() -> int`` (when to poll next), ``state`` (1
+#: Ready, 2 Running, 3 SafeStop), ``counters() -> dict``.
+Controller = _strider.Controller
+
+#: ``encode_can(msg: dict) -> (can_id, data)``: a message dict (``{"type": "Sync", "cycle":
+#: 7}``; field names as in ``runtime/PROTOCOL.md``, ``state`` and ``fault`` as their codes)
+#: as its CAN frame.
+encode_can = _strider.encode_can
+
+#: ``decode_can(can_id, data) -> dict``: a CAN frame as a message dict; ``ValueError`` with
+#: the runtime's reason for a frame that is not the protocol's.
+decode_can = _strider.decode_can
 
 
 def make(task: str, pool: Optional[str] = None) -> StriderEnv:
