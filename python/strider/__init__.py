@@ -101,11 +101,27 @@ class StriderEnv(gym.Env):
 class VecEnv(VectorEnv):
     """Many worlds stepped in parallel in Rust. ``tasks`` are selectors (``train``,
     ``unseen`` or ``ROBOT:GROUND``), cycled over the ``num_envs`` worlds. World ``i`` of
-    ``reset(seed=s)`` is seeded ``s + i`` (as Gymnasium's ``SyncVectorEnv``)."""
+    ``reset(seed=s)`` is seeded ``s + i`` (as Gymnasium's ``SyncVectorEnv``).
+
+    ``autoreset_mode`` is Gymnasium's: ``NEXT_STEP`` (the default: the step after an
+    episode's end resets that world and ignores its action) or ``SAME_STEP`` (the world is
+    reset in the step that ended its episode; the returned observation is the new
+    episode's, the last one is in ``info["final_obs"]`` where ``info["_final_obs"]``; the
+    form Stable-Baselines3's vector environments use)."""
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, tasks: Union[str, Sequence[str]], num_envs: int, pool: Optional[str] = None):
+    def __init__(
+        self,
+        tasks: Union[str, Sequence[str]],
+        num_envs: int,
+        pool: Optional[str] = None,
+        autoreset_mode: AutoresetMode = AutoresetMode.NEXT_STEP,
+    ):
+        mode = AutoresetMode(autoreset_mode)
+        if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise ValueError(f"autoreset_mode {mode}: strider's VecEnv does NEXT_STEP or SAME_STEP")
+        self.metadata = {"autoreset_mode": mode}
         if isinstance(tasks, str):
             tasks = [tasks]
         self._batch = _strider.Batch(list(tasks), int(num_envs), pool)
@@ -163,7 +179,17 @@ class VecEnv(VectorEnv):
         ):
             info[key] = terms[:, k]
             info["_" + key] = stepped.copy()
-        self._needs_reset = terminated | truncated
+        done = terminated | truncated
+        if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP:
+            final = np.full(n, None, dtype=object)
+            for i in np.flatnonzero(done):
+                final[i] = obs[i].copy()
+                obs[i] = self._batch.reset(int(i))
+            if done.any():
+                info["final_obs"] = final
+                info["_final_obs"] = done.copy()
+        else:
+            self._needs_reset = done
         return obs, rewards, terminated, truncated, info
 
 
@@ -213,9 +239,14 @@ def make(task: str, pool: Optional[str] = None) -> StriderEnv:
     return StriderEnv(task, pool)
 
 
-def make_vec(tasks: Union[str, Sequence[str]], num_envs: int, pool: Optional[str] = None) -> VecEnv:
+def make_vec(
+    tasks: Union[str, Sequence[str]],
+    num_envs: int,
+    pool: Optional[str] = None,
+    autoreset_mode: AutoresetMode = AutoresetMode.NEXT_STEP,
+) -> VecEnv:
     """``num_envs`` worlds over ``tasks`` (selectors), stepped in parallel in Rust."""
-    return VecEnv(tasks, num_envs, pool)
+    return VecEnv(tasks, num_envs, pool, autoreset_mode)
 
 
 def export_onnx(policy: Union[str, "Policy"], path: str, opset: int = 17) -> None:

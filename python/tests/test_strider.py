@@ -127,6 +127,37 @@ def test_vector_env_steps_as_single_envs_and_autoresets_next_step():
     assert done_once.any(), "no episode ended in 400 random steps"
 
 
+def test_vector_env_autoresets_in_the_same_step_when_asked():
+    from gymnasium.vector import AutoresetMode
+
+    tasks = ["hopper-00:ice", "hopper-02:grass"]
+    vec = strider.make_vec(tasks, 2, autoreset_mode=AutoresetMode.SAME_STEP)
+    assert vec.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    obs, _ = vec.reset(seed=7)
+    singles = [strider.make(t) for t in tasks]
+    for i, e in enumerate(singles):
+        e.reset(seed=7 + i)
+    rng = np.random.default_rng(1)
+    ended = 0
+    for _ in range(300):
+        actions = rng.uniform(-1, 1, size=(2, 3)).astype(np.float32)
+        obs, rew, term, trunc, info = vec.step(actions)
+        for i, e in enumerate(singles):
+            o, r, te, tr, _ = e.step(actions[i])
+            assert rew[i] == r and term[i] == te and trunc[i] == tr
+            if te or tr:
+                # The last observation in info, the new episode's in obs, in one step.
+                assert info["_final_obs"][i] and np.array_equal(info["final_obs"][i], o)
+                o, _ = e.reset()
+                ended += 1
+            elif "_final_obs" in info:
+                assert not info["_final_obs"][i] and info["final_obs"][i] is None
+            assert np.array_equal(obs[i], o)
+    assert ended > 0, "no episode ended in 300 random steps"
+    with pytest.raises(ValueError, match="NEXT_STEP or SAME_STEP"):
+        strider.make_vec(tasks, 2, autoreset_mode=AutoresetMode.DISABLED)
+
+
 def test_policy_exposes_its_manifest_and_tensors():
     p = strider.Policy(BLOB)
     m = p.manifest
