@@ -211,12 +211,13 @@ pub struct Controller {
 #[pymethods]
 impl Controller {
     #[new]
-    #[pyo3(signature = (path, tick="sensor-set", set_wait_us=None, sensor_timeout_us=None, safe_damping=0.0, now_us=0))]
+    #[pyo3(signature = (path, tick="sensor-set", set_wait_us=None, sensor_timeout_us=None, hold_periods=None, safe_damping=0.0, now_us=0))]
     fn new(
         path: PathBuf,
         tick: &str,
         set_wait_us: Option<u64>,
         sensor_timeout_us: Option<u64>,
+        hold_periods: Option<u32>,
         safe_damping: f32,
         now_us: u64,
     ) -> PyResult<Self> {
@@ -244,6 +245,9 @@ impl Controller {
             }
             if let Some(us) = sensor_timeout_us {
                 cfg.sensor_timeout_us = us;
+            }
+            if let Some(n) = hold_periods {
+                cfg.hold_periods = n;
             }
             Ok::<_, PyErr>(RuntimeController::new(policy, cfg, now_us))
         })?;
@@ -279,7 +283,7 @@ impl Controller {
         self.cell.with_dependent(|_, c| c.poll_at())
     }
 
-    /// The controller's state code (1 Ready, 2 Running, 3 SafeStop).
+    /// The controller's state code (1 Ready, 2 Running, 3 SafeStop, 4 Degraded).
     #[getter]
     fn state(&self) -> u8 {
         self.cell.with_dependent(|_, c| c.state().into())
@@ -297,6 +301,8 @@ impl Controller {
         d.set_item("faults", c.faults)?;
         d.set_item("rejected_frames", c.rejected_frames)?;
         d.set_item("messages", c.messages)?;
+        d.set_item("degraded_ticks", c.degraded_ticks)?;
+        d.set_item("held_readings", c.held_readings)?;
         Ok(d)
     }
 }

@@ -6,9 +6,12 @@
 //! from any origin, passed in — never read inside. At each tick, with a selected task and a
 //! complete, fresh and plausible sensor set, the controller assembles the observation
 //! ([`crate::graph::assemble_observation`]), runs [`crate::model::forward`] and emits one
-//! command per joint. Otherwise it enters its safe state: zero effort (or damping against the
-//! last valid joint velocity, if configured) and a status frame with the reason; it recovers
-//! on the first good tick.
+//! command per joint. A sensor missing from the set (not updated since the previous tick: a
+//! lost frame) is held — its last reading used — for up to `hold_periods` periods past the
+//! sensor timeout; the controller then reports [`NodeState::Degraded`] with the held
+//! sources. Past that, or on any other failure, it enters its safe state: zero effort (or
+//! damping against the last valid joint velocity, if configured) and a status frame with the
+//! reason; it recovers on the first good tick.
 //!
 //! When a tick runs is the [`TickMode`]: on a free-running fixed-period clock
 //! ([`TickMode::Timer`]; ticks missed entirely are counted as overruns and skipped, as
@@ -28,9 +31,9 @@ pub enum TickMode {
     Timer,
     /// As soon as every sensor has been updated since the previous tick. If the set is
     /// incomplete `set_wait_us` after its first frame (a frame was lost), the tick runs
-    /// then with the older readings (still fresh if only one period old); if nothing
-    /// arrives at all, a tick runs half a period past the sensor timeout after the last one
-    /// (2 periods by default) — on stale readings, so it enters the safe state.
+    /// then with the held older readings; if nothing arrives at all, a tick runs half a
+    /// period past the sensor timeout after the last one (2 periods by default), then every
+    /// period — on held readings while they last, then stale ones: the safe state.
     SensorSet,
 }
 
@@ -46,6 +49,11 @@ pub struct ControllerConfig {
     /// A sensor value older than this (µs) is stale. Default: 1.5 control periods (as
     /// CANopen's SYNC timeout).
     pub sensor_timeout_us: u64,
+    /// How many periods past `sensor_timeout_us` a missing sensor's last reading may still
+    /// be used (state [`NodeState::Degraded`]) before the safe state. 0: a missing reading
+    /// is used only while it is within the sensor timeout. Default:
+    /// [`DEFAULT_HOLD_PERIODS`].
+    pub hold_periods: u32,
     /// Safe-state damping: effort = −damping × joint velocity (clamped to ±1); 0 = zero torque.
     pub safe_damping: f32,
     /// |joint angle| above this (rad) is implausible.
@@ -67,6 +75,7 @@ impl ControllerConfig {
             tick: TickMode::Timer,
             set_wait_us: period_us as u64 / 4,
             sensor_timeout_us: (period_us as u64 * 3).div_ceil(2),
+            hold_periods: DEFAULT_HOLD_PERIODS,
             safe_damping: 0.0,
             max_angle: 10.0,
             max_velocity: 100.0,
@@ -76,6 +85,11 @@ impl ControllerConfig {
         }
     }
 }
+
+/// Periods past the sensor timeout a missing reading is held by default (see
+/// [`ControllerConfig::hold_periods`]; chosen by the lossy-link measurement in
+/// `docs/results/robustness/`).
+pub const DEFAULT_HOLD_PERIODS: u32 = 1;
 
 /// Counters, for status reports and tests.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -96,6 +110,10 @@ pub struct Counters {
     pub policy_ticks: u32,
     /// [`TickMode::SensorSet`]: ticks that ran on an incomplete set (deadline or silence).
     pub incomplete_ticks: u32,
+    /// Ticks that ran the policy on held readings (state Degraded).
+    pub degraded_ticks: u32,
+    /// Readings held, summed over ticks (a tick holding two sources counts two).
+    pub held_readings: u32,
 }
 
 /// Sensor sources, as `detail` of a status frame: joints are `0..16`, the base frames follow.
@@ -145,6 +163,8 @@ pub struct Controller<'a> {
     last_effort: [f32; MAX_ACTIONS],
     /// Sensor sources updated since the last tick: bit `k` joint `k`, bits 16–18 the base.
     updated: u32,
+    /// Sources the last tick held, in `updated`'s layout.
+    held: u32,
 }
 
 /// Bits of the base sources in `Controller::updated`.
@@ -187,6 +207,7 @@ impl<'a> Controller<'a> {
             outbox: heapless::Deque::new(),
             last_effort: [0.0; MAX_ACTIONS],
             updated: 0,
+            held: 0,
         }
     }
 
@@ -202,10 +223,11 @@ impl<'a> Controller<'a> {
         ((1u32 << self.joints) - 1) | UPDATED_POSE | UPDATED_VELOCITY | UPDATED_RATE
     }
 
-    /// [`TickMode::SensorSet`]: notes that `bit` was updated at `now` and moves the next
+    /// Notes that `bit` was updated at `now`; with [`TickMode::SensorSet`], moves the next
     /// tick: to now if the set is complete, else to `set_wait_us` after its first frame.
     fn sensor_updated(&mut self, bit: u32, now: u64) {
         if self.config.tick != TickMode::SensorSet {
+            self.updated |= bit;
             return;
         }
         if self.updated == 0 {
@@ -232,6 +254,12 @@ impl<'a> Controller<'a> {
     /// Current state.
     pub fn state(&self) -> NodeState {
         self.state
+    }
+
+    /// The sources the last tick held (bit `k` joint `k`, bits 16, 17, 18 base pose,
+    /// velocity, rate); 0 when it ran on a complete set.
+    pub fn held(&self) -> u32 {
+        self.held
     }
 
     /// Current fault and its detail.
@@ -344,6 +372,7 @@ impl<'a> Controller<'a> {
                         self.next_tick += late * self.period;
                     }
                     self.tick(now);
+                    self.updated = 0;
                     self.next_tick += self.period;
                 }
                 TickMode::SensorSet => {
@@ -351,9 +380,18 @@ impl<'a> Controller<'a> {
                         self.counters.incomplete_ticks =
                             self.counters.incomplete_ticks.wrapping_add(1);
                     }
+                    // After a tick on fresh frames, a set that is merely late must not be
+                    // taken for silence; once silent, tick every period, so that held
+                    // readings run out on time.
+                    let heard = self.updated != 0;
                     self.tick(now);
                     self.updated = 0;
-                    self.next_tick = now + self.silence_fallback();
+                    self.next_tick = now
+                        + if heard {
+                            self.silence_fallback()
+                        } else {
+                            self.period
+                        };
                 }
             }
         }
@@ -371,7 +409,9 @@ impl<'a> Controller<'a> {
         self.outbox.pop_front()
     }
 
-    fn check(&self, now: u64) -> Result<(), (FaultCode, u16)> {
+    /// Checks the task and every sensor; returns the sources to hold (missing from this
+    /// set, their last reading within the hold window), or the fault.
+    fn check(&self, now: u64) -> Result<u32, (FaultCode, u16)> {
         let Some((robot, ground)) = self.task else {
             return Err((FaultCode::NoTask, 0));
         };
@@ -381,9 +421,11 @@ impl<'a> Controller<'a> {
         {
             return Err((FaultCode::UnknownTask, 0));
         }
-        let fresh = |at: Option<u64>| {
-            at.is_some_and(|t| now.saturating_sub(t) <= self.config.sensor_timeout_us)
-        };
+        let hold_us = self.config.sensor_timeout_us
+            + u64::from(self.config.hold_periods).saturating_mul(self.period);
+        let within =
+            |at: Option<u64>, limit: u64| at.is_some_and(|t| now.saturating_sub(t) <= limit);
+        let mut held = 0u32;
         let sources = self
             .joint
             .iter()
@@ -411,7 +453,14 @@ impl<'a> Controller<'a> {
                 ),
             ]);
         for (src, at, values, limit) in sources {
-            if !fresh(at) {
+            let bit = source_bit(src);
+            if self.updated & bit == 0 {
+                // Missing from this set: held while within the hold window.
+                if !within(at, hold_us) {
+                    return Err((FaultCode::SensorTimeout, src));
+                }
+                held |= bit;
+            } else if !within(at, self.config.sensor_timeout_us) {
                 return Err((FaultCode::SensorTimeout, src));
             }
             if values.iter().any(|v| !v.is_finite()) {
@@ -427,14 +476,14 @@ impl<'a> Controller<'a> {
                 return Err((FaultCode::SensorOutOfRange, src));
             }
         }
-        Ok(())
+        Ok(held)
     }
 
     fn tick(&mut self, now: u64) {
         self.counters.ticks = self.counters.ticks.wrapping_add(1);
         self.cycle = self.cycle.wrapping_add(1);
         let mut effort = [0.0f32; MAX_ACTIONS];
-        let outcome = self.check(now).and_then(|()| {
+        let outcome = self.check(now).and_then(|held| {
             let mut angles = [0.0f32; MAX_ACTIONS];
             let mut vels = [0.0f32; MAX_ACTIONS];
             for (k, r) in self.joint.iter().take(self.joints).enumerate() {
@@ -468,14 +517,26 @@ impl<'a> Controller<'a> {
                 &mut effort,
             )
             .map_err(|_| (FaultCode::SensorNonFinite, 0))?;
-            Ok(())
+            Ok(held)
         });
+        self.held = *outcome.as_ref().unwrap_or(&0);
         match outcome {
-            Ok(()) => {
+            Ok(held) => {
                 self.counters.policy_ticks = self.counters.policy_ticks.wrapping_add(1);
-                if self.state != NodeState::Running {
-                    self.state = NodeState::Running;
-                    self.fault = (FaultCode::None, 0);
+                let (state, fault) = if held == 0 {
+                    (NodeState::Running, (FaultCode::None, 0))
+                } else {
+                    self.counters.degraded_ticks = self.counters.degraded_ticks.wrapping_add(1);
+                    self.counters.held_readings =
+                        self.counters.held_readings.wrapping_add(held.count_ones());
+                    (
+                        NodeState::Degraded,
+                        (FaultCode::SensorHeld, held_detail(held)),
+                    )
+                };
+                if self.state != state {
+                    self.state = state;
+                    self.fault = fault;
                     self.push_status();
                 }
             }
@@ -492,7 +553,7 @@ impl<'a> Controller<'a> {
                 // From Running, any failure is a fault; while still Ready (booting), only a
                 // wrong task is — sensors and the task may simply not have arrived yet.
                 let entering = match self.state {
-                    NodeState::Running => true,
+                    NodeState::Running | NodeState::Degraded => true,
                     NodeState::SafeStop => false,
                     _ => !matches!(code, FaultCode::NoTask | FaultCode::SensorTimeout),
                 };
@@ -530,4 +591,24 @@ impl<'a> Controller<'a> {
     pub fn last_effort(&self) -> &[f32] {
         self.last_effort.get(..self.joints).unwrap_or(&[])
     }
+}
+
+/// A sensor source's bit in the `updated` and `held` masks.
+fn source_bit(src: u16) -> u32 {
+    match src {
+        source::BASE_POSE => UPDATED_POSE,
+        source::BASE_VELOCITY => UPDATED_VELOCITY,
+        source::BASE_RATE => UPDATED_RATE,
+        k => 1u32.checked_shl(u32::from(k)).unwrap_or(0),
+    }
+}
+
+/// A held-sources mask as a status frame's 16-bit detail: bit `k` joint `k` for `k` < 12,
+/// bit 12 any joint from 12 up, bits 13, 14, 15 base pose, velocity, rate.
+pub fn held_detail(held: u32) -> u16 {
+    let joints = held & 0xFFFF;
+    let low = (joints & 0x0FFF) as u16;
+    let high = if joints >> 12 != 0 { 1 << 12 } else { 0 };
+    let base = ((held >> 16) & 0b111) as u16;
+    low | high | (base << 13)
 }

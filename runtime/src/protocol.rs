@@ -42,6 +42,9 @@ pub enum NodeState {
     Running,
     /// In the safe state because of a fault.
     SafeStop,
+    /// Running the policy on held readings: part of the last sensor set was missing (the
+    /// status frame's fault is `SensorHeld`, its detail the held sources).
+    Degraded,
     /// A code this version does not know.
     Unknown(u8),
 }
@@ -52,6 +55,7 @@ impl From<u8> for NodeState {
             1 => NodeState::Ready,
             2 => NodeState::Running,
             3 => NodeState::SafeStop,
+            4 => NodeState::Degraded,
             x => NodeState::Unknown(x),
         }
     }
@@ -63,6 +67,7 @@ impl From<NodeState> for u8 {
             NodeState::Ready => 1,
             NodeState::Running => 2,
             NodeState::SafeStop => 3,
+            NodeState::Degraded => 4,
             NodeState::Unknown(x) => x,
         }
     }
@@ -84,6 +89,9 @@ pub enum FaultCode {
     UnknownTask,
     /// No task has been selected.
     NoTask,
+    /// Not a fault: sensor readings are held (state `Degraded`; `detail`: the held
+    /// sources, see PROTOCOL.md).
+    SensorHeld,
     /// A code this version does not know.
     Unknown(u8),
 }
@@ -97,6 +105,7 @@ impl From<u8> for FaultCode {
             3 => FaultCode::SensorOutOfRange,
             4 => FaultCode::UnknownTask,
             5 => FaultCode::NoTask,
+            6 => FaultCode::SensorHeld,
             x => FaultCode::Unknown(x),
         }
     }
@@ -111,6 +120,7 @@ impl From<FaultCode> for u8 {
             FaultCode::SensorOutOfRange => 3,
             FaultCode::UnknownTask => 4,
             FaultCode::NoTask => 5,
+            FaultCode::SensorHeld => 6,
             FaultCode::Unknown(x) => x,
         }
     }

@@ -101,22 +101,31 @@ fn scenario_task_sensors_dropout_and_recovery() {
 
     // Joint 1 drops out: its last frame is at t - 500 - PERIOD... find the first tick where
     // it is older than the timeout; the fault must come within one period after that.
+    // Until then its last reading is held: Degraded, reported once, with joint 1's bit.
     let last_j1 = t - PERIOD - 500;
     let mut fault_at = None;
-    for _ in 0..4 {
+    let mut degraded = Vec::new();
+    for _ in 0..6 {
         sensors(&mut c, t - 500, Some(1));
         let out = drain(&mut c, t);
-        if let Some(Message::Status {
-            state,
-            fault,
-            detail,
-            ..
-        }) = out.iter().find(|m| matches!(m, Message::Status { .. }))
-        {
-            assert_eq!(
-                (*state, *fault, *detail),
-                (NodeState::SafeStop, FaultCode::SensorTimeout, 1)
-            );
+        let statuses: Vec<_> = out
+            .iter()
+            .filter_map(|m| match *m {
+                Message::Status {
+                    state,
+                    fault,
+                    detail,
+                    ..
+                } => Some((state, fault, detail)),
+                _ => None,
+            })
+            .collect();
+        if statuses.contains(&(NodeState::Degraded, FaultCode::SensorHeld, 0b10)) {
+            degraded.push(t);
+        }
+        if let Some(&status) = statuses.iter().find(|s| s.0 != NodeState::Degraded) {
+            assert_eq!(status, (NodeState::SafeStop, FaultCode::SensorTimeout, 1));
+            assert_eq!(degraded.len(), 1, "Degraded first, reported once");
             fault_at = Some(t);
             assert_eq!(commands(&out), vec![0.0; 3], "safe state: zero torque");
             break;
@@ -124,9 +133,10 @@ fn scenario_task_sensors_dropout_and_recovery() {
         t += PERIOD;
     }
     let fault_at = fault_at.expect("a fault frame");
+    let window = 12_000 + cfg.hold_periods as u64 * PERIOD;
     assert!(
-        fault_at - last_j1 > 12_000 && fault_at - last_j1 <= 12_000 + PERIOD,
-        "within one period after the timeout"
+        fault_at - last_j1 > window && fault_at - last_j1 <= window + PERIOD,
+        "within one period after the timeout and the hold"
     );
     assert_eq!(c.counters().faults, 1);
     assert!(c.counters().stale >= 1);
@@ -270,7 +280,7 @@ fn sensor_set_mode_ticks_on_complete_sets_and_tolerates_one_lost_frame() {
     assert!(drain(&mut c, t + PERIOD - 1).is_empty());
 
     // One joint frame lost: the tick waits a quarter period after the set's first frame,
-    // then runs on the one-period-old reading, still fresh — no fault.
+    // then runs on the held one-period-old reading: Degraded, no fault.
     let t2 = t + PERIOD;
     let incomplete = c.counters().incomplete_ticks;
     sensors(&mut c, t2, Some(1));
@@ -278,9 +288,11 @@ fn sensor_set_mode_ticks_on_complete_sets_and_tolerates_one_lost_frame() {
     assert!(drain(&mut c, t2 + PERIOD / 4 - 1).is_empty());
     let out = drain(&mut c, t2 + PERIOD / 4);
     assert_eq!(commands(&out).len(), 3);
-    assert_eq!(c.state(), NodeState::Running);
+    assert_eq!(c.state(), NodeState::Degraded);
+    assert_eq!(c.held(), 0b10);
     assert_eq!(c.counters().incomplete_ticks, incomplete + 1);
     assert_eq!(c.counters().faults, 0);
+    assert_eq!(c.counters().degraded_ticks, 1);
 
     // Silence: the fallback tick 2 periods later finds stale readings → safe state.
     let t3 = t2 + PERIOD / 4 + 2 * PERIOD;
@@ -296,4 +308,100 @@ fn sensor_set_mode_ticks_on_complete_sets_and_tolerates_one_lost_frame() {
     drain(&mut c, t4);
     assert_eq!(c.state(), NodeState::Running);
     assert_eq!(c.counters().faults, 1);
+}
+
+/// A sensor-set controller holding missing readings for `hold` periods, after three
+/// complete sets; and when the next set is due.
+fn running_on_sets(blob: &[u8], hold: u32) -> (Controller<'_>, u64) {
+    let p = Policy::from_bytes(blob).expect("valid");
+    let mut cfg = ControllerConfig::for_period(PERIOD as u32);
+    cfg.heartbeat_us = 0;
+    cfg.tick = strider_runtime::controller::TickMode::SensorSet;
+    cfg.hold_periods = hold;
+    let mut c = Controller::new(p, cfg, 0);
+    c.on_message(
+        Message::TaskSelect {
+            robot: 1,
+            ground: 0,
+        },
+        0,
+    );
+    let mut t = 1_000;
+    for _ in 0..3 {
+        sensors(&mut c, t, None);
+        drain(&mut c, t);
+        t += PERIOD;
+    }
+    assert_eq!(c.state(), NodeState::Running);
+    (c, t)
+}
+
+/// A joint that stops for good: its last reading is held (Degraded, the policy still
+/// acting) for `hold_periods` periods past the sensor timeout, then the safe state — at
+/// most 1.5 periods after the hold window, as the sensor timeout alone gives with no hold.
+#[test]
+fn a_sensor_that_stops_is_held_for_the_hold_window_then_stops_the_robot() {
+    for hold in 0..=3u32 {
+        let r = common::random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 23);
+        let (mut c, mut t) = running_on_sets(&r.blob, hold);
+        assert_eq!(c.state(), NodeState::Running);
+        // Joint 2's last frame was at t - PERIOD; from now on it is missing.
+        let stopped = t;
+        let mut safe_at = None;
+        for _ in 0..(hold + 4) {
+            sensors(&mut c, t, Some(2));
+            let tick = c.poll_at();
+            let out = drain(&mut c, tick);
+            assert_eq!(commands(&out).len(), 3);
+            assert!(commands(&out)
+                .iter()
+                .all(|e| e.is_finite() && e.abs() <= 1.0));
+            if c.state() == NodeState::SafeStop {
+                assert_eq!(c.fault(), (FaultCode::SensorTimeout, 2));
+                assert_eq!(commands(&out), vec![0.0; 3], "zero torque");
+                safe_at = Some(tick);
+                break;
+            }
+            assert_eq!(c.state(), NodeState::Degraded, "hold {hold}");
+            assert_eq!(c.held(), 0b100);
+            t += PERIOD;
+        }
+        let safe_at = safe_at.unwrap_or_else(|| panic!("hold {hold}: never stopped"));
+        let after_window = safe_at as i64 - (stopped + hold as u64 * PERIOD) as i64;
+        assert!(
+            after_window > 0 && after_window <= (PERIOD * 3 / 2) as i64,
+            "hold {hold}: safe stop {after_window} µs after the hold window"
+        );
+        assert_eq!(c.counters().faults, 1);
+        assert_eq!(c.counters().degraded_ticks, hold + 1);
+    }
+}
+
+/// Every sensor stops at once (the robot went silent): held readings, then the safe state
+/// at most 1.5 periods after the hold window, whatever the hold.
+#[test]
+fn silence_is_held_for_the_hold_window_then_stops_the_robot() {
+    for hold in 0..=3u32 {
+        let r = common::random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 24);
+        let (mut c, t) = running_on_sets(&r.blob, hold);
+        let stopped = t; // the first set that does not come
+        let mut safe_at = None;
+        for _ in 0..(hold + 4) {
+            let tick = c.poll_at();
+            let out = drain(&mut c, tick);
+            assert_eq!(commands(&out).len(), 3);
+            if c.state() == NodeState::SafeStop {
+                assert_eq!(commands(&out), vec![0.0; 3]);
+                safe_at = Some(tick);
+                break;
+            }
+            assert_eq!(c.state(), NodeState::Degraded, "hold {hold}");
+        }
+        let safe_at = safe_at.unwrap_or_else(|| panic!("hold {hold}: never stopped"));
+        let after_window = safe_at as i64 - (stopped + hold as u64 * PERIOD) as i64;
+        assert!(
+            after_window > 0 && after_window <= (PERIOD * 3 / 2) as i64,
+            "hold {hold}: safe stop {after_window} µs after the hold window"
+        );
+    }
 }

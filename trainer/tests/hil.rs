@@ -103,7 +103,17 @@ fn inproc_hil_gives_exactly_the_returns_of_eval() {
 fn injected_faults_are_survived_counted_and_every_corrupted_frame_rejected() {
     let blob = mlp_blob();
     let clean = hil(blob, &["--episodes", "3"]);
-    let args = ["--episodes", "3", "--drop-pct", "5", "--corrupt-pct", "1"];
+    // No hold past the sensor timeout, so that lost frames reach the safe state.
+    let args = [
+        "--episodes",
+        "3",
+        "--drop-pct",
+        "5",
+        "--corrupt-pct",
+        "1",
+        "--hold-periods",
+        "0",
+    ];
     let h = hil(blob, &args);
     let to_ctrl = &h["injected"]["to_controller"];
     let to_robot = &h["injected"]["to_robot"];
@@ -141,6 +151,18 @@ fn injected_faults_are_survived_counted_and_every_corrupted_frame_rejected() {
     let again = hil(blob, &args);
     assert_eq!(again["mean_return"], h["mean_return"]);
     assert_eq!(again["injected"], h["injected"]);
+    // The default hold rides out what stopped the robot above: Degraded ticks instead.
+    let held = hil(blob, &args[..6]);
+    let c = &held["controller"];
+    assert!(u(c, &["degraded_ticks"]) > 0, "{held}");
+    assert!(
+        u(c, &["held_readings"]) >= u(c, &["degraded_ticks"]),
+        "{held}"
+    );
+    assert!(
+        u(c, &["faults"]) < u(&h, &["controller", "faults"]),
+        "{held}"
+    );
 }
 
 #[test]

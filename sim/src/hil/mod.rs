@@ -455,7 +455,10 @@ fn track(
             if safe && !*controller_safe {
                 report.faults_raised += 1;
             }
-            if !safe && *controller_safe && state == NodeState::Running {
+            if !safe
+                && *controller_safe
+                && matches!(state, NodeState::Running | NodeState::Degraded)
+            {
                 report.recoveries += 1;
             }
             *controller_safe = safe;

@@ -125,7 +125,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), EVAL_SEED);
         let (report, extra) = strider::hil::run_inproc(
             policy.clone(),
-            TickMode::SensorSet,
+            TickMode::SensorSet.into(),
             &mut env,
             &config,
             None,

@@ -922,7 +922,7 @@ fn terrain(a: TerrainArgs) -> Result<()> {
         );
         let (report, _) = strider::hil::run_inproc(
             policy.clone(),
-            strider_runtime::controller::TickMode::SensorSet,
+            strider_runtime::controller::TickMode::SensorSet.into(),
             &mut env,
             &config,
             None,

@@ -9,7 +9,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use strider::hil::can::{CanLink, CanSpec};
-use strider::hil::{default_firmware, env_schedule, hil_config_ids, run_inproc, run_qemu};
+use strider::hil::{
+    default_firmware, env_schedule, hil_config_ids, run_inproc, run_qemu, ControllerSetup,
+};
 use strider::tasks::load_pool;
 use strider_runtime::blob::Policy;
 use strider_runtime::controller::TickMode;
@@ -122,6 +124,10 @@ pub struct HilArgs {
     /// When the controller ticks (inproc and the spawned tcp controller).
     #[arg(long, value_enum, default_value = "sensor-set")]
     tick: Tick,
+    /// Periods the controller holds a missing reading past the sensor timeout, reporting
+    /// Degraded, before it stops the robot (inproc and the spawned tcp controller).
+    #[arg(long, default_value_t = strider_runtime::controller::DEFAULT_HOLD_PERIODS)]
+    hold_periods: u32,
     /// tcp: connect to a running `strider controller` at this address instead of spawning one.
     #[arg(long)]
     connect: Option<String>,
@@ -350,7 +356,7 @@ impl Drop for ChildGuard {
 }
 
 /// Spawns `strider controller` on a free port; returns it and its address.
-fn spawn_controller(policy: &Path, tick: Tick) -> Result<(Child, String)> {
+fn spawn_controller(policy: &Path, tick: Tick, hold_periods: u32) -> Result<(Child, String)> {
     let exe = std::env::current_exe().context("cannot find the strider executable")?;
     let tick = match tick {
         Tick::SensorSet => "sensor-set",
@@ -364,6 +370,8 @@ fn spawn_controller(policy: &Path, tick: Tick) -> Result<(Child, String)> {
             "--json",
             "--tick",
             tick,
+            "--hold-periods",
+            &hold_periods.to_string(),
         ])
         .arg("--policy")
         .arg(policy)
@@ -465,13 +473,19 @@ fn run_transport(
     progress: impl FnMut(usize, &strider_sim::hil::EpisodeReport),
 ) -> Result<(Result<HilReport, HilError>, serde_json::Value)> {
     Ok(match &a.transport {
-        TransportKind::Inproc => run_inproc(policy, a.tick.into(), env, config, capture, progress),
+        TransportKind::Inproc => {
+            let setup = ControllerSetup {
+                tick: a.tick.into(),
+                hold_periods: a.hold_periods,
+            };
+            run_inproc(policy, setup, env, config, capture, progress)
+        }
         TransportKind::Tcp => {
             let mut child = None;
             let addr = match &a.connect {
                 Some(addr) => addr.clone(),
                 None => {
-                    let (c, addr) = spawn_controller(&a.policy, a.tick)?;
+                    let (c, addr) = spawn_controller(&a.policy, a.tick, a.hold_periods)?;
                     child = Some(ChildGuard(c));
                     addr
                 }

@@ -1,11 +1,10 @@
 //! CAN links: the CAN 2.0 frames of `runtime/PROTOCOL.md` on a real bus, through a Lawicel
 //! ("slcan") serial adapter such as a CANable or USBtin, or through Linux SocketCAN.
 //!
-//! The robot stand-in and the controller speak serial frames to a
-//! [`Transport`](strider_sim::hil::transport::Transport); a [`CanLink`] translates at its
-//! edge. Each outgoing serial frame is decoded and goes on the bus as its CAN frame
-//! (`strider_runtime::protocol::encode_can`); each CAN frame received is decoded
-//! (`decode_can`) and handed over as its serial frame. Frames that are not this protocol's —
+//! The robot stand-in and the controller speak serial frames to a [`Transport`]; a
+//! [`CanLink`] translates at its edge. Each outgoing serial frame is decoded and goes on the
+//! bus as its CAN frame (`strider_runtime::protocol::encode_can`); each CAN frame received
+//! is decoded (`decode_can`) and handed over as its serial frame. Frames that are not this protocol's —
 //! other ids, extended ids, remote frames: another node's traffic on a shared bus — are
 //! skipped and counted, as a CAN node's acceptance filter would. An outgoing serial frame that
 //! does not decode (a bit the fault injector flipped) is not sent: on a bus, the receivers'

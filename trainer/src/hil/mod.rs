@@ -28,21 +28,42 @@ pub fn counters_json(c: &strider_runtime::controller::Counters) -> serde_json::V
         "ticks": c.ticks, "policy_ticks": c.policy_ticks, "overruns": c.overruns,
         "incomplete_ticks": c.incomplete_ticks, "stale": c.stale, "faults": c.faults,
         "rejected_frames": c.rejected_frames, "messages": c.messages,
+        "degraded_ticks": c.degraded_ticks, "held_readings": c.held_readings,
     })
+}
+
+/// What an in-process controller is set to beyond the blob's defaults.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ControllerSetup {
+    /// When it ticks.
+    pub tick: TickMode,
+    /// Periods a missing reading is held past the sensor timeout
+    /// (`ControllerConfig::hold_periods`).
+    pub hold_periods: u32,
+}
+
+impl From<TickMode> for ControllerSetup {
+    fn from(tick: TickMode) -> Self {
+        ControllerSetup {
+            tick,
+            hold_periods: strider_runtime::controller::DEFAULT_HOLD_PERIODS,
+        }
+    }
 }
 
 /// Runs `config.episodes` episodes against the runtime's controller in this process, on
 /// virtual time; returns the robot's report and the controller's counters and tick times.
 pub fn run_inproc(
     policy: Policy<'_>,
-    tick: TickMode,
+    setup: ControllerSetup,
     env: &mut Env,
     config: &HilConfig,
     capture: Option<&mut Capture>,
     progress: impl FnMut(usize, &strider_sim::hil::EpisodeReport),
 ) -> (Result<HilReport, HilError>, serde_json::Value) {
     let mut cc = ControllerConfig::for_period(config.period_us as u32);
-    cc.tick = tick;
+    cc.tick = setup.tick;
+    cc.hold_periods = setup.hold_periods;
     let mut t = Inproc::new(Controller::new(policy, cc, 0));
     let r = strider_sim::hil::run(env, &mut t, config, capture, progress);
     let c = t.counters();

@@ -13,7 +13,7 @@ use serde_json::json;
 use std::path::PathBuf;
 use strider::eval::EVAL_SEED;
 use strider::files::write_atomic;
-use strider::hil::{hil_config_ids, run_inproc};
+use strider::hil::{hil_config_ids, run_inproc, ControllerSetup};
 use strider::plot::{write_panels, Line};
 use strider::tasks::{load_pool, resolve_tasks, task_ids};
 use strider_runtime::controller::TickMode;
@@ -35,6 +35,9 @@ pub struct RobustnessArgs {
     /// Seed of the fault injector.
     #[arg(long, default_value_t = 1)]
     fault_seed: u64,
+    /// Periods the controller holds a missing reading past the sensor timeout.
+    #[arg(long, default_value_t = strider_runtime::controller::DEFAULT_HOLD_PERIODS)]
+    hold_periods: u32,
     /// Where `robustness.md`, `robustness.json` and `robustness.png` go.
     #[arg(long)]
     out: PathBuf,
@@ -139,7 +142,7 @@ pub fn run(a: RobustnessArgs) -> Result<()> {
         }
     }
     let out = json!({
-        "meta": {"tasks": a.tasks, "episodes": a.episodes, "eval_seed": EVAL_SEED, "fault_seed": a.fault_seed, "transport": "inproc"},
+        "meta": {"tasks": a.tasks, "episodes": a.episodes, "eval_seed": EVAL_SEED, "fault_seed": a.fault_seed, "transport": "inproc", "hold_periods": a.hold_periods},
         "conditions": rows,
     });
     write_atomic(
@@ -221,14 +224,11 @@ fn run_condition(
             };
             config.record_actions = true;
             let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), EVAL_SEED);
-            let (r, _) = run_inproc(
-                policy,
-                TickMode::SensorSet,
-                &mut env,
-                &config,
-                None,
-                |_, _| {},
-            );
+            let setup = ControllerSetup {
+                tick: TickMode::SensorSet,
+                hold_periods: a.hold_periods,
+            };
+            let (r, _) = run_inproc(policy, setup, &mut env, &config, None, |_, _| {});
             let r = r.map_err(|e| anyhow::anyhow!("{}: {e}", task.name))?;
             let joints = low.len().max(1);
             let bad = r
