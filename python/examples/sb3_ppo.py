@@ -10,7 +10,8 @@ Not part of the tests (it trains for minutes per run). Needs ``stable-baselines3
 
     python python/examples/sb3_ppo.py --steps 1000000 --seeds 1 2 3 --out sb3.json
 
-Prints one line per run and writes every run's figures to ``--out`` (JSON).
+Prints one line per run and writes every run's figures to ``--out`` (JSON) as it goes; run
+again with the same ``--out`` to continue an interrupted comparison.
 """
 
 from __future__ import annotations
@@ -176,10 +177,16 @@ def main() -> None:
 
     torch.set_num_threads(a.threads)
     os.environ["RAYON_NUM_THREADS"] = str(a.threads)
-    runs = []
+    # Runs already in --out (same budget) are kept, not repeated: an interrupted comparison
+    # continues where it stopped.
+    runs = json.loads(a.out.read_text())["runs"] if a.out.exists() else []
+    done = {(r["method"], r["seed"]) for r in runs if r["env_steps"] == a.steps}
     for seed in a.seeds:
-        for run in (lambda: sb3_run("strider", seed, a.steps), lambda: sb3_run("mujoco", seed, a.steps),
-                    lambda: strider_run(a.strider, seed, a.steps)):
+        for method, run in (("sb3-ppo on strider", lambda: sb3_run("strider", seed, a.steps)),
+                            ("sb3-ppo on mujoco", lambda: sb3_run("mujoco", seed, a.steps)),
+                            ("strider train", lambda: strider_run(a.strider, seed, a.steps))):
+            if (method, seed) in done:
+                continue
             r = run()
             runs.append(r)
             print(f"{r['method']:<22} seed {seed}: {r['env_steps_per_s']:>8.0f} env-steps/s, "
