@@ -163,6 +163,16 @@ def strider_run(exe: Path, seed: int, steps: int) -> dict:
             "std_return": e["std_return"], "mean_length": e["mean_length"]}
 
 
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return f"{line.split(':', 1)[1].strip()} ({os.cpu_count()} logical CPUs)"
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=1_000_000)
@@ -191,7 +201,7 @@ def main() -> None:
             runs.append(r)
             print(f"{r['method']:<22} seed {seed}: {r['env_steps_per_s']:>8.0f} env-steps/s, "
                   f"return {r['mean_return']:.1f} ± {r['std_return']:.1f}", flush=True)
-            meta = {"date": time.strftime("%Y-%m-%d"), "cpu": platform.processor() or platform.machine(),
+            meta = {"date": time.strftime("%Y-%m-%d"), "cpu": cpu_name(),
                     "threads": a.threads, "stable_baselines3": stable_baselines3.__version__,
                     "torch": torch.__version__, "gymnasium": gym.__version__,
                     "mujoco": __import__("mujoco").__version__, "task": TASK, "eval_episodes": EVAL_EPISODES}

@@ -69,6 +69,24 @@ pub fn assemble_observation(
     Some(n)
 }
 
+/// Where sensor frame `frame` of a robot with `joints` hinges lands in the flat observation,
+/// the frames in the order a robot sends them: joint `k` < `joints` (angle, velocity), then
+/// base pose (z, pitch), base velocity (vx, vz), base rate (pitch rate, and `None`). `None`
+/// past the last frame. What a lost frame leaves stale, for link-fault simulation.
+pub const fn frame_slots(joints: usize, frame: usize) -> Option<[Option<usize>; 2]> {
+    if frame < joints {
+        Some([Some(2 + frame), Some(5 + joints + frame)])
+    } else if frame == joints {
+        Some([Some(0), Some(1)])
+    } else if frame == joints + 1 {
+        Some([Some(2 + joints), Some(3 + joints)])
+    } else if frame == joints + 2 {
+        Some([Some(4 + joints), None])
+    } else {
+        None
+    }
+}
+
 /// Which flat-observation index fills each slot of `node` (`None` = the slot is zero),
 /// for a robot with `joints` hinges. `None` overall if `node` is out of range.
 pub fn node_slots(joints: usize, node: usize) -> Option<[Option<usize>; NODE_OBS_DIM]> {
@@ -112,6 +130,37 @@ pub fn split_observation<T: Copy + Default>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every frame's slots are where `assemble_observation` puts that frame's values, and
+    /// the frames cover the observation exactly once.
+    #[test]
+    fn frame_slots_follow_the_assembled_layout() {
+        let joints = 3;
+        let angles = [0.1, 0.2, 0.3];
+        let vels = [1.1, 1.2, 1.3];
+        let base = [5.0, 6.0, 7.0, 8.0, 9.0];
+        let mut obs = [0.0f32; 16];
+        let n = assemble_observation(base, &angles, &vels, &mut obs).unwrap_or(0);
+        let mut covered = [0u8; 16];
+        let mut expect = |frame: usize, values: [Option<f32>; 2]| {
+            let slots = frame_slots(joints, frame).unwrap_or([None, None]);
+            for (slot, v) in slots.iter().zip(values) {
+                assert_eq!(slot.is_some(), v.is_some(), "frame {frame}");
+                if let (Some(i), Some(v)) = (slot, v) {
+                    assert_eq!(obs[*i], v, "frame {frame}");
+                    covered[*i] += 1;
+                }
+            }
+        };
+        for k in 0..joints {
+            expect(k, [Some(angles[k]), Some(vels[k])]);
+        }
+        expect(joints, [Some(5.0), Some(6.0)]);
+        expect(joints + 1, [Some(7.0), Some(8.0)]);
+        expect(joints + 2, [Some(9.0), None]);
+        assert_eq!(frame_slots(joints, joints + 3), None);
+        assert!(covered[..n].iter().all(|&c| c == 1), "{covered:?}");
+    }
 
     #[test]
     fn hopper_layout() {

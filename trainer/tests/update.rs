@@ -196,6 +196,21 @@ fn per_task_advantages_are_the_same_on_one_and_two_threads() {
     assert_ne!(bits(&one.params), bits(&plain.params));
 }
 
+/// Link-fault augmentation changes what the rollout sees (and so the update), and its run
+/// is the same on one and two threads.
+#[test]
+fn link_fault_augmentation_is_seeded_and_changes_the_run() {
+    let mut cfg = small_run(Method::GnnEmbedding, 5, 24, 16);
+    cfg.ppo.link_drop_pct = 10.0;
+    let (one, _) = iterate_on(1, &cfg, 2);
+    let (two, _) = iterate_on(2, &cfg, 2);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&one.params), bits(&two.params));
+    cfg.ppo.link_drop_pct = 0.0;
+    let (clean, _) = iterate_on(1, &cfg, 2);
+    assert_ne!(bits(&one.params), bits(&clean.params));
+}
+
 /// The default update path on two threads measures both paths and switches between them
 /// as they measure: the run's bits are the one-thread run's.
 #[test]

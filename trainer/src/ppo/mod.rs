@@ -13,6 +13,7 @@
 //! flattened samples), [`update`] (the minibatch loop and Adam), [`loss`] (PPO's loss and
 //! its gradient), [`lockstep`] (the two update threads' handshake).
 
+pub mod link;
 pub mod lockstep;
 pub mod loss;
 pub mod rollout;
@@ -71,6 +72,16 @@ pub struct PpoConfig {
     /// by 1.5 if it stayed below half of it, within [1e-5, 1e-2]; `anneal_lr` is then
     /// ignored. 0 keeps CleanRL's schedule.
     pub kl_target: f64,
+    /// Link-fault augmentation: the percentage of sensor and command frames lost per control
+    /// step (0: off). The policy then sees what a controller on a lossy bus sees (a lost
+    /// sensor frame's values held from the step that last delivered them; zero action once
+    /// a reading has been missing for more than `link_hold_periods` + 1 steps — the
+    /// controller's safe state), and a lost command leaves the joint's previous action
+    /// applied, as the robot holds it. See [`link`].
+    pub link_drop_pct: f64,
+    /// Periods the simulated controller holds a missing reading past its sensor timeout
+    /// (`ControllerConfig::hold_periods`).
+    pub link_hold_periods: u32,
 }
 
 impl Default for PpoConfig {
@@ -94,6 +105,8 @@ impl Default for PpoConfig {
             reward_clip: 10.0,
             task_adv_norm: false,
             kl_target: 0.0,
+            link_drop_pct: 0.0,
+            link_hold_periods: strider_runtime::controller::DEFAULT_HOLD_PERIODS,
         }
     }
 }

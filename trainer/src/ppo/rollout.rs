@@ -1,6 +1,7 @@
 //! Step 1 of an iteration, the rollout: every world runs `num_steps` steps with the current
 //! policy, its own seeded noise, in parallel over chunks of worlds.
 
+use super::link::LinkSim;
 use super::Ppo;
 use crate::model::{BufferPool, Cache, ObsNorm};
 use crate::nn;
@@ -59,10 +60,21 @@ impl Ppo {
             let mut out = Vec::with_capacity(chunk.len());
             for slot in chunk.iter_mut() {
                 let task = &tasks[slot.index];
-                let mut rng = rand::rngs::SmallRng::seed_from_u64(env_seed(
+                let world_seed = env_seed(
                     seed ^ iteration.wrapping_mul(0xA24B_AED4_963E_E407),
                     slot.index,
-                ));
+                );
+                let mut rng = rand::rngs::SmallRng::seed_from_u64(world_seed);
+                // The link's draws have their own generator: the policy's noise is the same
+                // with the augmentation on or off.
+                let mut link = (cfg.link_drop_pct > 0.0).then(|| {
+                    LinkSim::new(
+                        cfg.link_drop_pct,
+                        cfg.link_hold_periods,
+                        a_dim,
+                        world_seed ^ 0x6C69_6E6B,
+                    )
+                });
                 let mut tr = Trajectory::default();
                 let mut norm = vec![0.0f32; od];
                 // The policy and value of a raw observation (normalised into `norm`).
@@ -74,7 +86,11 @@ impl Ppo {
                     model.forward_with(params, Some(&wt), norm, &[task.robot], &[task.ground], pool)
                 };
                 for _ in 0..cfg.num_steps {
-                    let c = evaluate(&slot.obs, &mut norm, &mut pool);
+                    let seen = match link.as_mut() {
+                        Some(l) => l.observe(&slot.obs).to_vec(),
+                        None => slot.obs.clone(),
+                    };
+                    let c = evaluate(&seen, &mut norm, &mut pool);
                     let action: Vec<f32> = (0..a_dim)
                         .map(|k| {
                             let eps: f32 = standard_normal(&mut rng);
@@ -83,17 +99,25 @@ impl Ppo {
                         .collect();
                     let mut lp = [0.0f32];
                     nn::gaussian_log_prob(&c.mean, &log_std, &action, a_dim, &mut lp);
-                    tr.raw_obs.push(slot.obs.clone());
+                    tr.raw_obs.push(seen);
                     tr.obs.extend_from_slice(&norm);
                     tr.actions.extend_from_slice(&action);
                     tr.logp.push(lp[0]);
                     tr.values.push(c.value[0]);
                     c.recycle(&mut pool);
-                    let a64: Vec<f64> = action.iter().map(|&a| a as f64).collect();
+                    let a64: Vec<f64> = match link.as_mut() {
+                        Some(l) => l.apply(&action),
+                        None => action.iter().map(|&a| a as f64).collect(),
+                    };
                     let step = match slot.step(&a64) {
                         Ok(s) => s,
                         Err(_) => break,
                     };
+                    if step.info.terminated || step.info.truncated {
+                        if let Some(l) = link.as_mut() {
+                            l.reset();
+                        }
+                    }
                     tr.rewards.push(step.info.reward);
                     tr.terminal.push(step.info.terminated);
                     let mut boot = 0.0;
