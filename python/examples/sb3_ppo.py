@@ -148,6 +148,26 @@ def evaluate(sim: str, act) -> dict:
             "mean_length": float(np.mean(lengths))}
 
 
+def env_speed(sim: str, steps: int) -> dict:
+    """Env-steps/s of the vector environment alone (8 worlds, uniform random actions), as SB3
+    steps it: strider.make_vec against Gymnasium's synchronous MuJoCo Hopper-v5."""
+    if sim == "strider":
+        vec = strider.make_vec(TASK, NUM_ENVS, autoreset_mode=AutoresetMode.SAME_STEP)
+    else:
+        vec = gym.make_vec("Hopper-v5", num_envs=NUM_ENVS, vectorization_mode="sync",
+                           vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP})
+    vec.reset(seed=0)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(steps // NUM_ENVS, NUM_ENVS, 3)).astype(np.float32)
+    t0 = time.perf_counter()
+    for a in actions:
+        vec.step(a)
+    wall = time.perf_counter() - t0
+    vec.close()
+    return {"sim": sim, "env_steps": len(actions) * NUM_ENVS, "wall_s": wall,
+            "env_steps_per_s": len(actions) * NUM_ENVS / wall}
+
+
 def strider_run(exe: Path, seed: int, steps: int) -> dict:
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
@@ -181,7 +201,18 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch and strider threads")
     default_exe = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release" / "strider"
     ap.add_argument("--strider", type=Path, default=default_exe)
+    ap.add_argument("--env-only", type=int, default=0, metavar="STEPS",
+                    help="instead of training, time each vector environment alone for STEPS env steps")
     a = ap.parse_args()
+    if a.env_only:
+        speeds = [env_speed(sim, a.env_only) for sim in ("strider", "mujoco")]
+        for r in speeds:
+            print(f"{r['sim']:<8} vector env alone: {r['env_steps_per_s']:>9.0f} env-steps/s", flush=True)
+        tmp = a.out.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"meta": {"date": time.strftime("%Y-%m-%d"), "cpu": cpu_name(),
+                                            "task": TASK, "num_envs": NUM_ENVS}, "env_only": speeds}, indent=2))
+        tmp.replace(a.out)
+        return
     import stable_baselines3
     import torch
 
