@@ -274,17 +274,28 @@ impl Batch {
     }
 }
 
+type Parsed<'a> = BlobPolicy<'a>;
+
+self_cell::self_cell!(
+    /// A blob's bytes and the policy read from them (validated once, at load).
+    struct PolicyCell {
+        owner: Vec<u8>,
+        #[not_covariant]
+        dependent: Parsed,
+    }
+);
+
 /// A policy blob, validated at load; actions through the runtime's forward pass.
 #[pyclass(module = "strider._strider")]
 struct Policy {
-    bytes: Vec<u8>,
+    cell: PolicyCell,
     workspace: Box<Workspace>,
 }
 
 impl Policy {
-    /// The validated policy (the bytes were checked at load; this re-reads the manifest).
-    fn policy(&self) -> PyResult<BlobPolicy<'_>> {
-        BlobPolicy::from_bytes(&self.bytes).map_err(value_error)
+    /// Runs `f` on the validated policy.
+    fn with<R>(&self, f: impl FnOnce(&BlobPolicy<'_>) -> R) -> R {
+        self.cell.with_dependent(|_, p| f(p))
     }
 }
 
@@ -316,10 +327,12 @@ impl Policy {
     fn new(path: PathBuf) -> PyResult<Self> {
         let bytes = std::fs::read(&path)
             .map_err(|e| PyIOError::new_err(format!("cannot read {}: {e}", path.display())))?;
-        BlobPolicy::from_bytes(&bytes)
-            .map_err(|e| value_error(format!("{}: invalid policy blob: {e}", path.display())))?;
+        let cell = PolicyCell::try_new(bytes, |b| {
+            BlobPolicy::from_bytes(b)
+                .map_err(|e| value_error(format!("{}: invalid policy blob: {e}", path.display())))
+        })?;
         Ok(Policy {
-            bytes,
+            cell,
             workspace: Box::new(Workspace::new()),
         })
     }
@@ -327,92 +340,96 @@ impl Policy {
     /// The deterministic action for the raw observation `obs` on `task` (`ROBOT:GROUND`),
     /// computed in f32 exactly as the controller does.
     fn act(&mut self, obs: Vec<f64>, task: &str) -> PyResult<Vec<f32>> {
-        let p = BlobPolicy::from_bytes(&self.bytes).map_err(value_error)?;
-        let (robot, ground) = rows_of(&p, task)?;
-        let o: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
-        let mut a = vec![0.0f32; p.manifest.arch.action_dim as usize];
-        forward(&p, &mut self.workspace, &o, robot, ground, &mut a).map_err(value_error)?;
-        Ok(a)
+        let ws = &mut self.workspace;
+        self.cell.with_dependent(|_, p| {
+            let (robot, ground) = rows_of(p, task)?;
+            let o: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
+            let mut a = vec![0.0f32; p.manifest.arch.action_dim as usize];
+            forward(p, ws, &o, robot, ground, &mut a).map_err(value_error)?;
+            Ok(a)
+        })
     }
 
     /// The embedding rows `(robot, ground)` of `task` (`ROBOT:GROUND`), as a TaskSelect
     /// message carries them.
     fn rows(&self, task: &str) -> PyResult<(u16, u16)> {
-        rows_of(&self.policy()?, task)
+        self.with(|p| rows_of(p, task))
     }
 
     /// The manifest as a dict.
     fn manifest<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let p = self.policy()?;
-        let m = &p.manifest;
-        let a = &m.arch;
-        let d = PyDict::new(py);
-        d.set_item("format_version", p.format_version())?;
-        d.set_item("model", format!("{:?}", a.model))?;
-        d.set_item(
-            "method",
-            match a.model {
-                ModelKind::GnnEmbedding => "gnn-embedding",
-                ModelKind::Mlp => "mlp",
-                ModelKind::MlpRobotEmbedding => "hcp-i",
-                ModelKind::MlpEmbedding => "mlp-embedding",
-            },
-        )?;
-        d.set_item("obs_dim", a.obs_dim)?;
-        d.set_item("action_dim", a.action_dim)?;
-        d.set_item("hidden", a.hidden)?;
-        d.set_item("rounds", a.rounds)?;
-        d.set_item("update_layers", a.update_layers)?;
-        d.set_item("robot_embed", a.robot_embed)?;
-        d.set_item("env_embed", a.env_embed)?;
-        d.set_item("layers", a.layers.to_vec())?;
-        d.set_item(
-            "robots",
-            m.robots.iter().map(|r| r.name).collect::<Vec<_>>(),
-        )?;
-        d.set_item(
-            "grounds",
-            m.grounds.iter().map(|g| g.name).collect::<Vec<_>>(),
-        )?;
-        // Lists of ints (a Vec<u8> would become Python bytes).
-        let ints = |b: &[u8]| b.iter().map(|&v| u16::from(v)).collect::<Vec<_>>();
-        d.set_item("edges", ints(m.graph.edges))?;
-        d.set_item("slots", ints(m.graph.slots))?;
-        d.set_item("obs_clip", m.obs_clip)?;
-        d.set_item("obs_eps", m.obs_eps)?;
-        d.set_item("control_period_us", m.control_period_us)?;
-        d.set_item("note", m.note)?;
-        d.set_item("crc32", p.crc())?;
-        Ok(d)
+        self.with(|p| {
+            let m = &p.manifest;
+            let a = &m.arch;
+            let d = PyDict::new(py);
+            d.set_item("format_version", p.format_version())?;
+            d.set_item("model", format!("{:?}", a.model))?;
+            d.set_item(
+                "method",
+                match a.model {
+                    ModelKind::GnnEmbedding => "gnn-embedding",
+                    ModelKind::Mlp => "mlp",
+                    ModelKind::MlpRobotEmbedding => "hcp-i",
+                    ModelKind::MlpEmbedding => "mlp-embedding",
+                },
+            )?;
+            d.set_item("obs_dim", a.obs_dim)?;
+            d.set_item("action_dim", a.action_dim)?;
+            d.set_item("hidden", a.hidden)?;
+            d.set_item("rounds", a.rounds)?;
+            d.set_item("update_layers", a.update_layers)?;
+            d.set_item("robot_embed", a.robot_embed)?;
+            d.set_item("env_embed", a.env_embed)?;
+            d.set_item("layers", a.layers.to_vec())?;
+            d.set_item(
+                "robots",
+                m.robots.iter().map(|r| r.name).collect::<Vec<_>>(),
+            )?;
+            d.set_item(
+                "grounds",
+                m.grounds.iter().map(|g| g.name).collect::<Vec<_>>(),
+            )?;
+            // Lists of ints (a Vec<u8> would become Python bytes).
+            let ints = |b: &[u8]| b.iter().map(|&v| u16::from(v)).collect::<Vec<_>>();
+            d.set_item("edges", ints(m.graph.edges))?;
+            d.set_item("slots", ints(m.graph.slots))?;
+            d.set_item("obs_clip", m.obs_clip)?;
+            d.set_item("obs_eps", m.obs_eps)?;
+            d.set_item("control_period_us", m.control_period_us)?;
+            d.set_item("note", m.note)?;
+            d.set_item("crc32", p.crc())?;
+            Ok(d)
+        })
     }
 
     /// Every tensor by role name (`ObsMean`, `RoundWeight(0)`, …): (rows, cols, values),
     /// weights as logical row-major `[out][in]` (the blob's four-output blocking undone).
     fn tensors(&self) -> PyResult<Vec<TensorValues>> {
-        let p = self.policy()?;
-        let mut out = Vec::new();
-        for t in &p.manifest.tensors {
-            let view = p
-                .tensor(t.role)
-                .ok_or_else(|| value_error(format!("tensor {:?} missing", t.role)))?;
-            let (rows, cols) = (t.rows as usize, t.cols as usize);
-            let weight = matches!(
-                t.role,
-                Role::RoundWeight(_) | Role::LayerWeight(_) | Role::RoundLayerWeight(..)
-            );
-            let values: Vec<f32> = (0..rows * cols)
-                .map(|i| {
-                    if weight {
-                        let (r, c) = (i / cols, i % cols);
-                        view.get(((r / 4) * cols + c) * 4 + r % 4)
-                    } else {
-                        view.get(i)
-                    }
-                })
-                .collect();
-            out.push((format!("{:?}", t.role), rows, cols, values));
-        }
-        Ok(out)
+        self.with(|p| {
+            let mut out = Vec::new();
+            for t in &p.manifest.tensors {
+                let view = p
+                    .tensor(t.role)
+                    .ok_or_else(|| value_error(format!("tensor {:?} missing", t.role)))?;
+                let (rows, cols) = (t.rows as usize, t.cols as usize);
+                let weight = matches!(
+                    t.role,
+                    Role::RoundWeight(_) | Role::LayerWeight(_) | Role::RoundLayerWeight(..)
+                );
+                let values: Vec<f32> = (0..rows * cols)
+                    .map(|i| {
+                        if weight {
+                            let (r, c) = (i / cols, i % cols);
+                            view.get(((r / 4) * cols + c) * 4 + r % 4)
+                        } else {
+                            view.get(i)
+                        }
+                    })
+                    .collect();
+                out.push((format!("{:?}", t.role), rows, cols, values));
+            }
+            Ok(out)
+        })
     }
 }
 

@@ -290,9 +290,11 @@ pub(crate) fn train_run(
 ) -> Result<PathBuf> {
     let reused = reuse.filter(|d| same_run(d, &tc) && finished(d));
     let dir = reused.unwrap_or_else(|| a.out.join("runs").join(name));
-    let done = progress.total_s();
-    let eta = if index > 1 && done > 0.0 {
-        let per_run = done / (index - 1) as f64;
+    // The mean of every run recorded so far (this invocation's and, with `--only`, other
+    // invocations' into the same directory) times the runs this invocation has left.
+    let recorded = progress.wall_s.len();
+    let eta = if recorded > 0 {
+        let per_run = progress.total_s() / recorded as f64;
         format!(
             ", about {:.0} min left",
             per_run * (total - index + 1) as f64 / 60.0
