@@ -293,16 +293,9 @@ impl Controller {
     fn counters<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let c = self.cell.with_dependent(|_, c| c.counters());
         let d = PyDict::new(py);
-        d.set_item("ticks", c.ticks)?;
-        d.set_item("policy_ticks", c.policy_ticks)?;
-        d.set_item("overruns", c.overruns)?;
-        d.set_item("incomplete_ticks", c.incomplete_ticks)?;
-        d.set_item("stale", c.stale)?;
-        d.set_item("faults", c.faults)?;
-        d.set_item("rejected_frames", c.rejected_frames)?;
-        d.set_item("messages", c.messages)?;
-        d.set_item("degraded_ticks", c.degraded_ticks)?;
-        d.set_item("held_readings", c.held_readings)?;
+        for (name, value) in c.named() {
+            d.set_item(name, value)?;
+        }
         Ok(d)
     }
 }

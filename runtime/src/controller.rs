@@ -116,6 +116,37 @@ pub struct Counters {
     pub held_readings: u32,
 }
 
+impl Counters {
+    /// Every counter with its field name, for reports (JSON, Python dicts).
+    pub fn named(&self) -> [(&'static str, u32); 10] {
+        // Destructured, so that a new counter cannot be left out of the reports.
+        let Counters {
+            ticks,
+            overruns,
+            stale,
+            rejected_frames,
+            messages,
+            faults,
+            policy_ticks,
+            incomplete_ticks,
+            degraded_ticks,
+            held_readings,
+        } = *self;
+        [
+            ("ticks", ticks),
+            ("policy_ticks", policy_ticks),
+            ("overruns", overruns),
+            ("incomplete_ticks", incomplete_ticks),
+            ("stale", stale),
+            ("faults", faults),
+            ("rejected_frames", rejected_frames),
+            ("messages", messages),
+            ("degraded_ticks", degraded_ticks),
+            ("held_readings", held_readings),
+        ]
+    }
+}
+
 /// Sensor sources, as `detail` of a status frame: joints are `0..16`, the base frames follow.
 pub mod source {
     /// Base pose (z, pitch).

@@ -24,12 +24,11 @@ use strider_sim::hil::{percentiles, HilConfig, HilError, HilReport};
 
 /// The controller's counters as JSON (the `controller` key of `hil --json`).
 pub fn counters_json(c: &strider_runtime::controller::Counters) -> serde_json::Value {
-    json!({
-        "ticks": c.ticks, "policy_ticks": c.policy_ticks, "overruns": c.overruns,
-        "incomplete_ticks": c.incomplete_ticks, "stale": c.stale, "faults": c.faults,
-        "rejected_frames": c.rejected_frames, "messages": c.messages,
-        "degraded_ticks": c.degraded_ticks, "held_readings": c.held_readings,
-    })
+    c.named()
+        .iter()
+        .map(|&(name, value)| (name.to_owned(), json!(value)))
+        .collect::<serde_json::Map<_, _>>()
+        .into()
 }
 
 /// What an in-process controller is set to beyond the blob's defaults.
