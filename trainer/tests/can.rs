@@ -6,7 +6,7 @@ mod common;
 
 use common::{exe, json, root, stderr, strider};
 use serde_json::Value;
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -61,30 +61,36 @@ fn path(p: &Path) -> &str {
 /// `strider controller --can LINK` in lock-step settings (a set waits for all its frames;
 /// readings stay fresh for a second), ending 2 s after the bus falls silent.
 fn spawn_controller(link: &str, blob: &Path) -> Child {
-    let mut c = Command::new(exe())
-        .args([
-            "controller",
-            "--can",
-            link,
-            "--json",
-            "--tick",
-            "sensor-set",
-        ])
-        .args(["--set-wait-ms", "100", "--sensor-timeout-ms", "1000"])
-        .args(["--idle-timeout-s", "2", "--policy"])
-        .arg(blob)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("controller starts");
-    let mut err = BufReader::new(c.stderr.take().expect("stderr"));
-    let mut line = String::new();
-    err.read_line(&mut line).expect("first line");
-    assert!(line.starts_with("on bus "), "unexpected: {line}");
-    std::thread::spawn(move || {
-        let _ = std::io::copy(&mut err, &mut std::io::sink());
-    });
-    c
+    let mut cmd = Command::new(exe());
+    cmd.args([
+        "controller",
+        "--can",
+        link,
+        "--json",
+        "--tick",
+        "sensor-set",
+    ])
+    .args(["--set-wait-ms", "100", "--sensor-timeout-ms", "1000"])
+    .args(["--idle-timeout-s", "2", "--policy"])
+    .arg(blob);
+    common::spawn_announcing(&mut cmd, "on bus ").0
+}
+
+/// `strider hil` on `link`, lock-step (the robot waits up to 100 ms for each cycle's
+/// commands): its JSON report.
+fn hil_over(link: &str, blob: &Path, task: &str) -> Value {
+    json(&strider(&[
+        "hil",
+        "--transport",
+        link,
+        "--policy",
+        path(blob),
+        "--task",
+        task,
+        "--deadline-ms",
+        "100",
+        "--json",
+    ]))
 }
 
 /// The controller's closing JSON report, waiting for it to end (within `within`).
@@ -129,18 +135,7 @@ fn slcan_runs_a_full_episode_with_the_return_of_eval() {
     let task = "hopper-03:concrete";
     let ctrl = spawn_controller(&format!("slcan:{}", path(&pty.a)), &blob);
     let link = format!("slcan:{}@1000000", path(&pty.b));
-    let h = json(&strider(&[
-        "hil",
-        "--transport",
-        &link,
-        "--policy",
-        path(&blob),
-        "--task",
-        task,
-        "--deadline-ms",
-        "100",
-        "--json",
-    ]));
+    let h = hil_over(&link, &blob, task);
     let c = report(ctrl, Duration::from_secs(20));
     assert_eq!(h["transport"], link.as_str());
     assert_eq!(h["episodes"][0]["length"], 1000, "{h}");
@@ -215,29 +210,32 @@ fn bad_can_links_are_refused_clearly() {
     }
 }
 
+/// Whether this machine has the SocketCAN interface `iface`, or why not.
+fn socketcan_available(iface: &str) -> Result<(), String> {
+    if !cfg!(target_os = "linux") {
+        return Err("SocketCAN exists on Linux only".into());
+    }
+    if Path::new("/sys/class/net").join(iface).exists() {
+        Ok(())
+    } else {
+        Err(format!(
+            "no network interface {iface} (create one with `modprobe vcan && ip link add dev {iface} type vcan && ip link set up {iface}`)"
+        ))
+    }
+}
+
 /// SocketCAN on `vcan0`, where the kernel provides it (`modprobe vcan; ip link add dev
 /// vcan0 type vcan; ip link set up vcan0`); otherwise the reason is printed.
 #[test]
 fn socketcan_runs_an_episode_where_vcan0_exists() {
-    if let Err(why) = strider::hil::can::socketcan_available("vcan0") {
+    if let Err(why) = socketcan_available("vcan0") {
         eprintln!("skipped: {why}");
         return;
     }
     let blob = hopping_blob();
     let task = "hopper-03:concrete";
     let ctrl = spawn_controller("socketcan:vcan0", &blob);
-    let h = json(&strider(&[
-        "hil",
-        "--transport",
-        "socketcan:vcan0",
-        "--policy",
-        path(&blob),
-        "--task",
-        task,
-        "--deadline-ms",
-        "100",
-        "--json",
-    ]));
+    let h = hil_over("socketcan:vcan0", &blob, task);
     let c = report(ctrl, Duration::from_secs(20));
     assert_eq!(h["mean_return"].as_f64(), Some(eval_return(&blob, task)));
     assert!(c["counters"]["policy_ticks"].as_u64() >= Some(1000), "{c}");

@@ -15,7 +15,7 @@ use serde_json::json;
 use std::io::{Read, Write};
 use std::str::FromStr;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::Duration;
 use strider_runtime::protocol::{
     decode_can, decode_serial, encode_can, encode_serial, CanFrame, MAX_SERIAL_FRAME,
@@ -127,9 +127,9 @@ pub fn slcan_line(frame: &CanFrame) -> String {
     s
 }
 
-/// One line of an slcan stream.
+/// One thing a CAN device delivered: a line of an slcan stream, or a SocketCAN frame.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub enum SlcanLine {
+pub enum Received {
     /// A standard data frame (`t…`; an adapter's 4-digit timestamp, if any, is dropped).
     Frame(CanFrame),
     /// A frame this protocol does not use: extended (`T`), remote (`r`, `R`), CAN FD.
@@ -142,11 +142,11 @@ pub enum SlcanLine {
 }
 
 /// Parses one line (without its `\r` or bell terminator).
-pub fn parse_slcan_line(line: &[u8]) -> SlcanLine {
+pub fn parse_slcan_line(line: &[u8]) -> Received {
     match line.first() {
-        Some(b't') => parse_standard(line).map_or(SlcanLine::Malformed, SlcanLine::Frame),
-        Some(b'T' | b'r' | b'R' | b'd' | b'D' | b'b' | b'B' | b'x') => SlcanLine::Foreign,
-        _ => SlcanLine::Other,
+        Some(b't') => parse_standard(line).map_or(Received::Malformed, Received::Frame),
+        Some(b'T' | b'r' | b'R' | b'd' | b'D' | b'b' | b'B' | b'x') => Received::Foreign,
+        _ => Received::Other,
     }
 }
 
@@ -182,11 +182,11 @@ const MAX_SLCAN_LINE: usize = 30;
 
 impl SlcanSplitter {
     /// Feeds bytes; calls `on_line` with each complete line.
-    pub fn feed(&mut self, bytes: &[u8], mut on_line: impl FnMut(SlcanLine)) {
+    pub fn feed(&mut self, bytes: &[u8], mut on_line: impl FnMut(Received)) {
         for &b in bytes {
             if b == b'\r' || b == 0x07 {
                 if self.overlong {
-                    on_line(SlcanLine::Malformed);
+                    on_line(Received::Malformed);
                 } else {
                     on_line(parse_slcan_line(&self.line));
                 }
@@ -213,19 +213,20 @@ struct Skipped {
     malformed: AtomicU64,
 }
 
-/// The bus side of a link: writes one CAN frame.
-type FrameWriter = Box<dyn FnMut(&CanFrame) -> std::io::Result<()> + Send>;
+/// The bus side of a link: writes one CAN frame; closes the device when the link is dropped.
+trait FrameWriter: Send {
+    fn write(&mut self, frame: &CanFrame) -> std::io::Result<()>;
+    fn close(&mut self) {}
+}
 
 /// A CAN link carrying the protocol's frames; see the module's documentation.
 pub struct CanLink {
     spec: CanSpec,
-    write: FrameWriter,
+    writer: Box<dyn FrameWriter>,
     inbox: Inbox,
     skipped: Arc<Skipped>,
     /// Set when the link is dropped: the reader thread then ends.
     stop: Arc<AtomicBool>,
-    /// Runs on drop (slcan: close the adapter's channel).
-    on_drop: Option<Box<dyn FnOnce() + Send>>,
 }
 
 impl CanLink {
@@ -235,6 +236,53 @@ impl CanLink {
         match spec {
             CanSpec::Slcan { port, bitrate } => open_slcan(spec, port, *bitrate, silence),
             CanSpec::SocketCan { iface } => open_socketcan(spec, iface, silence),
+        }
+    }
+
+    /// A link over a device: `read` blocks for at most [`READ_POLL`] and appends what
+    /// arrived (nothing on a timeout); every device shares the translation and the counts.
+    fn start(
+        spec: &CanSpec,
+        silence: Duration,
+        mut read: impl FnMut(&mut Vec<Received>) -> std::io::Result<()> + Send + 'static,
+        writer: Box<dyn FrameWriter>,
+    ) -> CanLink {
+        let skipped = Arc::new(Skipped::default());
+        let stop = Arc::new(AtomicBool::new(false));
+        let (skip, halt) = (skipped.clone(), stop.clone());
+        let mut received = Vec::new();
+        let inbox = Inbox::spawn(
+            move || {
+                if halt.load(Ordering::Relaxed) {
+                    return Err(std::io::Error::other("the link was closed"));
+                }
+                received.clear();
+                read(&mut received)?;
+                let mut out = Vec::new();
+                for r in &received {
+                    let counter = match r {
+                        Received::Frame(f) => {
+                            if hand_over(f, &mut out) {
+                                continue;
+                            }
+                            &skip.foreign
+                        }
+                        Received::Foreign => &skip.foreign,
+                        Received::Malformed => &skip.malformed,
+                        Received::Other => continue,
+                    };
+                    counter.fetch_add(1, Ordering::Relaxed);
+                }
+                Ok(out)
+            },
+            silence,
+        );
+        CanLink {
+            spec: spec.clone(),
+            writer,
+            inbox,
+            skipped,
+            stop,
         }
     }
 
@@ -252,9 +300,7 @@ impl CanLink {
 impl Drop for CanLink {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
-        if let Some(f) = self.on_drop.take() {
-            f();
-        }
+        self.writer.close();
     }
 }
 
@@ -272,7 +318,7 @@ impl Transport for CanLink {
             self.skipped.unsent.fetch_add(1, Ordering::Relaxed);
             return Ok(());
         };
-        (self.write)(&can).map_err(|e| match e.kind() {
+        self.writer.write(&can).map_err(|e| match e.kind() {
             std::io::ErrorKind::BrokenPipe | std::io::ErrorKind::NotConnected => {
                 LinkError::Closed(e.to_string())
             }
@@ -289,19 +335,31 @@ impl Transport for CanLink {
     }
 }
 
-/// Appends `frame`'s message as a serial frame to `out`, or counts it as foreign.
-fn hand_over(frame: &CanFrame, skipped: &Skipped, out: &mut Vec<u8>) {
+/// Appends `frame`'s message as a serial frame to `out`; false if it is not one of the
+/// protocol's messages.
+fn hand_over(frame: &CanFrame, out: &mut Vec<u8>) -> bool {
     let mut buf = [0u8; MAX_SERIAL_FRAME];
     match decode_can(frame).map(|m| encode_serial(&m, &mut buf)) {
-        Ok(Ok(n)) => out.extend_from_slice(buf.get(..n).unwrap_or(&[])),
-        _ => {
-            skipped.foreign.fetch_add(1, Ordering::Relaxed);
+        Ok(Ok(n)) => {
+            out.extend_from_slice(buf.get(..n).unwrap_or(&[]));
+            true
         }
+        _ => false,
     }
 }
 
-fn stopped() -> std::io::Error {
-    std::io::Error::other("the link was closed")
+/// An slcan adapter's serial port.
+struct SlcanWriter(Box<dyn serialport::SerialPort>);
+
+impl FrameWriter for SlcanWriter {
+    fn write(&mut self, frame: &CanFrame) -> std::io::Result<()> {
+        self.0.write_all(slcan_line(frame).as_bytes())
+    }
+
+    /// Closes the adapter's CAN channel.
+    fn close(&mut self) {
+        let _ = self.0.write_all(b"C\r");
+    }
 }
 
 fn open_slcan(spec: &CanSpec, port: &str, bitrate: u32, silence: Duration) -> Result<CanLink> {
@@ -318,135 +376,82 @@ fn open_slcan(spec: &CanSpec, port: &str, bitrate: u32, silence: Duration) -> Re
     let mut reader = serial
         .try_clone()
         .with_context(|| format!("cannot read from {port}"))?;
-    let writer = Arc::new(Mutex::new(serial));
-    let skipped = Arc::new(Skipped::default());
-    let stop = Arc::new(AtomicBool::new(false));
-    let (skip, halt) = (skipped.clone(), stop.clone());
     let mut splitter = SlcanSplitter::default();
     let mut buf = [0u8; 1024];
-    let inbox = Inbox::spawn(
-        move || {
-            if halt.load(Ordering::Relaxed) {
-                return Err(stopped());
-            }
-            let n = match reader.read(&mut buf) {
-                Ok(0) => return Err(std::io::ErrorKind::UnexpectedEof.into()),
-                Ok(n) => n,
-                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => return Ok(Vec::new()),
-                Err(e) => return Err(e),
-            };
-            let mut out = Vec::new();
-            splitter.feed(buf.get(..n).unwrap_or(&[]), |line| match line {
-                SlcanLine::Frame(f) => hand_over(&f, &skip, &mut out),
-                SlcanLine::Foreign => {
-                    skip.foreign.fetch_add(1, Ordering::Relaxed);
-                }
-                SlcanLine::Malformed => {
-                    skip.malformed.fetch_add(1, Ordering::Relaxed);
-                }
-                SlcanLine::Other => {}
-            });
-            Ok(out)
-        },
+    let read = move |received: &mut Vec<Received>| {
+        let n = match reader.read(&mut buf) {
+            Ok(0) => return Err(std::io::ErrorKind::UnexpectedEof.into()),
+            Ok(n) => n,
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => return Ok(()),
+            Err(e) => return Err(e),
+        };
+        splitter.feed(buf.get(..n).unwrap_or(&[]), |line| received.push(line));
+        Ok(())
+    };
+    Ok(CanLink::start(
+        spec,
         silence,
-    );
-    let w = writer.clone();
-    let write: FrameWriter = Box::new(move |f| {
-        let mut port = w.lock().map_err(|_| std::io::Error::other("poisoned"))?;
-        port.write_all(slcan_line(f).as_bytes())
-    });
-    let on_drop: Box<dyn FnOnce() + Send> = Box::new(move || {
-        if let Ok(mut port) = writer.lock() {
-            let _ = port.write_all(b"C\r");
-        }
-    });
-    Ok(CanLink {
-        spec: spec.clone(),
-        write,
-        inbox,
-        skipped,
-        stop,
-        on_drop: Some(on_drop),
-    })
+        read,
+        Box::new(SlcanWriter(serial)),
+    ))
+}
+
+/// A SocketCAN socket (shared with the reader thread: reads and writes take `&self`).
+#[cfg(target_os = "linux")]
+struct SocketCanWriter(Arc<socketcan::CanSocket>);
+
+#[cfg(target_os = "linux")]
+impl FrameWriter for SocketCanWriter {
+    fn write(&mut self, frame: &CanFrame) -> std::io::Result<()> {
+        use socketcan::{EmbeddedFrame, Socket, StandardId};
+        let id = StandardId::new(frame.id()).ok_or_else(|| std::io::Error::other("bad id"))?;
+        let frame = socketcan::CanFrame::new(id, frame.data())
+            .ok_or_else(|| std::io::Error::other("bad frame"))?;
+        self.0.write_frame(&frame)
+    }
 }
 
 #[cfg(target_os = "linux")]
 fn open_socketcan(spec: &CanSpec, iface: &str, silence: Duration) -> Result<CanLink> {
-    use socketcan::{EmbeddedFrame, Socket, StandardId};
+    use socketcan::{EmbeddedFrame, Socket};
     let socket = socketcan::CanSocket::open(iface)
         .with_context(|| format!("cannot open the SocketCAN interface {iface}"))?;
     socket.set_read_timeout(READ_POLL)?;
     let socket = Arc::new(socket);
-    let skipped = Arc::new(Skipped::default());
-    let stop = Arc::new(AtomicBool::new(false));
-    let (reader, skip, halt) = (socket.clone(), skipped.clone(), stop.clone());
-    let inbox = Inbox::spawn(
-        move || {
-            if halt.load(Ordering::Relaxed) {
-                return Err(stopped());
+    let reader = socket.clone();
+    let read = move |received: &mut Vec<Received>| {
+        let frame = match reader.read_frame() {
+            Ok(f) => f,
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                return Ok(())
             }
-            let frame = match reader.read_frame() {
-                Ok(f) => f,
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                    ) =>
-                {
-                    return Ok(Vec::new())
-                }
-                Err(e) => return Err(e),
-            };
-            let mut out = Vec::new();
-            let ours = match (&frame, frame.id()) {
-                (socketcan::CanFrame::Data(_), socketcan::Id::Standard(id)) => {
-                    CanFrame::new(id.as_raw(), frame.data())
-                }
-                _ => None,
-            };
-            match ours {
-                Some(f) => hand_over(&f, &skip, &mut out),
-                None => {
-                    skip.foreign.fetch_add(1, Ordering::Relaxed);
-                }
+            Err(e) => return Err(e),
+        };
+        let ours = match (&frame, frame.id()) {
+            (socketcan::CanFrame::Data(_), socketcan::Id::Standard(id)) => {
+                CanFrame::new(id.as_raw(), frame.data())
             }
-            Ok(out)
-        },
+            _ => None,
+        };
+        received.push(ours.map_or(Received::Foreign, Received::Frame));
+        Ok(())
+    };
+    Ok(CanLink::start(
+        spec,
         silence,
-    );
-    let write: FrameWriter = Box::new(move |f| {
-        let id = StandardId::new(f.id()).ok_or_else(|| std::io::Error::other("bad id"))?;
-        let frame = socketcan::CanFrame::new(id, f.data())
-            .ok_or_else(|| std::io::Error::other("bad frame"))?;
-        socket.write_frame(&frame)
-    });
-    Ok(CanLink {
-        spec: spec.clone(),
-        write,
-        inbox,
-        skipped,
-        stop,
-        on_drop: None,
-    })
+        read,
+        Box::new(SocketCanWriter(socket)),
+    ))
 }
 
 #[cfg(not(target_os = "linux"))]
 fn open_socketcan(_spec: &CanSpec, iface: &str, _silence: Duration) -> Result<CanLink> {
     anyhow::bail!("socketcan:{iface}: SocketCAN exists on Linux only; use an slcan adapter")
-}
-
-/// Whether this machine has the SocketCAN interface `iface` (for the tests that need one).
-pub fn socketcan_available(iface: &str) -> Result<(), String> {
-    if !cfg!(target_os = "linux") {
-        return Err("SocketCAN exists on Linux only".into());
-    }
-    if std::path::Path::new("/sys/class/net").join(iface).exists() {
-        Ok(())
-    } else {
-        Err(format!(
-            "no network interface {iface} (create one with `modprobe vcan && ip link add dev {iface} type vcan && ip link set up {iface}`)"
-        ))
-    }
 }
 
 #[cfg(test)]
@@ -488,14 +493,14 @@ mod tests {
         let line = slcan_line(&f);
         assert_eq!(line, "t1818012AFF0009080706\r");
         let body = line.trim_end_matches('\r').as_bytes();
-        assert_eq!(parse_slcan_line(body), SlcanLine::Frame(f));
+        assert_eq!(parse_slcan_line(body), Received::Frame(f));
         // Lower-case hex and an adapter's timestamp are accepted.
         assert_eq!(
             parse_slcan_line(b"t1818012aff0009080706beef"),
-            SlcanLine::Frame(f)
+            Received::Frame(f)
         );
         let empty = CanFrame::new(0x080, &[]).unwrap();
-        assert_eq!(parse_slcan_line(b"t0800"), SlcanLine::Frame(empty));
+        assert_eq!(parse_slcan_line(b"t0800"), Received::Frame(empty));
     }
 
     #[test]
@@ -512,16 +517,16 @@ mod tests {
         ] {
             assert_eq!(
                 parse_slcan_line(bad),
-                SlcanLine::Malformed,
+                Received::Malformed,
                 "{}",
                 String::from_utf8_lossy(bad)
             );
         }
         for foreign in [&b"T123456782AABB"[..], b"r1234", b"R123456780"] {
-            assert_eq!(parse_slcan_line(foreign), SlcanLine::Foreign);
+            assert_eq!(parse_slcan_line(foreign), Received::Foreign);
         }
         for other in [&b""[..], b"O", b"C", b"S6", b"z", b"V1013"] {
-            assert_eq!(parse_slcan_line(other), SlcanLine::Other);
+            assert_eq!(parse_slcan_line(other), Received::Other);
         }
     }
 
@@ -537,12 +542,12 @@ mod tests {
         assert_eq!(lines.len(), 7, "{lines:?}");
         assert_eq!(
             lines[4],
-            SlcanLine::Frame(CanFrame::new(0x080, &[1, 0]).unwrap())
+            Received::Frame(CanFrame::new(0x080, &[1, 0]).unwrap())
         );
-        assert_eq!(lines[5], SlcanLine::Malformed);
+        assert_eq!(lines[5], Received::Malformed);
         assert_eq!(
             lines[6],
-            SlcanLine::Frame(CanFrame::new(0x080, &[]).unwrap())
+            Received::Frame(CanFrame::new(0x080, &[]).unwrap())
         );
     }
 }
