@@ -5,7 +5,6 @@ mod common;
 
 use common::{compact_gnn_blob, exe, json, root, strider};
 use serde_json::Value;
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::OnceLock;
@@ -198,31 +197,16 @@ fn capture_is_a_candump_log_of_every_frame() {
 }
 
 fn spawn_controller(blob: &Path) -> (Child, String) {
-    let mut c = Command::new(exe())
-        .args([
-            "controller",
-            "--listen",
-            "127.0.0.1:0",
-            "--json",
-            "--policy",
-        ])
-        .arg(blob)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("controller starts");
-    let mut err = BufReader::new(c.stderr.take().expect("stderr"));
-    let mut line = String::new();
-    err.read_line(&mut line).expect("first line");
-    let addr = line
-        .trim()
-        .strip_prefix("listening on ")
-        .unwrap_or_else(|| panic!("unexpected: {line}"))
-        .to_string();
-    std::thread::spawn(move || {
-        let _ = std::io::copy(&mut err, &mut std::io::sink());
-    });
-    (c, addr)
+    let mut cmd = Command::new(exe());
+    cmd.args([
+        "controller",
+        "--listen",
+        "127.0.0.1:0",
+        "--json",
+        "--policy",
+    ])
+    .arg(blob);
+    common::spawn_announcing(&mut cmd, "listening on ")
 }
 
 fn wait_exit(c: &mut Child, within: Duration) -> std::process::ExitStatus {

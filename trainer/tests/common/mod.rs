@@ -3,8 +3,9 @@
 //! trained policy blob.
 #![allow(dead_code)] // each test file uses its own subset
 
+use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Child, Command, Output, Stdio};
 use std::sync::OnceLock;
 
 /// The `strider` binary under test.
@@ -79,4 +80,26 @@ pub fn compact_gnn_blob() -> &'static Path {
         ]));
         out.join("policy.blob")
     })
+}
+
+/// Starts `cmd` (stdout piped) and returns it with what its first stderr line says after
+/// `prefix` (asserted: a server announcing its address); the rest of stderr is drained.
+pub fn spawn_announcing(cmd: &mut Command, prefix: &str) -> (Child, String) {
+    let mut c = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("starts");
+    let mut err = BufReader::new(c.stderr.take().expect("stderr"));
+    let mut line = String::new();
+    err.read_line(&mut line).expect("first line");
+    let said = line
+        .trim()
+        .strip_prefix(prefix)
+        .unwrap_or_else(|| panic!("expected `{prefix}…`, got: {line}"))
+        .to_string();
+    std::thread::spawn(move || {
+        let _ = std::io::copy(&mut err, &mut std::io::sink());
+    });
+    (c, said)
 }
