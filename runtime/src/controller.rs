@@ -403,7 +403,6 @@ impl<'a> Controller<'a> {
                         self.next_tick += late * self.period;
                     }
                     self.tick(now);
-                    self.updated = 0;
                     self.next_tick += self.period;
                 }
                 TickMode::SensorSet => {
@@ -416,7 +415,6 @@ impl<'a> Controller<'a> {
                     // readings run out on time.
                     let heard = self.updated != 0;
                     self.tick(now);
-                    self.updated = 0;
                     self.next_tick = now
                         + if heard {
                             self.silence_fallback()
@@ -551,6 +549,8 @@ impl<'a> Controller<'a> {
             Ok(held)
         });
         self.held = *outcome.as_ref().unwrap_or(&0);
+        // The next set starts empty.
+        self.updated = 0;
         match outcome {
             Ok(held) => {
                 self.counters.policy_ticks = self.counters.policy_ticks.wrapping_add(1);
