@@ -46,7 +46,7 @@ pub enum FamilyError {
 }
 
 fn read(path: &Path) -> Result<String, FamilyError> {
-    std::fs::read_to_string(path).map_err(|error| FamilyError::Io {
+    crate::data::read_to_string(path).map_err(|error| FamilyError::Io {
         file: path.display().to_string(),
         error,
     })
@@ -691,9 +691,10 @@ pub struct Pool {
     pub file: PoolFile,
 }
 
-/// The default pool shipped with strider (`sim/data/pool.toml`).
+/// The default pool shipped with strider (`sim/data/pool.toml`; built into the binary, see
+/// [`crate::data`]).
 pub fn default_pool_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("data/pool.toml")
+    crate::data::data_dir().join("pool.toml")
 }
 
 impl Pool {

@@ -3,6 +3,7 @@
 //!
 //! - [`robot`]: what a robot is (plain data) and what follows from it (masses, graph);
 //! - [`ground`]: what a ground is (friction and its combine rule, softness, slope, terrain);
+//! - [`data`]: the shipped data files, built into the binary;
 //! - [`mjcf`]: importing planar MuJoCo models into a robot description;
 //! - [`soft`]: MuJoCo's soft-constraint model (joint limits and ground contacts);
 //! - [`world`]: the physics of one robot on one ground (rapier multibody + soft constraints);
@@ -12,6 +13,7 @@
 //! - [`batch`]: many environments stepped in parallel (rayon), deterministic per seed;
 //! - [`hil`]: the simulator as the robot on the bus, for hardware-in-the-loop runs.
 pub mod batch;
+pub mod data;
 pub mod env;
 pub mod family;
 pub mod ground;

@@ -70,10 +70,11 @@ pub struct Imported {
     pub timestep: f64,
 }
 
-/// Imports an MJCF file.
+/// Imports an MJCF file (a shipped model is found even without the source tree, see
+/// [`crate::data`]).
 pub fn import_file(path: &Path) -> Result<Imported, MjcfError> {
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|error| MjcfError::Io {
+    let text = crate::data::read_to_string(path).map_err(|error| MjcfError::Io {
         file: file.clone(),
         error,
     })?;
