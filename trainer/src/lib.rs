@@ -14,8 +14,8 @@
 //!    ([`blob_writer`] builds the manifest).
 //! 4. [`ppo`] — the hyper-parameters, rollout, GAE, the minibatch update and Adam, and the
 //!    update's two-thread lockstep.
-//! 5. [`train`], [`checkpoint`], [`eval`], [`hil`] — a training run in a directory,
-//!    its checkpoints, deterministic evaluation with the runtime's forward pass, and
+//! 5. [`train`], [`checkpoint`], [`distill`], [`eval`], [`hil`] — a training run in a
+//!    directory, its checkpoints, its teachers, deterministic evaluation with the runtime's forward pass, and
 //!    hardware-in-the-loop runs; [`tasks`] and [`files`] serve them.
 //! 6. [`score`] — the specialist-normalised score and its intervals; [`plot`] and
 //!    [`render`] — learning curves and drawings of episodes.
@@ -28,6 +28,7 @@
 
 pub mod blob_writer;
 pub mod checkpoint;
+pub mod distill;
 pub mod eval;
 pub mod files;
 pub mod hil;

@@ -4,9 +4,10 @@
 //! ([`crate::checkpoint`]) and exported `policy.blob`.
 
 use crate::checkpoint;
+use crate::distill::{self, DistillConfig};
 use crate::files::write_atomic;
 use crate::model::{Model, Spec};
-use crate::ppo::{Metrics, Ppo, PpoConfig, WorldTask};
+use crate::ppo::{Metrics, Ppo, PpoConfig, Teachers, WorldTask};
 use crate::tasks::{load_pool, resolve_tasks};
 use anyhow::{bail, Context, Result};
 use clap::ValueEnum;
@@ -121,6 +122,8 @@ pub struct TrainConfig {
     pub net: NetConfig,
     /// PPO hyper-parameters.
     pub ppo: PpoConfig,
+    /// Distillation from per-task teachers while PPO trains (off by default).
+    pub distill: DistillConfig,
 }
 
 impl TrainConfig {
@@ -143,6 +146,7 @@ impl Default for TrainConfig {
             pool: None,
             net: NetConfig::default(),
             ppo: PpoConfig::default(),
+            distill: DistillConfig::default(),
         }
     }
 }
@@ -209,17 +213,40 @@ pub fn run_note(cfg: &TrainConfig, iteration: u64) -> String {
     )
 }
 
-/// A fresh learner for a resolved run: the model's initial parameters, the run's worlds.
-pub fn fresh_learner(s: &Setup, cfg: &TrainConfig) -> Ppo {
+/// A fresh learner for a resolved run: the model's initial parameters, the run's worlds,
+/// the teachers of its `[distill]` section.
+pub fn fresh_learner(s: &Setup, cfg: &TrainConfig) -> Result<Ppo> {
     let (batch, world_tasks) = worlds(&s.tasks, cfg);
-    Ppo::new(
+    let mut ppo = Ppo::new(
         s.model.clone(),
         cfg.ppo.clone(),
         batch,
         world_tasks,
         cfg.seed,
         cfg.steps,
-    )
+    );
+    ppo.teachers = teachers(cfg, &ppo)?;
+    if let (Some(_), Some(v)) = (&ppo.teachers, cfg.distill.log_std) {
+        let at = ppo.model.layout_log_std();
+        let joints = ppo.model.spec.joints;
+        ppo.learner.params[at..at + joints].fill(v as f32);
+    }
+    Ok(ppo)
+}
+
+/// The run's teachers (none without `[distill] teachers`).
+fn teachers(cfg: &TrainConfig, ppo: &Ppo) -> Result<Option<Teachers>> {
+    distill::check(&cfg.distill)?;
+    let Some(dir) = &cfg.distill.teachers else {
+        return Ok(None);
+    };
+    let by_task = distill::load_teachers(dir, &ppo.task_names)?;
+    let dims = (ppo.model.spec.obs_dim(), ppo.model.spec.joints);
+    let decay = cfg.distill.decay_steps.unwrap_or(cfg.steps);
+    let phases = (decay, cfg.distill.pretrain_steps);
+    Teachers::new(by_task, &ppo.tasks, dims, cfg.distill.coef, phases)
+        .map(Some)
+        .map_err(|e| anyhow::anyhow!("[distill] teachers in {}: {e}", dir.display()))
 }
 
 /// The worlds of a run: `num_envs` of them, tasks assigned round-robin (a balanced
@@ -291,13 +318,8 @@ pub fn train(
     if cfg.ppo.num_envs == 0 || cfg.ppo.num_steps == 0 || cfg.ppo.num_minibatches == 0 {
         bail!("ppo.num_envs, ppo.num_steps and ppo.num_minibatches must be positive");
     }
-    let Setup {
-        tasks,
-        model,
-        robots,
-        grounds,
-    } = setup(&cfg)?;
-    one_world_per_task(&mut cfg, tasks.len());
+    let s = setup(&cfg)?;
+    one_world_per_task(&mut cfg, s.tasks.len());
     if cfg.steps == 0 {
         bail!("steps must be at least 1");
     }
@@ -310,19 +332,12 @@ pub fn train(
             iterations * per_iteration
         );
     }
+    // Teachers load before anything is written: a bad `[distill]` leaves no run behind.
+    let mut ppo = fresh_learner(&s, &cfg)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     if !resume {
         write_atomic(&out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
     }
-    let (batch, world_tasks) = worlds(&tasks, &cfg);
-    let mut ppo = Ppo::new(
-        model,
-        cfg.ppo.clone(),
-        batch,
-        world_tasks,
-        cfg.seed,
-        cfg.steps,
-    );
     let mut last_returns = vec![f64::NAN; ppo.task_names.len()];
     let metrics_path = out.join("metrics.csv");
     let mut kept = vec![metrics_header(&ppo.task_names)];
@@ -350,7 +365,7 @@ pub fn train(
     let start = std::time::Instant::now();
     let steps_at_start = ppo.learner.env_steps;
     let mut run_iterations = 0u64;
-    let names = (&robots[..], &grounds[..]);
+    let names = (&s.robots[..], &s.grounds[..]);
     while ppo.learner.iteration < total {
         let m = ppo.iterate();
         run_iterations += 1;
@@ -433,7 +448,7 @@ fn resume_from(out: &Path, ppo: &mut Ppo, tasks: usize) -> Result<Vec<f64>> {
 
 /// `metrics.csv`'s header: the iteration's metrics, then one return column per task.
 fn metrics_header(task_names: &[String]) -> String {
-    let mut header = String::from("iteration,env_steps,wall_s,mean_return,policy_loss,value_loss,entropy,approx_kl,clipfrac,explained_variance,learning_rate,rollout_s,update_s");
+    let mut header = String::from("iteration,env_steps,wall_s,mean_return,policy_loss,value_loss,entropy,approx_kl,clipfrac,explained_variance,learning_rate,rollout_s,update_s,distill_loss");
     for t in task_names {
         header.push_str(&format!(",return:{t}"));
     }
@@ -463,7 +478,7 @@ fn update_returns(last_returns: &mut [f64], m: &Metrics) -> f64 {
 /// One row of `metrics.csv`.
 fn metrics_row(m: &Metrics, wall_s: f64, mean_ret: f64, last_returns: &[f64]) -> String {
     let mut line = format!(
-        "{},{},{:.3},{:.3},{:.6},{:.6},{:.5},{:.6},{:.5},{:.5},{:.3e},{:.3},{:.3}",
+        "{},{},{:.3},{:.3},{:.6},{:.6},{:.5},{:.6},{:.5},{:.5},{:.3e},{:.3},{:.3},{:.6}",
         m.iteration,
         m.env_steps,
         wall_s,
@@ -476,7 +491,8 @@ fn metrics_row(m: &Metrics, wall_s: f64, mean_ret: f64, last_returns: &[f64]) ->
         m.explained_variance,
         m.learning_rate,
         m.rollout_s,
-        m.update_s
+        m.update_s,
+        m.distill_loss
     );
     for r in last_returns {
         line.push_str(&format!(",{r:.3}"));

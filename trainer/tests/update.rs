@@ -40,7 +40,7 @@ fn iterate_timed(
         .build()
         .unwrap();
     pool.install(|| {
-        let mut ppo = strider::train::fresh_learner(&s, cfg);
+        let mut ppo = strider::train::fresh_learner(&s, cfg).expect("learner");
         ppo.phase_times = (threads > 1).then(PhaseTimes::default);
         // The lockstep itself, whatever would measure faster here.
         ppo.update_path = strider::ppo::UpdatePath::TwoThreads;
@@ -160,7 +160,7 @@ fn kl_adaptive_rate_follows_the_iterations_kl() {
     cfg.ppo.learning_rate = 1e-3;
     cfg.steps = 20 * 16 * 6;
     let s = strider::train::setup(&cfg).unwrap();
-    let mut ppo = strider::train::fresh_learner(&s, &cfg);
+    let mut ppo = strider::train::fresh_learner(&s, &cfg).expect("learner");
     let mut expected = 1e-3;
     let mut moved = 0;
     for _ in 0..6 {
@@ -224,7 +224,7 @@ fn the_measured_path_choice_keeps_the_bits() {
             .build()
             .unwrap();
         pool.install(|| {
-            let mut ppo = strider::train::fresh_learner(&s, &cfg);
+            let mut ppo = strider::train::fresh_learner(&s, &cfg).expect("learner");
             for _ in 0..20 {
                 ppo.iterate();
             }

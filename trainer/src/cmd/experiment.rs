@@ -21,6 +21,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use serde_json::json;
 use std::path::{Path, PathBuf};
+use strider::distill::DistillConfig;
 use strider::eval::{evaluate, TaskEval, EVAL_SEED};
 use strider::files::write_atomic;
 use strider::plot::{smooth, Line};
@@ -145,6 +146,8 @@ pub struct ExperimentConfig {
     pub net: NetConfig,
     /// PPO hyper-parameters.
     pub ppo: PpoConfig,
+    /// Distillation from per-task teachers, for every method's runs.
+    pub distill: DistillConfig,
     /// The `--quick` variant.
     pub quick: QuickConfig,
 }
@@ -166,6 +169,7 @@ impl Default for ExperimentConfig {
             specialists: Vec::new(),
             net: NetConfig::default(),
             ppo: PpoConfig::default(),
+            distill: DistillConfig::default(),
             quick: QuickConfig::default(),
         }
     }
@@ -221,6 +225,7 @@ fn run_config(cfg: &ExperimentConfig, method: Method, seed: u64) -> TrainConfig 
         pool: cfg.pool.clone(),
         net: cfg.net.clone(),
         ppo: cfg.ppo.clone(),
+        distill: cfg.distill.clone(),
     }
 }
 

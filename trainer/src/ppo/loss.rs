@@ -23,6 +23,8 @@ pub struct Samples<R> {
     pub target: Vec<R>,
     /// Values at collection.
     pub old_value: Vec<R>,
+    /// The teachers' actions `[n × joints]` (empty: no distillation term).
+    pub teacher: Vec<R>,
 }
 
 /// The loss's constants.
@@ -34,13 +36,19 @@ pub struct LossConsts {
     pub vf_coef: f64,
     /// Clip the value loss.
     pub clip_vloss: bool,
+    /// Weight of the distillation term ([`super::teacher`]).
+    pub distill_coef: f64,
+    /// Whether the clipped surrogate is part of the loss (off: its statistics are still
+    /// reported, its gradient is not applied).
+    pub surrogate: bool,
     /// Minibatch size (the means divide by it, whatever the chunk).
     pub n: usize,
 }
 
 /// PPO's loss on `s` and its gradient with respect to every parameter:
-/// `L = mean(max(−A·r, −A·clip(r, 1±ε))) + c_v · ½·mean(max((v − R)², (v_clip − R)²)) − c_e · H`,
-/// `r = exp(log π − log π_old)`. Returns (L, [policy loss, value loss, 0, approx KL, clip
+/// `L = mean(max(−A·r, −A·clip(r, 1±ε))) + c_v · ½·mean(max((v − R)², (v_clip − R)²)) − c_e · H
+/// + c_d · ½·mean ‖μ − a_teacher‖²`, `r = exp(log π − log π_old)` (the last term only with
+/// teachers). Returns (L, [policy loss, value loss, distillation loss, approx KL, clip
 /// fraction], ∇L). `ent_coef` weighs the entropy of the state-independent Gaussian.
 #[cfg(test)]
 pub fn ppo_loss<R: Real>(
@@ -93,7 +101,11 @@ pub fn ppo_loss_in<R: Real>(
         );
         st[0] += (if u1 >= u2 { u1 } else { u2 }).f64() / k.n as f64;
         // d/dlogp of max(u1, u2): the unclipped branch is active when u1 ≥ u2.
-        w[i] = if u1 >= u2 { -av * ratio / n } else { R::ZERO };
+        w[i] = if u1 >= u2 && k.surrogate {
+            -av * ratio / n
+        } else {
+            R::ZERO
+        };
         st[3] += ((ratio - R::ONE) - (newlp[i] - s.old_logp[i])).f64() / k.n as f64;
         st[4] += ((ratio - R::ONE).f64().abs() > k.clip) as u8 as f64 / k.n as f64;
         let v = c.value[i];
@@ -119,6 +131,13 @@ pub fn ppo_loss_in<R: Real>(
     let mut dmean = vec![R::ZERO; b * a_dim];
     let mut dls = vec![R::ZERO; a_dim];
     nn::gaussian_log_prob_backward(&c.mean, &log_std, &s.act, a_dim, &w, &mut dmean, &mut dls);
+    if !s.teacher.is_empty() {
+        let cd = R::of(k.distill_coef);
+        for ((d, &mu), &t) in dmean.iter_mut().zip(&c.mean).zip(&s.teacher) {
+            st[2] += (half * (mu - t) * (mu - t)).f64() / k.n as f64;
+            *d += cd * (mu - t) / n;
+        }
+    }
     model.backward_in(p, &c, &dmean, &dv, &mut grad, pool);
     c.recycle(pool);
     let ls = model.layout_log_std();
@@ -126,7 +145,8 @@ pub fn ppo_loss_in<R: Real>(
         *gi += *d - R::of(ent_coef);
     }
     let entropy = nn::gaussian_entropy(&log_std).f64();
-    let loss = st[0] + k.vf_coef * st[1] - ent_coef * entropy;
+    let surrogate = if k.surrogate { st[0] } else { 0.0 };
+    let loss = surrogate + k.vf_coef * st[1] - ent_coef * entropy + k.distill_coef * st[2];
     (loss, st, grad)
 }
 
@@ -136,7 +156,8 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use strider_runtime::blob::ModelKind;
 
-    /// The whole PPO loss of GNN-embedding (clipped surrogate, clipped value loss, entropy)
+    /// The whole PPO loss of GNN-embedding (clipped surrogate, clipped value loss, entropy,
+    /// distillation)
     /// against central differences, in f64, away from the clip kinks.
     #[test]
     fn full_gnn_embedding_loss_gradient_matches_finite_differences() {
@@ -178,11 +199,16 @@ mod tests {
                 .map(|v| v + rng.random_range(0.5..1.0))
                 .collect(),
             old_value: c.value.iter().map(|v| v - 0.01).collect(),
+            teacher: (0..b * joints)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect(),
         };
         let k = LossConsts {
             clip: 0.2,
             vf_coef: 0.5,
             clip_vloss: true,
+            distill_coef: 0.7,
+            surrogate: true,
             n: b,
         };
         let (_, _, g) = ppo_loss(&m, &p, &s, &k, 0.01);

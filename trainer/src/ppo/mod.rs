@@ -17,6 +17,7 @@ pub mod link;
 pub mod lockstep;
 pub mod loss;
 pub mod rollout;
+pub mod teacher;
 pub mod update;
 
 use crate::model::{Model, ObsNorm};
@@ -24,6 +25,7 @@ use crate::nn;
 use rand::{Rng, SeedableRng};
 use rollout::Trajectory;
 use strider_sim::batch::Batch;
+pub use teacher::Teachers;
 use update::{Flat, UpdateScratch};
 
 pub use update::{PathTimes, PhaseTimes, UpdatePath, PHASES};
@@ -225,6 +227,8 @@ pub struct Metrics {
     pub policy_loss: f64,
     /// Value loss.
     pub value_loss: f64,
+    /// Distillation loss `½ · mean ‖μ − a_teacher‖²` (0 without teachers).
+    pub distill_loss: f64,
     /// Entropy.
     pub entropy: f64,
     /// Approximate KL.
@@ -262,6 +266,8 @@ pub struct Ppo {
     pub frozen: Option<Vec<bool>>,
     /// Keep the observation normaliser as it is (an imported policy's).
     pub freeze_obs_norm: bool,
+    /// Per-task teachers to distil while training (none: plain PPO).
+    pub teachers: Option<Teachers>,
     total_iterations: u64,
     /// The update's buffers, kept from one iteration to the next (fresh ones page-faulted
     /// through the helper thread's first minibatches of every iteration).
@@ -316,6 +322,7 @@ impl Ppo {
             path_times: PathTimes::default(),
             frozen: None,
             freeze_obs_norm: false,
+            teachers: None,
             model,
             config,
             batch,
@@ -372,6 +379,9 @@ impl Ppo {
             target: &target,
             robot: &rollout.robot,
             ground: &rollout.ground,
+            teacher: &rollout.teacher,
+            distill_coef: self.distill_coef(),
+            surrogate: !self.pretraining(),
         };
         let stats = self.minibatches(&minibatches, &samples, lr);
         let mut sums = [0.0f64; 5];
@@ -381,7 +391,9 @@ impl Ppo {
             }
         }
         let count = stats.len() as f64;
-        self.adapt_learning_rate(lr, sums[3] / count);
+        if !self.pretraining() {
+            self.adapt_learning_rate(lr, sums[3] / count);
+        }
         let (var_y, var_res) = target_variances(&target, &rollout.vals, total);
         let episodes = self.finished_episodes(&trajs);
         self.learner.iteration += 1;
@@ -391,6 +403,7 @@ impl Ppo {
             env_steps: self.learner.env_steps,
             policy_loss: sums[0] / count,
             value_loss: sums[1] / count,
+            distill_loss: sums[2] / count,
             entropy: nn::gaussian_entropy(self.model.log_std(&self.learner.params)) as f64,
             approx_kl: sums[3] / count,
             clipfrac: sums[4] / count,
@@ -406,10 +419,27 @@ impl Ppo {
         }
     }
 
+    /// Whether this iteration is pure distillation ([`teacher`]).
+    fn pretraining(&self) -> bool {
+        self.teachers
+            .as_ref()
+            .is_some_and(|t| t.pretraining(self.learner.env_steps))
+    }
+
+    /// This iteration's distillation weight (0 without teachers).
+    fn distill_coef(&self) -> f64 {
+        self.teachers
+            .as_ref()
+            .map_or(0.0, |t| t.coef_at(self.learner.env_steps))
+    }
+
     /// This iteration's learning rate: CleanRL's (constant or annealed linearly to 0), or
     /// the KL-adaptive one.
     fn learning_rate(&self) -> f64 {
         let cfg = &self.config;
+        if self.pretraining() {
+            return cfg.learning_rate;
+        }
         if cfg.kl_target > 0.0 {
             return self.learner.adaptive_lr.unwrap_or(cfg.learning_rate);
         }
@@ -494,9 +524,11 @@ impl Ppo {
             vals: Vec::with_capacity(total),
             robot: Vec::with_capacity(total),
             ground: Vec::with_capacity(total),
+            teacher: Vec::new(),
         };
         for (w, tr) in trajs.iter().enumerate() {
             f.obs.extend_from_slice(&tr.obs);
+            f.teacher.extend_from_slice(&tr.teacher);
             f.act.extend_from_slice(&tr.actions);
             f.logp.extend_from_slice(&tr.logp);
             f.vals.extend_from_slice(&tr.values);
@@ -552,6 +584,8 @@ struct FlatRollout {
     vals: Vec<f32>,
     robot: Vec<usize>,
     ground: Vec<usize>,
+    /// The teachers' actions `[n × joints]` (empty without teachers).
+    teacher: Vec<f32>,
 }
 
 /// Step 2, GAE(λ) per world on the scaled, clipped rewards: the advantages and the value

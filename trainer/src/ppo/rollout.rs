@@ -21,6 +21,8 @@ pub(super) struct Trajectory {
     /// Bootstrap value added at truncations (already discounted by γ).
     pub(super) bootstrap: Vec<f64>,
     pub(super) last_value: f32,
+    /// The teacher's action on each observation seen (empty without teachers).
+    pub(super) teacher: Vec<f32>,
     pub(super) finished: Vec<(f64, usize)>,
 }
 
@@ -55,8 +57,13 @@ impl Ppo {
         // on every forward pass (the same numbers), and build the normaliser once.
         let wt = model.transposed(params);
         let obs_norm = stat.normaliser(cfg.obs_clip);
+        let teachers = self.teachers.as_ref();
+        let drive = teachers.map_or(0.0, |t| t.drive_probability(self.learner.env_steps));
         let chunks = self.batch.par_chunks(|chunk: &mut [Slot]| {
             let mut pool = BufferPool::default();
+            let policies = teachers.map(|t| t.policies());
+            let mut ws = Box::new(strider_runtime::model::Workspace::new());
+            let mut label = vec![0.0f32; a_dim];
             let mut out = Vec::with_capacity(chunk.len());
             for slot in chunk.iter_mut() {
                 let task = &tasks[slot.index];
@@ -75,6 +82,8 @@ impl Ppo {
                         world_seed ^ 0x6C69_6E6B,
                     )
                 });
+                // Whether the teacher drives a step has its own generator too.
+                let mut coin = rand::rngs::SmallRng::seed_from_u64(world_seed ^ 0x7EAC_4E55);
                 let mut tr = Trajectory::default();
                 let mut norm = vec![0.0f32; od];
                 // The policy and value of a raw observation (normalised into `norm`).
@@ -91,12 +100,19 @@ impl Ppo {
                         None => slot.obs.clone(),
                     };
                     let c = evaluate(&seen, &mut norm, &mut pool);
-                    let action: Vec<f32> = (0..a_dim)
+                    if let (Some(t), Some(p)) = (teachers, policies.as_deref()) {
+                        t.label(p, &mut ws, slot.index, &seen, &mut label);
+                        tr.teacher.extend_from_slice(&label);
+                    }
+                    let mut action: Vec<f32> = (0..a_dim)
                         .map(|k| {
                             let eps: f32 = standard_normal(&mut rng);
                             c.mean[k] + log_std[k].exp() * eps
                         })
                         .collect();
+                    if drive > 0.0 && coin.random_bool(drive) {
+                        action.copy_from_slice(&label);
+                    }
                     let mut lp = [0.0f32];
                     nn::gaussian_log_prob(&c.mean, &log_std, &action, a_dim, &mut lp);
                     tr.raw_obs.push(seen);

@@ -373,6 +373,12 @@ pub struct Flat<'a> {
     pub robot: &'a [usize],
     /// Ground row per sample.
     pub ground: &'a [usize],
+    /// The teachers' actions `[n × joints]` (empty: no distillation term).
+    pub teacher: &'a [f32],
+    /// The distillation term's weight.
+    pub distill_coef: f64,
+    /// Whether PPO's surrogate trains the policy (off while pretraining on teachers).
+    pub surrogate: bool,
 }
 
 /// A minibatch's fixed chunks (not one per thread, so that the summed gradient is the same
@@ -410,6 +416,8 @@ fn chunk_gradient(
         clip: cfg.clip_coef,
         vf_coef: cfg.vf_coef,
         clip_vloss: cfg.clip_vloss,
+        distill_coef: s.distill_coef,
+        surrogate: s.surrogate,
         n: idx.len(),
     };
     let mut smp = Samples::default();
@@ -423,6 +431,10 @@ fn chunk_gradient(
         smp.adv.push((s.adv[i] - am) / asd);
         smp.target.push(s.target[i]);
         smp.old_value.push(s.vals[i]);
+        if !s.teacher.is_empty() {
+            smp.teacher
+                .extend_from_slice(&s.teacher[i * a_dim..(i + 1) * a_dim]);
+        }
     }
     let (_, st, grad) = ppo_loss_in(model, p, &smp, &consts, 0.0, pool);
     (grad, st)

@@ -157,7 +157,7 @@ fn train_config(
         .build()
         .context("thread pool")?;
     tp.install(|| {
-        let mut ppo = strider::train::fresh_learner(&s, &cfg);
+        let mut ppo = strider::train::fresh_learner(&s, &cfg)?;
         ppo.update_path = path;
         ppo.iterate(); // warm-up
                        // The two-thread update's phases, timed over the measured iterations.

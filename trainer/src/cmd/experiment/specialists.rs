@@ -86,9 +86,9 @@ pub fn run(args: SpecialistsArgs) -> Result<()> {
                 pool: cfg.pool.clone(),
                 net: cfg.net.clone(),
                 ppo: cfg.ppo.clone(),
+                distill: Default::default(),
             };
-            // A task name is `ROBOT:GROUND`; a run directory avoids the colon.
-            let name = format!("{}-s{seed}", task.replace(':', "_"));
+            let name = strider::distill::specialist_run_name(task, seed);
             let index = k * cfg.seeds.len() + s + 1;
             let reuse = a.runs_from.as_ref().map(|d| d.join("runs").join(&name));
             let dir = train_run(a, &name, tc, reuse, (index, total), &mut progress)?;

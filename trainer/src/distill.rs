@@ -1,0 +1,127 @@
+//! A run's `[distill]` section: which per-task teachers a training run distils while PPO
+//! trains ([`crate::ppo::teacher`]) and how strongly, and finding each task's teacher in a
+//! `strider experiment specialists` directory.
+
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+
+/// Distillation settings (off unless `teachers` is set).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DistillConfig {
+    /// A `strider experiment specialists` output directory: each task's teacher is its
+    /// specialist seed with the highest evaluated mean return (`specialists.json`), read
+    /// from `runs/ROBOT_GROUND-sSEED/policy.blob`.
+    pub teachers: Option<PathBuf>,
+    /// The distillation term's weight at the start.
+    pub coef: f64,
+    /// The env step at which the weight has decayed linearly to zero, from `coef` at the end
+    /// of pretraining (default: the run's budget).
+    pub decay_steps: Option<u64>,
+    /// Env steps of pure distillation at the start (DAgger: the teacher drives with a
+    /// probability falling from 1 to 0, PPO's surrogate is off).
+    pub pretrain_steps: u64,
+    /// The student's initial log standard deviation of its action noise (default: the
+    /// network's initialisation, 0): a distilled student explores around its teachers'
+    /// actions rather than with unit noise.
+    pub log_std: Option<f64>,
+}
+
+impl Default for DistillConfig {
+    fn default() -> Self {
+        DistillConfig {
+            teachers: None,
+            coef: 1.0,
+            decay_steps: None,
+            pretrain_steps: 0,
+            log_std: None,
+        }
+    }
+}
+
+/// A specialist run's directory name: `ROBOT_GROUND-sSEED` (no colon in a path).
+pub fn specialist_run_name(task: &str, seed: u64) -> String {
+    format!("{}-s{seed}", task.replace(':', "_"))
+}
+
+/// Each task's teacher blob from the specialists directory `dir`, in `tasks`' order.
+pub fn load_teachers(dir: &Path, tasks: &[String]) -> Result<Vec<(String, Vec<u8>)>> {
+    let index = dir.join("specialists.json");
+    let bytes = std::fs::read(&index)
+        .with_context(|| format!("[distill] teachers: cannot read {}", index.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_slice(&bytes).with_context(|| format!("{}: not JSON", index.display()))?;
+    let entries = v["tasks"]
+        .as_array()
+        .with_context(|| format!("{}: no \"tasks\" list", index.display()))?;
+    tasks
+        .iter()
+        .map(|task| {
+            let entry = entries
+                .iter()
+                .find(|e| e["task"].as_str() == Some(task))
+                .with_context(|| format!("{}: no specialist for {task}", index.display()))?;
+            let best = best_seed(entry)
+                .with_context(|| format!("{}: {task} has no evaluated seed", index.display()))?;
+            let blob = dir
+                .join("runs")
+                .join(specialist_run_name(task, best))
+                .join("policy.blob");
+            let bytes = std::fs::read(&blob)
+                .with_context(|| format!("teacher of {task}: cannot read {}", blob.display()))?;
+            Ok((task.clone(), bytes))
+        })
+        .collect()
+}
+
+/// The seed with the highest mean return of one `specialists.json` task entry.
+fn best_seed(entry: &serde_json::Value) -> Option<u64> {
+    let seeds = entry["seeds"].as_array()?;
+    let mut best: Option<(u64, f64)> = None;
+    for s in seeds {
+        let (Some(seed), Some(r)) = (s["seed"].as_u64(), s["mean_return"].as_f64()) else {
+            continue;
+        };
+        if best.is_none_or(|(_, b)| r > b) {
+            best = Some((seed, r));
+        }
+    }
+    best.map(|(s, _)| s)
+}
+
+/// Checks the settings before a run starts.
+pub fn check(cfg: &DistillConfig) -> Result<()> {
+    if cfg.teachers.is_some() && !(cfg.coef.is_finite() && cfg.coef >= 0.0) {
+        bail!(
+            "[distill] coef must be a finite number ≥ 0, not {}",
+            cfg.coef
+        );
+    }
+    if cfg.log_std.is_some_and(|v| !(-5.0..=2.0).contains(&v)) {
+        bail!("[distill] log_std must lie in [-5, 2]");
+    }
+    if cfg.decay_steps == Some(0) {
+        bail!("[distill] decay_steps must be at least 1 (leave it out to decay over the run)");
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_best_seed_is_the_highest_mean_return() {
+        let e: serde_json::Value = serde_json::json!({"seeds": [
+            {"seed": 1, "mean_return": 10.0},
+            {"seed": 2, "mean_return": 30.0},
+            {"seed": 3, "mean_return": 20.0}]});
+        assert_eq!(best_seed(&e), Some(2));
+        assert_eq!(best_seed(&serde_json::json!({"seeds": []})), None);
+    }
+
+    #[test]
+    fn a_run_name_has_no_colon() {
+        assert_eq!(specialist_run_name("hopper-03:ice", 2), "hopper-03_ice-s2");
+    }
+}

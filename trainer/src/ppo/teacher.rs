@@ -1,0 +1,130 @@
+//! Distillation from per-task teachers while PPO trains (kickstarting, Schmitt et al.
+//! 2018): each task has a teacher policy (a blob — typically that task's single-task
+//! specialist), which labels every rollout sample with its deterministic action on the
+//! observation the student saw; the update adds `c · ½ · mean ‖μ(o) − a_teacher(o)‖²` to
+//! PPO's loss ([`super::loss`]). The weight `c` is `coef` while pretraining (below), then
+//! decays linearly to zero at `decay_steps` env steps, after which the run is plain PPO.
+//!
+//! The first `pretrain_steps` env steps are pure distillation (DAgger, Ross et al. 2011):
+//! the policy learns from the distillation term alone (PPO's surrogate is off, the
+//! learning rate stays at its configured value), and each step's action is the teacher's
+//! with a probability falling linearly from 1 to 0 over the phase, otherwise the
+//! student's — so the student first sees the states its teacher visits, then its own.
+//! Afterwards the student drives and PPO trains with the decaying distillation term. The
+//! labels are always the teacher's action on the observation the student saw; the critic
+//! learns from PPO's targets from the start.
+
+use super::WorldTask;
+use strider_runtime::blob::Policy;
+use strider_runtime::model::{forward, Workspace};
+
+/// The teachers of a run and the distillation weight's schedule.
+#[derive(Clone, Debug)]
+pub struct Teachers {
+    /// The teachers' blobs (validated at construction).
+    blobs: Vec<Vec<u8>>,
+    /// Per world: its teacher's blob index and the task's robot and ground rows in it.
+    worlds: Vec<(usize, u16, u16)>,
+    /// The weight at the start.
+    pub coef: f64,
+    /// Env steps over which the weight decays linearly to zero.
+    pub decay_steps: u64,
+    /// Env steps of pure distillation at the start.
+    pub pretrain_steps: u64,
+}
+
+impl Teachers {
+    /// Teachers for `worlds` from `(task, blob)` pairs (one per task the worlds run); every
+    /// world's task needs a teacher whose blob knows its robot and ground and has the
+    /// student's observation and action lengths `(obs_dim, action_dim)`.
+    pub fn new(
+        by_task: Vec<(String, Vec<u8>)>,
+        worlds: &[WorldTask],
+        (obs_dim, action_dim): (usize, usize),
+        coef: f64,
+        (decay_steps, pretrain_steps): (u64, u64),
+    ) -> Result<Teachers, String> {
+        for (task, blob) in &by_task {
+            let p = Policy::from_bytes(blob).map_err(|e| format!("teacher of {task}: {e}"))?;
+            let arch = &p.manifest.arch;
+            if (arch.obs_dim as usize, arch.action_dim as usize) != (obs_dim, action_dim) {
+                return Err(format!(
+                    "teacher of {task} maps {} observation values to {} actions, the student {obs_dim} to {action_dim}",
+                    arch.obs_dim, arch.action_dim
+                ));
+            }
+        }
+        let mut rows = Vec::with_capacity(worlds.len());
+        for w in worlds {
+            let k = by_task
+                .iter()
+                .position(|(t, _)| t == &w.name)
+                .ok_or_else(|| format!("no teacher for task {}", w.name))?;
+            let p = Policy::from_bytes(&by_task[k].1).map_err(|e| e.to_string())?;
+            let (robot, ground) = w.name.split_once(':').unwrap_or((&w.name, ""));
+            let ids = p.robot_id(robot).zip(p.ground_id(ground)).ok_or_else(|| {
+                format!(
+                    "the teacher of {} has no robot `{robot}` or ground `{ground}`",
+                    w.name
+                )
+            })?;
+            rows.push((k, ids.0, ids.1));
+        }
+        Ok(Teachers {
+            blobs: by_task.into_iter().map(|(_, b)| b).collect(),
+            worlds: rows,
+            coef,
+            decay_steps,
+            pretrain_steps,
+        })
+    }
+
+    /// Whether the iteration starting after `env_steps` env steps is pure distillation.
+    pub fn pretraining(&self, env_steps: u64) -> bool {
+        env_steps < self.pretrain_steps
+    }
+
+    /// The probability that a step's action is the teacher's, after `env_steps`.
+    pub fn drive_probability(&self, env_steps: u64) -> f64 {
+        if !self.pretraining(env_steps) {
+            return 0.0;
+        }
+        1.0 - env_steps as f64 / self.pretrain_steps as f64
+    }
+
+    /// The weight after `env_steps` env steps: `coef` while pretraining, then falling
+    /// linearly to zero at `decay_steps`.
+    pub fn coef_at(&self, env_steps: u64) -> f64 {
+        if self.pretraining(env_steps) {
+            return self.coef;
+        }
+        let (from, to) = (self.pretrain_steps as f64, self.decay_steps as f64);
+        if to <= from {
+            return 0.0;
+        }
+        self.coef * (1.0 - (env_steps as f64 - from) / (to - from)).clamp(0.0, 1.0)
+    }
+
+    /// The teachers' policies, parsed from their validated blobs.
+    pub(super) fn policies(&self) -> Vec<Policy<'_>> {
+        self.blobs
+            .iter()
+            .map(|b| Policy::from_bytes(b).expect("validated at construction"))
+            .collect()
+    }
+
+    /// World `world`'s teacher action on the raw observation `raw` into `out`.
+    pub(super) fn label(
+        &self,
+        policies: &[Policy<'_>],
+        ws: &mut Workspace,
+        world: usize,
+        raw: &[f64],
+        out: &mut [f32],
+    ) {
+        let (k, robot, ground) = self.worlds[world];
+        let obs: Vec<f32> = raw.iter().map(|&v| v as f32).collect();
+        // Lengths and rows were checked at construction: the pass cannot be refused.
+        forward(&policies[k], ws, &obs, robot, ground, out).expect("checked teacher");
+    }
+}
