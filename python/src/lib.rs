@@ -74,7 +74,7 @@ impl Env {
     fn new(task: &str, pool: Option<PathBuf>) -> PyResult<Self> {
         let pool = load_pool(pool)?;
         let task = pool.task(task).map_err(value_error)?;
-        let env = SimEnv::new(&task.robot, &task.ground, EnvConfig::default(), 0);
+        let env = SimEnv::new(&task.robot, &task.ground, EnvConfig::of(&task.robot), 0);
         Ok(Env { env, task })
     }
 
@@ -173,7 +173,7 @@ impl Batch {
         Ok(Batch {
             envs: chosen
                 .iter()
-                .map(|t| SimEnv::new(&t.robot, &t.ground, EnvConfig::default(), 0))
+                .map(|t| SimEnv::new(&t.robot, &t.ground, EnvConfig::of(&t.robot), 0))
                 .collect(),
             tasks: chosen.iter().map(|t| t.name.clone()).collect(),
         })

@@ -87,13 +87,24 @@ pub struct Batch {
 }
 
 impl Batch {
-    /// One environment per `(robot, ground)`; all reset.
-    pub fn new(worlds: &[(RobotDesc, GroundDesc)], config: &EnvConfig, seed: u64) -> Batch {
+    /// One environment per `(robot, ground)`, each with its robot's episode rules
+    /// ([`EnvConfig::of`]); all reset.
+    pub fn new(worlds: &[(RobotDesc, GroundDesc)], seed: u64) -> Batch {
+        Self::build(worlds, None, seed)
+    }
+
+    /// One environment per `(robot, ground)`, all with the rules `config`; all reset.
+    pub fn with_config(worlds: &[(RobotDesc, GroundDesc)], config: &EnvConfig, seed: u64) -> Batch {
+        Self::build(worlds, Some(config), seed)
+    }
+
+    fn build(worlds: &[(RobotDesc, GroundDesc)], config: Option<&EnvConfig>, seed: u64) -> Batch {
         let slots = worlds
             .par_iter()
             .enumerate()
             .map(|(i, (r, g))| {
-                let mut env = Env::new(r, g, config.clone(), env_seed(seed, i));
+                let rules = config.cloned().unwrap_or_else(|| EnvConfig::of(r));
+                let mut env = Env::new(r, g, rules, env_seed(seed, i));
                 let obs = env.reset();
                 Slot {
                     index: i,

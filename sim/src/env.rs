@@ -1,12 +1,14 @@
-//! Episodes with Gymnasium Hopper-v5 semantics: reset noise, observation, reward,
-//! termination and truncation.
+//! Episodes with Gymnasium v5 semantics: reset noise, observation, reward, termination and
+//! truncation.
 //!
 //! Owns the rules of an episode on top of a [`World`]; owns no physics. Everything follows
-//! `gymnasium/envs/mujoco/hopper_v5.py` (v5 defaults), generalised from three joints to any
-//! number: the observation is `qpos[1..]` followed by `qvel` clipped to ±10.
+//! `gymnasium/envs/mujoco/hopper_v5.py`, `walker2d_v5.py` and `half_cheetah_v5.py` (v5
+//! defaults; [`EnvConfig::of`] picks the robot's skeleton's), generalised to any number of
+//! joints: the observation is `qpos[1..]` followed by `qvel` (clipped to ±10 but for the
+//! HalfCheetah).
 
 use crate::ground::GroundDesc;
-use crate::robot::RobotDesc;
+use crate::robot::{RobotDesc, Skeleton};
 use crate::world::{State, World};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
@@ -26,10 +28,12 @@ pub fn env_seed(seed: u64, index: usize) -> u64 {
 /// [`Env`] seeded `EVAL_SEED + k`.
 pub const EVAL_SEED: u64 = 20_261_214;
 
-/// The Hopper-v5 episode parameters (Gymnasium's defaults).
+/// The episode parameters (`default()`: Gymnasium's Hopper-v5; [`EnvConfig::of`]: a
+/// robot's skeleton's).
 #[derive(Clone, Debug, PartialEq)]
 pub struct EnvConfig {
-    /// Physics steps per control step (`frame_skip`).
+    /// Physics steps of [`crate::world::PHYSICS_DT`] per control step (Gymnasium's
+    /// `frame_skip` × the model's timestep ÷ 0.002 s).
     pub frame_skip: usize,
     /// Weight of the forward-velocity reward.
     pub forward_reward_weight: f64,
@@ -43,8 +47,15 @@ pub struct EnvConfig {
     pub healthy_angle_range: (f64, f64),
     /// Healthy while every `qpos[2..]` and `qvel` entry is strictly inside this range.
     pub healthy_state_range: (f64, f64),
-    /// Half-width of the uniform reset noise on every `qpos` and `qvel`.
+    /// Half-width of the uniform reset noise on every `qpos` (and on every `qvel`, unless
+    /// `reset_velocity_normal`).
     pub reset_noise_scale: f64,
+    /// The `qvel` reset noise is normal with standard deviation `reset_noise_scale`
+    /// (HalfCheetah-v5) instead of uniform.
+    pub reset_velocity_normal: bool,
+    /// An unhealthy state ends the episode (off: HalfCheetah-v5, which never terminates;
+    /// a non-finite state still does).
+    pub terminate_when_unhealthy: bool,
     /// Observation clip of the velocities.
     pub velocity_clip: f64,
     /// Episode length limit in control steps (truncation, not termination).
@@ -62,8 +73,49 @@ impl Default for EnvConfig {
             healthy_angle_range: (-0.2, 0.2),
             healthy_state_range: (-100.0, 100.0),
             reset_noise_scale: 5e-3,
+            reset_velocity_normal: false,
+            terminate_when_unhealthy: true,
             velocity_clip: 10.0,
             max_episode_steps: 1000,
+        }
+    }
+}
+
+impl EnvConfig {
+    /// The rules of `robot`'s skeleton, Gymnasium's v5 defaults.
+    pub fn of(robot: &RobotDesc) -> EnvConfig {
+        Self::for_skeleton(robot.skeleton)
+    }
+
+    /// Gymnasium's v5 defaults for a skeleton. Walker2d-v5: the Hopper's, but healthy
+    /// while 0.8 < z < 2 and |pitch| < 1, with no state-range check. HalfCheetah-v5: no
+    /// health rule (no termination, no healthy reward), control cost 0.1, reset noise
+    /// ±0.1 on `qpos` and normal σ 0.1 on `qvel`, velocities unclipped, 0.05 s per control
+    /// step (MuJoCo: five 0.01 s Euler steps; strider: 25 of 0.002 s).
+    pub fn for_skeleton(skeleton: Skeleton) -> EnvConfig {
+        let hopper = EnvConfig::default();
+        let everything = (f64::NEG_INFINITY, f64::INFINITY);
+        match skeleton {
+            Skeleton::Hopper => hopper,
+            Skeleton::Walker2d => EnvConfig {
+                healthy_z_range: (0.8, 2.0),
+                healthy_angle_range: (-1.0, 1.0),
+                healthy_state_range: everything,
+                ..hopper
+            },
+            Skeleton::HalfCheetah => EnvConfig {
+                frame_skip: 25,
+                healthy_reward: 0.0,
+                ctrl_cost_weight: 0.1,
+                healthy_z_range: everything,
+                healthy_angle_range: everything,
+                healthy_state_range: everything,
+                reset_noise_scale: 0.1,
+                reset_velocity_normal: true,
+                terminate_when_unhealthy: false,
+                velocity_clip: f64::INFINITY,
+                ..hopper
+            },
         }
     }
 }
@@ -146,7 +198,8 @@ pub enum ActionError {
     },
 }
 
-/// One episode runner: a world plus the Hopper-v5 rules and an RNG for reset noise.
+/// One episode runner: a world plus an episode's rules ([`EnvConfig`]) and an RNG for
+/// reset noise.
 pub struct Env {
     world: World,
     config: EnvConfig,
@@ -234,8 +287,8 @@ impl Env {
         &self.world
     }
 
-    /// Resets with uniform noise of `reset_noise_scale` on every coordinate; returns the
-    /// observation.
+    /// Resets with `reset_noise_scale` noise on every coordinate (uniform; normal on the
+    /// velocities with `reset_velocity_normal`); returns the observation.
     pub fn reset(&mut self) -> Vec<f64> {
         let mut rng = SmallRng::seed_from_u64(env_seed(self.seed, self.episodes as usize));
         self.episodes += 1;
@@ -247,7 +300,11 @@ impl Env {
                 *q += rng.random_range(-s..=s);
             }
             for v in qvel.iter_mut() {
-                *v += rng.random_range(-s..=s);
+                *v += if self.config.reset_velocity_normal {
+                    s * standard_normal(&mut rng)
+                } else {
+                    rng.random_range(-s..=s)
+                };
             }
         }
         self.reset_to(&qpos, &qvel)
@@ -261,7 +318,7 @@ impl Env {
         self.observation()
     }
 
-    /// The Hopper-v5 observation: `qpos[1..]` then `qvel` clipped to ±`velocity_clip`.
+    /// The observation: `qpos[1..]` then `qvel` clipped to ±`velocity_clip`.
     pub fn observation(&self) -> Vec<f64> {
         let c = self.config.velocity_clip;
         let mut o = Vec::with_capacity(self.obs_dim());
@@ -280,7 +337,8 @@ impl Env {
         out
     }
 
-    /// Whether the current state is healthy (Hopper-v5's `is_healthy`).
+    /// Whether the current state is healthy (Hopper-v5's and Walker2d-v5's `is_healthy`;
+    /// always, for the HalfCheetah's unbounded ranges).
     pub fn is_healthy(&self) -> bool {
         let c = &self.config;
         let q = &self.state.qpos;
@@ -345,7 +403,7 @@ impl Env {
         } else {
             0.0
         };
-        let terminated = !healthy;
+        let terminated = !finite || (!healthy && self.config.terminate_when_unhealthy);
         let truncated = !terminated && self.steps >= self.config.max_episode_steps;
         let end = if !finite {
             Some(EndReason::PhysicsBlowUp)
@@ -369,4 +427,11 @@ impl Env {
             action: check,
         })
     }
+}
+
+/// A standard normal draw (Box–Muller).
+fn standard_normal(rng: &mut SmallRng) -> f64 {
+    let u1: f64 = rng.random_range(f64::MIN_POSITIVE..1.0);
+    let u2: f64 = rng.random_range(0.0..1.0);
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
 }

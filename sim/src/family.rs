@@ -7,7 +7,7 @@
 //! two families, the grounds of the pool and the task splits.
 
 use crate::ground::{GroundDesc, GroundFile, Surface};
-use crate::robot::{BodyDesc, CapsuleDesc, JointDesc, RobotDesc};
+use crate::robot::{BodyDesc, CapsuleDesc, JointDesc, RobotDesc, Skeleton};
 use crate::soft::SoftConstraint;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -313,6 +313,7 @@ impl RobotFile {
             bodies,
             origin: self.origin,
             root_ref: self.root_ref.unwrap_or(self.origin),
+            skeleton: Skeleton::Hopper,
         };
         robot.validate().map_err(|e| format!("{at}: {e}"))?;
         Ok(robot)

@@ -10,7 +10,7 @@
 //! Rules: the root body carries the planar root (slide x, slide z, hinge y, any order); every
 //! other body carries exactly one hinge about ±y; all geoms are capsules; rotations are about y.
 
-use crate::robot::{BodyDesc, CapsuleDesc, JointDesc, RobotDesc};
+use crate::robot::{BodyDesc, CapsuleDesc, JointDesc, RobotDesc, Skeleton};
 use crate::soft::SoftConstraint;
 use roxmltree::{Document, Node};
 use std::collections::BTreeMap;
@@ -354,6 +354,7 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
         bodies,
         origin,
         root_ref,
+        skeleton: Skeleton::of_model(root.attribute("model").unwrap_or("")),
     };
     if let Some(total) = top.total_mass {
         let scale = total / robot.total_mass();

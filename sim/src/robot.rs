@@ -141,6 +141,41 @@ pub struct RobotGraph {
     pub slots: Vec<[Option<usize>; strider_runtime::graph::NODE_OBS_DIM]>,
 }
 
+/// Which Gymnasium v5 environment's episode rules a robot follows ([`crate::env::EnvConfig::of`]):
+/// the skeleton it was built from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Skeleton {
+    /// Hopper-v5 (and any robot of no known skeleton).
+    #[default]
+    Hopper,
+    /// Walker2d-v5.
+    Walker2d,
+    /// HalfCheetah-v5.
+    HalfCheetah,
+}
+
+impl Skeleton {
+    /// The skeleton of an MJCF `<mujoco model="…">` name: Gymnasium's `hopper`, `walker2d`
+    /// and `cheetah` (or `half_cheetah`); any other name follows the Hopper's rules.
+    pub fn of_model(model: &str) -> Skeleton {
+        match model {
+            "walker2d" | "walker2d_v5" => Skeleton::Walker2d,
+            "cheetah" | "half_cheetah" => Skeleton::HalfCheetah,
+            _ => Skeleton::Hopper,
+        }
+    }
+
+    /// The lowercase name (`hopper`, `walker2d`, `half-cheetah`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Skeleton::Hopper => "hopper",
+            Skeleton::Walker2d => "walker2d",
+            Skeleton::HalfCheetah => "half-cheetah",
+        }
+    }
+}
+
 /// A planar articulated robot: a tree of bodies rooted at the torso.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RobotDesc {
@@ -153,6 +188,8 @@ pub struct RobotDesc {
     pub origin: [f64; 2],
     /// `qpos[0..2]` at reset (MuJoCo's slide-joint `ref`; the Hopper's is `[0, 1.25]`).
     pub root_ref: [f64; 2],
+    /// The episode rules it follows.
+    pub skeleton: Skeleton,
 }
 
 /// Why a robot description is not usable.

@@ -20,7 +20,7 @@ fn run(threads: usize, steps: usize) -> Vec<Vec<u64>> {
         .build()
         .expect("pool");
     tp.install(|| {
-        let mut batch = Batch::new(&worlds, &EnvConfig::default(), 42);
+        let mut batch = Batch::new(&worlds, 42);
         let mut trace = Vec::new();
         // Lock-step half of the way, chunked the other half: both paths must agree.
         for t in 0..steps / 2 {

@@ -210,3 +210,91 @@ fn node_observation_follows_the_runtime_layout() {
     assert_eq!(nodes[0][2], flat[5]);
     assert_eq!(nodes[2], [flat[3], flat[9], 0.0, 0.0, 0.0]);
 }
+
+fn shipped(model: &str) -> RobotDesc {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("data/mjcf/{model}.xml"));
+    mjcf::import_file(&p).expect("model").robot
+}
+
+#[test]
+fn each_shipped_model_follows_its_skeletons_rules() {
+    use strider_sim::robot::Skeleton;
+    assert_eq!(hopper().skeleton, Skeleton::Hopper);
+    assert_eq!(EnvConfig::of(&hopper()), EnvConfig::default());
+    let walker = shipped("walker2d_v5");
+    assert_eq!(walker.skeleton, Skeleton::Walker2d);
+    let w = EnvConfig::of(&walker);
+    assert_eq!(
+        (w.healthy_z_range, w.healthy_angle_range),
+        ((0.8, 2.0), (-1.0, 1.0))
+    );
+    let cheetah = shipped("half_cheetah");
+    assert_eq!(cheetah.skeleton, Skeleton::HalfCheetah);
+    let c = EnvConfig::of(&cheetah);
+    assert!(!c.terminate_when_unhealthy && c.healthy_reward == 0.0);
+    assert_eq!((c.ctrl_cost_weight, c.frame_skip), (0.1, 25));
+}
+
+#[test]
+fn walker2d_terminates_on_its_height_and_pitch_not_on_the_state_range() {
+    let walker = shipped("walker2d_v5");
+    let mut e = Env::new(
+        &walker,
+        &GroundDesc::mujoco_default(),
+        EnvConfig::of(&walker),
+        1,
+    );
+    let mut qpos = e.init_qpos().to_vec();
+    let zero = vec![0.0; qpos.len()];
+    // A pitch of 0.5 would end a Hopper's episode; a Walker2d's is healthy up to 1.
+    qpos[2] = 0.5;
+    e.reset_to(&qpos, &zero);
+    assert!(e.is_healthy());
+    qpos[2] = 1.0;
+    e.reset_to(&qpos, &zero);
+    assert!(!e.is_healthy());
+    qpos[2] = 0.0;
+    qpos[1] = 2.0;
+    e.reset_to(&qpos, &zero);
+    assert!(!e.is_healthy(), "too high");
+    qpos[1] = e.init_qpos()[1];
+    let mut fast = zero.clone();
+    fast[4] = 150.0;
+    e.reset_to(&qpos, &fast);
+    assert!(e.is_healthy(), "no state-range rule");
+}
+
+#[test]
+fn half_cheetah_reset_noise_is_uniform_on_qpos_and_normal_on_qvel() {
+    let cheetah = shipped("half_cheetah");
+    let mut e = Env::new(
+        &cheetah,
+        &GroundDesc::mujoco_default(),
+        EnvConfig::of(&cheetah),
+        4,
+    );
+    let init = e.init_qpos().to_vec();
+    let (mut qpos_max, mut qvel) = (0.0f64, Vec::new());
+    for _ in 0..300 {
+        e.reset();
+        let s = e.state();
+        for (q, q0) in s.qpos.iter().zip(&init) {
+            qpos_max = qpos_max.max((q - q0).abs());
+        }
+        qvel.extend_from_slice(&s.qvel);
+    }
+    assert!(
+        qpos_max <= 0.1 && qpos_max > 0.09,
+        "uniform ±0.1: {qpos_max}"
+    );
+    let n = qvel.len() as f64;
+    let mean = qvel.iter().sum::<f64>() / n;
+    let std = (qvel.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let beyond = qvel.iter().filter(|v| v.abs() > 0.1).count() as f64 / n;
+    assert!(
+        mean.abs() < 0.01 && (std - 0.1).abs() < 0.01,
+        "mean {mean}, std {std}"
+    );
+    // A normal σ 0.1 lies beyond ±σ about 32 % of the time; a uniform ±0.1 never.
+    assert!((0.25..0.4).contains(&beyond), "beyond σ: {beyond}");
+}

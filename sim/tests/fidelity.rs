@@ -1,4 +1,5 @@
-//! Fidelity against MuJoCo 4.0.1 + Gymnasium 1.4.0 Hopper-v5 (`tests/data/`).
+//! Fidelity against MuJoCo 4.0.1 + Gymnasium 1.4.0 Hopper-v5, Walker2d-v5 and HalfCheetah-v5
+//! (`tests/data/`).
 
 use std::path::{Path, PathBuf};
 use strider_sim::env::{Env, EnvConfig};
@@ -30,6 +31,7 @@ fn load_reference(name: &str) -> Reference {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().expect("header").split(',').collect();
     let col = |n: &str| header.iter().position(|h| *h == n).expect("column");
+    let nq = header.iter().filter(|h| h.starts_with("qpos")).count();
     let mut r = Reference {
         qpos: vec![],
         qvel: vec![],
@@ -44,9 +46,9 @@ fn load_reference(name: &str) -> Reference {
         }
         let num = |i: usize| f[i].parse::<f64>().expect("number");
         r.qpos
-            .push((0..6).map(|k| num(col(&format!("qpos{k}")))).collect());
+            .push((0..nq).map(|k| num(col(&format!("qpos{k}")))).collect());
         r.qvel
-            .push((0..6).map(|k| num(col(&format!("qvel{k}")))).collect());
+            .push((0..nq).map(|k| num(col(&format!("qvel{k}")))).collect());
         r.reward.push(num(col("reward")));
         r.terminated.push(num(col("terminated")) != 0.0);
         r.ncon.push(num(col("ncon")) as usize);
@@ -55,11 +57,16 @@ fn load_reference(name: &str) -> Reference {
 }
 
 fn ours(actions: ReferenceActions) -> Vec<RolloutRow> {
-    let robot = mjcf::import_file(&hopper_xml()).expect("hopper.xml").robot;
+    ours_of(&hopper_xml(), actions)
+}
+
+/// A shipped model's rollout on MuJoCo's floor, with its skeleton's episode rules.
+fn ours_of(xml: &Path, actions: ReferenceActions) -> Vec<RolloutRow> {
+    let robot = mjcf::import_file(xml).expect("model").robot;
     let mut env = Env::new(
         &robot,
         &GroundDesc::mujoco_default(),
-        EnvConfig::default(),
+        EnvConfig::of(&robot),
         0,
     );
     let rows = rollout::run(&mut env, actions, actions.reference_steps());
@@ -126,6 +133,61 @@ fn sine_rollout_matches_mujoco_until_contact_and_terminates_with_it() {
         (ret_ours - ret_ref).abs() / ret_ref < 0.05,
         "return {ret_ours} vs {ret_ref}"
     );
+}
+
+/// Walker2d-v5's sine rollout: the same state before first contact, first contact and
+/// termination within two steps of MuJoCo's (2 and 25).
+#[test]
+fn walker2d_sine_rollout_matches_mujoco_until_contact_and_terminates_with_it() {
+    let reference = load_reference("walker2d_ref_traj_sine.csv");
+    let xml = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/mjcf/walker2d_v5.xml");
+    let rows = ours_of(&xml, ReferenceActions::Sine);
+    let contact_ref = first(reference.ncon.iter().map(|&n| n > 0)).expect("contact");
+    let contact_ours = first(rows.iter().map(|r| r.ncon > 0)).expect("contact");
+    assert_eq!(contact_ref, 2);
+    assert!(
+        contact_ours.abs_diff(contact_ref) <= 2,
+        "first contact {contact_ours}"
+    );
+    for (t, row) in rows.iter().enumerate().take(contact_ref.min(contact_ours)) {
+        let dq = max_abs_diff(&row.qpos, &reference.qpos[t]);
+        // Measured: 1.4e-4 at step 1.
+        assert!(dq < 1e-3, "step {t}: qpos differs by {dq}");
+    }
+    let term_ref = first(reference.terminated.iter().copied()).expect("terminates");
+    let term_ours = first(rows.iter().map(|r| r.terminated)).expect("terminates");
+    assert_eq!(term_ref, 25);
+    assert!(
+        term_ours.abs_diff(term_ref) <= 2,
+        "termination at {term_ours}, MuJoCo {term_ref}"
+    );
+}
+
+/// HalfCheetah-v5's sine rollout: first contact within two steps of MuJoCo's (3), no
+/// termination in 300 steps, the reward without a healthy term.
+#[test]
+fn half_cheetah_sine_rollout_never_terminates_and_lands_with_mujoco() {
+    let reference = load_reference("half_cheetah_ref_traj_sine.csv");
+    let xml = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/mjcf/half_cheetah.xml");
+    let rows = ours_of(&xml, ReferenceActions::Sine);
+    assert_eq!(rows.len(), 300);
+    assert!(
+        rows.iter().all(|r| !r.terminated),
+        "HalfCheetah never terminates"
+    );
+    assert!(reference.terminated.iter().all(|t| !t));
+    let contact_ref = first(reference.ncon.iter().map(|&n| n > 0)).expect("contact");
+    let contact_ours = first(rows.iter().map(|r| r.ncon > 0)).expect("contact");
+    assert_eq!(contact_ref, 3);
+    assert!(
+        contact_ours.abs_diff(contact_ref) <= 2,
+        "first contact {contact_ours}"
+    );
+    // Reward = forward velocity − 0.1·|a|², nothing for being healthy.
+    for r in &rows {
+        let ctrl: f64 = r.action.iter().map(|a| a * a).sum::<f64>() * 0.1;
+        assert!((r.reward - (r.x_velocity - ctrl)).abs() < 1e-9, "{r:?}");
+    }
 }
 
 #[test]

@@ -3,7 +3,6 @@
 
 use strider_runtime::graph::{split_observation, NODE_OBS_DIM};
 use strider_sim::batch::Batch;
-use strider_sim::env::EnvConfig;
 use strider_sim::family::Pool;
 
 #[test]
@@ -15,7 +14,7 @@ fn every_task_of_both_splits_runs_and_lays_out_per_node() {
             .iter()
             .map(|t| (t.robot.clone(), t.ground.clone()))
             .collect();
-        let mut batch = Batch::new(&worlds, &EnvConfig::default(), 11);
+        let mut batch = Batch::new(&worlds, 11);
         let mut episodes = 0;
         for t in 0..150 {
             let actions: Vec<Vec<f64>> = (0..batch.len())

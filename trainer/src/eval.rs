@@ -68,7 +68,7 @@ pub fn evaluate(
             let mut env = Env::new(
                 &task.robot,
                 &task.ground,
-                EnvConfig::default(),
+                EnvConfig::of(&task.robot),
                 seed + e as u64,
             );
             let (r, l) = episode(policy, &mut env, robot, ground)?;

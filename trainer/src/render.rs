@@ -46,7 +46,7 @@ pub fn render(
         bail!("--out must end in .gif or .svg, got {}", out.display());
     }
     let (robot, ground) = crate::tasks::task_ids(policy, task)?;
-    let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), seed);
+    let mut env = Env::new(&task.robot, &task.ground, EnvConfig::of(&task.robot), seed);
     // Body poses at the reference configuration: the frame the geoms are given in.
     let mut reference = World::new(&task.robot, &task.ground);
     reference.reset_to(env.init_qpos(), &vec![0.0; env.init_qpos().len()]);
@@ -319,7 +319,7 @@ mod tests {
     fn drawn_geoms_sit_on_the_ground_in_contact() {
         let pool = strider_sim::family::Pool::load_default().expect("pool");
         let task = pool.task("hopper-03:concrete").expect("task");
-        let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), 5);
+        let mut env = Env::new(&task.robot, &task.ground, EnvConfig::of(&task.robot), 5);
         let mut reference = World::new(&task.robot, &task.ground);
         reference.reset_to(env.init_qpos(), &vec![0.0; env.init_qpos().len()]);
         let refs = reference.body_poses();

@@ -15,7 +15,6 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use strider_runtime::blob::ModelKind;
 use strider_sim::batch::Batch;
-use strider_sim::env::EnvConfig;
 
 /// Methods.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, serde::Serialize, serde::Deserialize)]
@@ -264,10 +263,7 @@ pub fn worlds(tasks: &[strider_sim::family::Task], cfg: &TrainConfig) -> (Batch,
     let descs: Vec<_> = (0..n)
         .map(|i| (task(i).robot.clone(), task(i).ground.clone()))
         .collect();
-    (
-        Batch::new(&descs, &EnvConfig::default(), cfg.seed),
-        world_tasks,
-    )
+    (Batch::new(&descs, cfg.seed), world_tasks)
 }
 
 /// Set by Ctrl-C (SIGINT): the training loop writes its checkpoint and stops.

@@ -122,7 +122,12 @@ pub fn run(a: DemoArgs) -> Result<()> {
     for (kind, name) in [("seen", SEEN[0]), ("unseen", UNSEEN[0])] {
         let task = pool.task(name).map_err(anyhow::Error::msg)?;
         let config = strider::hil::hil_config(&policy, &task, 1, EVAL_SEED)?;
-        let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), EVAL_SEED);
+        let mut env = Env::new(
+            &task.robot,
+            &task.ground,
+            EnvConfig::of(&task.robot),
+            EVAL_SEED,
+        );
         let (report, extra) = strider::hil::run_inproc(
             policy.clone(),
             TickMode::SensorSet.into(),

@@ -924,7 +924,7 @@ fn terrain(a: TerrainArgs) -> Result<()> {
         let mut env = strider_sim::env::Env::new(
             &task.robot,
             &task.ground,
-            strider_sim::env::EnvConfig::default(),
+            strider_sim::env::EnvConfig::of(&task.robot),
             EVAL_SEED,
         );
         let (report, _) = strider::hil::run_inproc(

@@ -163,7 +163,12 @@ pub fn run(a: HilArgs) -> Result<()> {
         .robot_id(&task.robot.name)
         .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
     let config = robot_config(&a, &policy, &pool, &task, robot_id)?;
-    let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), a.seed);
+    let mut env = Env::new(
+        &task.robot,
+        &task.ground,
+        EnvConfig::of(&task.robot),
+        a.seed,
+    );
     let mut capture = match &a.capture {
         Some(p) => {
             Some(Capture::create(p).with_context(|| format!("cannot create {}", p.display()))?)

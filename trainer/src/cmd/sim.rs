@@ -209,7 +209,7 @@ fn rollout_cmd(
         Actions::Zero => ReferenceActions::Zero,
     };
     let n = steps.unwrap_or(acts.reference_steps());
-    let mut env = Env::new(&robot, &ground, EnvConfig::default(), 0);
+    let mut env = Env::new(&robot, &ground, EnvConfig::of(&robot), 0);
     let rows = rollout::run(&mut env, acts, n);
     write_atomic(&csv, rollout::to_csv(&rows).as_bytes())?;
     let first_term = rows.iter().find(|r| r.terminated).map(|r| r.t);

@@ -73,7 +73,7 @@ pub(super) fn bench_firmware(a: FirmwareBenchArgs) -> Result<()> {
             startup_timeout_us: 10_000_000,
             ground_schedule: Vec::new(),
         };
-        let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), 1);
+        let mut env = Env::new(&task.robot, &task.ground, EnvConfig::of(&task.robot), 1);
         let (report, fw) =
             strider::hil::run_qemu(&firmware, &path, &mut env, &config, None, |_, _| {})?;
         report.map_err(|e| anyhow::anyhow!("{name}: {e}"))?;

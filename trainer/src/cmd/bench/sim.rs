@@ -7,7 +7,6 @@ use rand::{Rng, SeedableRng};
 use serde_json::json;
 use std::time::Instant;
 use strider_sim::batch::{env_seed, Batch};
-use strider_sim::env::EnvConfig;
 
 /// Options of `bench sim`.
 #[derive(Args)]
@@ -47,7 +46,7 @@ pub(super) fn measure(threads: usize, envs: usize, steps: usize) -> Result<Measu
         .context("building the thread pool")?;
     tp.install(|| {
         let worlds = vec![(base, ground); envs];
-        let mut batch = Batch::new(&worlds, &EnvConfig::default(), 1);
+        let mut batch = Batch::new(&worlds, 1);
         let rounds = steps.div_ceil(envs);
         let t = Instant::now();
         // As a rollout runs: each thread steps its chunk of environments for the whole run.

@@ -223,7 +223,12 @@ fn run_condition(
                 ..faults
             };
             config.record_actions = true;
-            let mut env = Env::new(&task.robot, &task.ground, EnvConfig::default(), EVAL_SEED);
+            let mut env = Env::new(
+                &task.robot,
+                &task.ground,
+                EnvConfig::of(&task.robot),
+                EVAL_SEED,
+            );
             let setup = ControllerSetup {
                 tick: TickMode::SensorSet,
                 hold_periods: a.hold_periods,
