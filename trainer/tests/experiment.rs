@@ -293,7 +293,17 @@ fn ablations_quick_score_every_variant_against_the_specialists_and_the_baseline(
             let mean = d["mean_diff"].as_f64().expect("mean_diff");
             assert!(lo <= mean && mean <= hi, "{d}");
         }
+        // A variant's `compare` list gives one more paired difference each.
+        if row["variant"] == "distill-head64-5m" {
+            let vs = row["vs"].as_array().expect("vs");
+            let names: Vec<&str> = vs.iter().filter_map(|d| d["variant"].as_str()).collect();
+            assert_eq!(names, ["head64-5m", "big-batch-kl", "recipe-20m"], "{row}");
+        }
     }
+    assert!(
+        table.contains("`distill-head64-5m` − `head64-5m`"),
+        "{table}"
+    );
     let _ = std::fs::remove_dir_all(ab);
 }
 

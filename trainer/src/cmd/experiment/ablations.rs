@@ -84,6 +84,10 @@ pub struct Variant {
     /// variant's configuration.
     #[serde(default)]
     pub reuse: Option<PathBuf>,
+    /// Further variants to compare it with by the same paired differences (its controls:
+    /// the configuration it changes, the best one before it).
+    #[serde(default)]
+    pub compare: Vec<String>,
 }
 
 impl Variant {
@@ -137,6 +141,15 @@ impl AblationConfig {
             }
             cfg.variant_config(v, 0)
                 .with_context(|| format!("{}: variant {:?}", path.display(), v.name))?;
+        }
+        for v in &cfg.variants {
+            if let Some(c) = v.compare.iter().find(|c| !names.contains(c.as_str())) {
+                bail!(
+                    "{}: variant {:?} compares with {c:?}, which is not a variant",
+                    path.display(),
+                    v.name
+                );
+            }
         }
         if !names.contains(cfg.baseline.as_str()) {
             bail!(
@@ -290,6 +303,7 @@ fn write_tables(
         cfg.baseline
     );
     let mut rows = Vec::new();
+    let mut compared = Vec::new();
     for (e, s) in done.iter().zip(&scores) {
         let means: Vec<f64> = e
             .per_seed
@@ -311,6 +325,18 @@ fn write_tables(
             sns_cells(&s.summary()),
             e.wall_s
         ));
+        let mut versus = Vec::new();
+        for other in &e.variant.compare {
+            let Some(k) = done.iter().position(|x| &x.variant.name == other) else {
+                continue;
+            };
+            let d = paired(s, &scores[k])?;
+            compared.push(format!(
+                "- `{}` − `{other}`: {:+.3} [{:+.3}, {:+.3}]\n",
+                e.variant.name, d.mean_diff, d.ci95[0], d.ci95[1]
+            ));
+            versus.push(json!({"variant": other, "mean_diff": d.mean_diff, "ci95": d.ci95, "per_task": d.per_task}));
+        }
         rows.push(json!({
             "variant": e.variant.name,
             "about": e.variant.about,
@@ -319,6 +345,7 @@ fn write_tables(
             "mean_return": {"mean": rm, "std": rs},
             "sns": sns_json(s),
             "vs_baseline": diff,
+            "vs": versus,
             "train_wall_s": e.wall_s,
             "seeds": e.per_seed.iter().zip(&cfg.seeds).map(|(r, seed)| json!({
                 "seed": seed,
@@ -332,6 +359,12 @@ fn write_tables(
         .filter(|v| !done.iter().any(|e| e.variant.name == v.name))
         .map(|v| v.name.as_str())
         .collect();
+    if !compared.is_empty() {
+        md.push_str(
+            "\nFurther paired differences of min(s, 1.2) (`compare`), the same bootstrap:\n\n",
+        );
+        compared.iter().for_each(|c| md.push_str(c));
+    }
     md.push('\n');
     for v in &cfg.variants {
         md.push_str(&format!("- `{}`: {}\n", v.name, v.about));
