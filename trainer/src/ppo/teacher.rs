@@ -15,7 +15,7 @@
 //! learns from PPO's targets from the start.
 
 use super::WorldTask;
-use strider_runtime::blob::Policy;
+use strider_runtime::blob::{Policy, MAX_OBS};
 use strider_runtime::model::{forward, Workspace};
 
 /// The teachers of a run and the distillation weight's schedule.
@@ -44,6 +44,8 @@ impl Teachers {
         coef: f64,
         (decay_steps, pretrain_steps): (u64, u64),
     ) -> Result<Teachers, String> {
+        // Each teacher's rows for its own task, from one parse of its blob.
+        let mut task_rows = Vec::with_capacity(by_task.len());
         for (task, blob) in &by_task {
             let p = Policy::from_bytes(blob).map_err(|e| format!("teacher of {task}: {e}"))?;
             let arch = &p.manifest.arch;
@@ -53,6 +55,11 @@ impl Teachers {
                     arch.obs_dim, arch.action_dim
                 ));
             }
+            let (robot, ground) = task.split_once(':').unwrap_or((task, ""));
+            let ids = p.robot_id(robot).zip(p.ground_id(ground)).ok_or_else(|| {
+                format!("the teacher of {task} has no robot `{robot}` or ground `{ground}`")
+            })?;
+            task_rows.push(ids);
         }
         let mut rows = Vec::with_capacity(worlds.len());
         for w in worlds {
@@ -60,15 +67,7 @@ impl Teachers {
                 .iter()
                 .position(|(t, _)| t == &w.name)
                 .ok_or_else(|| format!("no teacher for task {}", w.name))?;
-            let p = Policy::from_bytes(&by_task[k].1).map_err(|e| e.to_string())?;
-            let (robot, ground) = w.name.split_once(':').unwrap_or((&w.name, ""));
-            let ids = p.robot_id(robot).zip(p.ground_id(ground)).ok_or_else(|| {
-                format!(
-                    "the teacher of {} has no robot `{robot}` or ground `{ground}`",
-                    w.name
-                )
-            })?;
-            rows.push((k, ids.0, ids.1));
+            rows.push((k, task_rows[k].0, task_rows[k].1));
         }
         Ok(Teachers {
             blobs: by_task.into_iter().map(|(_, b)| b).collect(),
@@ -123,8 +122,12 @@ impl Teachers {
         out: &mut [f32],
     ) {
         let (k, robot, ground) = self.worlds[world];
-        let obs: Vec<f32> = raw.iter().map(|&v| v as f32).collect();
+        let mut obs = [0.0f32; MAX_OBS];
+        let n = raw.len().min(MAX_OBS);
+        for (o, &v) in obs.iter_mut().zip(raw) {
+            *o = v as f32;
+        }
         // Lengths and rows were checked at construction: the pass cannot be refused.
-        forward(&policies[k], ws, &obs, robot, ground, out).expect("checked teacher");
+        forward(&policies[k], ws, &obs[..n], robot, ground, out).expect("checked teacher");
     }
 }
