@@ -211,16 +211,26 @@ pub struct Controller {
 #[pymethods]
 impl Controller {
     #[new]
-    #[pyo3(signature = (path, tick="sensor-set", set_wait_us=None, sensor_timeout_us=None, hold_periods=None, safe_damping=0.0, now_us=0))]
+    // Python's keyword arguments, one per controller setting.
+    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (path, tick="sensor-set", set_wait_us=None, sensor_timeout_us=None, hold_periods=None, extrapolate_held=None, command_repeat=None, safe_damping=0.0, now_us=0))]
     fn new(
         path: PathBuf,
         tick: &str,
         set_wait_us: Option<u64>,
         sensor_timeout_us: Option<u64>,
         hold_periods: Option<u32>,
+        extrapolate_held: Option<bool>,
+        command_repeat: Option<u8>,
         safe_damping: f32,
         now_us: u64,
     ) -> PyResult<Self> {
+        let most = strider_runtime::controller::MAX_COMMAND_REPEAT;
+        if let Some(n) = command_repeat.filter(|n| !(1..=most).contains(n)) {
+            return Err(value_error(format!(
+                "command_repeat {n}: expected 1 to {most}"
+            )));
+        }
         let tick = match tick {
             "sensor-set" => TickMode::SensorSet,
             "timer" => TickMode::Timer,
@@ -248,6 +258,12 @@ impl Controller {
             }
             if let Some(n) = hold_periods {
                 cfg.hold_periods = n;
+            }
+            if let Some(on) = extrapolate_held {
+                cfg.extrapolate_held = on;
+            }
+            if let Some(n) = command_repeat {
+                cfg.command_repeat = n;
             }
             Ok::<_, PyErr>(RuntimeController::new(policy, cfg, now_us))
         })?;

@@ -218,7 +218,8 @@ class Policy:
 
 #: The runtime's controller, sans-IO on the caller's clock (µs):
 #: ``Controller(path, tick="sensor-set", set_wait_us=None, sensor_timeout_us=None,
-#: safe_damping=0.0, now_us=0)``; ``on_frame(can_id, data, now_us) -> bool`` (False: not a
+#: hold_periods=None, extrapolate_held=None, command_repeat=None, safe_damping=0.0,
+#: now_us=0)`` (None: the runtime's default); ``on_frame(can_id, data, now_us) -> bool`` (False: not a
 #: protocol frame, left alone), ``poll(now_us) -> [(can_id, data), …]`` (everything due:
 #: commands, status, heartbeats), ``poll_at() -> int`` (when to poll next), ``state`` (1
 #: Ready, 2 Running, 3 SafeStop), ``counters() -> dict``.

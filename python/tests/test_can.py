@@ -139,6 +139,7 @@ def test_python_can_robot_against_strider_controller(pty):
         first = bus.recv(timeout=5)  # the controller's boot heartbeat
         assert first is not None and strider.decode_can(first.arbitration_id, bytes(first.data))["type"] == "Heartbeat"
         ret, steps = 0.0, 0
+        applied = {}  # joint -> controller cycle of the command applied last
         while True:
             while bus.recv(timeout=0) is not None:  # only this cycle's commands count
                 pass
@@ -152,7 +153,9 @@ def test_python_can_robot_against_strider_controller(pty):
                 frame = bus.recv(timeout=2)
                 assert frame is not None, f"no commands for cycle {steps}"
                 m = strider.decode_can(frame.arbitration_id, bytes(frame.data))
-                if m["type"] == "Command":
+                # Copies of a command already applied (the controller sends two) are skipped.
+                if m["type"] == "Command" and applied.get(m["joint"]) != m["cycle"]:
+                    applied[m["joint"]] = m["cycle"]
                     efforts[m["joint"]] = m["effort"]
                 assert m["type"] != "Status" or m["state"] == 2, f"controller stopped: {m}"
             _, reward, terminated, truncated, _ = env.step([efforts[k] for k in range(JOINTS)])

@@ -20,7 +20,7 @@
 //! keeps the observation-to-action latency at the compute time instead of up to a period.
 
 use crate::blob::{Policy, MAX_ACTIONS, MAX_OBS};
-use crate::graph::assemble_observation;
+use crate::graph::{advance_frame, assemble_observation};
 use crate::model::{forward, Workspace};
 use crate::protocol::{FaultCode, Message, NodeState};
 
@@ -54,6 +54,15 @@ pub struct ControllerConfig {
     /// is used only while it is within the sensor timeout. Default:
     /// [`DEFAULT_HOLD_PERIODS`].
     pub hold_periods: u32,
+    /// Whether a held joint angle, torso height and pitch are extrapolated by their last
+    /// rates to the time of the rest of the set ([`crate::graph::advance_frame`]) instead of
+    /// used as they are. Default: [`DEFAULT_EXTRAPOLATE_HELD`].
+    pub extrapolate_held: bool,
+    /// Copies of each command frame sent per tick (1 to [`MAX_COMMAND_REPEAT`]; the robot
+    /// applies the last copy it receives, so copies are idempotent). On a link that loses
+    /// frames independently a second copy turns a loss rate `p` into `p²`, at the cost of
+    /// one more frame per joint per period. Default: [`DEFAULT_COMMAND_REPEAT`].
+    pub command_repeat: u8,
     /// Safe-state damping: effort = −damping × joint velocity (clamped to ±1); 0 = zero torque.
     pub safe_damping: f32,
     /// |joint angle| above this (rad) is implausible.
@@ -76,6 +85,8 @@ impl ControllerConfig {
             set_wait_us: period_us as u64 / 4,
             sensor_timeout_us: (period_us as u64 * 3).div_ceil(2),
             hold_periods: DEFAULT_HOLD_PERIODS,
+            extrapolate_held: DEFAULT_EXTRAPOLATE_HELD,
+            command_repeat: DEFAULT_COMMAND_REPEAT,
             safe_damping: 0.0,
             max_angle: 10.0,
             max_velocity: 100.0,
@@ -90,6 +101,21 @@ impl ControllerConfig {
 /// [`ControllerConfig::hold_periods`]; chosen by the lossy-link measurement in
 /// `docs/results/robustness/`).
 pub const DEFAULT_HOLD_PERIODS: u32 = 1;
+
+/// Whether held readings are extrapolated by default (see
+/// [`ControllerConfig::extrapolate_held`]; off: the lossy-link measurement in
+/// `docs/results/robustness/` found no gain from it).
+pub const DEFAULT_EXTRAPOLATE_HELD: bool = false;
+
+/// Copies of each command frame by default (see [`ControllerConfig::command_repeat`];
+/// chosen by the lossy-link measurement in `docs/results/robustness/`).
+pub const DEFAULT_COMMAND_REPEAT: u8 = 2;
+
+/// Most copies of each command frame per tick (the outbox holds them all).
+pub const MAX_COMMAND_REPEAT: u8 = 3;
+
+/// The outbox: a tick's commands with their copies, a status frame and a heartbeat.
+const OUTBOX: usize = MAX_ACTIONS * MAX_COMMAND_REPEAT as usize + 4;
 
 /// Counters, for status reports and tests.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -190,12 +216,15 @@ pub struct Controller<'a> {
     cycle: u16,
     heartbeat_counter: u8,
     counters: Counters,
-    outbox: heapless::Deque<Message, 40>,
+    outbox: heapless::Deque<Message, OUTBOX>,
     last_effort: [f32; MAX_ACTIONS],
     /// Sensor sources updated since the last tick: bit `k` joint `k`, bits 16–18 the base.
     updated: u32,
     /// Sources the last tick held, in `updated`'s layout.
     held: u32,
+    /// When the newest reading of the current set arrived (the time held readings are
+    /// extrapolated to).
+    set_latest: u64,
 }
 
 /// Bits of the base sources in `Controller::updated`.
@@ -239,6 +268,7 @@ impl<'a> Controller<'a> {
             last_effort: [0.0; MAX_ACTIONS],
             updated: 0,
             held: 0,
+            set_latest: now,
         }
     }
 
@@ -257,6 +287,7 @@ impl<'a> Controller<'a> {
     /// Notes that `bit` was updated at `now`; with [`TickMode::SensorSet`], moves the next
     /// tick: to now if the set is complete, else to `set_wait_us` after its first frame.
     fn sensor_updated(&mut self, bit: u32, now: u64) {
+        self.set_latest = now;
         if self.config.tick != TickMode::SensorSet {
             self.updated |= bit;
             return;
@@ -536,6 +567,22 @@ impl<'a> Controller<'a> {
                 &mut obs,
             )
             .ok_or((FaultCode::SensorOutOfRange, 0))?;
+            if self.config.extrapolate_held && held != 0 {
+                // To the newest reading of this set; on silence, to now.
+                let to = if self.updated != 0 {
+                    self.set_latest
+                } else {
+                    now
+                };
+                let readings = self.joint.get(..self.joints).unwrap_or(&[]);
+                extrapolate(
+                    obs.get_mut(..n).unwrap_or(&mut []),
+                    held,
+                    readings,
+                    &self.pose,
+                    to,
+                );
+            }
             let (robot, ground) = self.task.unwrap_or((0, 0));
             forward(
                 &self.policy,
@@ -598,12 +645,15 @@ impl<'a> Controller<'a> {
                 }
             }
         }
-        for (k, e) in effort.iter().enumerate().take(self.joints) {
-            let _ = self.outbox.push_back(Message::Command {
-                joint: k as u8,
-                effort: *e,
-                cycle: self.cycle,
-            });
+        // Copies go joint after joint, so a burst of losses does not take every copy of one.
+        for _ in 0..self.config.command_repeat.clamp(1, MAX_COMMAND_REPEAT) {
+            for (k, e) in effort.iter().enumerate().take(self.joints) {
+                let _ = self.outbox.push_back(Message::Command {
+                    joint: k as u8,
+                    effort: *e,
+                    cycle: self.cycle,
+                });
+            }
         }
         self.last_effort = effort;
     }
@@ -621,6 +671,22 @@ impl<'a> Controller<'a> {
     /// The efforts of the last tick (for logs and tests).
     pub fn last_effort(&self) -> &[f32] {
         self.last_effort.get(..self.joints).unwrap_or(&[])
+    }
+}
+
+/// Extrapolates the held joint angles and torso pose in the flat observation `obs` to time
+/// `to` (µs): each by its reading's age ([`advance_frame`]); the velocity frames are used
+/// as they are.
+fn extrapolate(obs: &mut [f32], held: u32, joints: &[Reading<2>], pose: &Reading<2>, to: u64) {
+    let age = |at: Option<u64>| at.map_or(0.0, |t| to.saturating_sub(t) as f32 * 1e-6);
+    let n = joints.len();
+    for (k, r) in joints.iter().enumerate() {
+        if held & source_bit(k as u16) != 0 {
+            advance_frame(obs, n, k, age(r.at));
+        }
+    }
+    if held & UPDATED_POSE != 0 {
+        advance_frame(obs, n, n, age(pose.at));
     }
 }
 

@@ -87,6 +87,43 @@ pub const fn frame_slots(joints: usize, frame: usize) -> Option<[Option<usize>; 
     }
 }
 
+/// Where the rate of change of each of frame `frame`'s slots (as [`frame_slots`]) is in the
+/// flat observation: a joint angle's velocity, the torso height's vertical velocity and the
+/// pitch's rate; `None` for a slot that is itself a velocity. `None` past the last frame.
+pub const fn frame_rate_slots(joints: usize, frame: usize) -> Option<[Option<usize>; 2]> {
+    if frame < joints {
+        Some([Some(5 + joints + frame), None])
+    } else if frame == joints {
+        Some([Some(3 + joints), Some(4 + joints)])
+    } else if frame <= joints + 2 {
+        Some([None, None])
+    } else {
+        None
+    }
+}
+
+/// Extrapolates held frame `frame` of the flat observation `obs` by `dt` (s): each value
+/// with a rate ([`frame_rate_slots`]) is advanced by that rate × `dt`, the rest is left as
+/// held. What a reading `dt` older than the rest of its set stands for, to first order.
+/// Out-of-range slots are skipped.
+pub fn advance_frame<T>(obs: &mut [T], joints: usize, frame: usize, dt: T)
+where
+    T: Copy + core::ops::Add<Output = T> + core::ops::Mul<Output = T>,
+{
+    let (Some(values), Some(rates)) = (frame_slots(joints, frame), frame_rate_slots(joints, frame))
+    else {
+        return;
+    };
+    for (v, r) in values.into_iter().zip(rates) {
+        if let (Some(v), Some(r)) = (v, r) {
+            let rate = obs.get(r).copied();
+            if let (Some(rate), Some(x)) = (rate, obs.get_mut(v)) {
+                *x = *x + rate * dt;
+            }
+        }
+    }
+}
+
 /// Which flat-observation index fills each slot of `node` (`None` = the slot is zero),
 /// for a robot with `joints` hinges. `None` overall if `node` is out of range.
 pub fn node_slots(joints: usize, node: usize) -> Option<[Option<usize>; NODE_OBS_DIM]> {
@@ -160,6 +197,36 @@ mod tests {
         expect(joints + 2, [Some(9.0), None]);
         assert_eq!(frame_slots(joints, joints + 3), None);
         assert!(covered[..n].iter().all(|&c| c == 1), "{covered:?}");
+    }
+
+    /// Each frame's angles and heights move by their own rates; velocities stay held.
+    #[test]
+    fn advance_frame_moves_each_value_by_its_rate() {
+        let joints = 3;
+        let angles = [0.1, 0.2, 0.3];
+        let vels = [1.0, -2.0, 4.0];
+        let base = [1.25, 0.5, 3.0, -1.0, 2.0];
+        let mut obs = [0.0f32; 11];
+        let n = assemble_observation(base, &angles, &vels, &mut obs).unwrap_or(0);
+        assert_eq!(n, 11);
+        let before = obs;
+        advance_frame(&mut obs, joints, 1, 0.5);
+        assert_eq!(obs[3], 0.2 - 1.0);
+        advance_frame(&mut obs, joints, joints, 0.5);
+        assert_eq!((obs[0], obs[1]), (1.25 - 0.5, 0.5 + 1.0));
+        for frame in [joints + 1, joints + 2, joints + 3, 99] {
+            advance_frame(&mut obs, joints, frame, 0.5);
+        }
+        let moved: [usize; 3] = [0, 1, 3];
+        for i in 0..11 {
+            if !moved.contains(&i) {
+                assert_eq!(obs[i], before[i], "slot {i}");
+            }
+        }
+        // A short observation is left alone, never indexed past its end.
+        let mut short = [1.0f32; 4];
+        advance_frame(&mut short, joints, 0, 1.0);
+        assert_eq!(short, [1.0; 4]);
     }
 
     #[test]

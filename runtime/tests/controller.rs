@@ -44,14 +44,31 @@ fn drain(c: &mut Controller, now: u64) -> Vec<Message> {
     out
 }
 
+/// The efforts of the commands in `out`, each command once (its copies skipped, as a robot
+/// skips them: same joint, same cycle).
 fn commands(out: &[Message]) -> Vec<f32> {
+    let mut seen = Vec::new();
     out.iter()
-        .filter_map(|m| {
-            if let Message::Command { effort, .. } = m {
-                Some(*effort)
-            } else {
-                None
+        .filter_map(|m| match *m {
+            Message::Command {
+                joint,
+                effort,
+                cycle,
+            } if !seen.contains(&(joint, cycle)) => {
+                seen.push((joint, cycle));
+                Some(effort)
             }
+            _ => None,
+        })
+        .collect()
+}
+
+/// Every command frame's effort in `out`, copies included.
+fn all_efforts(out: &[Message]) -> Vec<f32> {
+    out.iter()
+        .filter_map(|m| match m {
+            Message::Command { effort, .. } => Some(*effort),
+            _ => None,
         })
         .collect()
 }
@@ -403,5 +420,101 @@ fn silence_is_held_for_the_hold_window_then_stops_the_robot() {
             after_window > 0 && after_window <= (PERIOD * 3 / 2) as i64,
             "hold {hold}: safe stop {after_window} µs after the hold window"
         );
+    }
+}
+
+/// With `extrapolate_held`, a lost joint frame is the previous reading advanced by its
+/// velocity over the reading's age (one period here): the tick acts on exactly that
+/// observation; without it, on the reading as it was.
+#[test]
+fn held_readings_are_extrapolated_by_their_rates_when_asked() {
+    use strider_runtime::graph::assemble_observation;
+    let r = common::random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 25);
+    let efforts = |extrapolate: bool| {
+        let p = Policy::from_bytes(&r.blob).expect("valid");
+        let mut cfg = ControllerConfig::for_period(PERIOD as u32);
+        cfg.heartbeat_us = 0;
+        cfg.tick = strider_runtime::controller::TickMode::SensorSet;
+        cfg.extrapolate_held = extrapolate;
+        let mut c = Controller::new(p, cfg, 0);
+        c.on_message(
+            Message::TaskSelect {
+                robot: 1,
+                ground: 0,
+            },
+            0,
+        );
+        let t = 1_000;
+        sensors(&mut c, t, None);
+        drain(&mut c, t);
+        // Joint 0's frame is lost from the next set: the tick runs a quarter period later.
+        sensors(&mut c, t + PERIOD, Some(0));
+        let out = drain(&mut c, t + PERIOD + PERIOD / 4);
+        assert_eq!(c.state(), NodeState::Degraded);
+        let got = commands(&out);
+        // The same forward pass on the observation the tick should have assembled.
+        let age = PERIOD as f32 * 1e-6;
+        let q0 = if extrapolate { 0.0 + 0.3 * age } else { 0.0 };
+        let mut obs = [0.0f32; 11];
+        let n = assemble_observation(
+            [1.24, 0.01, 0.2, -0.1, 0.05],
+            &[q0, -0.1, -0.2],
+            &[0.3; 3],
+            &mut obs,
+        );
+        assert_eq!(n, Some(11));
+        let mut want = [0.0f32; 3];
+        c.evaluate(&obs, 1, 0, &mut want).expect("runs");
+        assert_eq!(got, want.to_vec(), "extrapolate {extrapolate}");
+        got
+    };
+    assert_ne!(
+        efforts(true),
+        efforts(false),
+        "the extrapolation changed the observation"
+    );
+}
+
+/// `command_repeat` sends each tick's commands that many times, joint after joint, with the
+/// same efforts; values outside 1..=MAX_COMMAND_REPEAT are clamped into it.
+#[test]
+fn commands_are_repeated_as_configured() {
+    use strider_runtime::controller::MAX_COMMAND_REPEAT;
+    let r = common::random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 26);
+    for (repeat, copies) in [
+        (0u8, 1usize),
+        (1, 1),
+        (2, 2),
+        (3, 3),
+        (200, MAX_COMMAND_REPEAT as usize),
+    ] {
+        let p = Policy::from_bytes(&r.blob).expect("valid");
+        let mut cfg = ControllerConfig::for_period(PERIOD as u32);
+        cfg.heartbeat_us = 100_000;
+        cfg.command_repeat = repeat;
+        let mut c = Controller::new(p, cfg, 0);
+        c.on_message(
+            Message::TaskSelect {
+                robot: 0,
+                ground: 0,
+            },
+            0,
+        );
+        sensors(&mut c, 0, None);
+        let out = drain(&mut c, 0);
+        let joints: Vec<u8> = out
+            .iter()
+            .filter_map(|m| match m {
+                Message::Command { joint, .. } => Some(*joint),
+                _ => None,
+            })
+            .collect();
+        let order: Vec<u8> = (0..copies).flat_map(|_| 0..3u8).collect();
+        assert_eq!(joints, order, "repeat {repeat}");
+        let e = all_efforts(&out);
+        assert!(e.chunks(3).all(|c| c == &e[..3]), "repeat {repeat}: {e:?}");
+        assert_eq!(commands(&out), e[..3].to_vec(), "copies are skipped");
+        // The status and heartbeat still fit beside the copies.
+        assert!(out.iter().any(|m| matches!(m, Message::Heartbeat { .. })));
     }
 }

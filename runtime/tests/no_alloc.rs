@@ -110,7 +110,12 @@ fn main() {
         .expect("thread");
     let (allocs, commands) = handle.join().expect("run");
     println!("load + 10000 control steps: {allocs} allocations, {commands} commands");
-    assert_eq!(commands, 30_000, "three commands per step");
+    let copies = strider_runtime::controller::DEFAULT_COMMAND_REPEAT as u32;
+    assert_eq!(
+        commands,
+        30_000 * copies,
+        "three commands per step, each in its copies"
+    );
     assert_eq!(allocs, 0, "the runtime allocated");
     println!("1 passed, 0 failed");
 }

@@ -302,13 +302,16 @@ fn firmware() -> PathBuf {
         .clone()
 }
 
-/// Command frames (id and data, no time) of a capture, in order.
+/// Command frames (id and data, no time) of a capture, in order, each once: the controller
+/// sends copies of every command, and how many copies of the last tick's the robot read
+/// before it stopped listening depends on the link's timing.
 fn commands(log: &Path) -> Vec<String> {
+    let mut seen = std::collections::HashSet::new();
     std::fs::read_to_string(log)
         .expect("capture")
         .lines()
         .filter_map(|l| l.split_once(") can0 ").map(|(_, f)| f.to_string()))
-        .filter(|f| f.starts_with("20"))
+        .filter(|f| f.starts_with("20") && seen.insert(f.clone()))
         .collect()
 }
 

@@ -327,7 +327,7 @@ fn cycles<T: Transport>(
     report: &mut HilReport,
     progress: &mut impl FnMut(usize, &EpisodeReport),
 ) -> Result<(), HilError> {
-    let mut held = vec![0.0f32; joints];
+    let mut held = Applied::new(joints);
     let mut controller_safe = false;
     // Boot-up: wait for the controller's first frame (its heartbeat), as a CANopen master
     // waits for a node's boot-up message, so the first cycle is not lost to connecting.
@@ -395,7 +395,7 @@ fn cycles<T: Transport>(
                 }
             }
             let mut safe = false;
-            for (h, f) in held.iter_mut().zip(&fresh) {
+            for (h, f) in held.effort.iter_mut().zip(&fresh) {
                 if !f && controller_safe {
                     *h = 0.0;
                     safe = true;
@@ -404,9 +404,9 @@ fn cycles<T: Transport>(
             report.deadline_misses += u64::from(!fresh.iter().all(|&f| f));
             report.safe_cycles += u64::from(safe);
             if config.record_actions {
-                report.actions.extend_from_slice(&held);
+                report.actions.extend_from_slice(&held.effort);
             }
-            let action: Vec<f64> = held.iter().map(|&a| a as f64).collect();
+            let action: Vec<f64> = held.effort.iter().map(|&a| a as f64).collect();
             let info = env.step(&action).map_err(HilError::Action)?;
             ret += info.reward;
             cycle += 1;
@@ -426,25 +426,53 @@ fn cycles<T: Transport>(
     Ok(())
 }
 
+/// What the robot applies: per joint the effort of the last command and the controller
+/// cycle it came from.
+struct Applied {
+    effort: Vec<f32>,
+    cycle: Vec<Option<u16>>,
+}
+
+impl Applied {
+    fn new(joints: usize) -> Self {
+        Applied {
+            effort: vec![0.0; joints],
+            cycle: vec![None; joints],
+        }
+    }
+}
+
 /// Applies one received message to the robot's view: commands update the held action
 /// (and mark the joint fresh during a cycle's wait), status frames the controller's state.
+/// A command from the cycle already applied is a copy (the controller may send each
+/// command more than once) and is ignored: a late copy must not pass for the next
+/// cycle's command.
 fn track(
     msg: &Message,
-    held: &mut [f32],
+    held: &mut Applied,
     controller_safe: &mut bool,
     report: &mut HilReport,
     fresh: Option<&mut Vec<bool>>,
 ) {
     match *msg {
-        Message::Command { joint, effort, .. } => {
+        Message::Command {
+            joint,
+            effort,
+            cycle,
+        } => {
             // A non-finite or out-of-range effort is the controller's bug; clamp it.
             let effort = if effort.is_finite() {
                 effort.clamp(-1.0, 1.0)
             } else {
                 0.0
             };
-            if let Some(h) = held.get_mut(joint as usize) {
+            let j = joint as usize;
+            if let (Some(h), Some(c)) = (held.effort.get_mut(j), held.cycle.get_mut(j)) {
+                if *c == Some(cycle) {
+                    return;
+                }
                 *h = effort;
+                *c = Some(cycle);
                 if let Some(f) = fresh.and_then(|f| f.get_mut(joint as usize)) {
                     *f = true;
                 }

@@ -40,10 +40,8 @@ pub struct ControllerArgs {
     /// periods). Raise it with `--set-wait-ms` for lock-step runs on a slow link.
     #[arg(long, value_parser = crate::cmd::positive_number)]
     sensor_timeout_ms: Option<f64>,
-    /// Periods a missing reading is held past the sensor timeout (state Degraded) before
-    /// the robot is stopped.
-    #[arg(long, default_value_t = strider_runtime::controller::DEFAULT_HOLD_PERIODS)]
-    hold_periods: u32,
+    #[command(flatten)]
+    tolerance: strider::hil::LossTolerance,
     /// Safe-state damping (effort = −damping × joint velocity).
     #[arg(long, value_parser = crate::cmd::non_negative, default_value_t = 0.0)]
     safe_damping: f64,
@@ -64,7 +62,7 @@ pub fn run(a: ControllerArgs) -> Result<()> {
     let mut cfg = ControllerConfig::for_period(policy.manifest.control_period_us);
     cfg.tick = a.tick.into();
     cfg.safe_damping = a.safe_damping as f32;
-    cfg.hold_periods = a.hold_periods;
+    a.tolerance.apply(&mut cfg);
     let us = |ms: f64| (ms * 1000.0).round() as u64;
     if let Some(ms) = a.set_wait_ms {
         cfg.set_wait_us = us(ms);

@@ -124,10 +124,9 @@ pub struct HilArgs {
     /// When the controller ticks (inproc and the spawned tcp controller).
     #[arg(long, value_enum, default_value = "sensor-set")]
     tick: Tick,
-    /// Periods the controller holds a missing reading past the sensor timeout, reporting
-    /// Degraded, before it stops the robot (inproc and the spawned tcp controller).
-    #[arg(long, default_value_t = strider_runtime::controller::DEFAULT_HOLD_PERIODS)]
-    hold_periods: u32,
+    /// The controller's loss tolerance (inproc and the spawned tcp controller).
+    #[command(flatten)]
+    tolerance: strider::hil::LossTolerance,
     /// tcp: connect to a running `strider controller` at this address instead of spawning one.
     #[arg(long)]
     connect: Option<String>,
@@ -361,7 +360,11 @@ impl Drop for ChildGuard {
 }
 
 /// Spawns `strider controller` on a free port; returns it and its address.
-fn spawn_controller(policy: &Path, tick: Tick, hold_periods: u32) -> Result<(Child, String)> {
+fn spawn_controller(
+    policy: &Path,
+    tick: Tick,
+    tolerance: &strider::hil::LossTolerance,
+) -> Result<(Child, String)> {
     let exe = std::env::current_exe().context("cannot find the strider executable")?;
     let tick = match tick {
         Tick::SensorSet => "sensor-set",
@@ -375,9 +378,8 @@ fn spawn_controller(policy: &Path, tick: Tick, hold_periods: u32) -> Result<(Chi
             "--json",
             "--tick",
             tick,
-            "--hold-periods",
-            &hold_periods.to_string(),
         ])
+        .args(tolerance.flags())
         .arg("--policy")
         .arg(policy)
         .stdout(Stdio::piped())
@@ -481,7 +483,7 @@ fn run_transport(
         TransportKind::Inproc => {
             let setup = ControllerSetup {
                 tick: a.tick.into(),
-                hold_periods: a.hold_periods,
+                tolerance: a.tolerance,
             };
             run_inproc(policy, setup, env, config, capture, progress)
         }
@@ -490,7 +492,7 @@ fn run_transport(
             let addr = match &a.connect {
                 Some(addr) => addr.clone(),
                 None => {
-                    let (c, addr) = spawn_controller(&a.policy, a.tick, a.hold_periods)?;
+                    let (c, addr) = spawn_controller(&a.policy, a.tick, &a.tolerance)?;
                     child = Some(ChildGuard(c));
                     addr
                 }

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 use strider_runtime::blob::Policy;
-use strider_runtime::controller::{Controller, ControllerConfig, TickMode};
+use strider_runtime::controller::{self, Controller, ControllerConfig, TickMode};
 use strider_sim::env::Env;
 use strider_sim::hil::capture::Capture;
 use strider_sim::hil::faults::FaultConfig;
@@ -31,21 +31,70 @@ pub fn counters_json(c: &strider_runtime::controller::Counters) -> serde_json::V
         .into()
 }
 
+/// How the controller rides out a lossy link: the [`ControllerConfig`] fields of the same
+/// names, as the `controller`, `hil` and `experiment robustness` flags.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::Args)]
+pub struct LossTolerance {
+    /// Periods a missing reading is held past the sensor timeout (state Degraded) before the
+    /// robot is stopped.
+    #[arg(long, default_value_t = controller::DEFAULT_HOLD_PERIODS)]
+    pub hold_periods: u32,
+    /// Extrapolate a held joint angle, torso height and pitch by their last rates to the
+    /// time of the rest of the sensor set (`true` or `false`).
+    #[arg(long, default_value_t = controller::DEFAULT_EXTRAPOLATE_HELD, action = clap::ArgAction::Set)]
+    pub extrapolate_held: bool,
+    /// Copies of each command frame per tick (1 to 3): a second copy turns a link's loss
+    /// rate p into p² for commands, at one more frame per joint per period.
+    #[arg(long, default_value_t = controller::DEFAULT_COMMAND_REPEAT,
+          value_parser = clap::value_parser!(u8).range(1..=controller::MAX_COMMAND_REPEAT as i64))]
+    pub command_repeat: u8,
+}
+
+impl Default for LossTolerance {
+    fn default() -> Self {
+        LossTolerance {
+            hold_periods: controller::DEFAULT_HOLD_PERIODS,
+            extrapolate_held: controller::DEFAULT_EXTRAPOLATE_HELD,
+            command_repeat: controller::DEFAULT_COMMAND_REPEAT,
+        }
+    }
+}
+
+impl LossTolerance {
+    /// Sets these fields of `cfg`.
+    pub fn apply(&self, cfg: &mut ControllerConfig) {
+        cfg.hold_periods = self.hold_periods;
+        cfg.extrapolate_held = self.extrapolate_held;
+        cfg.command_repeat = self.command_repeat;
+    }
+
+    /// The same settings as `strider controller` flags.
+    pub fn flags(&self) -> [String; 6] {
+        [
+            "--hold-periods".into(),
+            self.hold_periods.to_string(),
+            "--extrapolate-held".into(),
+            self.extrapolate_held.to_string(),
+            "--command-repeat".into(),
+            self.command_repeat.to_string(),
+        ]
+    }
+}
+
 /// What an in-process controller is set to beyond the blob's defaults.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ControllerSetup {
     /// When it ticks.
     pub tick: TickMode,
-    /// Periods a missing reading is held past the sensor timeout
-    /// (`ControllerConfig::hold_periods`).
-    pub hold_periods: u32,
+    /// How it rides out lost frames.
+    pub tolerance: LossTolerance,
 }
 
 impl From<TickMode> for ControllerSetup {
     fn from(tick: TickMode) -> Self {
         ControllerSetup {
             tick,
-            hold_periods: strider_runtime::controller::DEFAULT_HOLD_PERIODS,
+            tolerance: LossTolerance::default(),
         }
     }
 }
@@ -62,7 +111,7 @@ pub fn run_inproc(
 ) -> (Result<HilReport, HilError>, serde_json::Value) {
     let mut cc = ControllerConfig::for_period(config.period_us as u32);
     cc.tick = setup.tick;
-    cc.hold_periods = setup.hold_periods;
+    setup.tolerance.apply(&mut cc);
     let mut t = Inproc::new(Controller::new(policy, cc, 0));
     let r = strider_sim::hil::run(env, &mut t, config, capture, progress);
     let c = t.counters();

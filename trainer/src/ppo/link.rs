@@ -7,7 +7,8 @@
 //! A reading missing for more than `hold_periods + 1` consecutive steps is past the
 //! controller's hold window (`sensor_timeout + hold_periods × period`, the timeout 1.5
 //! periods): that step's action is zero, the controller's safe state. Each joint's command
-//! is lost with probability `p` too, and the robot then applies the joint's previous action.
+//! goes out in `command_repeat` copies, each lost with probability `p`; when every copy is
+//! lost the robot applies the joint's previous action.
 //! The draws come from the link's own generator, so the policy's noise is the same with the
 //! augmentation on or off.
 
@@ -18,6 +19,7 @@ use strider_runtime::graph::frame_slots;
 pub struct LinkSim {
     p: f64,
     max_missing: u32,
+    command_repeat: u8,
     joints: usize,
     /// What the controller holds: the observation as last delivered, per frame.
     delivered: Vec<f64>,
@@ -34,11 +36,19 @@ pub struct LinkSim {
 
 impl LinkSim {
     /// A link losing `drop_pct` % of frames for a robot with `joints` hinges, the controller
-    /// holding for `hold_periods`; draws seeded by `seed`.
-    pub fn new(drop_pct: f64, hold_periods: u32, joints: usize, seed: u64) -> LinkSim {
+    /// holding for `hold_periods` and sending `command_repeat` copies of each command; draws
+    /// seeded by `seed`.
+    pub fn new(
+        drop_pct: f64,
+        hold_periods: u32,
+        command_repeat: u8,
+        joints: usize,
+        seed: u64,
+    ) -> LinkSim {
         LinkSim {
             p: (drop_pct / 100.0).clamp(0.0, 1.0),
             max_missing: hold_periods.saturating_add(1),
+            command_repeat: command_repeat.max(1),
             joints,
             delivered: Vec::new(),
             missing: vec![0; joints + 3],
@@ -93,7 +103,12 @@ impl LinkSim {
             } else {
                 action.get(k).copied().unwrap_or(0.0) as f64
             };
-            if !self.rng.random_bool(self.p) {
+            // Every copy is drawn, so the stream does not depend on which copy got through.
+            let mut delivered = false;
+            for _ in 0..self.command_repeat {
+                delivered |= !self.rng.random_bool(self.p);
+            }
+            if delivered {
                 *a = sent;
             }
         }
@@ -107,7 +122,7 @@ mod tests {
 
     #[test]
     fn a_perfect_link_changes_nothing() {
-        let mut l = LinkSim::new(0.0, 1, 3, 7);
+        let mut l = LinkSim::new(0.0, 1, 1, 3, 7);
         for step in 0..50 {
             let truth: Vec<f64> = (0..11).map(|i| (i * step) as f64).collect();
             assert_eq!(l.observe(&truth), &truth[..]);
@@ -119,7 +134,7 @@ mod tests {
     fn lost_frames_hold_whole_frames_and_a_long_loss_stops_the_robot() {
         // Everything lost after the first observation: every value held, commands held,
         // then zero action once past the hold window (hold 1: the third missing step).
-        let mut l = LinkSim::new(100.0, 1, 3, 7);
+        let mut l = LinkSim::new(100.0, 1, 2, 3, 7);
         let first: Vec<f64> = (0..11).map(|i| i as f64).collect();
         assert_eq!(l.observe(&first), &first[..]);
         assert_eq!(
@@ -139,7 +154,7 @@ mod tests {
 
     #[test]
     fn about_p_of_the_frames_are_lost_and_they_are_whole_frames() {
-        let mut l = LinkSim::new(10.0, 1, 3, 11);
+        let mut l = LinkSim::new(10.0, 1, 1, 3, 11);
         let zero = vec![0.0; 11];
         l.observe(&zero);
         let (mut stale, mut n) = (0usize, 0usize);
@@ -160,5 +175,21 @@ mod tests {
         }
         let rate = stale as f64 / n as f64;
         assert!((rate - 0.1).abs() < 0.01, "{rate}");
+    }
+
+    /// With `command_repeat` copies, a command is lost at about `p^copies`.
+    #[test]
+    fn a_command_is_lost_only_when_every_copy_is() {
+        for (copies, want) in [(1u8, 0.3), (2, 0.09), (3, 0.027)] {
+            let mut l = LinkSim::new(30.0, 1, copies, 3, 5);
+            l.observe(&[0.0; 11]);
+            let mut lost = 0usize;
+            for step in 1..=20_000 {
+                let a = step as f32 * 1e-5;
+                lost += l.apply(&[a; 3]).iter().filter(|&&x| x != a as f64).count();
+            }
+            let rate = lost as f64 / 60_000.0;
+            assert!((rate - want).abs() < 0.01, "{copies} copies: {rate}");
+        }
     }
 }

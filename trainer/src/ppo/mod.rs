@@ -84,6 +84,9 @@ pub struct PpoConfig {
     /// Periods the simulated controller holds a missing reading past its sensor timeout
     /// (`ControllerConfig::hold_periods`).
     pub link_hold_periods: u32,
+    /// Copies of each command frame the simulated controller sends
+    /// (`ControllerConfig::command_repeat`): a command is lost only if every copy is.
+    pub link_command_repeat: u8,
 }
 
 impl Default for PpoConfig {
@@ -109,6 +112,7 @@ impl Default for PpoConfig {
             kl_target: 0.0,
             link_drop_pct: 0.0,
             link_hold_periods: strider_runtime::controller::DEFAULT_HOLD_PERIODS,
+            link_command_repeat: strider_runtime::controller::DEFAULT_COMMAND_REPEAT,
         }
     }
 }

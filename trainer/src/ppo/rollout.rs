@@ -78,6 +78,7 @@ impl Ppo {
                     LinkSim::new(
                         cfg.link_drop_pct,
                         cfg.link_hold_periods,
+                        cfg.link_command_repeat,
                         a_dim,
                         world_seed ^ 0x6C69_6E6B,
                     )

@@ -35,9 +35,9 @@ pub struct RobustnessArgs {
     /// Seed of the fault injector.
     #[arg(long, default_value_t = 1)]
     fault_seed: u64,
-    /// Periods the controller holds a missing reading past the sensor timeout.
-    #[arg(long, default_value_t = strider_runtime::controller::DEFAULT_HOLD_PERIODS)]
-    hold_periods: u32,
+    /// The controller's loss tolerance.
+    #[command(flatten)]
+    tolerance: strider::hil::LossTolerance,
     /// Where `robustness.md`, `robustness.json` and `robustness.png` go.
     #[arg(long)]
     out: PathBuf,
@@ -142,7 +142,7 @@ pub fn run(a: RobustnessArgs) -> Result<()> {
         }
     }
     let out = json!({
-        "meta": {"tasks": a.tasks, "episodes": a.episodes, "eval_seed": EVAL_SEED, "fault_seed": a.fault_seed, "transport": "inproc", "hold_periods": a.hold_periods},
+        "meta": {"tasks": a.tasks, "episodes": a.episodes, "eval_seed": EVAL_SEED, "fault_seed": a.fault_seed, "transport": "inproc", "hold_periods": a.tolerance.hold_periods, "extrapolate_held": a.tolerance.extrapolate_held, "command_repeat": a.tolerance.command_repeat},
         "conditions": rows,
     });
     write_atomic(
@@ -231,7 +231,7 @@ fn run_condition(
             );
             let setup = ControllerSetup {
                 tick: TickMode::SensorSet,
-                hold_periods: a.hold_periods,
+                tolerance: a.tolerance,
             };
             let (r, _) = run_inproc(policy, setup, &mut env, &config, None, |_, _| {});
             let r = r.map_err(|e| anyhow::anyhow!("{}: {e}", task.name))?;
