@@ -537,6 +537,56 @@ mod tests {
         assert_eq!(c.ground_at(40.0), 1);
     }
 
+    /// A copy of a command already applied (same joint, same cycle) neither changes the
+    /// effort nor counts as this cycle's command; the next cycle's does.
+    #[test]
+    fn a_late_copy_does_not_pass_for_the_next_command() {
+        let mut applied = Applied::new(2);
+        let mut safe = false;
+        let mut report = HilReport::default();
+        let cmd = |joint: u8, effort: f32, cycle: u16| Message::Command {
+            joint,
+            effort,
+            cycle,
+        };
+        let mut fresh = vec![false; 2];
+        track(
+            &cmd(0, 0.5, 7),
+            &mut applied,
+            &mut safe,
+            &mut report,
+            Some(&mut fresh),
+        );
+        assert_eq!((applied.effort[0], fresh[0]), (0.5, true));
+        // The next cycle's wait: the late copy of cycle 7 arrives first.
+        let mut fresh = vec![false; 2];
+        track(
+            &cmd(0, 0.5, 7),
+            &mut applied,
+            &mut safe,
+            &mut report,
+            Some(&mut fresh),
+        );
+        assert!(!fresh[0], "a copy is not the next command");
+        track(
+            &cmd(0, -0.25, 8),
+            &mut applied,
+            &mut safe,
+            &mut report,
+            Some(&mut fresh),
+        );
+        assert_eq!((applied.effort[0], fresh[0]), (-0.25, true));
+        // Another joint's command of the same cycle is its own.
+        track(
+            &cmd(1, 0.75, 8),
+            &mut applied,
+            &mut safe,
+            &mut report,
+            Some(&mut fresh),
+        );
+        assert_eq!((applied.effort[1], fresh[1]), (0.75, true));
+    }
+
     #[test]
     fn percentiles_of_a_list() {
         assert_eq!(percentiles(&[]), (0, 0, 0));
