@@ -152,6 +152,9 @@ pub struct RobotFile {
     pub root_ref: Option<[f64; 2]>,
     /// Bodies, parents first.
     pub bodies: Vec<BodyFile>,
+    /// The episode rules it follows: `hopper` (the default), `walker2d` or `half-cheetah`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skeleton: Option<Skeleton>,
 }
 
 /// Where a family's base robot comes from.
@@ -313,7 +316,7 @@ impl RobotFile {
             bodies,
             origin: self.origin,
             root_ref: self.root_ref.unwrap_or(self.origin),
-            skeleton: Skeleton::Hopper,
+            skeleton: self.skeleton.unwrap_or_default(),
         };
         robot.validate().map_err(|e| format!("{at}: {e}"))?;
         Ok(robot)
@@ -326,6 +329,7 @@ impl RobotDesc {
         RobotFile {
             origin: self.origin,
             root_ref: Some(self.root_ref),
+            skeleton: (self.skeleton != Skeleton::Hopper).then_some(self.skeleton),
             bodies: self
                 .bodies
                 .iter()

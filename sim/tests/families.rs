@@ -164,3 +164,32 @@ fn grounds_change_the_dynamics() {
     assert_ne!(run("hopper-00:ice"), run("hopper-00:concrete"));
     assert_ne!(run("hopper-00:snow"), run("hopper-00:concrete"));
 }
+
+/// An inline robot file carries its skeleton: a Walker2d written out and read back follows
+/// the Walker2d's rules, and a Hopper's file needs no `skeleton` key.
+#[test]
+fn inline_robot_files_keep_their_skeleton() {
+    use strider_sim::family::RobotFile;
+    use strider_sim::robot::Skeleton;
+    for (model, skeleton) in [
+        ("walker2d_v5.xml", Skeleton::Walker2d),
+        ("half_cheetah.xml", Skeleton::HalfCheetah),
+        ("hopper.xml", Skeleton::Hopper),
+    ] {
+        let robot = strider_sim::mjcf::import_file(&data(&format!("mjcf/{model}")))
+            .expect("import")
+            .robot;
+        assert_eq!(robot.skeleton, skeleton, "{model}");
+        let text = toml::to_string(&robot.to_file()).expect("toml");
+        assert_eq!(
+            text.contains("skeleton"),
+            skeleton != Skeleton::Hopper,
+            "{text}"
+        );
+        let back: RobotFile = toml::from_str(&text).expect("parses");
+        let desc = back.to_desc(&robot.name, "test").expect("valid");
+        assert_eq!(desc.skeleton, skeleton, "{model}");
+    }
+    let bad = toml::from_str::<RobotFile>("origin = [0, 1]\nbodies = []\nskeleton = \"spider\"");
+    assert!(bad.is_err(), "an unknown skeleton is refused");
+}

@@ -20,7 +20,11 @@ fn import_mjcf_json_gives_mujoco_masses() {
         assert!((m - w).abs() / w < 0.01, "{m} vs {w}");
     }
     assert!((v["total_mass"].as_f64().expect("total") - 15.82001341).abs() < 1e-3);
-    for f in ["walker2d_v5.xml", "half_cheetah.xml"] {
+    assert_eq!(v["skeleton"], "hopper");
+    for (f, skeleton) in [
+        ("walker2d_v5.xml", "walker2d"),
+        ("half_cheetah.xml", "half-cheetah"),
+    ] {
         let o = strider(&[
             "sim",
             "import-mjcf",
@@ -28,6 +32,8 @@ fn import_mjcf_json_gives_mujoco_masses() {
             "--json",
         ]);
         assert!(o.status.success(), "{f}: {}", stderr(&o));
+        let v: serde_json::Value = serde_json::from_str(&stdout(&o)).expect("json");
+        assert_eq!(v["skeleton"], skeleton, "{f}");
     }
 }
 

@@ -134,6 +134,7 @@ fn import_mjcf(file: PathBuf, json: bool) -> Result<()> {
         let out = json!({
             "file": file.display().to_string(),
             "name": r.name,
+            "skeleton": r.skeleton.as_str(),
             "total_mass": r.total_mass(),
             "origin": r.origin,
             "root_ref": r.root_ref,
@@ -148,9 +149,10 @@ fn import_mjcf(file: PathBuf, json: bool) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!(
-            "{} ({}): {} bodies, {} hinges, total mass {:.6} kg",
+            "{} ({}): {} skeleton, {} bodies, {} hinges, total mass {:.6} kg",
             r.name,
             file.display(),
+            r.skeleton.as_str(),
             r.bodies.len(),
             r.num_joints(),
             r.total_mass()
