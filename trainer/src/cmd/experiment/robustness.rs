@@ -93,9 +93,18 @@ pub fn run(a: RobustnessArgs) -> Result<()> {
     let mut rows = Vec::new();
     let mut curves: Vec<(&'static str, [Vec<Curve>; 2])> = Vec::new();
     let mut md = format!(
-        "# Policies over a lossy bus\n\nIn-process HIL (the controller on virtual time), {} episode(s) per task on `{}` seeded {EVAL_SEED} + k, faults injected in both directions (seed {}). `fraction of clean`: the mean over tasks of the return divided by the same task's clean-link return.\n\n\
+        "# Policies over a lossy bus\n\nIn-process HIL (the controller on virtual time; a missing reading held {} period(s) past the sensor timeout, {}, each command sent {} time(s)), {} episode(s) per task on `{}` seeded {EVAL_SEED} + k, faults injected in both directions (seed {}). `fraction of clean`: the mean over tasks of the return divided by the same task's clean-link return.\n\n\
          | method | drop % | corrupt % | delay ms | jitter ms | mean return | fraction of clean | episode length | deadline misses | safe cycles | SafeStops | bad commands |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
-        a.episodes, a.tasks, a.fault_seed
+        a.tolerance.hold_periods,
+        if a.tolerance.extrapolate_held {
+            "extrapolated by its rates"
+        } else {
+            "not extrapolated"
+        },
+        a.tolerance.command_repeat,
+        a.episodes,
+        a.tasks,
+        a.fault_seed
     );
     for path in &a.policy {
         let bytes = strider::files::read_blob(path)?;
