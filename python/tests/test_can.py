@@ -209,3 +209,24 @@ def test_python_can_controller_against_strider_hil(pty):
     assert report["mean_return"] == eval_return()
     assert ctrl.counters()["policy_ticks"] >= 1000
     assert foreign == 0
+
+
+def test_controller_sends_the_configured_copies_of_each_command():
+    env = strider.make(TASK)
+    env.reset(seed=strider.EVAL_SEED)
+    robot, ground = strider.Policy(BLOB).rows(TASK)
+
+    def commands(**kwargs):
+        ctrl = strider.Controller(str(BLOB), **kwargs)
+        msgs = [{"type": "TaskSelect", "robot": robot, "ground": ground}] + env.sensor_messages()
+        for m in msgs:
+            ctrl.on_frame(*strider.encode_can(m), 0)
+        out = [strider.decode_can(i, d) for i, d in ctrl.poll(ctrl.poll_at())]
+        return [(m["joint"], m["effort"]) for m in out if m["type"] == "Command"]
+
+    one, two = commands(command_repeat=1), commands()
+    assert [j for j, _ in one] == [0, 1, 2]
+    assert two == one + one, "two copies by default, joint after joint"
+    assert commands(command_repeat=3, extrapolate_held=True) == one * 3
+    with pytest.raises(ValueError, match="command_repeat 0: expected 1 to 3"):
+        strider.Controller(str(BLOB), command_repeat=0)
