@@ -258,6 +258,7 @@ fn ablations_quick_score_every_variant_against_the_specialists_and_the_baseline(
     assert!(!ab.join("ablations.json").exists());
     let table = ok(&strider(&refs(&args(&[]))));
     assert!(table.contains("sns_iqm"), "{table}");
+    assert!(table.contains("Zero-shot on `unseen`"), "{table}");
     let v = json(&ab.join("ablations.json"));
     let variants = v["variants"].as_array().expect("variants");
     let config =
@@ -280,6 +281,22 @@ fn ablations_quick_score_every_variant_against_the_specialists_and_the_baseline(
         assert_eq!(sns["per_task"].as_array().expect("per task").len(), 20);
         assert!(
             sns["per_ground"]["ice"]["sns_mean"]["mean"].is_f64(),
+            "{row}"
+        );
+        // Zero-shot on the unseen split, against its own specialists.
+        let u = &row["unseen"];
+        assert_eq!(
+            u["sns"]["per_task"].as_array().expect("unseen").len(),
+            20,
+            "{row}"
+        );
+        assert!(
+            u["ratio_to_train"].as_f64().is_some_and(f64::is_finite),
+            "{row}"
+        );
+        assert_eq!(
+            u["vs_baseline"].is_null(),
+            row["variant"] == "paper-5m",
             "{row}"
         );
         if row["variant"] == "paper-5m" {

@@ -41,6 +41,11 @@ pub struct AblationConfig {
     pub eval_episodes: usize,
     /// `specialists.json` files covering the evaluated tasks.
     pub specialists: Vec<PathBuf>,
+    /// `specialists.json` files of the `unseen` split: when given, every run is also
+    /// evaluated zero-shot on `unseen` (robot and ground embeddings never trained together)
+    /// and scored against them in a second table.
+    #[serde(default)]
+    pub unseen_specialists: Vec<PathBuf>,
     /// The configuration a variant starts from (`strider train`'s format; its seed is
     /// replaced by each of `seeds`).
     pub base: TrainConfig,
@@ -178,6 +183,8 @@ struct Evaluated {
     variant: Variant,
     steps: u64,
     per_seed: Vec<TaskReturns>,
+    /// The same on `unseen` (empty without `unseen_specialists`).
+    unseen: Vec<TaskReturns>,
     wall_s: f64,
 }
 
@@ -191,6 +198,9 @@ pub fn run(args: AblationArgs) -> Result<()> {
         }
     }
     let specialists = Specialists::load(&cfg.specialists)?;
+    let unseen_specialists = (!cfg.unseen_specialists.is_empty())
+        .then(|| Specialists::load(&cfg.unseen_specialists))
+        .transpose()?;
     let pool = load_pool(cfg.base.pool.as_deref())?;
     let split = cfg.base.tasks.join(",");
     std::fs::create_dir_all(a.out.join("runs"))?;
@@ -234,6 +244,7 @@ pub fn run(args: AblationArgs) -> Result<()> {
     let mut done = Vec::new();
     'variants: for v in &cfg.variants {
         let mut per_seed = Vec::new();
+        let mut unseen = Vec::new();
         let mut wall_s = 0.0;
         let mut steps = 0;
         for &seed in &cfg.seeds {
@@ -248,16 +259,91 @@ pub fn run(args: AblationArgs) -> Result<()> {
             }
             let ev = eval_run(&dir, &split, &eval_cfg, &pool)?;
             per_seed.push(ev.into_iter().map(|e| (e.task, e.mean_return)).collect());
+            if unseen_specialists.is_some() {
+                let ev = eval_run(&dir, "unseen", &eval_cfg, &pool)?;
+                unseen.push(ev.into_iter().map(|e| (e.task, e.mean_return)).collect());
+            }
             wall_s += run_wall_s(&progress, &name, &dir);
         }
         done.push(Evaluated {
             variant: v.clone(),
             steps,
             per_seed,
+            unseen,
             wall_s,
         });
     }
-    write_tables(a, &cfg, &split, &done, &specialists)
+    write_tables(
+        a,
+        &cfg,
+        &split,
+        &done,
+        (&specialists, unseen_specialists.as_ref()),
+    )
+}
+
+/// One variant's zero-shot scores as JSON (`unseen` of its `ablations.json` row).
+struct ZeroShot {
+    json: serde_json::Value,
+}
+
+/// The zero-shot table (markdown) and, per finished variant, its scores on `unseen`
+/// against `specialists`, with the paired difference against the baseline and the ratio to
+/// its own training-task `sns_mean`.
+fn zero_shot(
+    cfg: &AblationConfig,
+    done: &[Evaluated],
+    train: &[Scores],
+    specialists: &Specialists,
+) -> Result<(String, Vec<Option<ZeroShot>>)> {
+    let scores: Vec<Scores> = done
+        .iter()
+        .map(|e| Scores::new(&e.unseen, specialists))
+        .collect::<Result<_>>()?;
+    let base = done
+        .iter()
+        .position(|e| e.variant.name == cfg.baseline)
+        .map(|k| &scores[k]);
+    let mut md = format!(
+        "\nZero-shot on `unseen` (each robot on the grounds it was not trained on; s against the \
+         unseen split's specialists; the same episodes and bootstrap; Δ against `{}`; ratio: \
+         unseen sns_mean / training-task sns_mean):\n\n\
+         | variant | mean return | sns_mean | sns_iqm [95 % CI] | sns_worst | sns_coverage_80 | Δ sns vs baseline [95 % CI] | ratio |\n\
+         |---|---|---|---|---|---|---|---|\n",
+        cfg.baseline
+    );
+    let mut out = Vec::new();
+    for ((e, s), t) in done.iter().zip(&scores).zip(train) {
+        let means: Vec<f64> = e
+            .unseen
+            .iter()
+            .map(|r| r.iter().map(|t| t.1).sum::<f64>() / r.len().max(1) as f64)
+            .collect();
+        let (rm, rs) = mean_std(&means);
+        let diff = match base {
+            Some(b) if e.variant.name != cfg.baseline => Some(paired(s, b)?),
+            _ => None,
+        };
+        let diff_cell = diff.as_ref().map_or("—".to_string(), |d| {
+            format!("{:+.3} [{:+.3}, {:+.3}]", d.mean_diff, d.ci95[0], d.ci95[1])
+        });
+        let (sum, own) = (s.summary(), t.summary());
+        let ratio = sum.sns_mean.mean / own.sns_mean.mean;
+        md.push_str(&format!(
+            "| {} | {rm:.1} ± {rs:.1} | {} | {diff_cell} | {ratio:.2} |\n",
+            e.variant.name,
+            sns_cells(&sum),
+        ));
+        out.push(Some(ZeroShot {
+            json: json!({
+                "mean_return": {"mean": rm, "std": rs},
+                "sns": sns_json(s),
+                "vs_baseline": diff,
+                "ratio_to_train": ratio,
+            }),
+        }));
+    }
+    Ok((md, out))
 }
 
 /// A run's training seconds: from this experiment's progress, or for a reused run from the
@@ -280,7 +366,7 @@ fn write_tables(
     cfg: &AblationConfig,
     split: &str,
     done: &[Evaluated],
-    specialists: &Specialists,
+    (specialists, unseen_specialists): (&Specialists, Option<&Specialists>),
 ) -> Result<()> {
     let scores: Vec<Scores> = done
         .iter()
@@ -302,6 +388,11 @@ fn write_tables(
         cfg.eval_episodes,
         cfg.baseline
     );
+    let unseen = match unseen_specialists {
+        Some(sp) => zero_shot(cfg, done, &scores, sp)?,
+        None => (String::new(), done.iter().map(|_| None).collect()),
+    };
+    let (unseen_md, unseen) = unseen;
     let mut rows = Vec::new();
     let mut compared = Vec::new();
     for (e, s) in done.iter().zip(&scores) {
@@ -337,7 +428,7 @@ fn write_tables(
             ));
             versus.push(json!({"variant": other, "mean_diff": d.mean_diff, "ci95": d.ci95, "per_task": d.per_task}));
         }
-        rows.push(json!({
+        let mut row = json!({
             "variant": e.variant.name,
             "about": e.variant.about,
             "set": e.variant.set,
@@ -351,7 +442,11 @@ fn write_tables(
                 "seed": seed,
                 "tasks": r.iter().map(|(t, v)| json!({"task": t, "mean_return": v})).collect::<Vec<_>>(),
             })).collect::<Vec<_>>(),
-        }));
+        });
+        if let Some(u) = unseen[rows.len()].as_ref() {
+            row["unseen"] = u.json.clone();
+        }
+        rows.push(row);
     }
     let pending: Vec<&str> = cfg
         .variants
@@ -365,6 +460,7 @@ fn write_tables(
         );
         compared.iter().for_each(|c| md.push_str(c));
     }
+    md.push_str(&unseen_md);
     md.push('\n');
     for v in &cfg.variants {
         md.push_str(&format!("- `{}`: {}\n", v.name, v.about));
