@@ -298,7 +298,9 @@ pub(crate) fn train_run(
     // The mean of every run recorded so far (this invocation's and, with `--only`, other
     // invocations' into the same directory) times the runs this invocation has left.
     let recorded = progress.wall_s.len();
-    let eta = if recorded > 0 {
+    let resume = dir.join("checkpoint.json").exists();
+    let done = !resume && finished(&dir);
+    let eta = if recorded > 0 && !done {
         let per_run = progress.total_s() / recorded as f64;
         format!(
             ", about {:.0} min left",
@@ -316,8 +318,7 @@ pub(crate) fn train_run(
             );
         }
     }
-    let resume = dir.join("checkpoint.json").exists();
-    if !resume && finished(&dir) {
+    if done {
         // A committed result (checkpoints are not committed): its blob is the final one.
         eprintln!("{name}: finished (its blob is the last iteration's), not trained again");
         return Ok(dir);
