@@ -6,7 +6,7 @@
 //! from any origin, passed in — never read inside. At each tick, with a selected task and a
 //! complete, fresh and plausible sensor set, the controller assembles the observation
 //! ([`crate::graph::assemble_observation`]), runs [`crate::model::forward`] and emits one
-//! command per joint. A sensor missing from the set (not updated since the previous tick: a
+//! command per joint (in [`ControllerConfig::command_repeat`] copies). A sensor missing from the set (not updated since the previous tick: a
 //! lost frame) is held — its last reading used — for up to `hold_periods` periods past the
 //! sensor timeout; the controller then reports [`NodeState::Degraded`] with the held
 //! sources. Past that, or on any other failure, it enters its safe state: zero effort (or
@@ -58,10 +58,11 @@ pub struct ControllerConfig {
     /// rates to the time of the rest of the set ([`crate::graph::advance_frame`]) instead of
     /// used as they are. Default: [`DEFAULT_EXTRAPOLATE_HELD`].
     pub extrapolate_held: bool,
-    /// Copies of each command frame sent per tick (1 to [`MAX_COMMAND_REPEAT`]; the robot
-    /// applies the last copy it receives, so copies are idempotent). On a link that loses
-    /// frames independently a second copy turns a loss rate `p` into `p²`, at the cost of
-    /// one more frame per joint per period. Default: [`DEFAULT_COMMAND_REPEAT`].
+    /// Copies of each command frame sent per tick (1 to [`MAX_COMMAND_REPEAT`]; copies
+    /// carry the same effort and `cycle`, and a robot applies the first it receives of a
+    /// cycle and skips the rest). On a link that loses frames independently a second copy
+    /// turns a loss rate `p` into `p²`, at the cost of one more frame per joint per period.
+    /// Default: [`DEFAULT_COMMAND_REPEAT`].
     pub command_repeat: u8,
     /// Safe-state damping: effort = −damping × joint velocity (clamped to ±1); 0 = zero torque.
     pub safe_damping: f32,
