@@ -282,9 +282,31 @@ pub fn run(args: AblationArgs) -> Result<()> {
     )
 }
 
-/// One variant's zero-shot scores as JSON (`unseen` of its `ablations.json` row).
-struct ZeroShot {
-    json: serde_json::Value,
+/// The mean and std over seeds of the per-seed mean return over tasks.
+fn mean_return(per_seed: &[TaskReturns]) -> (f64, f64) {
+    let means: Vec<f64> = per_seed
+        .iter()
+        .map(|r| r.iter().map(|t| t.1).sum::<f64>() / r.len().max(1) as f64)
+        .collect();
+    mean_std(&means)
+}
+
+/// The paired difference of `s` (variant `e`'s scores) against the baseline's, and its
+/// table cell (`—` for the baseline itself).
+fn versus_baseline(
+    cfg: &AblationConfig,
+    e: &Evaluated,
+    s: &Scores,
+    base: Option<&Scores>,
+) -> Result<(Option<strider::score::Paired>, String)> {
+    let diff = match base {
+        Some(b) if e.variant.name != cfg.baseline => Some(paired(s, b)?),
+        _ => None,
+    };
+    let cell = diff.as_ref().map_or("—".to_string(), |d| {
+        format!("{:+.3} [{:+.3}, {:+.3}]", d.mean_diff, d.ci95[0], d.ci95[1])
+    });
+    Ok((diff, cell))
 }
 
 /// The zero-shot table (markdown) and, per finished variant, its scores on `unseen`
@@ -295,7 +317,7 @@ fn zero_shot(
     done: &[Evaluated],
     train: &[Scores],
     specialists: &Specialists,
-) -> Result<(String, Vec<Option<ZeroShot>>)> {
+) -> Result<(String, Vec<Option<serde_json::Value>>)> {
     let scores: Vec<Scores> = done
         .iter()
         .map(|e| Scores::new(&e.unseen, specialists))
@@ -314,19 +336,8 @@ fn zero_shot(
     );
     let mut out = Vec::new();
     for ((e, s), t) in done.iter().zip(&scores).zip(train) {
-        let means: Vec<f64> = e
-            .unseen
-            .iter()
-            .map(|r| r.iter().map(|t| t.1).sum::<f64>() / r.len().max(1) as f64)
-            .collect();
-        let (rm, rs) = mean_std(&means);
-        let diff = match base {
-            Some(b) if e.variant.name != cfg.baseline => Some(paired(s, b)?),
-            _ => None,
-        };
-        let diff_cell = diff.as_ref().map_or("—".to_string(), |d| {
-            format!("{:+.3} [{:+.3}, {:+.3}]", d.mean_diff, d.ci95[0], d.ci95[1])
-        });
+        let (rm, rs) = mean_return(&e.unseen);
+        let (diff, diff_cell) = versus_baseline(cfg, e, s, base)?;
         let (sum, own) = (s.summary(), t.summary());
         let ratio = sum.sns_mean.mean / own.sns_mean.mean;
         md.push_str(&format!(
@@ -334,14 +345,12 @@ fn zero_shot(
             e.variant.name,
             sns_cells(&sum),
         ));
-        out.push(Some(ZeroShot {
-            json: json!({
-                "mean_return": {"mean": rm, "std": rs},
-                "sns": sns_json(s),
-                "vs_baseline": diff,
-                "ratio_to_train": ratio,
-            }),
-        }));
+        out.push(Some(json!({
+            "mean_return": {"mean": rm, "std": rs},
+            "sns": sns_json(s),
+            "vs_baseline": diff,
+            "ratio_to_train": ratio,
+        })));
     }
     Ok((md, out))
 }
@@ -395,20 +404,9 @@ fn write_tables(
     let (unseen_md, unseen) = unseen;
     let mut rows = Vec::new();
     let mut compared = Vec::new();
-    for (e, s) in done.iter().zip(&scores) {
-        let means: Vec<f64> = e
-            .per_seed
-            .iter()
-            .map(|r| r.iter().map(|t| t.1).sum::<f64>() / r.len().max(1) as f64)
-            .collect();
-        let (rm, rs) = mean_std(&means);
-        let diff = match base {
-            Some(b) if e.variant.name != cfg.baseline => Some(paired(s, b)?),
-            _ => None,
-        };
-        let diff_cell = diff.as_ref().map_or("—".to_string(), |d| {
-            format!("{:+.3} [{:+.3}, {:+.3}]", d.mean_diff, d.ci95[0], d.ci95[1])
-        });
+    for ((e, s), zero_shot) in done.iter().zip(&scores).zip(&unseen) {
+        let (rm, rs) = mean_return(&e.per_seed);
+        let (diff, diff_cell) = versus_baseline(cfg, e, s, base)?;
         md.push_str(&format!(
             "| {} | {} | {rm:.1} ± {rs:.1} | {} | {diff_cell} | {:.0} |\n",
             e.variant.name,
@@ -443,8 +441,8 @@ fn write_tables(
                 "tasks": r.iter().map(|(t, v)| json!({"task": t, "mean_return": v})).collect::<Vec<_>>(),
             })).collect::<Vec<_>>(),
         });
-        if let Some(u) = unseen[rows.len()].as_ref() {
-            row["unseen"] = u.json.clone();
+        if let Some(u) = zero_shot {
+            row["unseen"] = u.clone();
         }
         rows.push(row);
     }
