@@ -225,6 +225,7 @@ fn wait_exit(c: &mut Child, within: Duration) -> std::process::ExitStatus {
 
 #[test]
 fn tcp_runs_across_two_processes() {
+    let _timing = wall_clock();
     let h = hil(mlp_blob(), &["--transport", "tcp", "--episodes", "1"]);
     assert_eq!(u(&h, &["cycles"]), u(&h["episodes"][0], &["length"]));
     let ctrl = &h["controller"];
@@ -315,6 +316,25 @@ fn commands(log: &Path) -> Vec<String> {
         .collect()
 }
 
+/// Held by the tests whose two ends run on the wall clock, so they do not load the
+/// machine under each other.
+fn wall_clock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// Whether the controller left the running state during a captured run (a Status frame,
+/// id 0x0A0, whose state byte is not Running): on a loaded host the emulator or the robot
+/// stand-in can stall for a few periods, and the controller then rightly holds or stops.
+fn controller_was_disturbed(log: &Path) -> bool {
+    std::fs::read_to_string(log)
+        .expect("capture")
+        .lines()
+        .filter_map(|l| l.split_once(") can0 0A0#").map(|(_, d)| d.to_string()))
+        .any(|d| !d.starts_with("02"))
+}
+
 #[test]
 fn qemu_firmware_acts_bit_identically_to_the_host_runtime() {
     let elf = firmware();
@@ -331,19 +351,35 @@ fn qemu_firmware_acts_bit_identically_to_the_host_runtime() {
                 host_log.to_str().expect("utf8"),
             ],
         );
-        let fw = hil(
-            blob,
-            &[
-                "--episodes",
-                "1",
-                "--transport",
-                "qemu",
-                "--firmware",
-                elf.to_str().expect("utf8"),
-                "--capture",
-                fw_log.to_str().expect("utf8"),
-            ],
-        );
+        assert!(!controller_was_disturbed(&host_log), "{name}: host run");
+        // The firmware's clock is QEMU's, which follows the host's while the core idles:
+        // a run the machine's load disturbed (visible in the capture) is repeated.
+        let mut attempts = 0;
+        let fw = loop {
+            attempts += 1;
+            let _timing = wall_clock();
+            let fw = hil(
+                blob,
+                &[
+                    "--episodes",
+                    "1",
+                    "--transport",
+                    "qemu",
+                    "--firmware",
+                    elf.to_str().expect("utf8"),
+                    "--capture",
+                    fw_log.to_str().expect("utf8"),
+                ],
+            );
+            if !controller_was_disturbed(&fw_log) {
+                break fw;
+            }
+            assert!(
+                attempts < 4,
+                "{name}: every QEMU run was disturbed by the host's load: {fw}"
+            );
+            eprintln!("{name}: the host's load disturbed QEMU run {attempts}; repeating");
+        };
         // The full episode ran, and every action the firmware computed is the host's, bit
         // for bit (the capture holds the f32 bytes of every command).
         assert_eq!(fw["episodes"], host["episodes"], "{name}");

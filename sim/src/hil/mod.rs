@@ -94,6 +94,9 @@ pub struct HilReport {
     pub frames_received: u64,
     /// Frames the robot's decoder rejected (CRC, COBS, payload).
     pub frames_rejected: u64,
+    /// Bytes the link received but dropped because the robot fell behind reading them
+    /// (the transport's bounded queue).
+    pub rx_overflow_bytes: u64,
     /// Cycles in which some joint's command missed its deadline.
     pub deadline_misses: u64,
     /// Cycles in which the robot applied the safe action to some joint.
@@ -306,6 +309,7 @@ pub fn run<T: Transport>(
     report.frames_sent = bus.sent;
     report.frames_received = bus.received;
     report.frames_rejected = bus.rejected;
+    report.rx_overflow_bytes = bus.transport.overflow_bytes();
     report.injected_out = bus.out.counts();
     report.injected_in = bus.inn.counts();
     match result {

@@ -10,7 +10,7 @@
 use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, TrySendError};
+use std::sync::mpsc::{channel, Receiver, RecvTimeoutError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use strider_runtime::controller::{Controller, Counters};
@@ -134,13 +134,23 @@ impl Transport for Inproc<'_> {
     }
 }
 
-/// Chunks the reader thread may hold for the consumer (a TCP chunk is up to 4 KiB: 256 KiB,
-/// over a second of a 125 Hz bus's traffic). Past that a peer is flooding; what overflows is
-/// dropped and counted ([`Inbox::overflow_bytes`]), so that memory stays bounded.
-pub const RX_QUEUE_CHUNKS: usize = 64;
+/// Bytes the reader thread may hold for the consumer: over a second of a 125 Hz bus's
+/// traffic. Past that a peer is flooding; what overflows is dropped and counted
+/// ([`Inbox::overflow_bytes`]), so that memory stays bounded. The budget is in bytes, not
+/// chunks: a serial port emulated byte by byte delivers one-byte chunks, and a consumer
+/// descheduled for a few milliseconds must not lose them.
+pub const RX_QUEUE_BYTES: u64 = 256 * 1024;
+
+/// What a chunk costs of [`RX_QUEUE_BYTES`] at least (its allocation's bookkeeping), so
+/// that a stream of tiny chunks stays bounded too.
+const MIN_CHUNK_COST: u64 = 64;
+
+fn chunk_cost(chunk: &[u8]) -> u64 {
+    (chunk.len() as u64).max(MIN_CHUNK_COST)
+}
 
 /// What a wall-clock link received: a reader thread blocks on the device and hands chunks of
-/// serial-framed bytes over a bounded channel ([`RX_QUEUE_CHUNKS`]), so waiting is
+/// serial-framed bytes over a channel bounded by [`RX_QUEUE_BYTES`], so waiting is
 /// `recv_timeout` on a futex (microsecond wake-ups) — a device read timeout would round up
 /// to the kernel's tick (4 ms), a whole half period. Shared by [`Tcp`] and the CAN links.
 pub struct Inbox {
@@ -149,6 +159,7 @@ pub struct Inbox {
     last_rx: Instant,
     rx: Receiver<std::io::Result<Vec<u8>>>,
     closed: Option<String>,
+    queued: Arc<AtomicU64>,
     overflow: Arc<AtomicU64>,
 }
 
@@ -161,9 +172,10 @@ impl Inbox {
         mut read: impl FnMut() -> std::io::Result<Vec<u8>> + Send + 'static,
         silence: Duration,
     ) -> Inbox {
-        let (tx, rx) = sync_channel(RX_QUEUE_CHUNKS);
+        let (tx, rx) = channel();
+        let queued = Arc::new(AtomicU64::new(0));
         let overflow = Arc::new(AtomicU64::new(0));
-        let dropped = overflow.clone();
+        let (held, dropped) = (queued.clone(), overflow.clone());
         std::thread::spawn(move || loop {
             let r = match read() {
                 Ok(chunk) if chunk.is_empty() => continue,
@@ -171,20 +183,17 @@ impl Inbox {
                 r => r,
             };
             let end = r.is_err();
-            let sent = if end {
-                // The end of the stream waits for room: it must not be lost.
-                tx.send(r).is_ok()
-            } else {
-                match tx.try_send(r) {
-                    Ok(()) => true,
-                    Err(TrySendError::Full(Ok(chunk))) => {
-                        dropped.fetch_add(chunk.len() as u64, Ordering::Relaxed);
-                        true
-                    }
-                    Err(_) => false,
+            if let Ok(chunk) = &r {
+                // The only producer: the check and the add cannot race another add.
+                let cost = chunk_cost(chunk);
+                if held.load(Ordering::Acquire) + cost > RX_QUEUE_BYTES {
+                    dropped.fetch_add(chunk.len() as u64, Ordering::Relaxed);
+                    continue;
                 }
-            };
-            if !sent || end {
+                held.fetch_add(cost, Ordering::AcqRel);
+            }
+            // The end of the stream is always queued: it must not be lost.
+            if tx.send(r).is_err() || end {
                 return;
             }
         });
@@ -194,6 +203,7 @@ impl Inbox {
             last_rx: Instant::now(),
             rx,
             closed: None,
+            queued,
             overflow,
         }
     }
@@ -208,7 +218,7 @@ impl Inbox {
         self.closed.as_deref()
     }
 
-    /// Bytes received but dropped because the consumer fell [`RX_QUEUE_CHUNKS`] behind.
+    /// Bytes received but dropped because the consumer fell [`RX_QUEUE_BYTES`] behind.
     pub fn overflow_bytes(&self) -> u64 {
         self.overflow.load(Ordering::Relaxed)
     }
@@ -227,6 +237,7 @@ impl Inbox {
         }
         match self.rx.recv_timeout(Duration::from_micros(until - now)) {
             Ok(Ok(bytes)) => {
+                self.queued.fetch_sub(chunk_cost(&bytes), Ordering::AcqRel);
                 self.last_rx = Instant::now();
                 rx.extend_from_slice(&bytes);
                 Ok(())
@@ -305,5 +316,59 @@ impl Transport for Tcp {
 
     fn overflow_bytes(&self) -> u64 {
         self.inbox.overflow_bytes()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::mpsc::sync_channel;
+
+    /// An inbox fed `chunks` one-byte chunks by its reader thread, then the end of the
+    /// stream; returns every byte the consumer got once the reader has finished.
+    fn drain_after(chunks: usize, chunk_len: usize) -> (Vec<u8>, u64) {
+        let (done_tx, done_rx) = sync_channel(1);
+        let mut sent = 0;
+        let mut inbox = Inbox::spawn(
+            move || {
+                if sent == chunks {
+                    let _ = done_tx.send(());
+                    return Err(std::io::ErrorKind::UnexpectedEof.into());
+                }
+                sent += 1;
+                Ok(vec![(sent % 251) as u8 + 1; chunk_len])
+            },
+            Duration::from_secs(60),
+        );
+        // The consumer reads nothing until the producer is done, as a descheduled robot.
+        done_rx.recv().expect("reader finished");
+        let mut got = Vec::new();
+        while inbox.wait(u64::MAX, &mut got).is_ok() {}
+        (got, inbox.overflow_bytes())
+    }
+
+    #[test]
+    fn a_consumer_behind_by_many_one_byte_chunks_loses_none() {
+        // 2,000 one-byte chunks: 160 command frames' worth, far past the old 64-chunk queue.
+        let (got, dropped) = drain_after(2000, 1);
+        assert_eq!(dropped, 0);
+        assert_eq!(got.len(), 2000);
+        assert!(got
+            .iter()
+            .enumerate()
+            .all(|(k, &b)| b == ((k + 1) % 251) as u8 + 1));
+    }
+
+    #[test]
+    fn a_flood_past_the_byte_budget_is_dropped_and_counted() {
+        let chunk = 4096;
+        let chunks = 2 * RX_QUEUE_BYTES as usize / chunk;
+        let (got, dropped) = drain_after(chunks, chunk);
+        assert_eq!(
+            got.len() as u64,
+            RX_QUEUE_BYTES,
+            "the budget is filled exactly"
+        );
+        assert_eq!(got.len() as u64 + dropped, (chunks * chunk) as u64);
     }
 }

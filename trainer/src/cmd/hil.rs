@@ -235,6 +235,7 @@ fn report_json(
         "frames_sent": r.frames_sent,
         "frames_received": r.frames_received,
         "frames_rejected": r.frames_rejected,
+        "rx_overflow_bytes": r.rx_overflow_bytes,
         "deadline_misses": r.deadline_misses,
         "safe_cycles": r.safe_cycles,
         "faults_raised": r.faults_raised,
