@@ -79,3 +79,86 @@ fn adapt_learns_only_the_new_row_and_compares_with_scratch() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("already has a robot"));
     let _ = std::fs::remove_dir_all(run);
 }
+
+/// `experiment adapt --quick` end to end: the out-of-family robots' specialists, then each
+/// robot adapted (only its row) and trained from scratch; every robot's `adapt.json` has
+/// its final figures, the pool's robots lose nothing, and a second run is served from the
+/// cache.
+#[test]
+fn experiment_adapt_quick_scores_each_robot_and_costs_the_pool_nothing_with_rows() {
+    let run = common::dir("adapt-experiment");
+    let spec = run.join("specialists");
+    ok(&strider(&[
+        "experiment",
+        "specialists",
+        "--config",
+        "configs/out-of-family/specialists.toml",
+        "--out",
+        spec.to_str().expect("utf8"),
+        "--split",
+        "train",
+        "--quick",
+        "--quiet",
+    ]));
+    let text = std::fs::read_to_string(common::root().join("configs/out-of-family/adapt.toml"))
+        .expect("config");
+    let blob = compact_gnn_blob().to_str().expect("utf8").to_string();
+    let config = text
+        .lines()
+        .filter(|l| !l.trim_start().starts_with('"') && !l.starts_with("policies = ["))
+        .filter(|l| *l != "]")
+        .map(|l| match l.split_once(" = ") {
+            Some(("specialists", _)) => format!(
+                "specialists = \"{}\"",
+                spec.join("specialists.json").display()
+            ),
+            Some(("learn", _)) => format!("learn = \"row\"\npolicies = [\"{blob}\"]"),
+            _ => l.to_string(),
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    let cfg = run.join("adapt.toml");
+    std::fs::write(&cfg, config).expect("config");
+    let out = run.join("out");
+    let args = [
+        "experiment",
+        "adapt",
+        "--config",
+        cfg.to_str().expect("utf8"),
+        "--out",
+        out.to_str().expect("utf8"),
+        "--quick",
+    ];
+    let first = ok(&strider(&args));
+    for robot in ["hopper-heavy", "hopper-light", "hopper-long"] {
+        let v: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(out.join(robot).join("adapt.json")).expect("adapt.json"),
+        )
+        .expect("json");
+        let f = &v["final"];
+        for k in [
+            "return",
+            "specialist_return",
+            "fraction_of_specialist",
+            "scratch_return",
+        ] {
+            assert!(f[k].as_f64().is_some_and(f64::is_finite), "{k}: {v}");
+        }
+        let expected = f["return"].as_f64().unwrap() / f["specialist_return"].as_f64().unwrap();
+        assert!((f["fraction_of_specialist"].as_f64().unwrap() - expected).abs() < 1e-12);
+        assert!(f["ahead_of_scratch_at_every_point"].is_boolean());
+        // The start, the quick mark, the end: as many points from scratch.
+        assert_eq!(v["adapted"].as_array().map(Vec::len), Some(3), "{v}");
+        assert_eq!(v["scratch"].as_array().map(Vec::len), Some(3), "{v}");
+        // Only a row was added: the pool's policies are the same bits, so the same returns.
+        assert_eq!(v["pool"]["return_before"], v["pool"]["return_after"], "{v}");
+        assert!(out.join(robot).join("curves.png").exists());
+    }
+    assert!(out.join("adapt.png").exists());
+    assert!(std::fs::read_to_string(out.join("adapt.md"))
+        .expect("md")
+        .contains("| hopper-light |"));
+    // Everything cached: the same table again.
+    assert_eq!(ok(&strider(&args)), first);
+    let _ = std::fs::remove_dir_all(run);
+}

@@ -1,8 +1,9 @@
-//! `strider adapt`: few-shot adaptation to a brand-new robot. The blob's network is loaded
-//! and frozen — every weight, every existing embedding row, the observation normaliser —
-//! and PPO learns only the new robot's embedding row (initialised at the mean of the
-//! others) together with a fresh critic and the exploration noise, neither of which a blob
-//! holds. The result is the same network with one more robot row, written as a new blob.
+//! `strider adapt`: few-shot adaptation to a brand-new robot. The blob's network, its
+//! embedding rows and its observation normaliser are loaded; the new robot's embedding row
+//! starts at the mean of the others, with a fresh critic and exploration noise, neither of
+//! which a blob holds. What else PPO may change is [`Learn`]: nothing (every other robot's
+//! policy stays bit for bit), the policy head, or every network weight. The result is the
+//! network with one more robot row, written as a new blob.
 //!
 //! With `--compare-scratch` the same network is also trained from scratch on the same tasks
 //! with the same budget, and both are evaluated (deterministic, the runtime's forward pass)
@@ -27,25 +28,25 @@ use strider_sim::robot::RobotDesc;
 pub struct AdaptArgs {
     /// The trained policy blob.
     #[arg(long)]
-    policy: PathBuf,
+    pub(crate) policy: PathBuf,
     /// The new robot: a robot family file (sim/FORMATS.md); its only robot, or `--name`.
     #[arg(long)]
-    robot: PathBuf,
+    pub(crate) robot: PathBuf,
     /// Which robot of the file, if it has several.
     #[arg(long)]
-    name: Option<String>,
+    pub(crate) name: Option<String>,
     /// Env-step budget.
     #[arg(long, value_parser = crate::cmd::positive::<u64>, default_value_t = 100_000)]
-    steps: u64,
+    pub(crate) steps: u64,
     /// The blob to write (the network with the new robot's row).
     #[arg(long)]
-    out: PathBuf,
+    pub(crate) out: PathBuf,
     /// Grounds to adapt on, comma-separated (default: the pool's).
     #[arg(long)]
-    grounds: Option<String>,
+    pub(crate) grounds: Option<String>,
     /// Seed.
     #[arg(long, default_value_t = 1)]
-    seed: u64,
+    pub(crate) seed: u64,
     /// Evaluate after these many env steps (comma-separated; the end is always evaluated).
     #[arg(
         long,
@@ -53,38 +54,92 @@ pub struct AdaptArgs {
         value_parser = crate::cmd::positive::<u64>,
         default_value = "25000,50000,100000"
     )]
-    eval_at: Vec<u64>,
+    pub(crate) eval_at: Vec<u64>,
     /// Evaluation episodes per ground.
     #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 3)]
-    eval_episodes: usize,
+    pub(crate) eval_episodes: usize,
     /// Exploration noise σ of the adapted policy at the start (a blob has none).
     #[arg(long, value_parser = crate::cmd::positive_number, default_value_t = 0.3)]
-    init_std: f64,
+    pub(crate) init_std: f64,
     /// Adam learning rate.
     #[arg(long, value_parser = crate::cmd::positive_number, default_value_t = 1e-3)]
-    learning_rate: f64,
+    pub(crate) learning_rate: f64,
+    /// What learns besides the new robot's embedding row (the critic and σ always do).
+    #[arg(long, value_enum, default_value_t = Learn::Row)]
+    pub(crate) learn: Learn,
+    /// Env steps at the start in which only the fresh critic learns, the policy held as the
+    /// blob has it (they count toward `--steps`).
+    #[arg(long, default_value_t = 0)]
+    pub(crate) critic_warmup: u64,
     /// Also train the same network from scratch on the same tasks, for comparison.
     #[arg(long)]
-    compare_scratch: bool,
+    pub(crate) compare_scratch: bool,
     /// Pool file (default: the shipped pool).
     #[arg(long)]
-    pool: Option<PathBuf>,
+    pub(crate) pool: Option<PathBuf>,
     /// Print JSON.
     #[arg(long)]
-    json: bool,
+    pub(crate) json: bool,
 }
 
-/// Mean return against env steps.
-type Curve = Vec<(u64, f64)>;
+/// What adaptation trains of the blob's network.
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Learn {
+    /// Only the new robot's embedding row: every other robot's policy stays bit for bit.
+    Row,
+    /// The row and the policy head (the per-joint decoder).
+    Head,
+    /// The row and every network weight; the other embedding rows stay as they are.
+    All,
+}
 
-/// Mean return over the tasks of `ppo`'s current policy, exported as a blob.
+/// One evaluation on a learning curve.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Mark {
+    /// Env steps trained.
+    pub env_steps: u64,
+    /// Mean return over the tasks.
+    pub mean_return: f64,
+    /// Per task, its mean return.
+    pub tasks: Vec<TaskReturn>,
+}
+
+/// One task's mean return.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TaskReturn {
+    /// `ROBOT:GROUND`.
+    pub task: String,
+    /// Mean return over the evaluation episodes.
+    pub mean_return: f64,
+}
+
+/// What an adaptation measured.
+pub struct Outcome {
+    /// The new robot.
+    pub robot: String,
+    /// The policy's kind.
+    pub model: ModelKind,
+    /// The grounds it adapted on.
+    pub grounds: Vec<String>,
+    /// The adapted policy's curve.
+    pub adapted: Vec<Mark>,
+    /// The same network's from scratch (with `--compare-scratch`).
+    pub scratch: Option<Vec<Mark>>,
+    /// Robot rows of the written blob.
+    pub robots: usize,
+}
+
+/// `ppo`'s current policy, exported as a blob, evaluated on `tasks`.
 fn eval_now(
     ppo: &Ppo,
     robots: &[String],
     grounds: &[String],
     tasks: &[Task],
     episodes: usize,
-) -> Result<(f64, Vec<u8>)> {
+) -> Result<(Mark, Vec<u8>)> {
     let blob = ppo.model.export(
         &ppo.learner.params,
         &ppo.obs_norm(),
@@ -93,32 +148,50 @@ fn eval_now(
         strider::blob_writer::CONTROL_PERIOD_US,
         &format!("strider adapt, {} env steps", ppo.learner.env_steps),
     )?;
-    let mean = {
+    let ev = {
         let policy = Policy::from_bytes(&blob).map_err(|e| anyhow::anyhow!("{e}"))?;
-        let ev = evaluate(&policy, tasks, episodes, EVAL_SEED)?;
-        ev.iter().map(|e| e.mean_return).sum::<f64>() / ev.len().max(1) as f64
+        evaluate(&policy, tasks, episodes, EVAL_SEED)?
     };
-    Ok((mean, blob))
+    let mark = Mark {
+        env_steps: ppo.learner.env_steps,
+        mean_return: ev.iter().map(|e| e.mean_return).sum::<f64>() / ev.len().max(1) as f64,
+        tasks: ev
+            .into_iter()
+            .map(|e| TaskReturn {
+                task: e.task,
+                mean_return: e.mean_return,
+            })
+            .collect(),
+    };
+    Ok((mark, blob))
 }
 
 /// Trains `ppo` to its budget, evaluating at `marks`; returns (env steps, mean return) and
-/// the final blob.
+/// the final blob. With `warmup = (steps, mask)`, `ppo.frozen` becomes `mask` once that
+/// many env steps have run.
+#[allow(clippy::too_many_arguments)]
 fn run_marks(
     ppo: &mut Ppo,
+    mut warmup: Option<(u64, Option<Vec<bool>>)>,
     marks: &[u64],
     robots: &[String],
     grounds: &[String],
     tasks: &[Task],
     episodes: usize,
     label: &str,
-) -> Result<(Curve, Vec<u8>)> {
+) -> Result<(Vec<Mark>, Vec<u8>)> {
     let mut out = Vec::new();
     let mut next = 0;
-    let (r0, _) = eval_now(ppo, robots, grounds, tasks, episodes)?;
-    out.push((0, r0));
-    eprintln!("{label}: 0 env steps, mean return {r0:.1}");
+    let (start, _) = eval_now(ppo, robots, grounds, tasks, episodes)?;
+    eprintln!("{label}: 0 env steps, mean return {:.1}", start.mean_return);
+    out.push(start);
     let mut blob = Vec::new();
     while ppo.learner.iteration < ppo.total_iterations() {
+        if let Some((until, _)) = &warmup {
+            if ppo.learner.env_steps >= *until {
+                ppo.frozen = warmup.take().and_then(|(_, mask)| mask);
+            }
+        }
         let m = ppo.iterate();
         if !m.policy_loss.is_finite() {
             bail!("{label}: non-finite loss at iteration {}", m.iteration);
@@ -128,9 +201,12 @@ fn run_marks(
             while next < marks.len() && m.env_steps >= marks[next] {
                 next += 1;
             }
-            let (r, b) = eval_now(ppo, robots, grounds, tasks, episodes)?;
-            eprintln!("{label}: {} env steps, mean return {r:.1}", m.env_steps);
-            out.push((m.env_steps, r));
+            let (mark, b) = eval_now(ppo, robots, grounds, tasks, episodes)?;
+            eprintln!(
+                "{label}: {} env steps, mean return {:.1}",
+                m.env_steps, mark.mean_return
+            );
+            out.push(mark);
             blob = b;
         }
     }
@@ -139,12 +215,19 @@ fn run_marks(
 
 /// Runs `adapt`.
 pub fn run(a: AdaptArgs) -> Result<()> {
+    let o = adapt(&a)?;
+    print_report(&a, &o)
+}
+
+/// Adapts `a.policy` to `a.robot` (and trains from scratch with `a.compare_scratch`),
+/// writes the adapted blob to `a.out` and returns the curves.
+pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
     let bytes = read_blob(&a.policy)?;
     let policy = policy_of(&a.policy, &bytes)?;
     let pool = load_pool(a.pool.as_deref())?;
     // The family's errors name the file.
     let family = RobotFamily::load(&a.robot)?;
-    let robot = pick_robot(&a, &family)?;
+    let robot = pick_robot(a, &family)?;
     let m = &policy.manifest;
     check_new_robot(&policy, &robot)?;
     let mut robots: Vec<String> = m.robots.iter().map(|r| r.name.to_string()).collect();
@@ -183,9 +266,14 @@ pub fn run(a: AdaptArgs) -> Result<()> {
         a.seed,
         a.steps,
     );
-    start_from_blob(&mut ppo, &policy, new_row, a.init_std)?;
+    start_from_blob(&mut ppo, &policy, new_row, a.init_std, a.learn)?;
+    let warmup = (a.critic_warmup > 0).then(|| {
+        let after = ppo.frozen.replace(critic_only(&ppo.model));
+        (a.critic_warmup, after)
+    });
     let (adapted, blob) = run_marks(
         &mut ppo,
+        warmup,
         &marks,
         &robots,
         &grounds,
@@ -209,6 +297,7 @@ pub fn run(a: AdaptArgs) -> Result<()> {
         );
         let (curve, _) = run_marks(
             &mut ppo,
+            None,
             &marks,
             &robots,
             &grounds,
@@ -220,16 +309,14 @@ pub fn run(a: AdaptArgs) -> Result<()> {
     } else {
         None
     };
-    print_report(
-        &a,
-        &robot.name,
-        m.arch.model,
-        &ground_names,
-        &adapted,
-        scratch.as_deref(),
-        robots.len(),
-    )?;
-    Ok(())
+    Ok(Outcome {
+        robot: robot.name,
+        model: m.arch.model,
+        grounds: ground_names,
+        adapted,
+        scratch,
+        robots: robots.len(),
+    })
 }
 
 /// The robot to adapt to: `--name` in the family file, or its only robot.
@@ -290,6 +377,7 @@ fn start_from_blob(
     policy: &Policy<'_>,
     new_row: usize,
     init_std: f64,
+    learn: Learn,
 ) -> Result<()> {
     let p = &mut ppo.learner.params;
     ppo.model.import_policy(p, policy)?;
@@ -315,53 +403,84 @@ fn start_from_blob(
     ppo.learner.obs_stat.var = (0..od).map(|i| var.get(i) as f64).collect();
     ppo.learner.obs_stat.count = 1e6;
     ppo.freeze_obs_norm = true;
-    let mut frozen = ppo.model.policy_mask();
-    for i in ppo.model.robot_row(new_row) {
-        frozen[i] = false;
-    }
-    ppo.frozen = Some(frozen);
+    ppo.frozen = Some(learnable(&ppo.model, new_row, learn));
     Ok(())
 }
 
+/// The frozen-parameter mask of `learn`: the blob's parameters are frozen but for the new
+/// robot's row and, for `Head` and `All`, the network weights named.
+fn learnable(model: &Model, new_row: usize, learn: Learn) -> Vec<bool> {
+    let mut frozen = model.policy_mask();
+    let thaw = match learn {
+        Learn::Row => None,
+        Learn::Head => Some(model.policy_head_mask()),
+        Learn::All => {
+            // Every policy weight but the embedding tables.
+            let mut m = model.policy_mask();
+            m[model.embedding_tables()]
+                .iter_mut()
+                .for_each(|v| *v = false);
+            Some(m)
+        }
+    };
+    if let Some(thaw) = thaw {
+        for (f, t) in frozen.iter_mut().zip(thaw) {
+            *f &= !t;
+        }
+    }
+    for i in model.robot_row(new_row) {
+        frozen[i] = false;
+    }
+    frozen
+}
+
+/// The mask of a critic warm-up: the policy and σ frozen, only the critic learns.
+fn critic_only(model: &Model) -> Vec<bool> {
+    let mut frozen = model.policy_mask();
+    let ls = model.layout_log_std();
+    frozen[ls..ls + model.spec.joints]
+        .iter_mut()
+        .for_each(|v| *v = true);
+    frozen
+}
+
 /// Prints the adapted (and from-scratch) returns at each mark, as text or JSON.
-fn print_report(
-    a: &AdaptArgs,
-    robot: &str,
-    model: ModelKind,
-    ground_names: &[String],
-    adapted: &[(u64, f64)],
-    scratch: Option<&[(u64, f64)]>,
-    robots: usize,
-) -> Result<()> {
-    let kind = strider::train::Method::of_kind(model).name();
+fn print_report(a: &AdaptArgs, o: &Outcome) -> Result<()> {
+    let kind = strider::train::Method::of_kind(o.model).name();
     let report = json!({
-        "policy": a.policy, "robot": robot, "method": kind, "grounds": ground_names,
+        "policy": a.policy, "robot": o.robot, "method": kind, "grounds": o.grounds,
+        "learn": a.learn, "critic_warmup": a.critic_warmup,
         "steps": a.steps, "seed": a.seed, "eval_episodes": a.eval_episodes,
-        "adapted": adapted.iter().map(|(s, r)| json!({"env_steps": s, "mean_return": r})).collect::<Vec<_>>(),
-        "scratch": scratch.map(|c| c.iter().map(|(s, r)| json!({"env_steps": s, "mean_return": r})).collect::<Vec<_>>()),
-        "out": a.out,
+        "adapted": o.adapted, "scratch": o.scratch, "out": a.out,
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
-        println!(
-            "adapting `{}` ({kind}) to `{}` on {}: only its embedding row learns",
-            a.policy.display(),
-            robot,
-            ground_names.join(", ")
-        );
-        println!(
-            "{:>10} {:>14} {:>14}",
-            "env steps", "adapted", "from scratch"
-        );
-        for (k, (s, r)) in adapted.iter().enumerate() {
-            let sc = scratch
-                .and_then(|c| c.get(k))
-                .map_or("-".to_string(), |(_, v)| format!("{v:.1}"));
-            println!("{s:>10} {r:>14.1} {sc:>14}");
-        }
-        println!("wrote {} ({} robots)", a.out.display(), robots);
+        return Ok(());
     }
+    let what = match a.learn {
+        Learn::Row => "its embedding row",
+        Learn::Head => "its embedding row and the policy head",
+        Learn::All => "its embedding row and every network weight",
+    };
+    println!(
+        "adapting `{}` ({kind}) to `{}` on {}: {what} learn",
+        a.policy.display(),
+        o.robot,
+        o.grounds.join(", ")
+    );
+    println!(
+        "{:>10} {:>14} {:>14}",
+        "env steps", "adapted", "from scratch"
+    );
+    for (k, m) in o.adapted.iter().enumerate() {
+        let sc = o
+            .scratch
+            .as_ref()
+            .and_then(|c| c.get(k))
+            .map_or("-".to_string(), |s| format!("{:.1}", s.mean_return));
+        println!("{:>10} {:>14.1} {sc:>14}", m.env_steps, m.mean_return);
+    }
+    println!("wrote {} ({} robots)", a.out.display(), o.robots);
     Ok(())
 }
 

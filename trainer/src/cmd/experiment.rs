@@ -14,6 +14,7 @@
 //!   combinations against the training ones, from the exported blobs.
 
 mod ablations;
+mod adapt;
 mod robustness;
 mod specialists;
 
@@ -47,6 +48,9 @@ pub enum ExperimentCommand {
     /// Policies over a lossy bus: in-process HIL under a grid of dropped, corrupted,
     /// delayed and jittered frames, each return against the clean link's.
     Robustness(robustness::RobustnessArgs),
+    /// Few-shot adaptation to robots outside the family: adapted from a multitask blob
+    /// against the same network from scratch and each robot's specialists.
+    Adapt(adapt::AdaptExperimentArgs),
     /// Terrain transitions: a course of ground segments, the ground embedding switched at
     /// each boundary by the task-select message, against one embedding throughout and
     /// against each ground alone (in-process HIL).
@@ -188,6 +192,7 @@ pub fn run(cmd: ExperimentCommand) -> Result<()> {
         ExperimentCommand::Specialists(a) => specialists::run(a),
         ExperimentCommand::Ablations(a) => ablations::run(a),
         ExperimentCommand::Robustness(a) => robustness::run(a),
+        ExperimentCommand::Adapt(a) => adapt::run(a),
         ExperimentCommand::Terrain(a) => terrain(a),
     }
 }

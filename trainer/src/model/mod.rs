@@ -341,6 +341,24 @@ impl Model {
         m
     }
 
+    /// The policy head's weights and biases (the per-joint decoder of a GNN, the whole
+    /// network of an MLP): `true` at those indices.
+    pub fn policy_head_mask(&self) -> Vec<bool> {
+        let mut m = vec![false; self.layout.len];
+        for d in &self.layout.policy.head {
+            for i in (d.w..d.w + d.inputs * d.outputs).chain(d.b..d.b + d.outputs) {
+                m[i] = true;
+            }
+        }
+        m
+    }
+
+    /// The parameter indices of both embedding tables (robots', then grounds').
+    pub fn embedding_tables(&self) -> std::ops::Range<usize> {
+        let s = &self.spec;
+        self.layout.robot_emb..self.layout.env_emb + s.grounds * s.ee()
+    }
+
     /// The parameter indices of robot `k`'s embedding row.
     pub fn robot_row(&self, k: usize) -> std::ops::Range<usize> {
         let re = self.spec.re();

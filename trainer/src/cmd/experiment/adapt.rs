@@ -1,0 +1,406 @@
+//! `experiment adapt`: few-shot adaptation to robots outside the family. Each robot of a
+//! family file is adapted from a multitask blob (`strider adapt`, one run per seed, each
+//! seed starting from its own blob) and the same network is trained from scratch on the
+//! same tasks with the same budget; both are evaluated at the same env-step counts and
+//! measured against the robot's specialists. What adaptation costs the pool's robots is
+//! measured too (it is nothing when only the new embedding row learns).
+//!
+//! Per robot it writes `DIR/ROBOT/adapt.json` and `DIR/ROBOT/curves.png`; `DIR/adapt.md`
+//! and `DIR/adapt.png` hold every robot. Each run is cached in `DIR/ROBOT/runs/` (its JSON
+//! and its adapted blob) under a key of everything that decides it, so running again
+//! continues where it stopped.
+
+use super::mean_std;
+use crate::cmd::adapt::{adapt, AdaptArgs, Learn, Mark};
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use strider::eval::{evaluate, EVAL_SEED};
+use strider::files::{policy_of, read_blob, write_atomic};
+use strider::plot::{write_panels, Line};
+use strider::score::Specialists;
+use strider::tasks::{load_pool, resolve_tasks};
+
+/// Options of `experiment adapt`.
+#[derive(Args)]
+pub struct AdaptExperimentArgs {
+    /// The experiment's configuration (TOML; see configs/out-of-family/adapt.toml).
+    #[arg(long)]
+    config: PathBuf,
+    /// Output directory; running again continues what is there.
+    #[arg(long)]
+    out: PathBuf,
+    /// The config's `[quick]` section (for CI: seconds, not hours).
+    #[arg(long)]
+    quick: bool,
+}
+
+/// `configs/out-of-family/adapt.toml`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdaptConfig {
+    /// The robot family file of the new robots.
+    pub robots: PathBuf,
+    /// Which of its robots to adapt to.
+    pub names: Vec<String>,
+    /// The multitask blob each seed starts from (one per seed, in order).
+    pub policies: Vec<PathBuf>,
+    /// Seeds.
+    pub seeds: Vec<u64>,
+    /// The new robots' `specialists.json`.
+    pub specialists: PathBuf,
+    /// Env-step budget per run.
+    pub steps: u64,
+    /// Evaluations after these many env steps (the start and the end are always evaluated).
+    pub eval_at: Vec<u64>,
+    /// Evaluation episodes per ground.
+    pub eval_episodes: usize,
+    /// What learns (`strider adapt --learn`).
+    pub learn: Learn,
+    /// `strider adapt --critic-warmup`.
+    #[serde(default)]
+    pub critic_warmup: u64,
+    /// Adam learning rate of the adaptation.
+    pub learning_rate: f64,
+    /// Exploration noise σ at the start.
+    pub init_std: f64,
+    /// The pool file of the blobs' robots (default: the shipped pool).
+    #[serde(default)]
+    pub pool: Option<PathBuf>,
+    /// `--quick`: these replace the budget, the seeds and the evaluation.
+    #[serde(default, skip_serializing)]
+    pub quick: Option<Quick>,
+}
+
+/// The `[quick]` section.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Quick {
+    /// Env steps per run.
+    pub steps: u64,
+    /// Seeds.
+    pub seeds: Vec<u64>,
+    /// Evaluation points.
+    pub eval_at: Vec<u64>,
+    /// Episodes per ground.
+    pub eval_episodes: usize,
+}
+
+/// One finished run: both curves and the pool's mean return before and after.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+struct RunResult {
+    key: serde_json::Value,
+    seed: u64,
+    adapted: Vec<Mark>,
+    scratch: Vec<Mark>,
+    pool_before: f64,
+    pool_after: f64,
+}
+
+fn load(a: &AdaptExperimentArgs) -> Result<AdaptConfig> {
+    let text = std::fs::read_to_string(&a.config)
+        .with_context(|| format!("cannot read {}", a.config.display()))?;
+    let mut cfg: AdaptConfig = toml::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}: {}", a.config.display(), e.to_string().trim_end()))?;
+    if a.quick {
+        let q = cfg
+            .quick
+            .clone()
+            .with_context(|| format!("{}: no [quick] section", a.config.display()))?;
+        cfg.steps = q.steps;
+        cfg.seeds = q.seeds;
+        cfg.eval_at = q.eval_at;
+        cfg.eval_episodes = q.eval_episodes;
+    }
+    if cfg.policies.len() < cfg.seeds.len() {
+        bail!(
+            "{}: {} seeds but {} policies (one blob per seed)",
+            a.config.display(),
+            cfg.seeds.len(),
+            cfg.policies.len()
+        );
+    }
+    if cfg.names.is_empty() || cfg.seeds.is_empty() {
+        bail!("{}: names and seeds must not be empty", a.config.display());
+    }
+    Ok(cfg)
+}
+
+/// Runs `experiment adapt`.
+pub fn run(a: AdaptExperimentArgs) -> Result<()> {
+    let cfg = load(&a)?;
+    let specialists = Specialists::load(&[&cfg.specialists])?;
+    let pool = load_pool(cfg.pool.as_deref())?;
+    let pool_tasks = resolve_tasks(&pool, &["train".to_string()])?;
+    let mut robots = Vec::new();
+    let total = cfg.names.len() * cfg.seeds.len();
+    for (r, name) in cfg.names.iter().enumerate() {
+        let mut runs = Vec::new();
+        for (k, &seed) in cfg.seeds.iter().enumerate() {
+            eprintln!(
+                "[{}/{total}] {name} seed {seed}",
+                r * cfg.seeds.len() + k + 1
+            );
+            runs.push(run_one(&a.out, &cfg, name, seed, k, &pool_tasks)?);
+        }
+        let summary = summarise(&cfg, name, &runs, &specialists)?;
+        let dir = a.out.join(name);
+        write_atomic(
+            &dir.join("adapt.json"),
+            serde_json::to_string_pretty(&summary)?.as_bytes(),
+        )?;
+        write_panels(
+            &dir.join("curves.png"),
+            &format!("{name}: adapted vs from scratch"),
+            "env steps",
+            "mean return",
+            &[(name.clone(), lines(&runs, &summary))],
+            1,
+            (720, 440),
+        )?;
+        robots.push((name.clone(), runs, summary));
+    }
+    let panels: Vec<(String, Vec<Line>)> = robots
+        .iter()
+        .map(|(n, runs, s)| (n.clone(), lines(runs, s)))
+        .collect();
+    write_panels(
+        &a.out.join("adapt.png"),
+        "Few-shot adaptation to robots outside the family",
+        "env steps",
+        "mean return",
+        &panels,
+        panels.len().min(3),
+        (480, 340),
+    )?;
+    let md = markdown(&cfg, &robots);
+    write_atomic(&a.out.join("adapt.md"), md.as_bytes())?;
+    println!("{md}");
+    Ok(())
+}
+
+/// One robot and seed: cached, or adapted and trained from scratch now.
+fn run_one(
+    out: &Path,
+    cfg: &AdaptConfig,
+    name: &str,
+    seed: u64,
+    k: usize,
+    pool_tasks: &[strider_sim::family::Task],
+) -> Result<RunResult> {
+    let dir = out.join(name).join("runs");
+    let cache = dir.join(format!("s{seed}.json"));
+    let policy = &cfg.policies[k];
+    let bytes = read_blob(policy)?;
+    let key = json!({
+        "config": AdaptConfig { names: Vec::new(), seeds: Vec::new(), policies: Vec::new(), ..cfg.clone() },
+        "robot": name, "seed": seed,
+        "policy_crc": bytes.get(bytes.len().saturating_sub(4)..),
+    });
+    if let Ok(b) = std::fs::read(&cache) {
+        if let Ok(r) = serde_json::from_slice::<RunResult>(&b) {
+            if r.key == key {
+                return Ok(r);
+            }
+        }
+    }
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let blob_out = dir.join(format!("s{seed}.blob"));
+    let args = AdaptArgs {
+        policy: policy.clone(),
+        robot: cfg.robots.clone(),
+        name: Some(name.to_string()),
+        steps: cfg.steps,
+        out: blob_out.clone(),
+        grounds: None,
+        seed,
+        eval_at: cfg.eval_at.clone(),
+        eval_episodes: cfg.eval_episodes,
+        init_std: cfg.init_std,
+        learning_rate: cfg.learning_rate,
+        learn: cfg.learn,
+        critic_warmup: cfg.critic_warmup,
+        compare_scratch: true,
+        pool: cfg.pool.clone(),
+        json: false,
+    };
+    let o = adapt(&args)?;
+    let pool_mean = |path: &Path| -> Result<f64> {
+        let bytes = read_blob(path)?;
+        let p = policy_of(path, &bytes)?;
+        let ev = evaluate(&p, pool_tasks, cfg.eval_episodes, EVAL_SEED)?;
+        Ok(ev.iter().map(|e| e.mean_return).sum::<f64>() / ev.len().max(1) as f64)
+    };
+    let r = RunResult {
+        key,
+        seed,
+        adapted: o.adapted,
+        scratch: o.scratch.unwrap_or_default(),
+        pool_before: pool_mean(policy)?,
+        pool_after: pool_mean(&blob_out)?,
+    };
+    write_atomic(&cache, serde_json::to_string_pretty(&r)?.as_bytes())?;
+    Ok(r)
+}
+
+/// Mean return of the runs at each mark (the marks are the same for every seed).
+fn curve_mean(runs: &[RunResult], pick: fn(&RunResult) -> &[Mark]) -> Vec<(u64, f64, f64)> {
+    let marks = runs.first().map_or(0, |r| pick(r).len());
+    (0..marks)
+        .map(|i| {
+            let v: Vec<f64> = runs
+                .iter()
+                .filter_map(|r| pick(r).get(i).map(|m| m.mean_return))
+                .collect();
+            let (m, s) = mean_std(&v);
+            (pick(&runs[0])[i].env_steps, m, s)
+        })
+        .collect()
+}
+
+/// `adapt.json` of one robot.
+fn summarise(
+    cfg: &AdaptConfig,
+    name: &str,
+    runs: &[RunResult],
+    specialists: &Specialists,
+) -> Result<serde_json::Value> {
+    let adapted = curve_mean(runs, |r| &r.adapted);
+    let scratch = curve_mean(runs, |r| &r.scratch);
+    let last = |c: &[Mark]| c.last().cloned().context("an empty curve");
+    // s = return / specialist per task and seed, over the final marks.
+    let mut s = Vec::new();
+    let mut spec_returns = Vec::new();
+    for r in runs {
+        for t in &last(&r.adapted)?.tasks {
+            let sp = specialists
+                .get(&t.task)
+                .with_context(|| format!("no specialist for {}", t.task))?;
+            s.push(t.mean_return / sp);
+            if r.seed == runs[0].seed {
+                spec_returns.push(sp);
+            }
+        }
+    }
+    let specialist_return = spec_returns.iter().sum::<f64>() / spec_returns.len().max(1) as f64;
+    let (ret, ret_std) = adapted.last().map_or((0.0, 0.0), |&(_, m, s)| (m, s));
+    let scratch_return = scratch.last().map_or(0.0, |&(_, m, _)| m);
+    let ahead = adapted
+        .iter()
+        .zip(&scratch)
+        .skip(1)
+        .all(|(a, b)| a.1 >= b.1);
+    let (pool_before, _) = mean_std(&runs.iter().map(|r| r.pool_before).collect::<Vec<_>>());
+    let (pool_after, _) = mean_std(&runs.iter().map(|r| r.pool_after).collect::<Vec<_>>());
+    let point = |c: &[(u64, f64, f64)]| -> Vec<serde_json::Value> {
+        c.iter()
+            .map(|&(e, m, s)| json!({"env_steps": e, "mean": m, "std": s}))
+            .collect()
+    };
+    Ok(json!({
+        "robot": name,
+        "learn": cfg.learn,
+        "steps": cfg.steps,
+        "seeds": cfg.seeds,
+        "policies": cfg.policies,
+        "eval_episodes": cfg.eval_episodes,
+        "adapted": point(&adapted),
+        "scratch": point(&scratch),
+        "final": {
+            "return": ret,
+            "return_std": ret_std,
+            "specialist_return": specialist_return,
+            "fraction_of_specialist": ret / specialist_return,
+            "scratch_return": scratch_return,
+            "sns_mean": s.iter().map(|x| x.min(1.2)).sum::<f64>() / s.len().max(1) as f64,
+            "ahead_of_scratch_at_every_point": ahead,
+        },
+        "pool": {"return_before": pool_before, "return_after": pool_after,
+                 "change": pool_after / pool_before - 1.0},
+        "runs": runs.iter().map(|r| json!({
+            "seed": r.seed, "adapted": r.adapted, "scratch": r.scratch,
+            "pool_before": r.pool_before, "pool_after": r.pool_after,
+        })).collect::<Vec<_>>(),
+    }))
+}
+
+/// The panel of one robot: adapted and from scratch, mean ± std over seeds, and the
+/// specialist's return as a flat line.
+fn lines(runs: &[RunResult], summary: &serde_json::Value) -> Vec<Line> {
+    let band = |c: &[(u64, f64, f64)]| {
+        c.iter()
+            .map(|&(e, m, s)| (e as f64, m - s, m + s))
+            .collect()
+    };
+    let pts = |c: &[(u64, f64, f64)]| c.iter().map(|&(e, m, _)| (e as f64, m)).collect();
+    let adapted = curve_mean(runs, |r| &r.adapted);
+    let scratch = curve_mean(runs, |r| &r.scratch);
+    let spec = summary["final"]["specialist_return"]
+        .as_f64()
+        .unwrap_or(0.0);
+    let end = adapted.last().map_or(1.0, |p| p.0 as f64);
+    vec![
+        Line {
+            label: "adapted".into(),
+            points: pts(&adapted),
+            band: band(&adapted),
+        },
+        Line {
+            label: "from scratch".into(),
+            points: pts(&scratch),
+            band: band(&scratch),
+        },
+        Line {
+            label: "1M-step specialist".into(),
+            points: vec![(0.0, spec), (end, spec)],
+            band: Vec::new(),
+        },
+    ]
+}
+
+fn markdown(cfg: &AdaptConfig, robots: &[(String, Vec<RunResult>, serde_json::Value)]) -> String {
+    let learn = match cfg.learn {
+        Learn::Row => "only the new robot's embedding row",
+        Learn::Head => "the new robot's embedding row and the policy head",
+        Learn::All => "the new robot's embedding row and every network weight",
+    };
+    let mut md = format!(
+        "# Few-shot adaptation to robots outside the family\n\n\
+         `strider experiment adapt`: {} env steps per run on every pool ground, {learn} \
+         learning; seeds {:?}, each from its own multitask blob; {} deterministic episodes per \
+         ground at each evaluation. The specialists: 1M-step single-task PPO per robot and \
+         ground (`{}`). Fraction: the adapted return over the specialists' (both mean over \
+         the robot's grounds); sns: the mean over grounds and seeds of min(return / \
+         specialist, 1.2). Pool: the blob's mean return on the training split before and \
+         after adapting.\n\n\
+         | robot | adapted | from scratch | specialist | fraction | sns | ahead of scratch at every point | pool before → after |\n\
+         |---|---|---|---|---|---|---|---|\n",
+        cfg.steps,
+        cfg.seeds,
+        cfg.eval_episodes,
+        cfg.specialists.display()
+    );
+    for (name, _, s) in robots {
+        let f = &s["final"];
+        let g = |k: &str| f[k].as_f64().unwrap_or(f64::NAN);
+        md += &format!(
+            "| {name} | {:.0} ± {:.0} | {:.0} | {:.0} | {:.2} | {:.2} | {} | {:.0} → {:.0} |\n",
+            g("return"),
+            g("return_std"),
+            g("scratch_return"),
+            g("specialist_return"),
+            g("fraction_of_specialist"),
+            g("sns_mean"),
+            if f["ahead_of_scratch_at_every_point"].as_bool() == Some(true) {
+                "yes"
+            } else {
+                "no"
+            },
+            s["pool"]["return_before"].as_f64().unwrap_or(f64::NAN),
+            s["pool"]["return_after"].as_f64().unwrap_or(f64::NAN),
+        );
+    }
+    md += "\nCurves per robot: `ROBOT/curves.png`; all robots: `adapt.png`.\n";
+    md
+}
