@@ -158,7 +158,14 @@ fn experiment_adapt_quick_scores_each_robot_and_costs_the_pool_nothing_with_rows
     assert!(std::fs::read_to_string(out.join("adapt.md"))
         .expect("md")
         .contains("| hopper-light |"));
-    // Everything cached: the same table again.
+    // Everything cached: the same table again, also when asked for one robot only.
     assert_eq!(ok(&strider(&args)), first);
+    let mut one = args.to_vec();
+    one.extend(["--only", "hopper-long"]);
+    assert_eq!(ok(&strider(&one)), first);
+    one.extend(["--only", "hopper-nope"]);
+    let o = strider(&one);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("`hopper-nope` is not in"));
     let _ = std::fs::remove_dir_all(run);
 }

@@ -34,6 +34,10 @@ pub struct AdaptExperimentArgs {
     /// The config's `[quick]` section (for CI: seconds, not hours).
     #[arg(long)]
     quick: bool,
+    /// Run only these robots (comma-separated); the tables still list every robot whose
+    /// runs are all cached. Two invocations with disjoint lists share a machine.
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
 }
 
 /// `configs/out-of-family/adapt.toml`.
@@ -135,14 +139,29 @@ pub fn run(a: AdaptExperimentArgs) -> Result<()> {
     let pool_tasks = resolve_tasks(&pool, &["train".to_string()])?;
     let mut robots = Vec::new();
     let total = cfg.names.len() * cfg.seeds.len();
-    for (r, name) in cfg.names.iter().enumerate() {
+    if let Some(n) = a.only.iter().find(|n| !cfg.names.contains(n)) {
+        bail!("--only: `{n}` is not in the config's names {:?}", cfg.names);
+    }
+    'robots: for (r, name) in cfg.names.iter().enumerate() {
+        let train = a.only.is_empty() || a.only.contains(name);
         let mut runs = Vec::new();
         for (k, &seed) in cfg.seeds.iter().enumerate() {
-            eprintln!(
-                "[{}/{total}] {name} seed {seed}",
-                r * cfg.seeds.len() + k + 1
-            );
-            runs.push(run_one(&a.out, &cfg, name, seed, k, &pool_tasks)?);
+            let step = RunStep {
+                name,
+                seed,
+                k,
+                train,
+            };
+            if train {
+                eprintln!(
+                    "[{}/{total}] {name} seed {seed}",
+                    r * cfg.seeds.len() + k + 1
+                );
+            }
+            match run_one(&a.out, &cfg, &step, &pool_tasks)? {
+                Some(run) => runs.push(run),
+                None => continue 'robots,
+            }
         }
         let summary = summarise(&cfg, name, &runs, &specialists)?;
         let dir = a.out.join(name);
@@ -160,6 +179,9 @@ pub fn run(a: AdaptExperimentArgs) -> Result<()> {
             (720, 440),
         )?;
         robots.push((name.clone(), runs, summary));
+    }
+    if robots.is_empty() {
+        bail!("no robot has all its runs yet: run without --only, or with each robot");
     }
     let panels: Vec<(String, Vec<Line>)> = robots
         .iter()
@@ -180,15 +202,22 @@ pub fn run(a: AdaptExperimentArgs) -> Result<()> {
     Ok(())
 }
 
-/// One robot and seed: cached, or adapted and trained from scratch now.
+/// Which run: a robot, a seed (the `k`-th), and whether to train it if it is not cached.
+struct RunStep<'a> {
+    name: &'a str,
+    seed: u64,
+    k: usize,
+    train: bool,
+}
+
+/// One robot and seed: cached, or (if `step.train`) adapted and trained from scratch now.
 fn run_one(
     out: &Path,
     cfg: &AdaptConfig,
-    name: &str,
-    seed: u64,
-    k: usize,
+    step: &RunStep<'_>,
     pool_tasks: &[strider_sim::family::Task],
-) -> Result<RunResult> {
+) -> Result<Option<RunResult>> {
+    let &RunStep { name, seed, k, .. } = step;
     let dir = out.join(name).join("runs");
     let cache = dir.join(format!("s{seed}.json"));
     let policy = &cfg.policies[k];
@@ -201,9 +230,12 @@ fn run_one(
     if let Ok(b) = std::fs::read(&cache) {
         if let Ok(r) = serde_json::from_slice::<RunResult>(&b) {
             if r.key == key {
-                return Ok(r);
+                return Ok(Some(r));
             }
         }
+    }
+    if !step.train {
+        return Ok(None);
     }
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let blob_out = dir.join(format!("s{seed}.blob"));
@@ -241,7 +273,7 @@ fn run_one(
         pool_after: pool_mean(&blob_out)?,
     };
     write_atomic(&cache, serde_json::to_string_pretty(&r)?.as_bytes())?;
-    Ok(r)
+    Ok(Some(r))
 }
 
 /// Mean return of the runs at each mark (the marks are the same for every seed).
