@@ -134,7 +134,12 @@ fn load(a: &AdaptExperimentArgs) -> Result<AdaptConfig> {
 /// Runs `experiment adapt`.
 pub fn run(a: AdaptExperimentArgs) -> Result<()> {
     let cfg = load(&a)?;
-    let specialists = Specialists::load(&[&cfg.specialists])?;
+    if !cfg.specialists.exists() {
+        eprintln!(
+            "{} does not exist yet: the runs go ahead, the tables wait for it",
+            cfg.specialists.display()
+        );
+    }
     let pool = load_pool(cfg.pool.as_deref())?;
     let pool_tasks = resolve_tasks(&pool, &["train".to_string()])?;
     let mut robots = Vec::new();
@@ -163,6 +168,7 @@ pub fn run(a: AdaptExperimentArgs) -> Result<()> {
                 None => continue 'robots,
             }
         }
+        let specialists = Specialists::load(&[&cfg.specialists])?;
         let summary = summarise(&cfg, name, &runs, &specialists)?;
         let dir = a.out.join(name);
         write_atomic(
