@@ -168,6 +168,10 @@ pub fn run(a: AdaptExperimentArgs) -> Result<()> {
                 None => continue 'robots,
             }
         }
+        if !cfg.specialists.exists() {
+            // Reported below; the runs are cached.
+            continue;
+        }
         let specialists = Specialists::load(&[&cfg.specialists])?;
         let summary = summarise(&cfg, name, &runs, &specialists)?;
         let dir = a.out.join(name);
@@ -185,6 +189,13 @@ pub fn run(a: AdaptExperimentArgs) -> Result<()> {
             (720, 440),
         )?;
         robots.push((name.clone(), runs, summary));
+    }
+    if !cfg.specialists.exists() {
+        eprintln!(
+            "the runs are done; the tables need {} (run this command again once it exists)",
+            cfg.specialists.display()
+        );
+        return Ok(());
     }
     if robots.is_empty() {
         bail!("no robot has all its runs yet: run without --only, or with each robot");
