@@ -303,8 +303,9 @@ pub(crate) fn train_run(
     // The mean of every run recorded so far (this invocation's and, with `--only`, other
     // invocations' into the same directory) times the runs this invocation has left.
     let recorded = progress.wall_s.len();
-    let resume = dir.join("checkpoint.json").exists();
-    let done = !resume && finished(&dir);
+    // A blob of the last iteration is a finished run, with or without its checkpoint.
+    let done = finished(&dir);
+    let resume = !done && dir.join("checkpoint.json").exists();
     let eta = if recorded > 0 && !done {
         let per_run = progress.total_s() / recorded as f64;
         format!(
@@ -324,7 +325,6 @@ pub(crate) fn train_run(
         }
     }
     if done {
-        // A committed result (checkpoints are not committed): its blob is the final one.
         eprintln!("{name}: finished (its blob is the last iteration's), not trained again");
         return Ok(dir);
     }

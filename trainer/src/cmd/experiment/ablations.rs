@@ -309,6 +309,32 @@ fn versus_baseline(
     Ok((diff, cell))
 }
 
+/// Each variant's `compare` list as paired differences of its scores: the markdown lines,
+/// and per variant its JSON entries.
+fn compared(
+    done: &[Evaluated],
+    scores: &[Scores],
+) -> Result<(Vec<String>, Vec<Vec<serde_json::Value>>)> {
+    let mut lines = Vec::new();
+    let mut per_variant = Vec::new();
+    for (e, s) in done.iter().zip(scores) {
+        let mut versus = Vec::new();
+        for other in &e.variant.compare {
+            let Some(k) = done.iter().position(|x| &x.variant.name == other) else {
+                continue;
+            };
+            let d = paired(s, &scores[k])?;
+            lines.push(format!(
+                "- `{}` − `{other}`: {:+.3} [{:+.3}, {:+.3}]\n",
+                e.variant.name, d.mean_diff, d.ci95[0], d.ci95[1]
+            ));
+            versus.push(json!({"variant": other, "mean_diff": d.mean_diff, "ci95": d.ci95, "per_task": d.per_task}));
+        }
+        per_variant.push(versus);
+    }
+    Ok((lines, per_variant))
+}
+
 /// The zero-shot table (markdown) and, per finished variant, its scores on `unseen`
 /// against `specialists`, with the paired difference against the baseline and the ratio to
 /// its own training-task `sns_mean`.
@@ -334,8 +360,9 @@ fn zero_shot(
          |---|---|---|---|---|---|---|---|\n",
         cfg.baseline
     );
+    let (lines, versus) = compared(done, &scores)?;
     let mut out = Vec::new();
-    for ((e, s), t) in done.iter().zip(&scores).zip(train) {
+    for (((e, s), t), vs) in done.iter().zip(&scores).zip(train).zip(versus) {
         let (rm, rs) = mean_return(&e.unseen);
         let (diff, diff_cell) = versus_baseline(cfg, e, s, base)?;
         let (sum, own) = (s.summary(), t.summary());
@@ -349,8 +376,15 @@ fn zero_shot(
             "mean_return": {"mean": rm, "std": rs},
             "sns": sns_json(s),
             "vs_baseline": diff,
+            "vs": vs,
             "ratio_to_train": ratio,
         })));
+    }
+    if !lines.is_empty() {
+        md.push_str(
+            "\nFurther paired differences on `unseen` (`compare`), the same bootstrap:\n\n",
+        );
+        lines.iter().for_each(|c| md.push_str(c));
     }
     Ok((md, out))
 }
@@ -402,9 +436,9 @@ fn write_tables(
         None => (String::new(), done.iter().map(|_| None).collect()),
     };
     let (unseen_md, unseen) = unseen;
+    let (compare_lines, versus) = compared(done, &scores)?;
     let mut rows = Vec::new();
-    let mut compared = Vec::new();
-    for ((e, s), zero_shot) in done.iter().zip(&scores).zip(&unseen) {
+    for (((e, s), zero_shot), versus) in done.iter().zip(&scores).zip(&unseen).zip(versus) {
         let (rm, rs) = mean_return(&e.per_seed);
         let (diff, diff_cell) = versus_baseline(cfg, e, s, base)?;
         md.push_str(&format!(
@@ -414,18 +448,6 @@ fn write_tables(
             sns_cells(&s.summary()),
             e.wall_s
         ));
-        let mut versus = Vec::new();
-        for other in &e.variant.compare {
-            let Some(k) = done.iter().position(|x| &x.variant.name == other) else {
-                continue;
-            };
-            let d = paired(s, &scores[k])?;
-            compared.push(format!(
-                "- `{}` − `{other}`: {:+.3} [{:+.3}, {:+.3}]\n",
-                e.variant.name, d.mean_diff, d.ci95[0], d.ci95[1]
-            ));
-            versus.push(json!({"variant": other, "mean_diff": d.mean_diff, "ci95": d.ci95, "per_task": d.per_task}));
-        }
         let mut row = json!({
             "variant": e.variant.name,
             "about": e.variant.about,
@@ -452,11 +474,11 @@ fn write_tables(
         .filter(|v| !done.iter().any(|e| e.variant.name == v.name))
         .map(|v| v.name.as_str())
         .collect();
-    if !compared.is_empty() {
+    if !compare_lines.is_empty() {
         md.push_str(
             "\nFurther paired differences of min(s, 1.2) (`compare`), the same bootstrap:\n\n",
         );
-        compared.iter().for_each(|c| md.push_str(c));
+        compare_lines.iter().for_each(|c| md.push_str(c));
     }
     md.push_str(&unseen_md);
     md.push('\n');
