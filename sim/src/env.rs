@@ -32,8 +32,8 @@ pub const EVAL_SEED: u64 = 20_261_214;
 /// robot's skeleton's).
 #[derive(Clone, Debug, PartialEq)]
 pub struct EnvConfig {
-    /// Physics steps of [`crate::world::PHYSICS_DT`] per control step (Gymnasium's
-    /// `frame_skip` × the model's timestep ÷ 0.002 s).
+    /// Physics steps per control step (Gymnasium's `frame_skip`), each of the robot's
+    /// timestep ([`crate::robot::Skeleton::physics`]).
     pub frame_skip: usize,
     /// Weight of the forward-velocity reward.
     pub forward_reward_weight: f64,
@@ -91,7 +91,7 @@ impl EnvConfig {
     /// while 0.8 < z < 2 and |pitch| < 1, with no state-range check. HalfCheetah-v5: no
     /// health rule (no termination, no healthy reward), control cost 0.1, reset noise
     /// ±0.1 on `qpos` and normal σ 0.1 on `qvel`, velocities unclipped, 0.05 s per control
-    /// step (MuJoCo: five 0.01 s Euler steps; strider: 25 of 0.002 s).
+    /// step (five 0.01 s Euler steps, as MuJoCo's).
     pub fn for_skeleton(skeleton: Skeleton) -> EnvConfig {
         let hopper = EnvConfig::default();
         let everything = (f64::NEG_INFINITY, f64::INFINITY);
@@ -104,7 +104,7 @@ impl EnvConfig {
                 ..hopper
             },
             Skeleton::HalfCheetah => EnvConfig {
-                frame_skip: 25,
+                frame_skip: 5,
                 healthy_reward: 0.0,
                 ctrl_cost_weight: 0.1,
                 healthy_z_range: everything,
@@ -380,7 +380,7 @@ impl Env {
         }
         self.state = self.world.state();
         self.steps += 1;
-        let dt = self.config.frame_skip as f64 * crate::world::PHYSICS_DT;
+        let dt = self.config.frame_skip as f64 * self.world.timestep();
         let x_after = self.state.qpos[0];
         let x_velocity = (x_after - x_before) / dt;
         let finite = self

@@ -66,7 +66,8 @@ pub struct Imported {
     pub robot: RobotDesc,
     /// Settings read but modelled approximately (one sentence each).
     pub notes: Vec<String>,
-    /// MuJoCo's `opt.timestep` in the file (strider steps at 0.002 s).
+    /// MuJoCo's `opt.timestep` in the file (strider steps at its skeleton's,
+    /// [`crate::robot::Skeleton::physics`]).
     pub timestep: f64,
 }
 
@@ -331,10 +332,24 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
         return Err(ctx.field_err(root, "root", "the root element must be <mujoco>"));
     }
     let top = ctx.top_level(root)?;
-    if (top.timestep - 0.002).abs() > 1e-12 {
+    let skeleton = Skeleton::of_model(root.attribute("model").unwrap_or(""));
+    let (dt, integrator) = skeleton.physics();
+    if (top.timestep - dt).abs() > 1e-12 {
         ctx.notes.push(format!(
-            "timestep {} s in the file; strider steps every 0.002 s",
-            top.timestep
+            "timestep {} s in the file; strider steps a {} every {dt} s",
+            top.timestep,
+            skeleton.as_str()
+        ));
+    }
+    let file_integrator = top.integrator.as_deref().unwrap_or("Euler");
+    let ours = match integrator {
+        crate::world::Integrator::Rk4 => "RK4",
+        crate::world::Integrator::Euler => "Euler",
+    };
+    if !file_integrator.eq_ignore_ascii_case(ours) {
+        ctx.notes.push(format!(
+            "integrator {file_integrator} in the file; strider integrates a {} with {ours}",
+            skeleton.as_str()
         ));
     }
     let worldbody = top
@@ -354,7 +369,7 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
         bodies,
         origin,
         root_ref,
-        skeleton: Skeleton::of_model(root.attribute("model").unwrap_or("")),
+        skeleton,
     };
     if let Some(total) = top.total_mass {
         let scale = total / robot.total_mass();
@@ -380,6 +395,8 @@ pub fn import_str(text: &str, file: &str, name: &str) -> Result<Imported, MjcfEr
 struct TopLevel<'a> {
     total_mass: Option<f64>,
     timestep: f64,
+    /// `<option integrator>` (MuJoCo's default: Euler).
+    integrator: Option<String>,
     worldbody: Option<Node<'a, 'a>>,
     actuator: Option<Node<'a, 'a>>,
 }
@@ -393,6 +410,7 @@ impl<'a> Ctx<'a> {
         let mut top = TopLevel {
             total_mass: None,
             timestep: 0.002,
+            integrator: None,
             worldbody: None,
             actuator: None,
         };
@@ -400,7 +418,7 @@ impl<'a> Ctx<'a> {
             match child.tag_name().name() {
                 "compiler" => self.compiler(child, &mut top.total_mass)?,
                 "default" => self.default(child),
-                "option" => self.option(child, &mut top.timestep)?,
+                "option" => self.option(child, &mut top.timestep, &mut top.integrator)?,
                 "worldbody" => top.worldbody = Some(child),
                 "actuator" => top.actuator = Some(child),
                 t if IGNORED.contains(&t) => {}
@@ -462,8 +480,14 @@ impl<'a> Ctx<'a> {
         }
     }
 
-    /// `<option>`: the time step (a note when it is not 2 ms), gravity, the integrator.
-    fn option(&mut self, child: Node<'a, 'a>, timestep: &mut f64) -> Result<(), MjcfError> {
+    /// `<option>`: the time step and the integrator (noted where they are not the
+    /// skeleton's), gravity.
+    fn option(
+        &mut self,
+        child: Node<'a, 'a>,
+        timestep: &mut f64,
+        integrator: &mut Option<String>,
+    ) -> Result<(), MjcfError> {
         for a in child.attributes() {
             match a.name() {
                 "timestep" => {
@@ -474,10 +498,7 @@ impl<'a> Ctx<'a> {
                 }
                 "gravity"
                     if a.value().split_whitespace().collect::<Vec<_>>() == ["0", "0", "-9.81"] => {}
-                "integrator" => self.notes.push(format!(
-                    "integrator {}: strider integrates its own way (second order, close to RK4)",
-                    a.value()
-                )),
+                "integrator" => *integrator = Some(a.value().to_string()),
                 k => {
                     let m = format!("<option {k}=…>");
                     self.unsupported(child, m)

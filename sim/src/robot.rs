@@ -166,6 +166,16 @@ impl Skeleton {
         }
     }
 
+    /// The model's `opt.timestep` and integrator in Gymnasium's v5 files: 2 ms RK4 for
+    /// the Hopper and Walker2d, 10 ms (semi-implicit) Euler for HalfCheetah.
+    pub fn physics(self) -> (f64, crate::world::Integrator) {
+        use crate::world::Integrator;
+        match self {
+            Skeleton::Hopper | Skeleton::Walker2d => (crate::world::PHYSICS_DT, Integrator::Rk4),
+            Skeleton::HalfCheetah => (0.01, Integrator::Euler),
+        }
+    }
+
     /// The lowercase name (`hopper`, `walker2d`, `half-cheetah`).
     pub fn as_str(self) -> &'static str {
         match self {

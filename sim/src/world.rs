@@ -38,8 +38,19 @@ use crate::soft::SoftConstraint;
 use rapier2d::na;
 use rapier2d::prelude::*;
 
-/// Physics time step in seconds (Hopper-v5's `opt.timestep`).
+/// Physics time step in seconds of the Hopper and Walker2d (their `opt.timestep`); a
+/// robot's own is [`crate::robot::Skeleton::physics`].
 pub const PHYSICS_DT: f64 = 0.002;
+
+/// How a step integrates the dynamics: MuJoCo's `opt.integrator` of the model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Integrator {
+    /// MuJoCo's RK4, as the module doc describes (the Hopper's and Walker2d's).
+    Rk4,
+    /// MuJoCo's default, semi-implicit Euler with the joint damping implicit:
+    /// `v₊ = v + h·(M + h·D)⁻¹·f`, `q₊ = q + h·v₊` (HalfCheetah's).
+    Euler,
+}
 
 /// MuJoCo's contact margin of the Hopper (0.001 per geom, summed): a ground contact exists
 /// from 2 mm of separation, and its soft constraint acts on `distance − margin`.
@@ -154,6 +165,10 @@ pub struct World {
     pipeline: PhysicsPipeline,
     ccd: CCDSolver,
     params: IntegrationParameters,
+    /// Physics time step, s.
+    dt: f64,
+    /// How a step integrates.
+    integrator: Integrator,
     gravity: Vector,
     body_handles: Vec<RigidBodyHandle>,
     /// Multibody link id of each body (index = body index).
@@ -189,6 +204,8 @@ pub struct World {
     /// The joint-space mass matrix at the current pose, factorised (see
     /// [`World::factor_mass`]); `None` if it is not positive definite.
     mass: Option<na::Cholesky<f64, na::Dyn>>,
+    /// The same matrix unfactorised (Euler folds the damping into it).
+    mass_matrix: na::DMatrix<f64>,
     /// Right-hand side and solution of the solves with `mass`.
     mass_scratch: na::DVector<f64>,
     /// MuJoCo's `dof_invweight0`: diagonal of `M⁻¹` at the reset pose, per DOF.
@@ -283,8 +300,9 @@ impl World {
                 link_ids[i] = l.id;
             }
         }
+        let (dt, integrator) = robot.skeleton.physics();
         let params = IntegrationParameters {
-            dt: PHYSICS_DT as f32,
+            dt: dt as f32,
             // One solver pass per step: the soft constraints and the integration are
             // strider's, rapier only moves the multibody and resolves the rare
             // self-collisions; extra substeps would recompute its mass matrix for nothing.
@@ -311,6 +329,8 @@ impl World {
             pipeline: PhysicsPipeline::new(),
             ccd: CCDSolver::new(),
             params,
+            dt,
+            integrator,
             gravity,
             body_handles,
             link_ids,
@@ -332,6 +352,7 @@ impl World {
             constraint_force: [0.0; MAX_DOFS],
             limit_disp: [0.0; MAX_DOFS],
             mass: None,
+            mass_matrix: na::DMatrix::zeros(0, 0),
             mass_scratch: na::DVector::zeros(0),
             dof_invweight0: vec![0.0; ndofs],
             body_invweight0: vec![0.0; ndofs - 2],
@@ -449,6 +470,11 @@ impl World {
         mb.update_rigid_bodies(&mut self.sets.bodies, true);
     }
 
+    /// The physics time step, s.
+    pub fn timestep(&self) -> f64 {
+        self.dt
+    }
+
     /// Applies `gear × action − damping × q̇` at each hinge plus the constraint forces, and
     /// advances one physics step. `action` is already clamped to the ctrl range by the caller.
     pub fn step(&mut self, action: &[f64]) {
@@ -520,8 +546,56 @@ impl World {
             &(),
             &(),
         );
-        self.correct_integration(&v_before[..n], &acc[..n]);
-        self.heun_correction(action, &acc);
+        match self.integrator {
+            Integrator::Rk4 => {
+                self.correct_integration(&v_before[..n], &acc[..n]);
+                self.heun_correction(action, &acc);
+            }
+            Integrator::Euler => self.euler_update(&total),
+        }
+    }
+
+    /// MuJoCo's Euler step in place of rapier's integration, keeping the impulses of
+    /// rapier's self-collisions: the acceleration with the damping implicit,
+    /// `a = (M + h·D)⁻¹·f` for the step's total generalized force `f` (its explicit damping
+    /// included, as MuJoCo's `qacc` has it), `v₊ = v_rapier + h·(a − a_rapier)` and the
+    /// position moved by `h·v₊`.
+    fn euler_update(&mut self, total: &[f64; MAX_DOFS]) {
+        let n = self.nq();
+        let h = self.dt;
+        let mut md = self.mass_matrix.clone();
+        if md.nrows() != n {
+            return;
+        }
+        for (k, d) in self.damping.iter().enumerate() {
+            md[(3 + k, 3 + k)] += h * d;
+        }
+        let Some(chol) = md.cholesky() else { return };
+        let mut a = na::DVector::from_column_slice(&total[..n]);
+        chol.solve_mut(&mut a);
+        let Some(mb) = multibody_mut(&mut self.sets.multibody_joints, self.body_handles[0]) else {
+            return;
+        };
+        if mb.ndofs() != n {
+            return;
+        }
+        let mut disp = [0.0f32; MAX_DOFS];
+        let mut v_new = [0.0f64; MAX_DOFS];
+        for i in 0..n {
+            let v_rapier = mb.generalized_velocity()[i] as f64;
+            let a_rapier = mb.generalized_acceleration()[i] as f64;
+            v_new[i] = v_rapier + h * (a[i] - a_rapier);
+            disp[i] = (h * (v_new[i] - v_rapier)) as f32;
+        }
+        let mut v = mb.generalized_velocity_mut();
+        for i in 0..n {
+            v[i] = v_new[i] as f32;
+        }
+        mb.apply_displacements(&disp[..n]);
+        mb.forward_kinematics(&self.sets.bodies, false);
+        mb.update_rigid_bodies(&mut self.sets.bodies, false);
+        // The next step factorises M at the new pose.
+        self.mass_fresh = false;
     }
 
     /// Makes the velocity update second order (Heun's method), as MuJoCo's RK4 is for the
@@ -548,7 +622,7 @@ impl World {
         self.solve_mass(&total, &mut acc_end);
         let mut dv = [0.0f64; MAX_DOFS];
         for i in 0..n {
-            dv[i] = 0.5 * PHYSICS_DT * (acc_end[i] - acc_start[i]);
+            dv[i] = 0.5 * self.dt * (acc_end[i] - acc_start[i]);
         }
         // An active limit holds its rate at the one its own RK4 gave (see
         // `solve_constraints`): its force takes up the change along its row, in the metric of
@@ -585,7 +659,7 @@ impl World {
         if v_before.len() != n || acc.len() != n {
             return;
         }
-        let dt = PHYSICS_DT;
+        let dt = self.dt;
         let mut v_rapier = [0.0f64; MAX_DOFS];
         let mut v_new = [0.0f64; MAX_DOFS];
         for i in 0..n {
@@ -652,7 +726,8 @@ impl World {
         for (d, a) in mb.armature().iter().enumerate().take(n) {
             m[(d, d)] += *a as f64;
         }
-        self.mass = m.cholesky();
+        self.mass = m.clone().cholesky();
+        self.mass_matrix = m;
         self.mass_fresh = true;
     }
 
@@ -745,7 +820,7 @@ impl World {
         vel: &[f64; MAX_DOFS],
     ) -> [f64; MAX_DOFS] {
         let n = self.nq();
-        let dt = PHYSICS_DT;
+        let dt = self.dt;
         let mut limit_torque = [0.0f64; MAX_DOFS];
         self.point_forces.clear();
         self.limit_disp = [0.0; MAX_DOFS];
@@ -846,7 +921,7 @@ impl World {
         vel: &[f64; MAX_DOFS],
         limit_torque: &mut [f64; MAX_DOFS],
     ) {
-        let dt = PHYSICS_DT;
+        let dt = self.dt;
         // Projected Gauss–Seidel. `extra` = M⁻¹ Jᵀ f of all rows: the acceleration they add.
         let dot = |a: &[f64; MAX_DOFS], b: &[f64; MAX_DOFS]| {
             a[..n].iter().zip(&b[..n]).map(|(x, y)| x * y).sum::<f64>()
@@ -860,6 +935,9 @@ impl World {
             row.aref = row.soft.reference(row.r, row.u, dt);
             row.a_plus_r = row.a_ii + row.soft.regulariser(row.r, row.weight);
         }
+        // Under Euler a limit is a soft constraint as a contact is (MuJoCo's own solver);
+        // RK4's stiff-limit integration is RK4's.
+        let euler = self.integrator == Integrator::Euler;
         let mut extra = [0.0f64; MAX_DOFS];
         for _ in 0..SOLVER_SWEEPS {
             for row in self.rows.iter_mut() {
@@ -867,6 +945,9 @@ impl World {
                 let a_other = row.j_a0 + dot(&row.jac, &extra) - row.a_ii * row.force;
                 let new = match &row.kind {
                     RowKind::Edge { .. } => ((row.aref - a_other) / row.a_plus_r).max(0.0),
+                    RowKind::Limit { .. } if euler => {
+                        ((row.aref - a_other) / row.a_plus_r).max(0.0)
+                    }
                     RowKind::Limit { .. } => {
                         let (u1, _) = row
                             .soft
@@ -886,7 +967,7 @@ impl World {
 
         // Limits: the distance RK4 reaches, where the trapezoidal update would leave it.
         for row in &self.rows {
-            if let RowKind::Limit { .. } = row.kind {
+            if let (RowKind::Limit { .. }, false) = (&row.kind, euler) {
                 let a_other = row.j_a0 + dot(&row.jac, &extra) - row.a_ii * row.force;
                 let (u1, r1) = row
                     .soft

@@ -232,7 +232,12 @@ fn each_shipped_model_follows_its_skeletons_rules() {
     assert_eq!(cheetah.skeleton, Skeleton::HalfCheetah);
     let c = EnvConfig::of(&cheetah);
     assert!(!c.terminate_when_unhealthy && c.healthy_reward == 0.0);
-    assert_eq!((c.ctrl_cost_weight, c.frame_skip), (0.1, 25));
+    assert_eq!((c.ctrl_cost_weight, c.frame_skip), (0.1, 5));
+    // MuJoCo's options of the three files: 2 ms RK4, and HalfCheetah's 10 ms Euler.
+    use strider_sim::world::{Integrator, PHYSICS_DT};
+    assert_eq!(hopper().skeleton.physics(), (PHYSICS_DT, Integrator::Rk4));
+    assert_eq!(walker.skeleton.physics(), (PHYSICS_DT, Integrator::Rk4));
+    assert_eq!(cheetah.skeleton.physics(), (0.01, Integrator::Euler));
 }
 
 #[test]

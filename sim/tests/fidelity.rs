@@ -183,6 +183,15 @@ fn half_cheetah_sine_rollout_never_terminates_and_lands_with_mujoco() {
         contact_ours.abs_diff(contact_ref) <= 2,
         "first contact {contact_ours}"
     );
+    // Before the first contact: MuJoCo's 10 ms Euler steps, the damping implicit.
+    // Measured: the hinges within 1e-5, the root's translation off by 1.7e-3, 3.2e-3 and
+    // 3.5e-3 after each of the first three steps (1.3e-2 with 2 ms RK4 substeps).
+    for (t, row) in rows.iter().enumerate().take(contact_ref.min(contact_ours)) {
+        let dq = max_abs_diff(&row.qpos, &reference.qpos[t]);
+        assert!(dq < 4e-3, "step {t}: qpos differs by {dq}");
+        let hinges = max_abs_diff(&row.qpos[3..], &reference.qpos[t][3..]);
+        assert!(hinges < 1e-4, "step {t}: hinge angles differ by {hinges}");
+    }
     // Reward = forward velocity − 0.1·|a|², nothing for being healthy.
     for r in &rows {
         let ctrl: f64 = r.action.iter().map(|a| a * a).sum::<f64>() * 0.1;
