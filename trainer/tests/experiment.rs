@@ -62,7 +62,7 @@ fn multitask_and_transfer_quick_write_the_tables_and_figures_and_resume() {
     let err = String::from_utf8_lossy(&again.stderr).into_owned();
     assert_eq!(ok(&again), table);
     assert!(
-        err.contains("resuming") && !err.contains("trained gnn-embedding for 1"),
+        err.contains("not trained again") && !err.contains("trained gnn-embedding for"),
         "{err}"
     );
 
