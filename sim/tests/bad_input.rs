@@ -189,11 +189,31 @@ fn walker_and_cheetah_import() {
     let c = mjcf::import_file(&dir.join("half_cheetah.xml")).expect("cheetah");
     assert_eq!(c.robot.num_joints(), 6);
     assert!((c.robot.total_mass() - 14.0).abs() < 1e-9, "settotalmass");
+    // Its 10 ms Euler step is the skeleton's own: nothing to note. Another time step is
+    // noted (strider keeps the skeleton's).
     assert!(
-        c.notes.iter().any(|n| n.contains("timestep")),
+        !c.notes
+            .iter()
+            .any(|n| n.contains("timestep") || n.contains("integrator")),
         "{:?}",
         c.notes
     );
+    let text = std::fs::read_to_string(dir.join("half_cheetah.xml")).expect("xml");
+    let other = std::env::temp_dir().join(format!("strider-cheetah-{}.xml", std::process::id()));
+    std::fs::write(
+        &other,
+        text.replace(r#"timestep="0.01""#, r#"timestep="0.005" integrator="RK4""#),
+    )
+    .expect("write");
+    let o = mjcf::import_file(&other).expect("cheetah at 5 ms");
+    let _ = std::fs::remove_file(&other);
+    for what in ["timestep 0.005 s", "integrator RK4"] {
+        assert!(
+            o.notes.iter().any(|n| n.contains(what)),
+            "{what}: {:?}",
+            o.notes
+        );
+    }
     // Both also simulate.
     for r in [&w.robot, &c.robot] {
         let mut env = strider_sim::env::Env::new(
