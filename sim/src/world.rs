@@ -726,8 +726,11 @@ impl World {
         for (d, a) in mb.armature().iter().enumerate().take(n) {
             m[(d, d)] += *a as f64;
         }
-        self.mass = m.clone().cholesky();
-        self.mass_matrix = m;
+        // Only Euler folds the damping into M; RK4's step needs the factor alone.
+        if self.integrator == Integrator::Euler {
+            self.mass_matrix.clone_from(&m);
+        }
+        self.mass = m.cholesky();
         self.mass_fresh = true;
     }
 
