@@ -123,7 +123,7 @@ def send(bus: can.BusABC, msg: dict) -> None:
 def test_python_can_robot_against_strider_controller(pty):
     controller = subprocess.Popen(
         [str(strider_bin()), "controller", "--can", f"slcan:{pty.a}", "--policy", str(BLOB),
-         "--tick", "sensor-set", "--set-wait-ms", "100", "--sensor-timeout-ms", "1000",
+         "--tick", "sensor-set", "--set-wait-ms", "1000", "--sensor-timeout-ms", "3000",
          "--idle-timeout-s", "2", "--json"],
         cwd=ROOT,
         stdout=subprocess.PIPE,

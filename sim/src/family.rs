@@ -6,7 +6,7 @@
 //! range, damping, armature and gear. A ground family lists grounds. The pool file names the
 //! two families, the grounds of the pool and the task splits.
 
-use crate::ground::{GroundDesc, GroundFile, Surface};
+use crate::ground::{GroundDesc, GroundFile, Surface, TerrainSegment};
 use crate::robot::{BodyDesc, CapsuleDesc, JointDesc, RobotDesc, Skeleton};
 use crate::soft::SoftConstraint;
 use serde::{Deserialize, Serialize};
@@ -711,6 +711,22 @@ pub struct PoolFile {
     pub unseen: Vec<String>,
 }
 
+/// Length of each ground of an `A-B-C` course named in a task (`ROBOT:A-B-C`), metres: the
+/// spacing of the shipped `ice-grass-concrete` course.
+pub const COURSE_SEGMENT_M: f64 = 2.0;
+
+/// A stretch of a terrain course: where it starts along x and the pool ground whose
+/// properties it has, hence whose embedding row a policy reads on it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Stretch {
+    /// Start along x, metres (the first stretch starts at −∞).
+    pub x_start: f64,
+    /// The pool ground.
+    pub ground: String,
+    /// Its id (embedding row).
+    pub ground_id: u32,
+}
+
 /// A task: one robot on one ground.
 #[derive(Clone, Debug)]
 pub struct Task {
@@ -718,12 +734,15 @@ pub struct Task {
     pub name: String,
     /// Robot id (embedding index).
     pub robot_id: u32,
-    /// Ground id (embedding index).
+    /// Ground id (embedding index); on a course, its first stretch's.
     pub ground_id: u32,
     /// The robot.
     pub robot: RobotDesc,
     /// The ground.
     pub ground: GroundDesc,
+    /// On a terrain course, its stretches in order ([`Pool::course_of`]); empty on a
+    /// uniform ground.
+    pub course: Vec<Stretch>,
 }
 
 /// The loaded task pool.
@@ -856,28 +875,97 @@ impl Pool {
                     .join(", ")
             )
         })?;
-        let ground = self
-            .grounds
-            .iter()
-            .find(|x| x.name == g)
-            .cloned()
-            .ok_or_else(|| {
-                format!(
-                    "unknown ground `{g}` (grounds: {})",
+        let ground = match self.grounds.iter().find(|x| x.name == g) {
+            Some(ground) => ground.clone(),
+            None if g.contains('-') => self.course(g, COURSE_SEGMENT_M)?,
+            None => {
+                return Err(format!(
+                    "unknown ground `{g}` (grounds: {}; or a course of them, `A-B-C`)",
                     self.grounds
                         .iter()
                         .map(|g| g.name.as_str())
                         .collect::<Vec<_>>()
                         .join(", ")
-                )
-            })?;
+                ))
+            }
+        };
+        let course = self.course_of(&ground);
         Ok(Task {
             name: name.to_owned(),
             robot_id,
-            ground_id: ground.id,
+            ground_id: course.first().map_or(ground.id, |s| s.ground_id),
             robot,
             ground,
+            course,
         })
+    }
+
+    /// The course `name`: pool grounds joined by `-` (`concrete-grass-ice`: concrete, grass
+    /// from `segment_m` on, ice from twice that), as one ground with segments, named `name`.
+    pub fn course(&self, name: &str, segment_m: f64) -> Result<GroundDesc, String> {
+        let parts: Vec<&GroundDesc> = name
+            .split('-')
+            .map(|p| {
+                self.grounds
+                    .iter()
+                    .find(|g| g.name == p && g.segments.is_empty())
+                    .ok_or_else(|| {
+                        format!("course `{name}`: `{p}` is not a ground without segments")
+                    })
+            })
+            .collect::<Result<_, _>>()?;
+        if parts.len() < 2 {
+            return Err(format!("course `{name}` needs two grounds or more (`A-B`)"));
+        }
+        if !(segment_m.is_finite() && segment_m > 0.0) {
+            return Err(format!(
+                "course `{name}`: segment length {segment_m} is not a positive number of metres"
+            ));
+        }
+        let mut g = parts[0].clone();
+        g.name = name.to_owned();
+        g.description = format!("terrain course: {}", name.replace('-', ", then "));
+        for (k, p) in parts.iter().enumerate().skip(1) {
+            g.segments.push(TerrainSegment {
+                x_start: k as f64 * segment_m,
+                ground: p.name.clone(),
+            });
+            g.segment_surfaces.push(p.surface);
+        }
+        Ok(g)
+    }
+
+    /// The stretches of `ground` (empty if it has no segments): before its first segment
+    /// the ground without segments whose surface it has (else its own row), then each
+    /// segment's ground.
+    pub fn course_of(&self, ground: &GroundDesc) -> Vec<Stretch> {
+        if ground.segments.is_empty() {
+            return Vec::new();
+        }
+        let base = self
+            .grounds
+            .iter()
+            .find(|g| g.segments.is_empty() && g.surface == ground.surface)
+            .unwrap_or(ground);
+        let mut v = vec![Stretch {
+            x_start: f64::NEG_INFINITY,
+            ground: base.name.clone(),
+            ground_id: base.id,
+        }];
+        for s in &ground.segments {
+            let id = self
+                .grounds
+                .iter()
+                .find(|g| g.name == s.ground)
+                .map(|g| g.id);
+            v.push(Stretch {
+                x_start: s.x_start,
+                ground: s.ground.clone(),
+                // The loader has checked that every segment names a ground.
+                ground_id: id.unwrap_or(ground.id),
+            });
+        }
+        v
     }
 
     /// The tasks of a split (`train` or `unseen`).

@@ -59,6 +59,17 @@ pub struct Softness {
     pub impedance: [f64; 3],
 }
 
+/// The row of a schedule along x (`(x_start, row)` in increasing `x_start`) at `x`: the last
+/// entry's with `x_start ≤ x`, the first entry's below every start, `default` if empty.
+pub fn row_at<T: Copy>(schedule: &[(f64, T)], x: f64, default: T) -> T {
+    let first = schedule.first().map_or(default, |s| s.1);
+    schedule
+        .iter()
+        .take_while(|(start, _)| x >= *start)
+        .last()
+        .map_or(first, |s| s.1)
+}
+
 /// A stretch of terrain starting at `x_start` (metres) and running to the next segment.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -4,7 +4,9 @@ use std::collections::BTreeSet;
 use std::path::Path;
 use strider_sim::family::{
     hcp_hopper_sampling, load_grounds, sample_variants, Pool, RobotFamily, RobotFamilyFile,
+    COURSE_SEGMENT_M,
 };
+use strider_sim::ground::row_at;
 
 fn data(p: &str) -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("data").join(p)
@@ -135,6 +137,52 @@ fn terrain_course_resolves_its_segments() {
     assert_eq!(*course.surface_at(2.5), grass);
     assert_eq!(*course.surface_at(10.0), concrete);
     assert_eq!(course.segment_index_at(3.0), 1);
+}
+
+#[test]
+fn a_task_on_a_course_reads_each_stretchs_ground_row() {
+    let pool = Pool::load_default().expect("pool");
+    let id = |n: &str| pool.grounds.iter().find(|g| g.name == n).expect(n).id;
+
+    // `A-B-C` of pool grounds: built, each COURSE_SEGMENT_M long, first stretch's row.
+    let t = pool
+        .task("hopper-00:concrete-grass-ice")
+        .expect("course task");
+    assert_eq!(t.ground.name, "concrete-grass-ice");
+    assert_eq!(t.ground_id, id("concrete"));
+    let stretches: Vec<(f64, &str, u32)> = t
+        .course
+        .iter()
+        .map(|s| (s.x_start, s.ground.as_str(), s.ground_id))
+        .collect();
+    assert_eq!(
+        stretches,
+        [
+            (f64::NEG_INFINITY, "concrete", id("concrete")),
+            (COURSE_SEGMENT_M, "grass", id("grass")),
+            (2.0 * COURSE_SEGMENT_M, "ice", id("ice")),
+        ]
+    );
+    let rows: Vec<(f64, u32)> = t.course.iter().map(|s| (s.x_start, s.ground_id)).collect();
+    assert_eq!(row_at(&rows, -3.0, 99), id("concrete"));
+    assert_eq!(row_at(&rows, 2.0, 99), id("grass"));
+    assert_eq!(row_at(&rows, 7.5, 99), id("ice"));
+    assert_eq!(row_at(&[], 7.5, 99), 99, "a uniform ground keeps its row");
+
+    // A ground of the file with segments: its first stretch is the pool ground whose
+    // surface it has (the shipped course starts on ice).
+    let t = pool
+        .task("hopper-03:ice-grass-concrete")
+        .expect("file course");
+    let names: Vec<&str> = t.course.iter().map(|s| s.ground.as_str()).collect();
+    assert_eq!(names, ["ice", "grass", "concrete"]);
+    assert_eq!(t.ground_id, id("ice"));
+    assert!(pool.task("hopper-03:snow").expect("task").course.is_empty());
+
+    // A course with an unknown part is an error naming it.
+    let e = pool.task("hopper-00:ice-lava").expect_err("unknown part");
+    assert!(e.contains("`lava`"), "{e}");
+    assert!(pool.task("hopper-00:lava").is_err());
 }
 
 #[test]

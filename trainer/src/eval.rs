@@ -9,12 +9,15 @@ use strider_sim::env::{Env, EnvConfig};
 
 pub use strider_sim::env::EVAL_SEED;
 
-/// One episode with the runtime's forward pass: (return, length).
+/// One episode with the runtime's forward pass: (return, length). On a terrain course
+/// (`course` non-empty: [`crate::tasks::course_ids`]) the ground row is the stretch's under
+/// the torso at each step.
 pub fn episode(
     policy: &Policy<'_>,
     env: &mut Env,
     robot: u16,
     ground: u16,
+    course: &[(f64, u16)],
 ) -> Result<(f64, usize)> {
     let mut ws = Box::new(Workspace::new());
     let mut obs = env.reset();
@@ -22,6 +25,7 @@ pub fn episode(
     let mut a = vec![0.0f32; env.action_dim()];
     loop {
         let o: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
+        let ground = strider_sim::ground::row_at(course, env.state().qpos[0], ground);
         forward(policy, &mut ws, &o, robot, ground, &mut a)
             .map_err(|e| anyhow::anyhow!("runtime forward: {e}"))?;
         let act: Vec<f64> = a.iter().map(|&v| v as f64).collect();
@@ -65,13 +69,14 @@ pub fn evaluate(
         .map(|&(t, e)| {
             let task = &tasks[t];
             let (robot, ground) = crate::tasks::task_ids(policy, task)?;
+            let course = crate::tasks::course_ids(policy, &task.course)?;
             let mut env = Env::new(
                 &task.robot,
                 &task.ground,
                 EnvConfig::of(&task.robot),
                 seed + e as u64,
             );
-            let (r, l) = episode(policy, &mut env, robot, ground)?;
+            let (r, l) = episode(policy, &mut env, robot, ground, &course)?;
             Ok((t, r, l))
         })
         .collect();

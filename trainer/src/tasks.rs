@@ -42,9 +42,11 @@ pub fn task_ids(
     let robot = policy
         .robot_id(&task.robot.name)
         .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
+    // On a course the first stretch's ground (its name is the blob's row).
+    let ground_name = task.course.first().map_or(&task.ground.name, |s| &s.ground);
     let ground = policy
-        .ground_id(&task.ground.name)
-        .with_context(|| format!("the blob has no ground `{}`", task.ground.name))?;
+        .ground_id(ground_name)
+        .with_context(|| format!("the blob has no ground `{ground_name}`"))?;
     let joints = task.robot.num_joints();
     match policy.manifest.graph_of_robot(robot) {
         Some(g) if g.action_dim == joints => Ok((robot, ground)),
@@ -55,4 +57,21 @@ pub fn task_ids(
         ),
         None => bail!("the blob has no graph for robot `{}`", task.robot.name),
     }
+}
+
+/// The blob's ground row along a course (a task's `course`), from each stretch's start (the
+/// first from −∞); empty on a uniform ground.
+pub fn course_ids(
+    policy: &strider_runtime::blob::Policy<'_>,
+    course: &[strider_sim::family::Stretch],
+) -> Result<Vec<(f64, u16)>> {
+    course
+        .iter()
+        .map(|s| {
+            let id = policy
+                .ground_id(&s.ground)
+                .with_context(|| format!("the blob has no ground `{}`", s.ground))?;
+            Ok((s.x_start, id))
+        })
+        .collect()
 }

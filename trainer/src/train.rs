@@ -421,13 +421,7 @@ fn teachers(cfg: &TrainConfig, ppo: &Ppo) -> Result<Option<Teachers>> {
 pub fn worlds(tasks: &[strider_sim::family::Task], cfg: &TrainConfig) -> (Batch, Vec<WorldTask>) {
     let n = cfg.ppo.num_envs;
     let task = |i: usize| &tasks[i % tasks.len()];
-    let world_tasks = (0..n)
-        .map(|i| WorldTask {
-            name: task(i).name.clone(),
-            robot: task(i).robot_id as usize,
-            ground: task(i).ground_id as usize,
-        })
-        .collect();
+    let world_tasks = (0..n).map(|i| WorldTask::of(task(i))).collect();
     let descs: Vec<_> = (0..n)
         .map(|i| (task(i).robot.clone(), task(i).ground.clone()))
         .collect();

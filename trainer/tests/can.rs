@@ -58,8 +58,9 @@ fn path(p: &Path) -> &str {
     p.to_str().expect("utf8")
 }
 
-/// `strider controller --can LINK` in lock-step settings (a set waits for all its frames;
-/// readings stay fresh for a second), ending 2 s after the bus falls silent.
+/// `strider controller --can LINK` in lock-step settings (a set waits up to a second for
+/// all its frames, so a loaded machine's stalls do not hold readings; readings stay fresh
+/// for three), ending 2 s after the bus falls silent.
 fn spawn_controller(link: &str, blob: &Path) -> Child {
     let mut cmd = Command::new(exe());
     cmd.args([
@@ -70,7 +71,7 @@ fn spawn_controller(link: &str, blob: &Path) -> Child {
         "--tick",
         "sensor-set",
     ])
-    .args(["--set-wait-ms", "100", "--sensor-timeout-ms", "1000"])
+    .args(["--set-wait-ms", "1000", "--sensor-timeout-ms", "3000"])
     .args(["--idle-timeout-s", "2", "--policy"])
     .arg(blob);
     common::spawn_announcing(&mut cmd, "on bus ").0

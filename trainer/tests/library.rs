@@ -183,3 +183,55 @@ fn only_the_gnn_trains_across_skeletons() {
     let err = setup(&cfg).err().expect("refused").to_string();
     assert!(err.contains("critic"), "{err}");
 }
+
+/// A pool whose ground file adds `grass-behind`: ice before x = −1000 m, grass after, so
+/// every step of an episode is on its grass stretch.
+fn pool_with_a_course(dir: &std::path::Path) -> std::path::PathBuf {
+    let data = concat!(env!("CARGO_MANIFEST_DIR"), "/../sim/data");
+    std::fs::create_dir_all(dir).expect("dir");
+    let mut grounds = std::fs::read_to_string(format!("{data}/grounds.toml")).expect("grounds");
+    grounds.push_str(
+        r#"
+[[ground]]
+name = "grass-behind"
+id = 5
+friction_combine = "min"
+friction = 0.3
+restitution = 0.0
+softness = { timeconst = 0.02, impedance = [0.9, 0.95, 0.001] }
+segments = [{ x_start = -1000.0, ground = "grass" }]
+"#,
+    );
+    std::fs::write(dir.join("grounds.toml"), grounds).expect("write");
+    let pool = format!(
+        "robots = \"{data}/hopper-family.toml\"\ngrounds = \"grounds.toml\"\n\
+         pool_grounds = [\"ice\", \"snow\", \"grass\", \"concrete\"]\n\
+         train = [\"hopper-00:grass\"]\nunseen = [\"hopper-00:snow\"]\n"
+    );
+    std::fs::write(dir.join("pool.toml"), pool).expect("write");
+    dir.join("pool.toml")
+}
+
+#[test]
+fn on_a_course_the_policy_reads_the_ground_under_the_torso() {
+    // Trained on `grass-behind` (first stretch ice, every step on grass), a run reads the
+    // grass row throughout: bit for bit the run on grass. Had it kept the first stretch's
+    // row, the ice embedding would have driven the grass physics and the runs would differ.
+    let tmp = std::env::temp_dir().join(format!("strider-lib-course-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let pool = pool_with_a_course(&tmp);
+    let run = |ground: &str| {
+        let mut cfg = tiny_mixed();
+        cfg.tasks = vec![format!("hopper-00:{ground}")];
+        cfg.pool = Some(pool.clone());
+        cfg.ppo.num_envs = 2;
+        cfg.steps = 2 * 2 * 32;
+        let out = tmp.join(ground);
+        train(cfg, &out, false, None, true).expect("trains");
+        checkpoint::load(&out.join("checkpoint.json")).expect("checkpoint")
+    };
+    let (grass, course, ice) = (run("grass"), run("grass-behind"), run("ice"));
+    assert_eq!(course.learner.params, grass.learner.params);
+    assert_ne!(ice.learner.params, grass.learner.params);
+    let _ = std::fs::remove_dir_all(&tmp);
+}

@@ -63,13 +63,7 @@ pub struct HilConfig {
 impl HilConfig {
     /// The ground row to select with the torso at `x`.
     pub fn ground_at(&self, x: f64) -> u16 {
-        let mut g = self.ground_schedule.first().map_or(self.ground_id, |s| s.1);
-        for &(start, id) in &self.ground_schedule {
-            if x >= start + self.switch_lag_m {
-                g = id;
-            }
-        }
-        g
+        crate::ground::row_at(&self.ground_schedule, x - self.switch_lag_m, self.ground_id)
     }
 }
 

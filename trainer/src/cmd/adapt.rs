@@ -366,6 +366,7 @@ fn tasks_of(
             ground_id: ground_id as u32,
             robot: robot.clone(),
             ground,
+            course: Vec::new(),
         });
     }
     Ok(tasks)

@@ -125,8 +125,8 @@ pub fn run_inproc(
     )
 }
 
-/// The embedding schedule of a terrain course: each segment's ground row from its start
-/// (the course's own surface before the first segment is the pool ground it equals).
+/// The embedding schedule of a terrain course: each stretch's ground row from its start
+/// (before the first segment, the pool ground whose surface the course has).
 pub fn env_schedule(
     policy: &Policy<'_>,
     pool: &strider_sim::family::Pool,
@@ -138,26 +138,14 @@ pub fn env_schedule(
             ground.name
         );
     }
-    let id = |name: &str| {
-        policy
-            .ground_id(name)
-            .with_context(|| format!("the blob has no ground `{name}`"))
-    };
-    let base = pool
-        .grounds
-        .iter()
-        .find(|g| g.segments.is_empty() && g.surface == ground.surface)
-        .with_context(|| {
-            format!(
-                "the surface of `{}` before its first segment is no pool ground's; give it a segment from x = -1000",
-                ground.name
-            )
-        })?;
-    let mut v = vec![(f64::NEG_INFINITY, id(&base.name)?)];
-    for s in &ground.segments {
-        v.push((s.x_start, id(&s.ground)?));
+    let course = pool.course_of(ground);
+    if course.first().is_some_and(|s| s.ground == ground.name) {
+        bail!(
+            "the surface of `{}` before its first segment is no pool ground's; give it a segment from x = -1000",
+            ground.name
+        );
     }
-    Ok(v)
+    crate::tasks::course_ids(policy, &course)
 }
 
 /// A robot stand-in configuration for `policy` on `task`: perfect link, default deadline.

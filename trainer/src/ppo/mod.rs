@@ -219,8 +219,32 @@ pub struct WorldTask {
     pub name: String,
     /// Robot row.
     pub robot: usize,
-    /// Ground row.
+    /// Ground row (on a course, its first stretch's).
     pub ground: usize,
+    /// On a terrain course, each stretch's start and ground row: the ground embedding the
+    /// policy reads is the stretch's under the torso at each step. Empty: `ground` always.
+    pub course: Vec<(f64, usize)>,
+}
+
+impl WorldTask {
+    /// The world of `task`.
+    pub fn of(task: &strider_sim::family::Task) -> WorldTask {
+        WorldTask {
+            name: task.name.clone(),
+            robot: task.robot_id as usize,
+            ground: task.ground_id as usize,
+            course: task
+                .course
+                .iter()
+                .map(|s| (s.x_start, s.ground_id as usize))
+                .collect(),
+        }
+    }
+
+    /// The ground row with the torso at `x`.
+    pub fn ground_at(&self, x: f64) -> usize {
+        strider_sim::ground::row_at(&self.course, x, self.ground)
+    }
 }
 
 /// Per-iteration metrics (the literature's names).
@@ -541,8 +565,7 @@ impl Ppo {
             f.vals.extend_from_slice(&tr.values);
             f.robot
                 .extend(std::iter::repeat_n(self.tasks[w].robot, tr.rewards.len()));
-            f.ground
-                .extend(std::iter::repeat_n(self.tasks[w].ground, tr.rewards.len()));
+            f.ground.extend_from_slice(&tr.ground[..tr.rewards.len()]);
         }
         f
     }

@@ -12,6 +12,8 @@ use strider_sim::batch::{env_seed, Slot};
 #[derive(Clone, Debug, Default)]
 pub(super) struct Trajectory {
     pub(super) obs: Vec<f32>,
+    /// The ground row of each sample (its stretch's on a course).
+    pub(super) ground: Vec<usize>,
     pub(super) raw_obs: Vec<Vec<f64>>,
     pub(super) actions: Vec<f32>,
     pub(super) logp: Vec<f32>,
@@ -89,18 +91,20 @@ impl Ppo {
                 let mut norm = vec![0.0f32; od];
                 // The policy and value of a raw observation (normalised into `norm`).
                 let evaluate = |raw: &[f64],
+                                ground: usize,
                                 norm: &mut [f32],
                                 pool: &mut BufferPool<f32>|
                  -> Cache<f32> {
                     apply_norm(&obs_norm, raw, norm);
-                    model.forward_with(params, Some(&wt), norm, &[task.robot], &[task.ground], pool)
+                    model.forward_with(params, Some(&wt), norm, &[task.robot], &[ground], pool)
                 };
                 for _ in 0..cfg.num_steps {
                     let seen = match link.as_mut() {
                         Some(l) => l.observe(&slot.obs).to_vec(),
                         None => slot.obs.clone(),
                     };
-                    let c = evaluate(&seen, &mut norm, &mut pool);
+                    let ground = task.ground_at(slot.env.state().qpos[0]);
+                    let c = evaluate(&seen, ground, &mut norm, &mut pool);
                     if let (Some(t), Some(p)) = (teachers, policies.as_deref()) {
                         t.label(p, &mut ws, slot.index, &seen, &mut label);
                         tr.teacher.extend_from_slice(&label);
@@ -116,6 +120,7 @@ impl Ppo {
                     }
                     let mut lp = [0.0f32];
                     nn::gaussian_log_prob(&c.mean, &log_std, &action, a_dim, &mut lp);
+                    tr.ground.push(ground);
                     tr.raw_obs.push(seen);
                     tr.obs.extend_from_slice(&norm);
                     tr.actions.extend_from_slice(&action);
@@ -139,7 +144,9 @@ impl Ppo {
                     tr.terminal.push(step.info.terminated);
                     let mut boot = 0.0;
                     if step.info.truncated {
-                        let c = evaluate(&step.obs, &mut norm, &mut pool);
+                        // The world has been reset: the last sample's ground stands for
+                        // the truncated episode's.
+                        let c = evaluate(&step.obs, ground, &mut norm, &mut pool);
                         boot = c.value[0] as f64;
                         c.recycle(&mut pool);
                     }
@@ -148,7 +155,8 @@ impl Ppo {
                         tr.finished.push((ret, len));
                     }
                 }
-                let c = evaluate(&slot.obs, &mut norm, &mut pool);
+                let ground = task.ground_at(slot.env.state().qpos[0]);
+                let c = evaluate(&slot.obs, ground, &mut norm, &mut pool);
                 tr.last_value = c.value[0];
                 c.recycle(&mut pool);
                 out.push(tr);

@@ -190,14 +190,7 @@ mod tests {
                     .with_graph(t.robot.num_joints(), &g.edges, &g.slots, at)
                     .expect("graph");
                 at += t.robot.num_joints();
-                let worlds = vec![
-                    WorldTask {
-                        name: t.name.clone(),
-                        robot: t.robot_id as usize,
-                        ground: t.ground_id as usize,
-                    };
-                    2
-                ];
+                let worlds = vec![WorldTask::of(t); 2];
                 let descs = vec![(t.robot.clone(), t.ground.clone()); 2];
                 Ppo::new(
                     model,

@@ -15,7 +15,7 @@ use strider::files::write_atomic;
 use strider::tasks::load_pool;
 use strider_runtime::blob::Policy;
 use strider_sim::family::{Pool, Task};
-use strider_sim::ground::{GroundDesc, TerrainSegment};
+use strider_sim::ground::GroundDesc;
 
 /// Options of `experiment terrain`.
 #[derive(Args)]
@@ -51,7 +51,7 @@ pub struct TerrainArgs {
     pool: Option<PathBuf>,
 }
 
-/// The course `name` on `pool`'s grounds.
+/// The course `name` on `pool`'s grounds: a pool ground with segments, or `A-B-C`.
 fn course(pool: &Pool, name: &str, segment_m: f64) -> Result<GroundDesc> {
     if let Some(g) = pool.grounds.iter().find(|g| g.name == name) {
         if g.segments.is_empty() {
@@ -59,31 +59,7 @@ fn course(pool: &Pool, name: &str, segment_m: f64) -> Result<GroundDesc> {
         }
         return Ok(g.clone());
     }
-    let parts: Vec<&GroundDesc> = name
-        .split('-')
-        .map(|p| {
-            pool.grounds
-                .iter()
-                .find(|g| g.name == p && g.segments.is_empty())
-                .with_context(|| {
-                    format!("course `{name}`: `{p}` is not a pool ground without segments")
-                })
-        })
-        .collect::<Result<_>>()?;
-    if parts.len() < 2 {
-        bail!("course `{name}` needs two grounds or more (`A-B`)");
-    }
-    let mut g = parts[0].clone();
-    g.name = name.to_owned();
-    g.description = format!("terrain course: {}", name.replace('-', ", then "));
-    for (k, p) in parts.iter().enumerate().skip(1) {
-        g.segments.push(TerrainSegment {
-            x_start: k as f64 * segment_m,
-            ground: p.name.clone(),
-        });
-        g.segment_surfaces.push(p.surface);
-    }
-    Ok(g)
+    pool.course(name, segment_m).map_err(anyhow::Error::msg)
 }
 
 /// Mean return of `episodes` in-process HIL episodes of `policy` on `task`: with `fixed`
@@ -183,6 +159,7 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
             robot_id: 0,
             ground_id: ground.id,
             robot: robot.clone(),
+            course: pool.course_of(&ground),
             ground,
         };
         for (k, bytes) in blobs.iter().enumerate() {
