@@ -16,7 +16,7 @@ pub const MAGIC: [u8; 4] = *b"STRD";
 /// up; [`encode`] writes the lowest one that holds the policy (1 unless its feature update
 /// has more than one layer or it holds more than one graph), so a version-1 policy's blob is
 /// the same bytes as before.
-pub const FORMAT_VERSION: u16 = 3;
+pub const FORMAT_VERSION: u16 = 4;
 /// The flash address at which strider's Cortex-M4F firmware (`runtime/firmware`) reads its
 /// policy blob, in place; `strider export --format ihex` places the blob there by default.
 pub const FIRMWARE_BLOB_ADDRESS: u32 = 0x0010_0000;
@@ -132,6 +132,9 @@ pub enum Role {
     GraphActionLow(u8),
     /// Graph `g ≥ 1`'s upper action limit (version 3).
     GraphActionHigh(u8),
+    /// Graph `g`'s node embedding table, `[its nodes][node_embed]`: one learnt row per
+    /// node, read beside the node's observation slots (version 4).
+    NodeEmbedding(u8),
 }
 
 /// Where a tensor sits and its logical shape.
@@ -230,6 +233,10 @@ pub struct Architecture {
     /// stores it in the manifest's extension, after the manifest ([`ManifestExtension`]).
     #[serde(skip)]
     pub update_layers: u8,
+    /// Width of the learnt per-node embedding appended to each node's observation slots
+    /// (GNN only; 0: none). Stored in version 4's extension ([`ManifestExtensionV4`]).
+    #[serde(skip)]
+    pub node_embed: u16,
 }
 
 /// What a version-2 manifest section holds after the [`Manifest`] (postcard, in field
@@ -253,10 +260,33 @@ pub struct ManifestExtensionV3<'a> {
     pub robot_graph: &'a [u8],
 }
 
+/// What a version-4 manifest section holds after the [`Manifest`]: version 3's extension
+/// with the node embedding width (the further graphs may be none).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ManifestExtensionV4<'a> {
+    /// [`Architecture::update_layers`].
+    pub update_layers: u8,
+    /// [`Architecture::node_embed`].
+    pub node_embed: u16,
+    /// [`Manifest::extra_graphs`].
+    #[serde(borrow)]
+    pub extra_graphs: heapless::Vec<ExtraGraph<'a>, { MAX_GRAPHS - 1 }>,
+    /// [`Manifest::robot_graph`] (empty with one graph).
+    pub robot_graph: &'a [u8],
+}
+
 impl Architecture {
+    /// The width of a GNN node's first-round features: its observation slots, then its
+    /// node embedding row.
+    pub fn node_input_dim(&self) -> usize {
+        NODE_OBS_DIM + self.node_embed as usize
+    }
+
     /// The format version a blob of this architecture is written in.
     pub fn format_version(&self) -> u16 {
-        if self.update_layers > 1 {
+        if self.node_embed > 0 {
+            4
+        } else if self.update_layers > 1 {
             2
         } else {
             1
@@ -302,10 +332,10 @@ impl<'a> Manifest<'a> {
     /// The format version a blob of this manifest is written in: 3 with more than one
     /// graph, else the architecture's.
     pub fn format_version(&self) -> u16 {
-        if self.extra_graphs.is_empty() {
-            self.arch.format_version()
-        } else {
-            3
+        match self.arch.format_version() {
+            4 => 4,
+            _ if !self.extra_graphs.is_empty() => 3,
+            v => v,
         }
     }
 
@@ -505,7 +535,7 @@ pub fn required_tensors(
     }
     let (mut width, outputs) = match arch.model {
         ModelKind::GnnEmbedding => {
-            let mut d = NODE_OBS_DIM as u16;
+            let mut d = arch.node_input_dim() as u16;
             for t in 0..arch.rounds {
                 push(Role::RoundWeight(t), arch.hidden, 2 * d);
                 push(Role::RoundBias(t), 1, arch.hidden);
@@ -544,7 +574,8 @@ pub fn required_tensors(
 /// Every tensor a manifest needs, in canonical order: [`required_tensors`] of its
 /// architecture, then for each further graph `g` (version 3) its normaliser and action
 /// limits — `GraphObsMean(g)`, `GraphObsVar(g)` `[its obs_dim]`, `GraphActionLow(g)`,
-/// `GraphActionHigh(g)` `[its action_dim]`.
+/// `GraphActionHigh(g)` `[its action_dim]`; then with node embeddings (version 4) each
+/// graph's `NodeEmbedding(g)` `[its nodes][node_embed]`, graph 0 first.
 pub fn manifest_tensors(m: &Manifest<'_>) -> heapless::Vec<(Role, u16, u16), MAX_TENSORS> {
     let mut v = required_tensors(&m.arch, m.robots.len(), m.grounds.len());
     for g in 1..m.graph_count() {
@@ -557,6 +588,13 @@ pub fn manifest_tensors(m: &Manifest<'_>) -> heapless::Vec<(Role, u16, u16), MAX
             (Role::GraphActionHigh(g), 1, act),
         ] {
             let _ = v.push(t);
+        }
+    }
+    if m.arch.node_embed > 0 {
+        for g in 0..m.graph_count() {
+            let Some(view) = m.graph_view(g) else { break };
+            let nodes = view.graph.kinds.len() as u16;
+            let _ = v.push((Role::NodeEmbedding(g as u8), nodes, m.arch.node_embed));
         }
     }
     v
@@ -596,6 +634,12 @@ pub fn check_architecture(arch: &Architecture, graph: &GraphSpec<'_>) -> Result<
         arch.env_embed as usize,
         MAX_EMBED,
     )?;
+    cap("node embedding values", arch.node_embed as usize, MAX_EMBED)?;
+    if arch.node_embed > 0 && arch.model != ModelKind::GnnEmbedding {
+        return Err(BlobError::Architecture {
+            what: "only a GNN has node embeddings",
+        });
+    }
     for &h in &arch.layers {
         cap("layer units", h as usize, MAX_HIDDEN)?;
         if h == 0 {
@@ -742,7 +786,7 @@ impl<'a> Policy<'a> {
                     postcard::from_bytes(rest).map_err(|_| BlobError::Manifest)?;
                 ext.update_layers
             }
-            _ => {
+            3 => {
                 let ext: ManifestExtensionV3<'a> =
                     postcard::from_bytes(rest).map_err(|_| BlobError::Manifest)?;
                 if ext.extra_graphs.is_empty() {
@@ -750,6 +794,19 @@ impl<'a> Policy<'a> {
                         what: "a version-3 blob holds more than one graph",
                     });
                 }
+                manifest.extra_graphs = ext.extra_graphs;
+                manifest.robot_graph = ext.robot_graph;
+                ext.update_layers
+            }
+            _ => {
+                let ext: ManifestExtensionV4<'a> =
+                    postcard::from_bytes(rest).map_err(|_| BlobError::Manifest)?;
+                if ext.node_embed == 0 {
+                    return Err(BlobError::Architecture {
+                        what: "a version-4 blob has node embeddings",
+                    });
+                }
+                manifest.arch.node_embed = ext.node_embed;
                 manifest.extra_graphs = ext.extra_graphs;
                 manifest.robot_graph = ext.robot_graph;
                 ext.update_layers
@@ -962,9 +1019,18 @@ fn write_manifest(m: &Manifest<'_>, out: &mut [u8]) -> Result<usize, EncodeError
             },
             rest,
         ),
-        _ => postcard::to_slice(
+        3 => postcard::to_slice(
             &ManifestExtensionV3 {
                 update_layers: m.arch.update_layers,
+                extra_graphs: m.extra_graphs.clone(),
+                robot_graph: m.robot_graph,
+            },
+            rest,
+        ),
+        _ => postcard::to_slice(
+            &ManifestExtensionV4 {
+                update_layers: m.arch.update_layers,
+                node_embed: m.arch.node_embed,
                 extra_graphs: m.extra_graphs.clone(),
                 robot_graph: m.robot_graph,
             },

@@ -5,7 +5,8 @@
 //!
 //! GNN-embedding, with `o` the normalised flat observation split per node
 //! ([`crate::graph`]):
-//! - `h_i⁰ = o_i`;
+//! - `h_i⁰ = o_i`, or `[o_i ; n_i]` with node embeddings (`n_i` node `i`'s learnt row,
+//!   which tells the network which joint of which skeleton it reads);
 //! - for `t = 1…T`: `h_N(i) = mean_{j ∈ N(i)} h_j^{t−1}` (eq. 2),
 //!   `h_i^t = tanh(W_t [h_i^{t−1} ; h_N(i)] + b_t)` (eq. 3, GraphSAGE's update), or with
 //!   `update_layers` L > 1 the paper's FeatureUpdate MLP: that layer, then L − 1 tanh
@@ -125,6 +126,8 @@ struct Params<'a> {
     var: Tensor<'a>,
     robot: Tensor<'a>,
     env: Tensor<'a>,
+    /// The robot's graph's node embedding table (empty without).
+    node: Tensor<'a>,
     rounds: [Layer<'a>; MAX_ROUNDS],
     /// Each round's feature-update layers after its first.
     update: [[Layer<'a>; MAX_UPDATE_LAYERS - 1]; MAX_ROUNDS],
@@ -295,7 +298,7 @@ pub fn macs_of_graph(policy: &Policy<'_>, g: usize) -> usize {
     let nodes = view.graph.kinds.len();
     let mut width = match a.model {
         ModelKind::GnnEmbedding => {
-            let mut d = NODE_OBS_DIM;
+            let mut d = a.node_input_dim();
             let h = a.hidden as usize;
             for _ in 0..a.rounds {
                 total += nodes * h * (2 * d + (a.update_layers.max(1) as usize - 1) * h);
@@ -390,6 +393,7 @@ pub fn forward(
             Role::GraphActionHigh(k) if k == g => p.high = t,
             Role::RobotEmbedding => p.robot = t,
             Role::EnvEmbedding => p.env = t,
+            Role::NodeEmbedding(k) if k == g => p.node = t,
             Role::RoundWeight(r) => set(&mut p.rounds, r, |l| l.w = t),
             Role::RoundBias(r) => set(&mut p.rounds, r, |l| l.b = t),
             Role::LayerWeight(l) => set(&mut p.mlp, l, |x| x.w = t),
@@ -414,7 +418,8 @@ pub fn forward(
             | Role::GraphObsMean(_)
             | Role::GraphObsVar(_)
             | Role::GraphActionLow(_)
-            | Role::GraphActionHigh(_) => {}
+            | Role::GraphActionHigh(_)
+            | Role::NodeEmbedding(_) => {}
         }
     }
 
@@ -441,8 +446,13 @@ pub fn forward(
             let graph = view.graph;
             let nodes = graph.kinds.len();
             let h_dim = a.hidden as usize;
-            // h⁰ from the node's slots, in h[0]; round t reads h[(t − 1) % 2].
+            // h⁰ from the node's slots and its embedding row, in h[0]; round t reads
+            // h[(t − 1) % 2].
+            let ne = a.node_embed as usize;
             for n in 0..nodes {
+                for k in 0..ne {
+                    ws.h[0][n][NODE_OBS_DIM + k] = p.node.get(n * ne + k);
+                }
                 for s in 0..NODE_OBS_DIM {
                     let idx = graph
                         .slots
@@ -456,7 +466,7 @@ pub fn forward(
                     };
                 }
             }
-            let mut d = NODE_OBS_DIM;
+            let mut d = a.node_input_dim();
             let mut cur = 0;
             let update_layers = a.update_layers as usize;
             for round in 0..a.rounds {

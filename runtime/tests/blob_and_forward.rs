@@ -347,6 +347,95 @@ fn multi_layer_feature_update_is_version_2_and_matches_the_reference() {
     }
 }
 
+/// Node embeddings: a version-4 blob whose forward pass matches the f64 reference, whose
+/// node rows change the actions, and whose MACs grow by the first round's wider input.
+#[test]
+fn node_embeddings_are_version_4_and_match_the_reference() {
+    let mut ws = Workspace::new();
+    let r = common::random_gnn_policy(
+        ModelKind::GnnEmbedding,
+        3,
+        (16, 2),
+        &[16],
+        4,
+        false,
+        61,
+        (1, 6),
+    );
+    assert_eq!(u16::from_le_bytes([r.blob[4], r.blob[5]]), 4);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    assert_eq!(p.format_version(), 4);
+    assert_eq!(p.manifest.arch.node_embed, 6);
+    let table = p.tensor(Role::NodeEmbedding(0)).expect("node table");
+    assert_eq!(table.len(), 4 * 6, "one row per node");
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
+    let mut zeroed = r.blob.clone();
+    for _ in 0..8 {
+        let obs: Vec<f32> = (0..r.arch.obs_dim)
+            .map(|_| rng.random_range(-3.0..3.0))
+            .collect();
+        let mut act = [0.0f32; 16];
+        let n = forward(&p, &mut ws, &obs, 1, 2, &mut act).expect("forward");
+        let want = r.reference(&obs, 1, 2);
+        for k in 0..n {
+            let d = (act[k] as f64 - want[k]).abs();
+            assert!(d < 1e-5, "action {k}: Δ {d}");
+        }
+    }
+    // The same weights with every node row zeroed act differently.
+    let at = p
+        .manifest
+        .tensors
+        .iter()
+        .find(|t| t.role == Role::NodeEmbedding(0))
+        .expect("table")
+        .offset as usize;
+    zeroed[at..at + 4 * 24].fill(0);
+    let crc = strider_runtime::blob::crc32(&zeroed[..zeroed.len() - 4]);
+    let end = zeroed.len();
+    zeroed[end - 4..].copy_from_slice(&crc.to_le_bytes());
+    let q = Policy::from_bytes(&zeroed).expect("valid");
+    let obs = vec![0.3f32; r.arch.obs_dim as usize];
+    let (mut a, mut b) = ([0.0f32; 16], [0.0f32; 16]);
+    forward(&p, &mut ws, &obs, 0, 0, &mut a).expect("forward");
+    forward(&q, &mut ws, &obs, 0, 0, &mut b).expect("forward");
+    assert_ne!(a[..3], b[..3]);
+    // The first round reads 5 + 6 values per node and per neighbour mean.
+    let plain = random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 61);
+    let base = macs(&Policy::from_bytes(&plain.blob).expect("valid"));
+    assert_eq!(macs(&p), base + 4 * 16 * 2 * 6);
+}
+
+/// Only a GNN has node embeddings, and no wider than an embedding may be.
+#[test]
+fn node_embeddings_outside_a_gnn_or_the_capacity_are_refused() {
+    use strider_runtime::blob::{encoded_len, EncodeError, Manifest};
+    let r = common::random_gnn_policy(
+        ModelKind::GnnEmbedding,
+        3,
+        (8, 1),
+        &[8],
+        4,
+        false,
+        3,
+        (1, 2),
+    );
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    let mut m: Manifest<'_> = p.manifest.clone();
+    m.arch.node_embed = 33;
+    assert!(matches!(
+        encoded_len(&m),
+        Err(EncodeError::Invalid(BlobError::Capacity { .. }))
+    ));
+    let mlp = random_policy(ModelKind::Mlp, 3, 0, 0, &[8], 4, false, 3);
+    let mut m: Manifest<'_> = Policy::from_bytes(&mlp.blob).expect("valid").manifest;
+    m.arch.node_embed = 2;
+    assert!(matches!(
+        encoded_len(&m),
+        Err(EncodeError::Invalid(BlobError::Architecture { .. }))
+    ));
+}
+
 /// A version-2 blob's extension is checked like the rest: an update depth of 0 or past the
 /// capacity is refused with its own error, not run.
 #[test]

@@ -160,6 +160,7 @@ pub fn architecture(shape: &Shape, joints: usize) -> Result<Architecture> {
         },
         layers,
         update_layers: if gnn { shape.update_layers.max(1) } else { 1 },
+        node_embed: 0,
     })
 }
 

@@ -4,12 +4,12 @@
 
 use rand::{Rng, SeedableRng};
 use strider_runtime::blob::{
-    encode, encoded_len, required_tensors, Activation, Architecture, GraphSpec, Manifest,
+    encode, encoded_len, manifest_tensors, Activation, Architecture, GraphSpec, Manifest,
     ModelKind, Named, Role,
 };
 use strider_runtime::graph::{node_slots, NODE_OBS_DIM};
 
-/// A random policy: its blob bytes and the logical tensors (in `required_tensors` order).
+/// A random policy: its blob bytes and the logical tensors (in `manifest_tensors` order).
 pub struct Random {
     pub blob: Vec<u8>,
     pub arch: Architecture,
@@ -51,6 +51,31 @@ pub fn random_policy_with_update(
     seed: u64,
     update_layers: u8,
 ) -> Random {
+    random_gnn_policy(
+        kind,
+        joints,
+        (hidden, rounds),
+        layers,
+        embed,
+        tree,
+        seed,
+        (update_layers, 0),
+    )
+}
+
+/// [`random_policy_with_update`] with `node_embed` values of node embedding per node (a GNN
+/// with `node_embed` > 0 is a version-4 blob).
+#[allow(clippy::too_many_arguments)]
+pub fn random_gnn_policy(
+    kind: ModelKind,
+    joints: usize,
+    (hidden, rounds): (u16, u8),
+    layers: &[u16],
+    embed: u16,
+    tree: bool,
+    seed: u64,
+    (update_layers, node_embed): (u8, u16),
+) -> Random {
     let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
     let nodes = joints + 1;
     let edges: Vec<(usize, usize)> = (1..nodes)
@@ -81,6 +106,7 @@ pub fn random_policy_with_update(
         env_embed: if kind.uses_env() { embed } else { 0 },
         layers: heapless::Vec::from_slice(layers).expect("layers"),
         update_layers,
+        node_embed,
     };
     let mut robots = heapless::Vec::new();
     for (i, n) in ROBOT_NAMES.iter().enumerate() {
@@ -117,7 +143,7 @@ pub fn random_policy_with_update(
         extra_graphs: heapless::Vec::new(),
         robot_graph: &[],
     };
-    let req = required_tensors(&arch, ROBOT_NAMES.len(), GROUND_NAMES.len());
+    let req = manifest_tensors(&manifest);
     let tensors: Vec<(Role, u16, u16, Vec<f32>)> = req
         .iter()
         .map(|&(role, rows, cols)| {
@@ -218,10 +244,19 @@ impl Random {
         let out: Vec<f64> = match a.model {
             ModelKind::GnnEmbedding => {
                 let nodes = self.slots.len();
+                let ne = a.node_embed as usize;
                 let mut h: Vec<Vec<f64>> = self
                     .slots
                     .iter()
-                    .map(|s| s.iter().map(|x| x.map_or(0.0, |i| norm[i])).collect())
+                    .enumerate()
+                    .map(|(n, s)| {
+                        let mut v: Vec<f64> =
+                            s.iter().map(|x| x.map_or(0.0, |i| norm[i])).collect();
+                        if ne > 0 {
+                            v.extend(emb(Role::NodeEmbedding(0), n, a.node_embed));
+                        }
+                        v
+                    })
                     .collect();
                 for t in 0..a.rounds {
                     let next: Vec<Vec<f64>> = (0..nodes)
