@@ -25,30 +25,30 @@ pub fn golden_input(case: usize, obs_dim: usize) -> (Vec<f32>, u16, u16) {
 }
 
 fn check(name: &str, kind: ModelKind, hidden: u16, rounds: u8, layers: &[u16], embed: u16) {
-    check_with_update(name, kind, (hidden, rounds, 1), layers, embed)
+    check_with_update(name, kind, (hidden, rounds, 1, 0), layers, embed)
 }
 
-/// [`check`] of a GNN whose rounds' feature update has `update_layers` layers.
+/// [`check`] of a GNN whose rounds' feature update has `update_layers` layers and whose
+/// nodes have `node_embed`-wide embedding rows.
 fn check_with_update(
     name: &str,
     kind: ModelKind,
-    (hidden, rounds, update_layers): (u16, u8, u8),
+    (hidden, rounds, update_layers, node_embed): (u16, u8, u8, u16),
     layers: &[u16],
     embed: u16,
 ) {
     let blob_path = data(&format!("golden-{name}.blob"));
     let txt_path = data(&format!("golden-{name}.txt"));
     if std::env::var("STRIDER_REGEN_GOLDEN").is_ok() {
-        let r = common::random_policy_with_update(
+        let r = common::random_gnn_policy(
             kind,
             3,
-            hidden,
-            rounds,
+            (hidden, rounds),
             layers,
             embed,
             false,
             2026,
-            update_layers,
+            (update_layers, node_embed),
         );
         std::fs::write(&blob_path, &r.blob).expect("write blob");
     }
@@ -98,7 +98,19 @@ fn golden_gnn_feature_mlp() {
     check_with_update(
         "gnn-feature-mlp",
         ModelKind::GnnEmbedding,
-        (32, 2, 2),
+        (32, 2, 2, 0),
+        &[32],
+        16,
+    );
+}
+
+/// Node embeddings (eight values per node): a version-4 blob.
+#[test]
+fn golden_gnn_node_embed() {
+    check_with_update(
+        "gnn-node-embed",
+        ModelKind::GnnEmbedding,
+        (32, 2, 1, 8),
         &[32],
         16,
     );

@@ -34,6 +34,8 @@ pub struct Shape {
     pub env_embed: u16,
     /// Dense layers of each GNN round's feature update (1: GraphSAGE's single layer).
     pub update_layers: u8,
+    /// Node embedding width (GNN; 0: none).
+    pub node_embed: u16,
 }
 
 impl Shape {
@@ -47,6 +49,7 @@ impl Shape {
             robot_embed: 16,
             env_embed: 16,
             update_layers: 1,
+            node_embed: 0,
         }
     }
     /// The compact GNN-embedding: H 32, T 2, embeddings 16 + 16, head `[32]`.
@@ -59,6 +62,7 @@ impl Shape {
             robot_embed: 16,
             env_embed: 16,
             update_layers: 1,
+            node_embed: 0,
         }
     }
     /// CleanRL's PPO MLP: 64 × 64 tanh.
@@ -71,6 +75,7 @@ impl Shape {
             robot_embed: 0,
             env_embed: 0,
             update_layers: 1,
+            node_embed: 0,
         }
     }
 }
@@ -123,7 +128,8 @@ impl GraphBytes {
         }
     }
 
-    fn spec(&self) -> GraphSpec<'_> {
+    /// As the blob stores it.
+    pub fn spec(&self) -> GraphSpec<'_> {
         GraphSpec {
             kinds: &self.kinds,
             edges: &self.edges,
@@ -160,7 +166,7 @@ pub fn architecture(shape: &Shape, joints: usize) -> Result<Architecture> {
         },
         layers,
         update_layers: if gnn { shape.update_layers.max(1) } else { 1 },
-        node_embed: 0,
+        node_embed: if gnn { shape.node_embed } else { 0 },
     })
 }
 

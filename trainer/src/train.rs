@@ -82,6 +82,11 @@ pub struct NetConfig {
     /// single layer, more the paper's FeatureUpdate MLP (each `hidden` wide; blob format
     /// version 2).
     pub update_layers: usize,
+    /// Width of a learnt embedding row per graph node (each joint of each skeleton has its
+    /// own), read beside the node's observation slots; 0: none (blob format version 4
+    /// when set).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub node_embed: usize,
     /// Hidden layers of a separate MLP critic on the flat observation and the embeddings
     /// (e.g. `[256, 256]`; it is trained, never exported); empty: the critic is the
     /// policy's architecture.
@@ -98,9 +103,14 @@ impl Default for NetConfig {
             robot_embed: 16,
             env_embed: 16,
             update_layers: 1,
+            node_embed: 0,
             critic: Vec::new(),
         }
     }
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 /// A training run's configuration file (`configs/*.toml`).
@@ -251,6 +261,11 @@ pub fn setup(cfg: &TrainConfig) -> Result<Setup> {
         robot_embed: cfg.net.robot_embed,
         env_embed: cfg.net.env_embed,
         update_layers: cfg.net.update_layers,
+        node_embed: cfg.net.node_embed,
+        node_rows: by_skeleton
+            .iter()
+            .map(|ts| ts[0].robot.num_joints() + 1)
+            .sum(),
         critic: cfg.net.critic.clone(),
         robots: robots.len(),
         grounds: grounds.len(),
@@ -258,15 +273,17 @@ pub fn setup(cfg: &TrainConfig) -> Result<Setup> {
         slots: g.slots.clone(),
     });
     let mut skeletons = Vec::with_capacity(by_skeleton.len());
-    let mut log_std_at = 0;
+    let (mut log_std_at, mut node_row_at) = (0, 0);
     for ts in by_skeleton {
         let robot = &ts[0].robot;
         let model = if keys.len() == 1 {
             base.clone()
         } else {
             let g = robot.graph();
-            let m = base.with_graph(robot.num_joints(), &g.edges, &g.slots, log_std_at)?;
+            let at = (log_std_at, node_row_at);
+            let m = base.with_graph(robot.num_joints(), &g.edges, &g.slots, at)?;
             log_std_at += robot.num_joints();
+            node_row_at += robot.num_joints() + 1;
             m
         };
         skeletons.push(SkeletonSetup {
@@ -475,6 +492,13 @@ pub fn train(
 ) -> Result<()> {
     if cfg.ppo.num_envs == 0 || cfg.ppo.num_steps == 0 || cfg.ppo.num_minibatches == 0 {
         bail!("ppo.num_envs, ppo.num_steps and ppo.num_minibatches must be positive");
+    }
+    let max = strider_runtime::blob::MAX_EMBED;
+    if cfg.net.node_embed > max {
+        bail!("[net] node_embed is {}: at most {max}", cfg.net.node_embed);
+    }
+    if cfg.net.node_embed > 0 && cfg.method != Method::GnnEmbedding {
+        bail!("[net] node_embed is a GNN's: it needs method = \"gnn-embedding\"");
     }
     let s = setup(&cfg)?;
     one_world_per_task(&mut cfg, s.tasks.len());

@@ -452,17 +452,23 @@ fn qemu_firmware_probe_vectors_are_the_host_runtimes_bits() {
     use strider_runtime::model::{forward, probe_for, Workspace, PROBE_CASES};
     let elf = firmware();
     let d = dir("probe");
-    // Random policies of the golden blobs (the last a version-2 blob with a two-layer
-    // feature update): half the probe cases drive pre-activations past tanh's clamp, the
+    // Random policies of the golden blobs (a version-2 blob with a two-layer feature
+    // update, a version-4 blob with node embeddings): half the probe cases drive pre-activations past tanh's clamp, the
     // assembly's rarer path.
     // And a version-3 blob of three skeletons (the probes reach robots of its first two).
-    let blobs = ["gnn-compact", "gnn-paper", "mlp", "gnn-feature-mlp"]
-        .map(|name| {
-            let path = root().join(format!("runtime/tests/data/golden-{name}.blob"));
-            (name, path)
-        })
-        .into_iter()
-        .chain([("mixed", mixed_blob().to_path_buf())]);
+    let blobs = [
+        "gnn-compact",
+        "gnn-paper",
+        "mlp",
+        "gnn-feature-mlp",
+        "gnn-node-embed",
+    ]
+    .map(|name| {
+        let path = root().join(format!("runtime/tests/data/golden-{name}.blob"));
+        (name, path)
+    })
+    .into_iter()
+    .chain([("mixed", mixed_blob().to_path_buf())]);
     for (name, blob) in blobs {
         let got = firmware_probes(&elf, &blob, &d.join(format!("{name}.log")));
         let bytes = std::fs::read(&blob).expect("blob");

@@ -119,10 +119,25 @@ fn tiny_mixed() -> TrainConfig {
 
 #[test]
 fn one_gnn_trains_on_three_skeletons_resumes_and_drives_each() {
-    let tmp = std::env::temp_dir().join(format!("strider-lib-mixed-{}", std::process::id()));
+    three_skeletons(0);
+}
+
+#[test]
+fn node_embeddings_train_per_skeleton_and_export_one_table_per_graph() {
+    three_skeletons(4);
+}
+
+/// [`one_gnn_trains_on_three_skeletons_resumes_and_drives_each`] with `node_embed` values
+/// of node embedding (a version-4 blob when > 0: one table per graph).
+fn three_skeletons(node_embed: usize) {
+    let tmp = std::env::temp_dir().join(format!(
+        "strider-lib-mixed-{node_embed}-{}",
+        std::process::id()
+    ));
     let (straight, split) = (tmp.join("straight"), tmp.join("split"));
     let _ = std::fs::remove_dir_all(&tmp);
-    let cfg = tiny_mixed();
+    let mut cfg = tiny_mixed();
+    cfg.net.node_embed = node_embed;
     train(cfg.clone(), &straight, false, None, true).expect("trains");
     train(cfg.clone(), &split, false, Some(1), true).expect("first iteration");
     train(cfg.clone(), &split, true, None, true).expect("resumes");
@@ -156,7 +171,13 @@ fn one_gnn_trains_on_three_skeletons_resumes_and_drives_each() {
     {
         let view = policy.manifest.graph_view(g).expect("graph");
         assert_eq!(view.obs_dim, learner.obs_stat.mean.len());
+        let table = policy.tensor(strider_runtime::blob::Role::NodeEmbedding(g as u8));
+        match table {
+            Some(t) => assert_eq!(t.len(), view.graph.kinds.len() * node_embed),
+            None => assert_eq!(node_embed, 0),
+        }
     }
+    assert_eq!(policy.format_version(), if node_embed > 0 { 4 } else { 3 });
     let ev = evaluate(&policy, &s.tasks, 1, EVAL_SEED).expect("evaluates");
     let names: Vec<&str> = ev.iter().map(|e| e.task.as_str()).collect();
     assert_eq!(
@@ -234,4 +255,18 @@ fn on_a_course_the_policy_reads_the_ground_under_the_torso() {
     assert_eq!(course.learner.params, grass.learner.params);
     assert_ne!(ice.learner.params, grass.learner.params);
     let _ = std::fs::remove_dir_all(&tmp);
+}
+
+#[test]
+fn node_embeddings_past_the_capacity_or_outside_a_gnn_are_refused() {
+    let dir = std::env::temp_dir().join(format!("strider-lib-node-{}", std::process::id()));
+    let mut wide = tiny_mixed();
+    wide.net.node_embed = 33;
+    let e = train(wide, &dir, false, None, true).expect_err("too wide");
+    assert!(format!("{e}").contains("node_embed"), "{e}");
+    let mut mlp = tiny_mlp();
+    mlp.net.node_embed = 4;
+    let e = train(mlp, &dir, false, None, true).expect_err("not a GNN");
+    assert!(format!("{e}").contains("gnn-embedding"), "{e}");
+    assert!(!dir.exists(), "a refused run writes nothing");
 }

@@ -526,6 +526,8 @@ fn spec_of(policy: &Policy<'_>, robot: &RobotDesc, robots: usize, grounds: usize
         robot_embed: m.arch.robot_embed as usize,
         env_embed: m.arch.env_embed as usize,
         update_layers: m.arch.update_layers as usize,
+        node_embed: m.arch.node_embed as usize,
+        node_rows: 0,
         critic: Vec::new(),
         robots,
         grounds,

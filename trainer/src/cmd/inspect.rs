@@ -110,6 +110,7 @@ pub fn run(a: InspectArgs) -> Result<()> {
         "hidden": m.arch.hidden,
         "rounds": m.arch.rounds,
         "update_layers": m.arch.update_layers,
+        "node_embed": m.arch.node_embed,
         "robot_embed": m.arch.robot_embed,
         "env_embed": m.arch.env_embed,
         "layers": m.arch.layers.iter().collect::<Vec<_>>(),
@@ -138,7 +139,7 @@ pub fn run(a: InspectArgs) -> Result<()> {
             out["crc32"].as_str().unwrap_or("")
         );
         println!(
-            "  model      {}: obs {} → actions {}, H {}, T {} (feature update: {} layer(s)), embeddings {} + {}, layers {:?}",
+            "  model      {}: obs {} → actions {}, H {}, T {} (feature update: {} layer(s)), embeddings {} + {} (nodes {}), layers {:?}",
             strider::train::Method::of_kind(m.arch.model).name(),
             m.arch.obs_dim,
             m.arch.action_dim,
@@ -147,6 +148,7 @@ pub fn run(a: InspectArgs) -> Result<()> {
             m.arch.update_layers,
             m.arch.robot_embed,
             m.arch.env_embed,
+            m.arch.node_embed,
             m.arch.layers
         );
         for g in graphs.iter() {

@@ -43,7 +43,8 @@ impl Model {
                 && (s.kind != ModelKind::GnnEmbedding
                     || (a.hidden as usize == s.hidden
                         && a.rounds as usize == s.rounds
-                        && a.update_layers as usize == s.update_layers))
+                        && a.update_layers as usize == s.update_layers
+                        && a.node_embed as usize == s.ne()))
                 && a.layers.iter().map(|&l| l as usize).eq(s.layers.iter().copied())
                 && a.action_dim as usize == s.joints
                 && (!s.kind.uses_robot() || a.robot_embed as usize == s.robot_embed)
@@ -69,6 +70,27 @@ impl Model {
             let n = (policy.manifest.grounds.len() * ee).min(s.grounds * ee);
             for i in 0..n {
                 p[self.layout.env_emb + i] = t.get(i);
+            }
+        }
+        if s.ne() > 0 {
+            // The rows of the blob's graph that is this model's.
+            let mine = crate::blob_writer::GraphBytes::from_parts(&s.edges, &s.slots);
+            let g = (0..policy.manifest.graph_count())
+                .find(|&g| {
+                    policy
+                        .manifest
+                        .graph_view(g)
+                        .is_some_and(|v| v.graph == mine.spec())
+                })
+                .ok_or_else(|| anyhow::anyhow!("the blob has no graph of this model's robot"))?;
+            let t = tensor(Role::NodeEmbedding(g as u8))?;
+            let rows = self.node_rows_of_graph();
+            anyhow::ensure!(
+                t.len() == rows.len(),
+                "NodeEmbedding({g}): not this graph's size"
+            );
+            for (i, at) in rows.enumerate() {
+                p[at] = t.get(i);
             }
         }
         let trunk = &self.layout.policy;
@@ -160,6 +182,7 @@ impl Model {
             robot_embed: s.robot_embed as u16,
             env_embed: s.env_embed as u16,
             update_layers: s.update_layers as u8,
+            node_embed: s.ne() as u16,
         };
         let arch = architecture(&shape, s.joints)?;
         let mut values: Vec<Vec<f32>> = vec![norm.mean.clone(), norm.var.clone()];
@@ -185,6 +208,10 @@ impl Model {
                 vec![-1.0; joints],
                 vec![1.0; joints],
             ]);
+        }
+        // Each graph's node embedding rows (version 4).
+        for &(m, _, _) in skeletons.iter().filter(|_| s.ne() > 0) {
+            values.push(p[m.node_rows_of_graph()].to_vec());
         }
         let graphs: Vec<(GraphBytes, u32)> = skeletons
             .iter()

@@ -40,6 +40,12 @@ pub struct Spec {
     pub env_embed: usize,
     /// Dense layers of each GNN round's feature update (1: GraphSAGE's).
     pub update_layers: usize,
+    /// Width of the learnt embedding row of each graph node, read beside its observation
+    /// slots (GNN only; 0: none).
+    pub node_embed: usize,
+    /// Rows of the node embedding table: every node of every skeleton the parameters
+    /// serve (at least this graph's nodes).
+    pub node_rows: usize,
     /// Hidden layer widths of a separate MLP critic on `[o ; e_robot ; e_env]` (the
     /// embeddings the policy uses); empty: the critic has the policy's architecture.
     pub critic: Vec<usize>,
@@ -75,6 +81,18 @@ impl Spec {
             0
         }
     }
+    /// Node embedding width (0 outside a GNN).
+    pub(crate) fn ne(&self) -> usize {
+        if self.kind == ModelKind::GnnEmbedding {
+            self.node_embed
+        } else {
+            0
+        }
+    }
+    /// Width of a node's first-round features: its slots, then its embedding row.
+    fn node_dim(&self) -> usize {
+        NODE_OBS_DIM + self.ne()
+    }
 }
 
 /// One network (policy or value) inside the flat parameters.
@@ -109,6 +127,8 @@ pub struct Layout {
     pub len: usize,
     robot_emb: usize,
     env_emb: usize,
+    /// The node embedding table, `[node_rows × node_embed]`.
+    node_emb: usize,
     log_std: usize,
     policy: Trunk,
     value: Trunk,
@@ -130,6 +150,8 @@ pub struct Model {
     /// The parameter layout.
     pub layout: Layout,
     neighbours: Neighbours,
+    /// This graph's first row in the node embedding table.
+    node_row: usize,
 }
 
 /// Activations kept for the backward pass of one trunk.
@@ -207,6 +229,8 @@ impl Model {
         len += spec.robots * spec.re();
         let env_emb = len;
         len += spec.grounds * spec.ee();
+        let node_emb = len;
+        len += spec.node_rows.max(spec.nodes()) * spec.ne();
         let log_std = len;
         len += spec.joints;
         let trunk = |value: bool, len: &mut usize| {
@@ -217,7 +241,7 @@ impl Model {
             let critic_mlp = value && !spec.critic.is_empty();
             let gnn = spec.kind == ModelKind::GnnEmbedding && !critic_mlp;
             if gnn {
-                let mut d = NODE_OBS_DIM;
+                let mut d = spec.node_dim();
                 for _ in 0..spec.rounds {
                     rounds.push(Dense::alloc(2 * d, spec.hidden, len));
                     update.push(
@@ -259,12 +283,14 @@ impl Model {
                 len,
                 robot_emb,
                 env_emb,
+                node_emb,
                 log_std,
                 policy,
                 value,
             },
             spec,
             neighbours,
+            node_row: 0,
         }
     }
 
@@ -272,14 +298,16 @@ impl Model {
     /// parameters laid out as they are here: a GNN's weights read any graph, so models of
     /// several skeletons share one parameter vector. Its action noise is its own: `log σ`
     /// at `log_std_at` within this model's log-std block (lay this model out with a block
-    /// as long as every skeleton's joints together). Only a GNN policy with the GNN critic
-    /// reads a graph alone (an MLP's first layer is as wide as one skeleton's observation).
+    /// as long as every skeleton's joints together), and so are its node embedding rows,
+    /// from `node_row_at` (lay it out with `node_rows` for every skeleton's nodes). Only a
+    /// GNN policy with the GNN critic reads a graph alone (an MLP's first layer is as wide
+    /// as one skeleton's observation).
     pub fn with_graph(
         &self,
         joints: usize,
         edges: &[(usize, usize)],
         slots: &[[Option<usize>; NODE_OBS_DIM]],
-        log_std_at: usize,
+        (log_std_at, node_row_at): (usize, usize),
     ) -> anyhow::Result<Model> {
         anyhow::ensure!(
             self.layout.policy.gnn && self.layout.value.gnn,
@@ -289,6 +317,12 @@ impl Model {
             log_std_at + joints <= self.spec.joints && slots.len() == joints + 1,
             "a graph of {joints} joints at {log_std_at} does not fit a log-std block of {}",
             self.spec.joints
+        );
+        anyhow::ensure!(
+            self.spec.ne() == 0 || node_row_at + joints < self.spec.node_rows,
+            "a graph of {} nodes from row {node_row_at} does not fit a node table of {} rows",
+            joints + 1,
+            self.spec.node_rows
         );
         let spec = Spec {
             joints,
@@ -303,6 +337,7 @@ impl Model {
             spec,
             layout,
             neighbours,
+            node_row: node_row_at,
         })
     }
 
@@ -339,7 +374,23 @@ impl Model {
         for v in &mut p[self.layout.robot_emb..self.layout.robot_emb + emb] {
             *v = R::of(rng.random_range(-0.17..0.17));
         }
+        for v in &mut p[self.node_table()] {
+            *v = R::of(rng.random_range(-0.17..0.17));
+        }
         p
+    }
+
+    /// The parameter indices of the whole node embedding table.
+    pub fn node_table(&self) -> std::ops::Range<usize> {
+        let s = &self.spec;
+        self.layout.node_emb..self.layout.node_emb + s.node_rows.max(s.nodes()) * s.ne()
+    }
+
+    /// The parameter indices of this graph's node embedding rows.
+    pub(crate) fn node_rows_of_graph(&self) -> std::ops::Range<usize> {
+        let ne = self.spec.ne();
+        let first = self.layout.node_emb + self.node_row * ne;
+        first..first + self.spec.nodes() * ne
     }
 
     /// Multiply-accumulates of one sample's forward pass through policy and value.
@@ -372,6 +423,8 @@ impl Model {
         let mut set = |from: usize, n: usize| m[from..from + n].iter_mut().for_each(|v| *v = true);
         set(self.layout.robot_emb, s.robots * s.re());
         set(self.layout.env_emb, s.grounds * s.ee());
+        let nodes = self.node_table();
+        set(nodes.start, nodes.len());
         for d in self.layout.policy_layers() {
             set(d.w, d.inputs * d.outputs);
             set(d.b, d.outputs);
@@ -465,19 +518,22 @@ impl Model {
             ..Default::default()
         };
         if s.kind == ModelKind::GnnEmbedding {
-            let n = s.nodes();
-            let mut h0 = pool.zeroed(batch * n * NODE_OBS_DIM);
+            let (n, d0, ne) = (s.nodes(), s.node_dim(), s.ne());
+            let rows = &p[self.node_rows_of_graph()];
+            let mut h0 = pool.zeroed(batch * n * d0);
             for b in 0..batch {
                 for (node, slots) in s.slots.iter().enumerate() {
+                    let h = &mut h0[(b * n + node) * d0..(b * n + node + 1) * d0];
                     for (k, slot) in slots.iter().enumerate() {
                         if let Some(i) = slot {
-                            h0[(b * n + node) * NODE_OBS_DIM + k] = obs[b * s.obs_dim() + i];
+                            h[k] = obs[b * s.obs_dim() + i];
                         }
                     }
+                    h[NODE_OBS_DIM..].copy_from_slice(&rows[node * ne..(node + 1) * ne]);
                 }
             }
-            let mut x = pool.take(batch * n * 2 * NODE_OBS_DIM);
-            nn::concat_mean_forward(&h0, batch, n, NODE_OBS_DIM, &self.neighbours, &mut x);
+            let mut x = pool.take(batch * n * 2 * d0);
+            nn::concat_mean_forward(&h0, batch, n, d0, &self.neighbours, &mut x);
             c.node_in = h0;
             c.node_x = x;
         }
@@ -536,7 +592,7 @@ impl Model {
         let rows;
         if t.gnn {
             let n = s.nodes();
-            let mut d = NODE_OBS_DIM;
+            let mut d = s.node_dim();
             for (layer, rest) in t.rounds.iter().zip(&t.update) {
                 // Every buffer below is written in full before it is read. The first
                 // round's input, the observations', is shared by both trunks
@@ -638,6 +694,25 @@ impl Model {
         }
     }
 
+    /// Adds the node rows' part of `dh0`, the gradient of the first-round features
+    /// `[batch × nodes × (slots + node_embed)]`, to their parameters in `g`.
+    fn node_embed_backward<R: Real>(&self, dh0: &[R], batch: usize, g: &mut [R]) {
+        let (n, d0, ne) = (self.spec.nodes(), self.spec.node_dim(), self.spec.ne());
+        if ne == 0 {
+            return;
+        }
+        let rows = self.node_rows_of_graph();
+        let gr = &mut g[rows];
+        for b in 0..batch {
+            for node in 0..n {
+                let from = &dh0[(b * n + node) * d0 + NODE_OBS_DIM..(b * n + node + 1) * d0];
+                for (a, &v) in gr[node * ne..(node + 1) * ne].iter_mut().zip(from) {
+                    *a += v;
+                }
+            }
+        }
+    }
+
     fn embed_backward<R: Real>(&self, robot: usize, ground: usize, d: &[R], g: &mut [R]) {
         let (re, ee) = (self.spec.re(), self.spec.ee());
         for (a, &v) in g
@@ -700,9 +775,12 @@ impl Model {
         pool.give(dy);
         if gnn {
             let n = s.nodes();
-            let d = t.rounds.last().map_or(NODE_OBS_DIM, |l| l.outputs);
+            let d = t.rounds.last().map_or(s.node_dim(), |l| l.outputs);
             let mut dh = pool.zeroed(batch * n * d);
             nn::joint_rows_backward(&dhead_in, n, d, &self.joint_rows(c), &mut dh, g);
+            if t.rounds.is_empty() {
+                self.node_embed_backward(&dh, batch, g);
+            }
             for (ti, layer) in t.rounds.iter().enumerate().rev() {
                 let hd = layer.outputs;
                 let mut dy = pool.take(batch * n * hd);
@@ -717,8 +795,20 @@ impl Model {
                     pool.give(std::mem::replace(&mut dy, dz));
                 }
                 if ti == 0 {
-                    // The first round's input is the observation: no gradient to pass on.
-                    layer.backward(p, &c.node_x, &dy, batch * n, g, None);
+                    // The first round's input is the observation, and the node rows: only
+                    // they take a gradient.
+                    if s.ne() == 0 {
+                        layer.backward(p, &c.node_x, &dy, batch * n, g, None);
+                    } else {
+                        let d0 = s.node_dim();
+                        let mut dx = pool.take(batch * n * layer.inputs);
+                        layer.backward(p, &c.node_x, &dy, batch * n, g, Some(&mut dx));
+                        let mut dh0 = pool.zeroed(batch * n * d0);
+                        nn::concat_mean_backward(&dx, batch, n, d0, &self.neighbours, &mut dh0);
+                        self.node_embed_backward(&dh0, batch, g);
+                        pool.give(dx);
+                        pool.give(dh0);
+                    }
                     pool.give(dy);
                     break;
                 }
@@ -785,9 +875,12 @@ pub(crate) mod tests {
 
     /// Every kind with GraphSAGE's one-layer feature update, and the GNN with the paper's
     /// two- and three-layer FeatureUpdate MLP.
-    fn variants() -> Vec<(ModelKind, usize)> {
-        let mut v: Vec<_> = KINDS.iter().map(|&k| (k, 1)).collect();
-        v.extend([(ModelKind::GnnEmbedding, 2), (ModelKind::GnnEmbedding, 3)]);
+    /// Every kind, and the GNN with deeper feature updates and with node embeddings:
+    /// (kind, update layers, node embedding width).
+    fn variants() -> Vec<(ModelKind, usize, usize)> {
+        let mut v: Vec<_> = KINDS.iter().map(|&k| (k, 1, 0)).collect();
+        let gnn = ModelKind::GnnEmbedding;
+        v.extend([(gnn, 2, 0), (gnn, 3, 0), (gnn, 1, 4), (gnn, 2, 3)]);
         v
     }
 
@@ -839,9 +932,10 @@ pub(crate) mod tests {
     fn exported_blob_matches_the_trainer_forward() {
         use strider_runtime::blob::Policy;
         use strider_runtime::model::{forward, Workspace};
-        for (kind, update_layers) in variants() {
+        for (kind, update_layers, node_embed) in variants() {
             let mut sp = spec(kind);
             sp.update_layers = update_layers;
+            sp.node_embed = node_embed;
             sp.hidden = 64;
             sp.rounds = 3;
             sp.layers = vec![64];
@@ -901,6 +995,8 @@ pub(crate) mod tests {
             robot_embed: 3,
             env_embed: 2,
             update_layers: 1,
+            node_embed: 0,
+            node_rows: 0,
             critic: Vec::new(),
             robots: 4,
             grounds: 3,
@@ -949,9 +1045,10 @@ pub(crate) mod tests {
 
     #[test]
     fn import_inverts_export_for_every_kind() {
-        for (kind, update_layers) in variants() {
+        for (kind, update_layers, node_embed) in variants() {
             let m = Model::new(Spec {
                 update_layers,
+                node_embed,
                 ..spec(kind)
             });
             let p = m.init::<f32>(3);
@@ -1065,9 +1162,10 @@ pub(crate) mod tests {
     /// update depth.
     #[test]
     fn full_model_gradients_match_finite_differences() {
-        for (kind, update_layers) in variants() {
+        for (kind, update_layers, node_embed) in variants() {
             let m = Model::new(Spec {
                 update_layers,
+                node_embed,
                 ..spec(kind)
             });
             let worst = worst_gradient_error(&m, 2, &[0, 3, 1, 3], &[2, 0, 1, 1]);

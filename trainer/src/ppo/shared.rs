@@ -167,6 +167,8 @@ mod tests {
             robot_embed: 4,
             env_embed: 4,
             update_layers: 1,
+            node_embed: 0,
+            node_rows: 0,
             critic: Vec::new(),
             robots: pool.robot_names().len(),
             grounds: pool.ground_names().len(),
@@ -187,7 +189,7 @@ mod tests {
             .map(|t| {
                 let g = t.robot.graph();
                 let model = base
-                    .with_graph(t.robot.num_joints(), &g.edges, &g.slots, at)
+                    .with_graph(t.robot.num_joints(), &g.edges, &g.slots, (at, 0))
                     .expect("graph");
                 at += t.robot.num_joints();
                 let worlds = vec![WorldTask::of(t); 2];
