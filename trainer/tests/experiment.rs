@@ -459,9 +459,9 @@ fn robustness_runs_every_link_condition_and_never_emits_a_bad_command() {
     let table = ok(&strider(&[
         "experiment",
         "robustness",
+        // Several blobs after one flag (as a shell's brace expansion writes them).
         "--policy",
         gnn.to_str().expect("utf8"),
-        "--policy",
         mlp.to_str().expect("utf8"),
         "--tasks",
         "hopper-03:concrete",

@@ -23,8 +23,9 @@ use strider_sim::hil::faults::FaultConfig;
 /// Options of `experiment robustness`.
 #[derive(Args)]
 pub struct RobustnessArgs {
-    /// A policy blob (repeatable: one row set per blob; its method names it).
-    #[arg(long, required = true)]
+    /// Policy blobs (several after the flag, or the flag repeated: one row set per blob;
+    /// its method names it).
+    #[arg(long, required = true, num_args = 1..)]
     policy: Vec<PathBuf>,
     /// Tasks: `train`, `unseen` or `ROBOT:GROUND[,…]`.
     #[arg(long, default_value = "train")]

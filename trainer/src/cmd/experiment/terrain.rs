@@ -20,11 +20,12 @@ use strider_sim::ground::GroundDesc;
 /// Options of `experiment terrain`.
 #[derive(Args)]
 pub struct TerrainArgs {
-    /// Policy blobs with ground embeddings, one per training seed (repeat the flag).
-    #[arg(long, required = true)]
+    /// Policy blobs with ground embeddings, one per training seed (several after the flag,
+    /// or the flag repeated).
+    #[arg(long, required = true, num_args = 1..)]
     policy: Vec<PathBuf>,
     /// Ground-blind baseline blobs (e.g. plain PPO), one per `--policy`, in the same order.
-    #[arg(long)]
+    #[arg(long, num_args = 1..)]
     ppo: Vec<PathBuf>,
     /// The robot.
     #[arg(long, default_value = "hopper-00")]
