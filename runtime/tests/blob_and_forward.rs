@@ -301,6 +301,30 @@ mod postcard {
     }
 }
 
+/// The runtime's actions on eight random observations (robot 1, ground 2) are the f64
+/// reference's within 1e-5.
+fn matches_the_reference(
+    r: &common::Random,
+    p: &Policy<'_>,
+    ws: &mut Workspace,
+    seed: u64,
+    what: &str,
+) {
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+    for _ in 0..8 {
+        let obs: Vec<f32> = (0..r.arch.obs_dim)
+            .map(|_| rng.random_range(-3.0..3.0))
+            .collect();
+        let mut act = [0.0f32; 16];
+        let n = forward(p, ws, &obs, 1, 2, &mut act).expect("forward");
+        let want = r.reference(&obs, 1, 2);
+        for k in 0..n {
+            let d = (act[k] as f64 - want[k]).abs();
+            assert!(d < 1e-5, "{what}, action {k}: Δ {d}");
+        }
+    }
+}
+
 /// The paper's FeatureUpdate MLP (two and three layers per round): a version-2 blob whose
 /// forward pass matches the f64 reference; a single-layer update stays version 1.
 #[test]
@@ -324,19 +348,7 @@ fn multi_layer_feature_update_is_version_2_and_matches_the_reference() {
         assert_eq!(version, if update_layers > 1 { 2 } else { 1 });
         assert_eq!(p.format_version(), version);
         assert_eq!(p.manifest.arch.update_layers, update_layers);
-        let mut rng = rand::rngs::SmallRng::seed_from_u64(9);
-        for _ in 0..8 {
-            let obs: Vec<f32> = (0..r.arch.obs_dim)
-                .map(|_| rng.random_range(-3.0..3.0))
-                .collect();
-            let mut act = [0.0f32; 16];
-            let n = forward(&p, &mut ws, &obs, 1, 2, &mut act).expect("forward");
-            let want = r.reference(&obs, 1, 2);
-            for k in 0..n {
-                let d = (act[k] as f64 - want[k]).abs();
-                assert!(d < 1e-5, "{update_layers} layers, action {k}: Δ {d}");
-            }
-        }
+        matches_the_reference(&r, &p, &mut ws, 9, &format!("{update_layers} layers"));
         // Each extra layer is H × H per node per round.
         let one = random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 1);
         let base = macs(&Policy::from_bytes(&one.blob).expect("valid"));
@@ -368,20 +380,8 @@ fn node_embeddings_are_version_4_and_match_the_reference() {
     assert_eq!(p.manifest.arch.node_embed, 6);
     let table = p.tensor(Role::NodeEmbedding(0)).expect("node table");
     assert_eq!(table.len(), 4 * 6, "one row per node");
-    let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
+    matches_the_reference(&r, &p, &mut ws, 5, "node embeddings");
     let mut zeroed = r.blob.clone();
-    for _ in 0..8 {
-        let obs: Vec<f32> = (0..r.arch.obs_dim)
-            .map(|_| rng.random_range(-3.0..3.0))
-            .collect();
-        let mut act = [0.0f32; 16];
-        let n = forward(&p, &mut ws, &obs, 1, 2, &mut act).expect("forward");
-        let want = r.reference(&obs, 1, 2);
-        for k in 0..n {
-            let d = (act[k] as f64 - want[k]).abs();
-            assert!(d < 1e-5, "action {k}: Δ {d}");
-        }
-    }
     // The same weights with every node row zeroed act differently.
     let at = p
         .manifest
