@@ -6,6 +6,7 @@ use strider::checkpoint;
 use strider::eval::{evaluate, EVAL_SEED};
 use strider::files::policy_of;
 use strider::model::ObsNorm;
+use strider::ppo::SkeletonUpdate;
 use strider::train::{run_note, setup, train, Method, TrainConfig};
 
 fn tiny_mlp() -> TrainConfig {
@@ -119,25 +120,33 @@ fn tiny_mixed() -> TrainConfig {
 
 #[test]
 fn one_gnn_trains_on_three_skeletons_resumes_and_drives_each() {
-    three_skeletons(0);
+    three_skeletons(0, SkeletonUpdate::Sequential);
+}
+
+#[test]
+fn the_joint_update_of_three_skeletons_resumes_bit_for_bit() {
+    three_skeletons(0, SkeletonUpdate::Joint);
 }
 
 #[test]
 fn node_embeddings_train_per_skeleton_and_export_one_table_per_graph() {
-    three_skeletons(4);
+    three_skeletons(4, SkeletonUpdate::Sequential);
 }
 
 /// [`one_gnn_trains_on_three_skeletons_resumes_and_drives_each`] with `node_embed` values
-/// of node embedding (a version-4 blob when > 0: one table per graph).
-fn three_skeletons(node_embed: usize) {
+/// of node embedding (a version-4 blob when > 0: one table per graph) and the skeletons'
+/// `update`.
+fn three_skeletons(node_embed: usize, update: SkeletonUpdate) {
     let tmp = std::env::temp_dir().join(format!(
-        "strider-lib-mixed-{node_embed}-{}",
+        "strider-lib-mixed-{node_embed}-{update:?}-{}",
         std::process::id()
     ));
     let (straight, split) = (tmp.join("straight"), tmp.join("split"));
     let _ = std::fs::remove_dir_all(&tmp);
     let mut cfg = tiny_mixed();
     cfg.net.node_embed = node_embed;
+    cfg.ppo.skeleton_update = update;
+    cfg.ppo.kl_target = 0.01;
     train(cfg.clone(), &straight, false, None, true).expect("trains");
     train(cfg.clone(), &split, false, Some(1), true).expect("first iteration");
     train(cfg.clone(), &split, true, None, true).expect("resumes");

@@ -77,6 +77,9 @@ pub struct PpoConfig {
     /// by 1.5 if it stayed below half of it, within [1e-5, 1e-2]; `anneal_lr` is then
     /// ignored. 0 keeps CleanRL's schedule.
     pub kl_target: f64,
+    /// How a run of tasks of several skeletons updates its one set of weights (one
+    /// skeleton: no difference); see [`SkeletonUpdate`].
+    pub skeleton_update: SkeletonUpdate,
     /// Link-fault augmentation: the percentage of sensor and command frames lost per control
     /// step (0: off). The policy then sees what a controller on a lossy bus sees (a lost
     /// sensor frame's values held from the step that last delivered them; zero action once
@@ -113,11 +116,25 @@ impl Default for PpoConfig {
             reward_clip: 10.0,
             task_adv_norm: false,
             kl_target: 0.0,
+            skeleton_update: SkeletonUpdate::Sequential,
             link_drop_pct: 0.0,
             link_hold_periods: strider_runtime::controller::DEFAULT_HOLD_PERIODS,
             link_command_repeat: strider_runtime::controller::DEFAULT_COMMAND_REPEAT,
         }
     }
+}
+
+/// How one set of weights learns from several skeletons' samples ([`SharedPpo`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SkeletonUpdate {
+    /// Each skeleton's `update_epochs` epochs of minibatches in turn, each with its own
+    /// KL-adaptive learning rate.
+    #[default]
+    Sequential,
+    /// Every Adam step follows one gradient: the mean over one minibatch of each skeleton's
+    /// samples. One learning rate, adapted to the largest of the skeletons' mean KLs.
+    Joint,
 }
 
 /// Running mean and variance (Welford / Chan's parallel merge), in f64.
@@ -375,11 +392,27 @@ impl Ppo {
     /// One iteration: rollout, normaliser updates, GAE, and `update_epochs` epochs of
     /// minibatch updates.
     pub fn iterate(&mut self) -> Metrics {
+        let prepared = self.prepare();
+        let minibatches = prepared.minibatches(&self.config);
+        let samples = self.samples(&prepared);
+        let stats = self.minibatches(&minibatches, &samples, prepared.lr);
+        // Whether this iteration pretrained, before `finish` counts its steps.
+        let pretraining = self.pretraining();
+        let metrics = self.finish(prepared, &stats);
+        if !pretraining {
+            self.adapt_learning_rate(metrics.learning_rate, metrics.approx_kl);
+        }
+        metrics
+    }
+
+    /// Steps 1–2 of an iteration: the rollout, the normalisers' updates, GAE, the flattened
+    /// samples, every epoch's permutation and the learning rate.
+    pub(super) fn prepare(&mut self) -> Prepared {
         let cfg = self.config.clone();
         let t0 = std::time::Instant::now();
         let mut trajs = self.rollout();
         let rollout_s = t0.elapsed().as_secs_f64();
-        let t1 = std::time::Instant::now();
+        let update_start = std::time::Instant::now();
         let rscale = self.scale_rewards(&trajs);
         // Observation statistics from this rollout (used from the next one on).
         let rows: Vec<Vec<f64>> = trajs
@@ -394,39 +427,50 @@ impl Ppo {
             self.normalise_per_task(&mut adv);
         }
         let rollout = self.flatten(&trajs);
-        let total = rollout.logp.len();
+        let perms = self.permutations(rollout.logp.len());
+        Prepared {
+            trajs,
+            rollout,
+            adv,
+            target,
+            perms,
+            lr: self.learning_rate(),
+            rollout_s,
+            update_start,
+        }
+    }
 
-        // 3. The minibatch loop.
-        let lr = self.learning_rate();
-        let perms = self.permutations(total);
-        let mb = (total / cfg.num_minibatches.max(1)).max(1);
-        let minibatches: Vec<&[usize]> = perms.iter().flat_map(|p| p.chunks(mb)).collect();
-        let samples = Flat {
-            obs: &rollout.obs,
-            act: &rollout.act,
-            logp: &rollout.logp,
-            vals: &rollout.vals,
-            adv: &adv,
-            target: &target,
-            robot: &rollout.robot,
-            ground: &rollout.ground,
-            teacher: &rollout.teacher,
+    /// The minibatch loop's view of `prepared`.
+    pub(super) fn samples<'a>(&self, prepared: &'a Prepared) -> Flat<'a> {
+        let r = &prepared.rollout;
+        Flat {
+            obs: &r.obs,
+            act: &r.act,
+            logp: &r.logp,
+            vals: &r.vals,
+            adv: &prepared.adv,
+            target: &prepared.target,
+            robot: &r.robot,
+            ground: &r.ground,
+            teacher: &r.teacher,
             distill_coef: self.distill_coef(),
             surrogate: !self.pretraining(),
-        };
-        let stats = self.minibatches(&minibatches, &samples, lr);
+        }
+    }
+
+    /// The end of an iteration whose minibatches gave `stats`: the counters move on and the
+    /// metrics are taken (the learning rate's adaptation is the caller's).
+    pub(super) fn finish(&mut self, prepared: Prepared, stats: &[[f64; 5]]) -> Metrics {
         let mut sums = [0.0f64; 5];
-        for st in &stats {
+        for st in stats {
             for (s, v) in sums.iter_mut().zip(st) {
                 *s += v;
             }
         }
         let count = stats.len() as f64;
-        if !self.pretraining() {
-            self.adapt_learning_rate(lr, sums[3] / count);
-        }
-        let (var_y, var_res) = target_variances(&target, &rollout.vals, total);
-        let episodes = self.finished_episodes(&trajs);
+        let total = prepared.rollout.logp.len();
+        let (var_y, var_res) = target_variances(&prepared.target, &prepared.rollout.vals, total);
+        let episodes = self.finished_episodes(&prepared.trajs);
         self.learner.iteration += 1;
         self.learner.env_steps += total as u64;
         Metrics {
@@ -443,15 +487,15 @@ impl Ppo {
             } else {
                 f64::NAN
             },
-            learning_rate: lr,
+            learning_rate: prepared.lr,
             episodes,
-            rollout_s,
-            update_s: t1.elapsed().as_secs_f64(),
+            rollout_s: prepared.rollout_s,
+            update_s: prepared.update_start.elapsed().as_secs_f64(),
         }
     }
 
     /// Whether this iteration is pure distillation ([`teacher`]).
-    fn pretraining(&self) -> bool {
+    pub(super) fn pretraining(&self) -> bool {
         self.teachers
             .as_ref()
             .is_some_and(|t| t.pretraining(self.learner.env_steps))
@@ -484,7 +528,7 @@ impl Ppo {
 
     /// The KL-adaptive rule (`kl_target`): the next iteration's rate from this one's `lr`
     /// and mean approximate KL.
-    fn adapt_learning_rate(&mut self, lr: f64, approx_kl: f64) {
+    pub(super) fn adapt_learning_rate(&mut self, lr: f64, approx_kl: f64) {
         let target = self.config.kl_target;
         if target <= 0.0 {
             return;
@@ -616,6 +660,28 @@ struct FlatRollout {
     ground: Vec<usize>,
     /// The teachers' actions `[n × joints]` (empty without teachers).
     teacher: Vec<f32>,
+}
+
+/// An iteration's samples, ready for the minibatch loop ([`Ppo::prepare`]).
+pub(super) struct Prepared {
+    trajs: Vec<Trajectory>,
+    rollout: FlatRollout,
+    adv: Vec<f32>,
+    target: Vec<f32>,
+    /// Every epoch's permutation of the samples.
+    perms: Vec<Vec<usize>>,
+    /// This iteration's learning rate.
+    pub lr: f64,
+    rollout_s: f64,
+    update_start: std::time::Instant,
+}
+
+impl Prepared {
+    /// The minibatches in order: each epoch's permutation cut into `num_minibatches`.
+    pub(super) fn minibatches(&self, cfg: &PpoConfig) -> Vec<&[usize]> {
+        let mb = (self.rollout.logp.len() / cfg.num_minibatches.max(1)).max(1);
+        self.perms.iter().flat_map(|p| p.chunks(mb)).collect()
+    }
 }
 
 /// Step 2, GAE(λ) per world on the scaled, clipped rewards: the advantages and the value

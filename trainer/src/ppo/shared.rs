@@ -11,7 +11,7 @@
 //! layouts differ), the reward scale, the action noise `log σ` (its own block of the
 //! vector) and the KL-adaptive learning rate (a 6-joint policy's KL is not a 3-joint one's).
 
-use super::{Learner, Metrics, Ppo};
+use super::{Learner, Metrics, Ppo, SkeletonUpdate};
 
 /// One learner per skeleton over one shared parameter vector (see the module).
 pub struct SharedPpo {
@@ -90,17 +90,70 @@ impl SharedPpo {
         if let [one] = &mut self.parts[..] {
             return one.iterate();
         }
-        let mut merged = Metrics::default();
-        let mut weight_sum = 0.0;
+        if self.parts[0].config.skeleton_update == SkeletonUpdate::Joint {
+            return self.iterate_joint();
+        }
+        let mut parts = Vec::with_capacity(self.parts.len());
         for k in 0..self.parts.len() {
             if k != self.fresh {
                 let shared = self.parts[self.fresh].learner.clone();
                 take_shared(&mut self.parts[k].learner, &shared);
             }
-            let before = self.parts[k].learner.env_steps;
-            let m = self.parts[k].iterate();
+            parts.push(self.parts[k].iterate());
             self.fresh = k;
-            let w = (m.env_steps - before) as f64;
+        }
+        self.merge(parts)
+    }
+
+    /// [`SkeletonUpdate::Joint`]'s iteration: every part's rollout with the same weights,
+    /// then one minibatch loop whose steps each follow all parts' samples
+    /// ([`super::update::joint_minibatches`]); the learning rate adapts to the largest of
+    /// the parts' mean KLs, so that no skeleton's policy moves faster than the target.
+    fn iterate_joint(&mut self) -> Metrics {
+        let shared = self.parts[self.fresh].learner.clone();
+        for p in &mut self.parts {
+            take_shared(&mut p.learner, &shared);
+        }
+        let prepared: Vec<_> = self.parts.iter_mut().map(|p| p.prepare()).collect();
+        let lr = prepared[0].lr;
+        let minibatches: Vec<Vec<&[usize]>> = prepared
+            .iter()
+            .zip(&self.parts)
+            .map(|(pr, p)| pr.minibatches(&p.config))
+            .collect();
+        let samples: Vec<_> = prepared
+            .iter()
+            .zip(&self.parts)
+            .map(|(pr, p)| p.samples(pr))
+            .collect();
+        let stats = super::update::joint_minibatches(&mut self.parts, &minibatches, &samples, lr);
+        drop((minibatches, samples));
+        let shared = self.parts[0].learner.clone();
+        for p in &mut self.parts[1..] {
+            take_shared(&mut p.learner, &shared);
+        }
+        self.fresh = 0;
+        let metrics: Vec<Metrics> = self
+            .parts
+            .iter_mut()
+            .zip(prepared)
+            .zip(&stats)
+            .map(|((p, pr), st)| p.finish(pr, st))
+            .collect();
+        let kl = metrics.iter().map(|m| m.approx_kl).fold(0.0, f64::max);
+        for p in &mut self.parts {
+            p.adapt_learning_rate(lr, kl);
+        }
+        self.merge(metrics)
+    }
+
+    /// The parts' metrics as one: losses weighted by each part's samples, episodes in
+    /// [`SharedPpo::task_names`]' order, the first part's learning rate.
+    fn merge(&self, parts: Vec<Metrics>) -> Metrics {
+        let mut merged = Metrics::default();
+        let mut weight_sum = 0.0;
+        for (k, (m, part)) in parts.into_iter().zip(&self.parts).enumerate() {
+            let w = (part.tasks.len() * part.config.num_steps) as f64;
             weight_sum += w;
             merged.policy_loss += w * m.policy_loss;
             merged.value_loss += w * m.value_loss;
@@ -225,6 +278,42 @@ mod tests {
         let (hopper, cheetah) = (&shared.parts[0].model, &shared.parts[1].model);
         assert_eq!(hopper.layout_log_std() + 3, cheetah.layout_log_std());
         assert_eq!(cheetah.log_std(&shared.learner().params).len(), 6);
+    }
+
+    #[test]
+    fn a_joint_update_takes_one_step_per_minibatch_of_all_parts() {
+        let joint = |seed| {
+            let mut p = parts(seed);
+            for part in &mut p {
+                part.config.skeleton_update = SkeletonUpdate::Joint;
+                part.config.kl_target = 0.01;
+            }
+            SharedPpo::new(p).expect("shared")
+        };
+        let mut shared = joint(3);
+        let start = shared.learner().params.clone();
+        let m = shared.iterate();
+        assert_eq!(m.episodes.len(), 2);
+        assert_eq!(shared.env_steps(), 64);
+        // 2 epochs × 2 minibatches, each step over both skeletons' samples.
+        assert_eq!(shared.learner().t, 4);
+        let after = shared.learner().params.clone();
+        assert_ne!(start, after, "an iteration moves the weights");
+        for p in &shared.parts {
+            assert_eq!(
+                p.learner.params, after,
+                "every part holds the shared weights"
+            );
+            assert_eq!(p.learner.adaptive_lr, shared.parts[0].learner.adaptive_lr);
+        }
+        assert!(shared.parts[0].learner.adaptive_lr.is_some());
+        // The same seed gives the same bits; the sequential update other ones.
+        let mut again = joint(3);
+        again.iterate();
+        assert_eq!(again.learner().params, after);
+        let mut sequential = SharedPpo::new(parts(3)).expect("shared");
+        sequential.iterate();
+        assert_ne!(sequential.learner().params, after);
     }
 
     #[test]

@@ -105,6 +105,9 @@ impl MorphologyConfig {
         let mut tc = self.base.clone();
         tc.pool = self.skeletons[k].pool.clone();
         tc.seed = seed;
+        // One skeleton: how several would update changes nothing. The default keeps the
+        // separate runs of configurations that differ only there the same runs.
+        tc.ppo.skeleton_update = strider::ppo::SkeletonUpdate::default();
         tc
     }
 
@@ -146,11 +149,12 @@ pub fn run(args: MorphologyArgs) -> Result<()> {
         .filter(|(kind, _, _)| args.only.is_empty() || args.only.contains(kind))
         .collect();
     for (i, (_, name, tc)) in chosen.iter().enumerate() {
+        let reuse = a.runs_from.as_ref().map(|d| d.join("runs").join(name));
         let dir = train_run(
             a,
             name,
             tc.clone(),
-            None,
+            reuse,
             (i + 1, chosen.len()),
             &mut progress,
         )?;
@@ -162,7 +166,7 @@ pub fn run(args: MorphologyArgs) -> Result<()> {
         }
     }
     let all_done = cfg.runs().iter().all(|(_, name, tc)| {
-        let dir = a.out.join("runs").join(name);
+        let dir = run_dir(a, name, tc);
         super::same_run(&dir, tc) && super::finished(&dir)
     });
     if !all_done {
@@ -170,6 +174,16 @@ pub fn run(args: MorphologyArgs) -> Result<()> {
         return Ok(());
     }
     write_tables(a, &cfg, &progress)
+}
+
+/// Where run `name` of configuration `tc` lives: the finished run of `--runs-from` when it
+/// holds the same configuration, else under `DIR/runs/`.
+fn run_dir(a: &ExperimentArgs, name: &str, tc: &TrainConfig) -> PathBuf {
+    a.runs_from
+        .as_ref()
+        .map(|d| d.join("runs").join(name))
+        .filter(|d| super::same_run(d, tc) && super::finished(d))
+        .unwrap_or_else(|| a.out.join("runs").join(name))
 }
 
 /// A run's `[(task, return)]` on `split`, in the order of `names`.
@@ -247,7 +261,7 @@ fn write_tables(a: &ExperimentArgs, cfg: &MorphologyConfig, progress: &Progress)
         "\nMixed − separate, paired:\n\n| skeleton | split | Δ sns [95 % CI] |\n|---|---|---|\n",
     );
     let mut rows = Vec::new();
-    for sk in &cfg.skeletons {
+    for (k, sk) in cfg.skeletons.iter().enumerate() {
         let pool = load_pool(sk.pool.as_deref())?;
         let mut row = json!({"skeleton": sk.name});
         for split in ["train", "unseen"] {
@@ -266,10 +280,16 @@ fn write_tables(a: &ExperimentArgs, cfg: &MorphologyConfig, progress: &Progress)
             let mut mixed = Vec::new();
             let mut separate = Vec::new();
             for &seed in &cfg.seeds {
-                let dir = a.out.join("runs").join(format!("mixed-s{seed}"));
+                let dir = run_dir(a, &format!("mixed-s{seed}"), &cfg.mixed(seed));
                 mixed.push(evaluations(&dir, cfg, &mixed_pool, split, &names)?);
-                let dir = a.out.join("runs").join(format!("{}-s{seed}", sk.name));
-                separate.push(evaluations(&dir, cfg, &pool, split, &names)?);
+                let name = format!("{}-s{seed}", sk.name);
+                separate.push(evaluations(
+                    &run_dir(a, &name, &cfg.separate(k, seed)),
+                    cfg,
+                    &pool,
+                    split,
+                    &names,
+                )?);
             }
             let (mut mv, ms) = entry(&mixed, specialists.as_ref())?;
             let (sv, ss) = entry(&separate, specialists.as_ref())?;
