@@ -402,32 +402,33 @@ fn morphology_quick_compares_the_mixed_policy_with_one_per_skeleton() {
         .expect("md")
         .contains("| hopper | mixed | train |"));
 
-    // The joint update's experiment reuses those separate runs and trains its mixed one.
-    let joint = dir("morphology-joint");
-    let joint_args = [
+    // The sequential update's experiment reuses those separate runs and trains its mixed one.
+    let sequential = dir("morphology-sequential");
+    let sequential_args = [
         "experiment",
         "morphology",
         "--config",
-        "configs/morphology-joint.toml",
+        "configs/morphology-sequential.toml",
         "--out",
-        joint.to_str().expect("utf8"),
+        sequential.to_str().expect("utf8"),
         "--runs-from",
         outs,
         "--quick",
         "--quiet",
     ];
-    ok(&strider(&joint_args));
+    ok(&strider(&sequential_args));
     for name in ["hopper-s1", "walker2d-s1", "half-cheetah-s1"] {
         assert!(
-            !joint.join("runs").join(name).exists(),
+            !sequential.join("runs").join(name).exists(),
             "{name} trained again"
         );
     }
-    let run = std::fs::read_to_string(joint.join("runs/mixed-s1/config.toml")).expect("config");
-    assert!(run.contains("skeleton_update = \"joint\""), "{run}");
-    let v = json(&joint.join("table.json"));
+    let mixed = sequential.join("runs/mixed-s1/config.toml");
+    let run = std::fs::read_to_string(mixed).expect("config");
+    assert!(run.contains("skeleton_update = \"sequential\""), "{run}");
+    let v = json(&sequential.join("table.json"));
     assert_eq!(v["skeletons"].as_array().expect("skeletons").len(), 3);
-    let _ = std::fs::remove_dir_all(joint);
+    let _ = std::fs::remove_dir_all(sequential);
     let _ = std::fs::remove_dir_all(out);
 }
 

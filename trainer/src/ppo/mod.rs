@@ -116,7 +116,7 @@ impl Default for PpoConfig {
             reward_clip: 10.0,
             task_adv_norm: false,
             kl_target: 0.0,
-            skeleton_update: SkeletonUpdate::Sequential,
+            skeleton_update: SkeletonUpdate::Joint,
             link_drop_pct: 0.0,
             link_hold_periods: strider_runtime::controller::DEFAULT_HOLD_PERIODS,
             link_command_repeat: strider_runtime::controller::DEFAULT_COMMAND_REPEAT,
@@ -129,11 +129,11 @@ impl Default for PpoConfig {
 #[serde(rename_all = "lowercase")]
 pub enum SkeletonUpdate {
     /// Each skeleton's `update_epochs` epochs of minibatches in turn, each with its own
-    /// KL-adaptive learning rate.
-    #[default]
+    /// KL-adaptive learning rate: the shared weights swing toward each skeleton in turn.
     Sequential,
     /// Every Adam step follows one gradient: the mean over one minibatch of each skeleton's
     /// samples. One learning rate, adapted to the largest of the skeletons' mean KLs.
+    #[default]
     Joint,
 }
 

@@ -260,8 +260,12 @@ mod tests {
     }
 
     #[test]
-    fn every_part_trains_the_same_weights() {
-        let mut shared = SharedPpo::new(parts(3)).expect("shared");
+    fn a_sequential_update_trains_every_part_in_turn() {
+        let mut p = parts(3);
+        for part in &mut p {
+            part.config.skeleton_update = SkeletonUpdate::Sequential;
+        }
+        let mut shared = SharedPpo::new(p).expect("shared");
         let start = shared.learner().params.clone();
         let m = shared.iterate();
         assert_eq!(m.episodes.len(), 2);
@@ -282,14 +286,15 @@ mod tests {
 
     #[test]
     fn a_joint_update_takes_one_step_per_minibatch_of_all_parts() {
-        let joint = |seed| {
+        let with = |seed, update| {
             let mut p = parts(seed);
             for part in &mut p {
-                part.config.skeleton_update = SkeletonUpdate::Joint;
+                part.config.skeleton_update = update;
                 part.config.kl_target = 0.01;
             }
             SharedPpo::new(p).expect("shared")
         };
+        let joint = |seed| with(seed, SkeletonUpdate::Joint);
         let mut shared = joint(3);
         let start = shared.learner().params.clone();
         let m = shared.iterate();
@@ -311,7 +316,7 @@ mod tests {
         let mut again = joint(3);
         again.iterate();
         assert_eq!(again.learner().params, after);
-        let mut sequential = SharedPpo::new(parts(3)).expect("shared");
+        let mut sequential = with(3, SkeletonUpdate::Sequential);
         sequential.iterate();
         assert_ne!(sequential.learner().params, after);
     }
