@@ -2,14 +2,17 @@
 //! (its worlds, its graph's [`Model`](crate::model::Model), its observation normaliser and
 //! reward scale), all sharing one parameter vector and one Adam state.
 //!
-//! An iteration runs each skeleton's iteration in turn — its rollout with the current
-//! weights, then its `update_epochs` epochs of minibatches on its own samples — and hands
-//! the weights and the Adam moments and step on to the next. A GNN's weights do not depend
-//! on the graph (each round reads `[h ; mean h_N]`, the head reads one joint node), so the
-//! same vector drives a 3-joint Hopper and a 6-joint HalfCheetah. What a skeleton's
-//! updates would otherwise fight over stays its own: the observation normaliser (the
-//! layouts differ), the reward scale, the action noise `log σ` (its own block of the
-//! vector) and the KL-adaptive learning rate (a 6-joint policy's KL is not a 3-joint one's).
+//! A GNN's weights do not depend on the graph (each round reads `[h ; mean h_N]`, the head
+//! reads one joint node), so the same vector drives a 3-joint Hopper and a 6-joint
+//! HalfCheetah. What the skeletons would otherwise fight over stays each one's own: the
+//! observation normaliser (the layouts differ), the reward scale and the action noise
+//! `log σ` (its own block of the vector). How the vector learns is
+//! [`SkeletonUpdate`]'s: *joint* — every skeleton's rollout with the
+//! same weights, then Adam steps that each follow one minibatch of every skeleton
+//! (`update::joint_minibatches`) — or *sequential* — each skeleton's rollout and
+//! `update_epochs` epochs of its own minibatches in turn, the weights and Adam state handed
+//! on, each skeleton with its own KL-adaptive rate (a 6-joint policy's KL is not a 3-joint
+//! one's).
 
 use super::{Learner, Metrics, Ppo, SkeletonUpdate};
 
@@ -312,10 +315,21 @@ mod tests {
             assert_eq!(p.learner.adaptive_lr, shared.parts[0].learner.adaptive_lr);
         }
         assert!(shared.parts[0].learner.adaptive_lr.is_some());
-        // The same seed gives the same bits; the sequential update other ones.
-        let mut again = joint(3);
-        again.iterate();
-        assert_eq!(again.learner().params, after);
+        // The same seed gives the same bits on one thread and on two (the parts' gradients
+        // side by side); the sequential update other ones.
+        let on = |threads| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("thread pool");
+            pool.install(|| {
+                let mut again = joint(3);
+                again.iterate();
+                again.learner().params.clone()
+            })
+        };
+        assert_eq!(on(1), after);
+        assert_eq!(on(2), after);
         let mut sequential = with(3, SkeletonUpdate::Sequential);
         sequential.iterate();
         assert_ne!(sequential.learner().params, after);

@@ -359,73 +359,87 @@ impl Ppo {
 /// (`SkeletonUpdate::Joint`): Adam step `j` follows the mean gradient over minibatch `j` of
 /// every part (`minibatches[k][j]` indexes part `k`'s `samples[k]`), each part's gradient
 /// weighted by its minibatch's share of the samples. The shared state lives in `parts[0]`'s
-/// learner. Returns each part's per-minibatch statistics. One thread: the sum runs in part
-/// order, so the bits do not depend on the pool.
+/// learner. Returns each part's per-minibatch statistics. On a pool of two or more threads
+/// the parts' gradients are computed side by side; they are summed in part order either way,
+/// so the bits do not depend on the pool.
 pub(super) fn joint_minibatches(
     parts: &mut [Ppo],
     minibatches: &[Vec<&[usize]>],
     samples: &[Flat<'_>],
     lr: f64,
 ) -> Vec<Vec<[f64; 5]>> {
+    use rayon::prelude::*;
     let steps = minibatches.first().map_or(0, Vec::len);
     assert!(
         minibatches.iter().all(|m| m.len() == steps),
         "the skeletons' minibatch counts differ"
     );
     let mut stats = vec![Vec::with_capacity(steps); parts.len()];
-    let mut scratch = std::mem::take(&mut parts[0].scratch);
-    let pool = &mut scratch.pools[0];
-    let (mut part_grad, mut grad) = (Vec::new(), Vec::new());
+    let mut pools: Vec<BufferPool<f32>> = parts
+        .iter_mut()
+        .map(|p| std::mem::take(&mut p.scratch.pools[0]))
+        .collect();
+    let parallel = rayon::current_num_threads() >= 2;
+    let mut grad = Vec::new();
     for j in 0..steps {
         let total: usize = minibatches.iter().map(|m| m[j].len()).sum();
+        let params = &parts[0].learner.params;
+        let part = |(k, pool): (usize, &mut BufferPool<f32>)| {
+            part_gradient(&parts[k], params, minibatches[k][j], &samples[k], pool)
+        };
+        let grads: Vec<(Vec<f32>, [f64; 5])> = if parallel {
+            pools.par_iter_mut().enumerate().map(part).collect()
+        } else {
+            pools.iter_mut().enumerate().map(part).collect()
+        };
         grad.clear();
-        for (k, part) in parts.iter().enumerate() {
-            let (idx, params) = (minibatches[k][j], &parts[0].learner.params);
-            let chunk_grads: Vec<_> = chunks(idx)
-                .map(|ids| {
-                    chunk_gradient(
-                        &part.model,
-                        params,
-                        &part.config,
-                        idx,
-                        ids,
-                        &samples[k],
-                        pool,
-                    )
-                })
-                .collect();
-            stats[k].push(chunk_stats(
-                &chunk_grads[0].1,
-                chunk_grads.get(1).map(|c| &c.1),
-            ));
-            let second = chunk_grads.get(1).map_or(&[][..], |c| &c.0[..]);
-            let ls = part.model.layout_log_std();
-            let log_std = ls..ls + part.model.spec.joints;
-            let frozen = part.frozen.as_deref();
-            Ppo::sum_gradient(
-                &part.config,
-                frozen,
-                (&chunk_grads[0].0, second),
-                log_std,
-                &mut part_grad,
-            );
-            let w = idx.len() as f32 / total.max(1) as f32;
+        for (k, (g, st)) in grads.into_iter().enumerate() {
+            let w = minibatches[k][j].len() as f32 / total.max(1) as f32;
             if k == 0 {
-                grad.extend(part_grad.iter().map(|g| w * g));
+                grad.extend(g.iter().map(|x| w * x));
             } else {
-                grad.iter_mut()
-                    .zip(&part_grad)
-                    .for_each(|(a, g)| *a += w * g);
+                grad.iter_mut().zip(&g).for_each(|(a, x)| *a += w * x);
             }
-            chunk_grads.into_iter().for_each(|c| pool.give(c.0));
+            stats[k].push(st);
+            pools[k].give(g);
         }
         let estimate = simd::sum_squares_8(&grad);
         let scale = simd::clip_factor_with(&grad, estimate, parts[0].config.max_grad_norm);
         let all = 0..grad.len();
         Ppo::adam_on(&mut parts[0].learner, all, &grad, scale, lr);
     }
-    parts[0].scratch = scratch;
+    for (p, pool) in parts.iter_mut().zip(pools) {
+        p.scratch.pools[0] = pool;
+    }
     stats
+}
+
+/// One part's gradient over its minibatch `idx` (the sum of its chunks', the entropy bonus
+/// on its log-stds, its frozen parameters zeroed) and the minibatch's statistics.
+fn part_gradient(
+    part: &Ppo,
+    params: &[f32],
+    idx: &[usize],
+    samples: &Flat<'_>,
+    pool: &mut BufferPool<f32>,
+) -> (Vec<f32>, [f64; 5]) {
+    let chunk_grads: Vec<_> = chunks(idx)
+        .map(|ids| chunk_gradient(&part.model, params, &part.config, idx, ids, samples, pool))
+        .collect();
+    let st = chunk_stats(&chunk_grads[0].1, chunk_grads.get(1).map(|c| &c.1));
+    let second = chunk_grads.get(1).map_or(&[][..], |c| &c.0[..]);
+    let ls = part.model.layout_log_std();
+    let frozen = part.frozen.as_deref();
+    let mut g = pool.take(params.len());
+    Ppo::sum_gradient(
+        &part.config,
+        frozen,
+        (&chunk_grads[0].0, second),
+        ls..ls + part.model.spec.joints,
+        &mut g,
+    );
+    chunk_grads.into_iter().for_each(|c| pool.give(c.0));
+    (g, st)
 }
 
 /// The flattened rollout the minibatches index into.
