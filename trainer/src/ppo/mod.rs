@@ -682,6 +682,26 @@ impl Prepared {
         let mb = (self.rollout.logp.len() / cfg.num_minibatches.max(1)).max(1);
         self.perms.iter().flat_map(|p| p.chunks(mb)).collect()
     }
+
+    /// The minibatches in order, each epoch's permutation cut into exactly
+    /// `num_minibatches` runs whose lengths differ by at most one (some empty when there
+    /// are fewer samples): the joint update pairs every skeleton's `j`-th. When the samples
+    /// divide evenly these are [`Prepared::minibatches`].
+    pub(super) fn even_minibatches(&self, cfg: &PpoConfig) -> Vec<&[usize]> {
+        let n = cfg.num_minibatches.max(1);
+        let total = self.rollout.logp.len();
+        let (len, longer) = (total / n, total % n);
+        let mut out = Vec::with_capacity(self.perms.len() * n);
+        for p in &self.perms {
+            let mut start = 0;
+            for i in 0..n {
+                let end = start + len + usize::from(i < longer);
+                out.push(&p[start..end]);
+                start = end;
+            }
+        }
+        out
+    }
 }
 
 /// Step 2, GAE(λ) per world on the scaled, clipped rewards: the advantages and the value

@@ -122,7 +122,7 @@ impl SharedPpo {
         let minibatches: Vec<Vec<&[usize]>> = prepared
             .iter()
             .zip(&self.parts)
-            .map(|(pr, p)| pr.minibatches(&p.config))
+            .map(|(pr, p)| pr.even_minibatches(&p.config))
             .collect();
         let samples: Vec<_> = prepared
             .iter()
@@ -204,8 +204,20 @@ mod tests {
     use crate::ppo::{PpoConfig, WorldTask};
     use strider_sim::batch::Batch;
 
-    /// A Hopper part and a HalfCheetah part of one compact GNN.
+    /// A Hopper part and a HalfCheetah part of one compact GNN, two worlds each.
     fn parts(seed: u64) -> Vec<Ppo> {
+        let config = PpoConfig {
+            num_envs: 2,
+            num_steps: 16,
+            num_minibatches: 2,
+            update_epochs: 2,
+            ..PpoConfig::default()
+        };
+        parts_of(seed, [2, 2], &config)
+    }
+
+    /// [`parts`] with `worlds` worlds per part and `config`, four iterations' budget.
+    fn parts_of(seed: u64, worlds: [usize; 2], config: &PpoConfig) -> Vec<Ppo> {
         let pool = strider_sim::family::Pool::load(std::path::Path::new(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/../sim/data/mixed-pool.toml"
@@ -232,31 +244,30 @@ mod tests {
             slots: g.slots.clone(),
         };
         let base = crate::model::Model::new(spec);
-        let config = PpoConfig {
-            num_envs: 2,
-            num_steps: 16,
-            num_minibatches: 2,
-            update_epochs: 2,
-            ..PpoConfig::default()
-        };
         let mut at = 0;
         tasks
             .iter()
-            .map(|t| {
+            .zip(worlds)
+            .map(|(t, n)| {
                 let g = t.robot.graph();
                 let model = base
                     .with_graph(t.robot.num_joints(), &g.edges, &g.slots, (at, 0))
                     .expect("graph");
                 at += t.robot.num_joints();
-                let worlds = vec![WorldTask::of(t); 2];
-                let descs = vec![(t.robot.clone(), t.ground.clone()); 2];
+                let worlds = vec![WorldTask::of(t); n];
+                let descs = vec![(t.robot.clone(), t.ground.clone()); n];
+                let budget = (4 * n * config.num_steps) as u64;
+                let config = PpoConfig {
+                    num_envs: n,
+                    ..config.clone()
+                };
                 Ppo::new(
                     model,
-                    config.clone(),
+                    config,
                     Batch::new(&descs, seed),
                     worlds,
                     seed,
-                    64 * 4,
+                    budget,
                 )
             })
             .collect()
@@ -333,6 +344,34 @@ mod tests {
         let mut sequential = with(3, SkeletonUpdate::Sequential);
         sequential.iterate();
         assert_ne!(sequential.learner().params, after);
+    }
+
+    #[test]
+    fn a_joint_update_pairs_minibatches_of_unequal_parts() {
+        // 2 × 15 and 1 × 15 samples in 4 minibatches: 8,8,7,7 and 4,4,4,3 — one Adam step
+        // per pair, however the samples divide.
+        let config = PpoConfig {
+            num_steps: 15,
+            num_minibatches: 4,
+            update_epochs: 2,
+            ..PpoConfig::default()
+        };
+        let mut shared = SharedPpo::new(parts_of(5, [2, 1], &config)).expect("shared");
+        let m = shared.iterate();
+        assert_eq!(shared.learner().t, 8);
+        assert_eq!(shared.env_steps(), 45);
+        assert!(m.policy_loss.is_finite() && m.approx_kl.is_finite());
+        // More minibatches than one part has samples: its empty ones are skipped.
+        let config = PpoConfig {
+            num_steps: 3,
+            num_minibatches: 5,
+            update_epochs: 1,
+            ..PpoConfig::default()
+        };
+        let mut shared = SharedPpo::new(parts_of(5, [2, 1], &config)).expect("shared");
+        let m = shared.iterate();
+        assert_eq!(shared.learner().t, 5);
+        assert!(m.policy_loss.is_finite());
     }
 
     #[test]

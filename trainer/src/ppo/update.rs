@@ -387,21 +387,25 @@ pub(super) fn joint_minibatches(
         let part = |(k, pool): (usize, &mut BufferPool<f32>)| {
             part_gradient(&parts[k], params, minibatches[k][j], &samples[k], pool)
         };
-        let grads: Vec<(Vec<f32>, [f64; 5])> = if parallel {
+        let grads: Vec<Option<(Vec<f32>, [f64; 5])>> = if parallel {
             pools.par_iter_mut().enumerate().map(part).collect()
         } else {
             pools.iter_mut().enumerate().map(part).collect()
         };
         grad.clear();
-        for (k, (g, st)) in grads.into_iter().enumerate() {
-            let w = minibatches[k][j].len() as f32 / total.max(1) as f32;
-            if k == 0 {
-                grad.extend(g.iter().map(|x| w * x));
-            } else {
-                grad.iter_mut().zip(&g).for_each(|(a, x)| *a += w * x);
-            }
+        grad.resize(parts[0].learner.params.len(), 0.0);
+        for (k, (g, st)) in grads
+            .into_iter()
+            .enumerate()
+            .filter_map(|(k, g)| Some((k, g?)))
+        {
+            let w = minibatches[k][j].len() as f32 / total as f32;
+            grad.iter_mut().zip(&g).for_each(|(a, x)| *a += w * x);
             stats[k].push(st);
             pools[k].give(g);
+        }
+        if total == 0 {
+            continue;
         }
         let estimate = simd::sum_squares_8(&grad);
         let scale = simd::clip_factor_with(&grad, estimate, parts[0].config.max_grad_norm);
@@ -415,14 +419,18 @@ pub(super) fn joint_minibatches(
 }
 
 /// One part's gradient over its minibatch `idx` (the sum of its chunks', the entropy bonus
-/// on its log-stds, its frozen parameters zeroed) and the minibatch's statistics.
+/// on its log-stds, its frozen parameters zeroed) and the minibatch's statistics; none for
+/// an empty minibatch.
 fn part_gradient(
     part: &Ppo,
     params: &[f32],
     idx: &[usize],
     samples: &Flat<'_>,
     pool: &mut BufferPool<f32>,
-) -> (Vec<f32>, [f64; 5]) {
+) -> Option<(Vec<f32>, [f64; 5])> {
+    if idx.is_empty() {
+        return None;
+    }
     let chunk_grads: Vec<_> = chunks(idx)
         .map(|ids| chunk_gradient(&part.model, params, &part.config, idx, ids, samples, pool))
         .collect();
@@ -439,7 +447,7 @@ fn part_gradient(
         &mut g,
     );
     chunk_grads.into_iter().for_each(|c| pool.give(c.0));
-    (g, st)
+    Some((g, st))
 }
 
 /// The flattened rollout the minibatches index into.
