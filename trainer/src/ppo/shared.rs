@@ -346,30 +346,33 @@ mod tests {
         assert_ne!(sequential.learner().params, after);
     }
 
+    /// One joint iteration of a two-world and a one-world part of `num_steps` steps each.
+    fn unequal_iteration(
+        num_steps: usize,
+        num_minibatches: usize,
+        epochs: usize,
+    ) -> (SharedPpo, Metrics) {
+        let config = PpoConfig {
+            num_steps,
+            num_minibatches,
+            update_epochs: epochs,
+            ..PpoConfig::default()
+        };
+        let mut shared = SharedPpo::new(parts_of(5, [2, 1], &config)).expect("shared");
+        let m = shared.iterate();
+        (shared, m)
+    }
+
     #[test]
     fn a_joint_update_pairs_minibatches_of_unequal_parts() {
         // 2 × 15 and 1 × 15 samples in 4 minibatches: 8,8,7,7 and 4,4,4,3 — one Adam step
         // per pair, however the samples divide.
-        let config = PpoConfig {
-            num_steps: 15,
-            num_minibatches: 4,
-            update_epochs: 2,
-            ..PpoConfig::default()
-        };
-        let mut shared = SharedPpo::new(parts_of(5, [2, 1], &config)).expect("shared");
-        let m = shared.iterate();
+        let (shared, m) = unequal_iteration(15, 4, 2);
         assert_eq!(shared.learner().t, 8);
         assert_eq!(shared.env_steps(), 45);
         assert!(m.policy_loss.is_finite() && m.approx_kl.is_finite());
         // More minibatches than one part has samples: its empty ones are skipped.
-        let config = PpoConfig {
-            num_steps: 3,
-            num_minibatches: 5,
-            update_epochs: 1,
-            ..PpoConfig::default()
-        };
-        let mut shared = SharedPpo::new(parts_of(5, [2, 1], &config)).expect("shared");
-        let m = shared.iterate();
+        let (shared, m) = unequal_iteration(3, 5, 1);
         assert_eq!(shared.learner().t, 5);
         assert!(m.policy_loss.is_finite());
     }
