@@ -84,6 +84,11 @@ pub fn message_dict<'py>(py: Python<'py>, msg: &Message) -> PyResult<Bound<'py, 
             d.set_item("faults", faults)?;
             "Status"
         }
+        Message::GroundEstimate { ground, cycle } => {
+            d.set_item("ground", ground)?;
+            d.set_item("cycle", cycle)?;
+            "GroundEstimate"
+        }
     };
     d.set_item("type", ty)?;
     Ok(d)
@@ -145,6 +150,10 @@ pub fn message_of(d: &Bound<'_, PyDict>) -> PyResult<Message> {
             detail: field(d, "detail")?,
             cycle: field(d, "cycle")?,
             faults: field(d, "faults")?,
+        },
+        "GroundEstimate" => Message::GroundEstimate {
+            ground: field(d, "ground")?,
+            cycle: field(d, "cycle")?,
         },
         other => return Err(value_error(format!("`{other}` is not a message type"))),
     })

@@ -16,7 +16,7 @@ pub const MAGIC: [u8; 4] = *b"STRD";
 /// up; [`encode`] writes the lowest one that holds the policy (1 unless its feature update
 /// has more than one layer or it holds more than one graph), so a version-1 policy's blob is
 /// the same bytes as before.
-pub const FORMAT_VERSION: u16 = 4;
+pub const FORMAT_VERSION: u16 = 5;
 /// The flash address at which strider's Cortex-M4F firmware (`runtime/firmware`) reads its
 /// policy blob, in place; `strider export --format ihex` places the blob there by default.
 pub const FIRMWARE_BLOB_ADDRESS: u32 = 0x0010_0000;
@@ -44,9 +44,13 @@ pub const MAX_OBS: usize = 2 * (MAX_NODES - 1) + 5;
 /// Most actions (one per hinge).
 pub const MAX_ACTIONS: usize = MAX_NODES - 1;
 /// Most tensors in a blob.
-pub const MAX_TENSORS: usize = 48;
+pub const MAX_TENSORS: usize = 56;
 /// Most robot graphs (skeletons) in one blob (version 3).
 pub const MAX_GRAPHS: usize = 4;
+/// Most control steps a ground estimator reads (version 5).
+pub const MAX_ESTIMATOR_WINDOW: usize = 16;
+/// Most hidden layers of a ground estimator (version 5).
+pub const MAX_ESTIMATOR_LAYERS: usize = 2;
 
 const CRC: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
 
@@ -135,6 +139,10 @@ pub enum Role {
     /// Graph `g`'s node embedding table, `[its nodes][node_embed]`: one learnt row per
     /// node, read beside the node's observation slots (version 4).
     NodeEmbedding(u8),
+    /// Ground estimator layer `l` weight, `[out][in]` (blocked; version 5).
+    EstimatorWeight(u8),
+    /// Ground estimator layer `l` bias, `[out]` (version 5).
+    EstimatorBias(u8),
 }
 
 /// Where a tensor sits and its logical shape.
@@ -164,7 +172,10 @@ impl TensorRef {
 fn is_weight(r: Role) -> bool {
     matches!(
         r,
-        Role::RoundWeight(_) | Role::LayerWeight(_) | Role::RoundLayerWeight(..)
+        Role::RoundWeight(_)
+            | Role::LayerWeight(_)
+            | Role::RoundLayerWeight(..)
+            | Role::EstimatorWeight(_)
     )
 }
 
@@ -275,6 +286,38 @@ pub struct ManifestExtensionV4<'a> {
     pub robot_graph: &'a [u8],
 }
 
+/// A ground estimator (version 5): an MLP that names the ground under the robot from the
+/// last `window` control steps, so that a controller told no ground picks the ground
+/// embedding itself. Its input is the window's records, oldest first — each record the
+/// step's normalised observation followed by the action applied before it (the
+/// controller's previous command; zeros before the first) — then, if the model has one,
+/// the robot's embedding row; tanh hidden layers of the widths in `hidden`, then one
+/// logit per ground of the embedding table. `crate::estimator` runs it.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EstimatorSpec {
+    /// Control steps in the window (1 to [`MAX_ESTIMATOR_WINDOW`]).
+    pub window: u8,
+    /// Hidden layer widths (at most [`MAX_ESTIMATOR_LAYERS`]); the output layer is implied.
+    pub hidden: heapless::Vec<u16, MAX_ESTIMATOR_LAYERS>,
+}
+
+/// What a version-5 manifest section holds after the [`Manifest`]: version 4's extension
+/// (the node embedding width may be 0), then the ground estimator.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ManifestExtensionV5<'a> {
+    /// [`Architecture::update_layers`].
+    pub update_layers: u8,
+    /// [`Architecture::node_embed`] (0: none).
+    pub node_embed: u16,
+    /// [`Manifest::extra_graphs`].
+    #[serde(borrow)]
+    pub extra_graphs: heapless::Vec<ExtraGraph<'a>, { MAX_GRAPHS - 1 }>,
+    /// [`Manifest::robot_graph`] (empty with one graph).
+    pub robot_graph: &'a [u8],
+    /// [`Manifest::estimator`].
+    pub estimator: EstimatorSpec,
+}
+
 impl Architecture {
     /// The width of a GNN node's first-round features: its observation slots, then its
     /// node embedding row.
@@ -326,12 +369,19 @@ pub struct Manifest<'a> {
     /// `graph`, `g` for `extra_graphs[g − 1]`).
     #[serde(skip)]
     pub robot_graph: &'a [u8],
+    /// The ground estimator, if the blob has one (version 5, stored in the extension
+    /// [`ManifestExtensionV5`]).
+    #[serde(skip)]
+    pub estimator: Option<EstimatorSpec>,
 }
 
 impl<'a> Manifest<'a> {
-    /// The format version a blob of this manifest is written in: 3 with more than one
-    /// graph, else the architecture's.
+    /// The format version a blob of this manifest is written in: 5 with a ground
+    /// estimator, 3 with more than one graph, else the architecture's.
     pub fn format_version(&self) -> u16 {
+        if self.estimator.is_some() {
+            return 5;
+        }
         match self.arch.format_version() {
             4 => 4,
             _ if !self.extra_graphs.is_empty() => 3,
@@ -373,6 +423,24 @@ impl<'a> Manifest<'a> {
             return self.graph_view(0);
         }
         self.graph_view(*self.robot_graph.get(robot as usize)? as usize)
+    }
+
+    /// Values in one record of the ground estimator's window: graph 0's observation and
+    /// actions.
+    pub fn estimator_record_len(&self) -> usize {
+        self.arch.obs_dim as usize + self.arch.action_dim as usize
+    }
+
+    /// The ground estimator's input width: its window of records, then the robot
+    /// embedding row if the model has one (0 without an estimator).
+    pub fn estimator_input_len(&self) -> usize {
+        let Some(e) = &self.estimator else { return 0 };
+        let robot = if self.arch.model.uses_robot() {
+            self.arch.robot_embed as usize
+        } else {
+            0
+        };
+        e.window as usize * self.estimator_record_len() + robot
     }
 }
 
@@ -575,7 +643,9 @@ pub fn required_tensors(
 /// architecture, then for each further graph `g` (version 3) its normaliser and action
 /// limits — `GraphObsMean(g)`, `GraphObsVar(g)` `[its obs_dim]`, `GraphActionLow(g)`,
 /// `GraphActionHigh(g)` `[its action_dim]`; then with node embeddings (version 4) each
-/// graph's `NodeEmbedding(g)` `[its nodes][node_embed]`, graph 0 first.
+/// graph's `NodeEmbedding(g)` `[its nodes][node_embed]`, graph 0 first; then with a ground
+/// estimator (version 5) `EstimatorWeight(l)`, `EstimatorBias(l)` for each of its layers
+/// and its output layer (one logit per ground).
 pub fn manifest_tensors(m: &Manifest<'_>) -> heapless::Vec<(Role, u16, u16), MAX_TENSORS> {
     let mut v = required_tensors(&m.arch, m.robots.len(), m.grounds.len());
     for g in 1..m.graph_count() {
@@ -595,6 +665,20 @@ pub fn manifest_tensors(m: &Manifest<'_>) -> heapless::Vec<(Role, u16, u16), MAX
             let Some(view) = m.graph_view(g) else { break };
             let nodes = view.graph.kinds.len() as u16;
             let _ = v.push((Role::NodeEmbedding(g as u8), nodes, m.arch.node_embed));
+        }
+    }
+    if let Some(e) = &m.estimator {
+        let mut width = m.estimator_input_len() as u16;
+        let outputs = m.grounds.len() as u16;
+        for (l, &h) in e
+            .hidden
+            .iter()
+            .chain(core::iter::once(&outputs))
+            .enumerate()
+        {
+            let _ = v.push((Role::EstimatorWeight(l as u8), h, width));
+            let _ = v.push((Role::EstimatorBias(l as u8), 1, h));
+            width = h;
         }
     }
     v
@@ -761,6 +845,40 @@ fn check_graphs(m: &Manifest<'_>) -> Result<(), BlobError> {
     Ok(())
 }
 
+/// Checks a version-5 manifest's ground estimator (nothing to check without one).
+fn check_estimator(m: &Manifest<'_>) -> Result<(), BlobError> {
+    let Some(e) = &m.estimator else {
+        return Ok(());
+    };
+    if e.window == 0 || e.window as usize > MAX_ESTIMATOR_WINDOW {
+        return Err(BlobError::Capacity {
+            what: "ground estimator steps (at least 1)",
+            value: e.window as usize,
+            max: MAX_ESTIMATOR_WINDOW,
+        });
+    }
+    for &h in &e.hidden {
+        if h == 0 || h as usize > MAX_HIDDEN {
+            return Err(BlobError::Capacity {
+                what: "ground estimator units per layer (at least 1)",
+                value: h as usize,
+                max: MAX_HIDDEN,
+            });
+        }
+    }
+    if !m.arch.model.uses_env() {
+        return Err(BlobError::Architecture {
+            what: "a ground estimator needs a model with a ground embedding",
+        });
+    }
+    if !m.extra_graphs.is_empty() {
+        return Err(BlobError::Architecture {
+            what: "a ground estimator serves a blob of one robot graph",
+        });
+    }
+    Ok(())
+}
+
 /// A validated blob: the manifest and the tensors, borrowed from the bytes.
 #[derive(Clone, Debug)]
 pub struct Policy<'a> {
@@ -798,7 +916,7 @@ impl<'a> Policy<'a> {
                 manifest.robot_graph = ext.robot_graph;
                 ext.update_layers
             }
-            _ => {
+            4 => {
                 let ext: ManifestExtensionV4<'a> =
                     postcard::from_bytes(rest).map_err(|_| BlobError::Manifest)?;
                 if ext.node_embed == 0 {
@@ -809,6 +927,15 @@ impl<'a> Policy<'a> {
                 manifest.arch.node_embed = ext.node_embed;
                 manifest.extra_graphs = ext.extra_graphs;
                 manifest.robot_graph = ext.robot_graph;
+                ext.update_layers
+            }
+            _ => {
+                let ext: ManifestExtensionV5<'a> =
+                    postcard::from_bytes(rest).map_err(|_| BlobError::Manifest)?;
+                manifest.arch.node_embed = ext.node_embed;
+                manifest.extra_graphs = ext.extra_graphs;
+                manifest.robot_graph = ext.robot_graph;
+                manifest.estimator = Some(ext.estimator);
                 ext.update_layers
             }
         };
@@ -881,6 +1008,26 @@ impl<'a> Policy<'a> {
         let start = t.offset as usize;
         let bytes = self.bytes.get(start..start + 4 * t.stored_len())?;
         Some(Tensor { bytes })
+    }
+
+    /// The logical values of the tensor with this role, as [`encode`] takes them (weights
+    /// row-major `[out][in]`, unblocked), into `out[..rows·cols]`; returns their number.
+    /// `None` without such a tensor or with `out` too short.
+    pub fn logical_values(&self, role: Role, out: &mut [f32]) -> Option<usize> {
+        let t = *self.tensor_ref(role)?;
+        let stored = self.tensor(role)?;
+        let (rows, cols) = (t.rows as usize, t.cols as usize);
+        let out = out.get_mut(..rows * cols)?;
+        for (i, o) in out.iter_mut().enumerate() {
+            let at = if is_weight(role) {
+                let (r, c) = (i / cols, i % cols);
+                (r / 4 * cols + c) * 4 + r % 4
+            } else {
+                i
+            };
+            *o = stored.get(at);
+        }
+        Some(rows * cols)
     }
 
     /// Every tensor with its role, in the blob's (canonical) order: one pass, for a caller
@@ -1019,6 +1166,19 @@ fn write_manifest(m: &Manifest<'_>, out: &mut [u8]) -> Result<usize, EncodeError
             },
             rest,
         ),
+        5 => postcard::to_slice(
+            &ManifestExtensionV5 {
+                update_layers: m.arch.update_layers,
+                node_embed: m.arch.node_embed,
+                extra_graphs: m.extra_graphs.clone(),
+                robot_graph: m.robot_graph,
+                estimator: m.estimator.clone().unwrap_or(EstimatorSpec {
+                    window: 0,
+                    hidden: heapless::Vec::new(),
+                }),
+            },
+            rest,
+        ),
         3 => postcard::to_slice(
             &ManifestExtensionV3 {
                 update_layers: m.arch.update_layers,
@@ -1047,6 +1207,7 @@ fn write_manifest(m: &Manifest<'_>, out: &mut [u8]) -> Result<usize, EncodeError
 fn layout(m: &mut Manifest<'_>, scratch: &mut [u8]) -> Result<usize, EncodeError> {
     check_architecture(&m.arch, &m.graph).map_err(EncodeError::Invalid)?;
     check_graphs(m).map_err(EncodeError::Invalid)?;
+    check_estimator(m).map_err(EncodeError::Invalid)?;
     let mut data_offset = align(HEADER_LEN + 256);
     for _ in 0..8 {
         let end = fill_table(m, data_offset);
@@ -1194,6 +1355,7 @@ fn check_manifest(manifest: &Manifest<'_>) -> Result<(), BlobError> {
     let arch = &manifest.arch;
     check_architecture(arch, &manifest.graph)?;
     check_graphs(manifest)?;
+    check_estimator(manifest)?;
     for (list, what, max) in [
         (manifest.robots.len(), "robots", MAX_ROBOTS),
         (manifest.grounds.len(), "grounds", MAX_GROUNDS),

@@ -20,9 +20,10 @@
 //! keeps the observation-to-action latency at the compute time instead of up to a period.
 
 use crate::blob::{Policy, MAX_ACTIONS, MAX_OBS};
+use crate::estimator::GroundWindow;
 use crate::graph::{advance_frame, assemble_observation};
 use crate::model::{forward, Workspace};
-use crate::protocol::{FaultCode, Message, NodeState};
+use crate::protocol::{FaultCode, Message, NodeState, GROUND_ESTIMATE};
 
 /// When the controller ticks.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -116,7 +117,7 @@ pub const DEFAULT_COMMAND_REPEAT: u8 = 2;
 pub const MAX_COMMAND_REPEAT: u8 = 3;
 
 /// The outbox: a tick's commands with their copies, a status frame and a heartbeat.
-const OUTBOX: usize = MAX_ACTIONS * MAX_COMMAND_REPEAT as usize + 4;
+const OUTBOX: usize = MAX_ACTIONS * MAX_COMMAND_REPEAT as usize + 5;
 
 /// Counters, for status reports and tests.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -232,6 +233,10 @@ pub struct Controller<'a> {
     /// When the newest reading of the current set arrived (the time held readings are
     /// extrapolated to).
     set_latest: u64,
+    /// With a task of ground [`GROUND_ESTIMATE`]: the ground estimator's recent steps, and
+    /// the ground it named last (announced in a GroundEstimate frame when it changes).
+    window: GroundWindow,
+    estimated: Option<u16>,
 }
 
 /// Bits of the base sources in `Controller::updated`.
@@ -275,6 +280,8 @@ impl<'a> Controller<'a> {
             updated: 0,
             held: 0,
             set_latest: now,
+            window: GroundWindow::new(),
+            estimated: None,
         }
     }
 
@@ -415,6 +422,14 @@ impl<'a> Controller<'a> {
         self.counters.messages = self.counters.messages.wrapping_add(1);
         match msg {
             Message::TaskSelect { robot, ground } => {
+                let estimating = self
+                    .task
+                    .is_some_and(|(r, g)| r == robot && g == GROUND_ESTIMATE);
+                if ground == GROUND_ESTIMATE && !estimating {
+                    // Estimation starts (or restarts for another robot) from an empty window.
+                    self.window.clear();
+                    self.estimated = None;
+                }
                 self.task = Some((robot, ground));
                 self.follow_graph(robot, now);
             }
@@ -457,7 +472,8 @@ impl<'a> Controller<'a> {
             Message::Sync { .. }
             | Message::Command { .. }
             | Message::Heartbeat { .. }
-            | Message::Status { .. } => {}
+            | Message::Status { .. }
+            | Message::GroundEstimate { .. } => {}
         }
     }
 
@@ -519,8 +535,9 @@ impl<'a> Controller<'a> {
             return Err((FaultCode::NoTask, 0));
         };
         let m = &self.policy.manifest;
+        let estimate = ground == GROUND_ESTIMATE && m.estimator.is_some();
         if (m.arch.model.uses_robot() && robot as usize >= m.robots.len())
-            || (m.arch.model.uses_env() && ground as usize >= m.grounds.len())
+            || (m.arch.model.uses_env() && ground as usize >= m.grounds.len() && !estimate)
             || m.graph_of_robot(robot).map(|v| v.index) != Some(self.graph)
         {
             return Err((FaultCode::UnknownTask, 0));
@@ -627,7 +644,24 @@ impl<'a> Controller<'a> {
                     to,
                 );
             }
-            let (robot, ground) = self.task.unwrap_or((0, 0));
+            let (robot, mut ground) = self.task.unwrap_or((0, 0));
+            if ground == GROUND_ESTIMATE {
+                let joints = self.joints.min(MAX_ACTIONS);
+                let obs = obs.get(..n).unwrap_or(&[]);
+                let prev = self.last_effort.get(..joints).unwrap_or(&[]);
+                self.window
+                    .push(&self.policy, obs, prev)
+                    .and_then(|()| self.window.estimate(&self.policy, robot))
+                    .map(|g| ground = g)
+                    .map_err(|_| (FaultCode::SensorNonFinite, 0))?;
+                if self.estimated != Some(ground) {
+                    self.estimated = Some(ground);
+                    let _ = self.outbox.push_back(Message::GroundEstimate {
+                        ground,
+                        cycle: self.cycle,
+                    });
+                }
+            }
             forward(
                 &self.policy,
                 &mut self.ws,
@@ -710,6 +744,12 @@ impl<'a> Controller<'a> {
             cycle: self.cycle,
             faults: self.counters.faults as u16,
         });
+    }
+
+    /// The ground the estimator named at the last tick that ran it (with a task of ground
+    /// [`GROUND_ESTIMATE`]; `None` before its first estimate).
+    pub fn estimated_ground(&self) -> Option<u16> {
+        self.estimated
     }
 
     /// The efforts of the last tick (for logs and tests).

@@ -5,6 +5,7 @@
 //! - [`graph`]: the robot graph and the per-node observation layout;
 //! - [`blob`]: the policy blob (format in `runtime/FORMAT.md`): encoder and in-place decoder;
 //! - [`model`]: the forward pass of GNN-embedding and the MLP baselines;
+//! - [`estimator`]: the ground estimator a blob may carry (which ground is under the robot);
 //! - [`math`]: its scalar functions (tanh), shared with the trainer;
 //! - [`protocol`]: the bus messages, as CAN frames and as serial frames (`runtime/PROTOCOL.md`);
 //! - [`controller`]: the sans-IO control loop with its fault handling.
@@ -24,6 +25,7 @@
 
 pub mod blob;
 pub mod controller;
+pub mod estimator;
 pub mod graph;
 mod kernel;
 mod le;

@@ -90,6 +90,8 @@ pub enum ForwardError {
         /// Index.
         index: usize,
     },
+    /// The blob has no ground estimator.
+    NoEstimator,
 }
 
 impl core::fmt::Display for ForwardError {
@@ -108,15 +110,16 @@ impl core::fmt::Display for ForwardError {
             ForwardError::NonFiniteObservation { index } => {
                 write!(f, "observation value {index} is not finite")
             }
+            ForwardError::NoEstimator => write!(f, "the policy has no ground estimator"),
         }
     }
 }
 
 /// A dense layer's weight (blocked by four outputs, see FORMAT.md) and bias.
 #[derive(Clone, Copy, Default)]
-struct Layer<'a> {
-    w: Tensor<'a>,
-    b: Tensor<'a>,
+pub(crate) struct Layer<'a> {
+    pub(crate) w: Tensor<'a>,
+    pub(crate) b: Tensor<'a>,
 }
 
 /// The tensors of one forward pass, by role (empty where the blob has none).
@@ -146,7 +149,7 @@ fn set<'a>(layers: &mut [Layer<'a>], i: u8, f: impl FnOnce(&mut Layer<'a>)) {
 /// `out[..rows] = act(W x + b)` for `x` the concatenation of `segs`: sums in input order,
 /// starting from the bias ([`crate::kernel::dense4`]).
 #[inline]
-fn dense(l: &Layer<'_>, rows: usize, segs: &[&[f32]], out: &mut [f32], tanh: bool) {
+pub(crate) fn dense(l: &Layer<'_>, rows: usize, segs: &[&[f32]], out: &mut [f32], tanh: bool) {
     let out = &mut out[..rows];
     let cols: usize = segs.iter().map(|s| s.len()).sum();
     let blocks = rows.div_ceil(4);
@@ -227,8 +230,19 @@ fn aggregate(
     }
 }
 
+/// The normaliser: `clamp((x − mean) / sqrt(var + eps), ±clip)`.
+#[inline]
+pub(crate) fn normalised(x: f32, mean: f32, var: f32, eps: f32, clip: f32) -> f32 {
+    ((x - mean) / crate::kernel::sqrt(var + eps)).clamp(-clip, clip)
+}
+
 /// Row `row` of an embedding table, in place when the blob is aligned, else copied to `buf`.
-fn embedding<'t>(e: Tensor<'t>, row: u16, dim: u16, buf: &'t mut [f32; MAX_EMBED]) -> &'t [f32] {
+pub(crate) fn embedding<'t>(
+    e: Tensor<'t>,
+    row: u16,
+    dim: u16,
+    buf: &'t mut [f32; MAX_EMBED],
+) -> &'t [f32] {
     let (start, dim) = (row as usize * dim as usize, dim as usize);
     if let Some(r) = e.as_f32s().and_then(|f| f.get(start..start + dim)) {
         return r;
@@ -419,14 +433,16 @@ pub fn forward(
             | Role::GraphObsVar(_)
             | Role::GraphActionLow(_)
             | Role::GraphActionHigh(_)
-            | Role::NodeEmbedding(_) => {}
+            | Role::NodeEmbedding(_)
+            // The ground estimator runs apart (`crate::estimator`).
+            | Role::EstimatorWeight(_)
+            | Role::EstimatorBias(_) => {}
         }
     }
 
     // Normalise.
     for (i, n) in ws.norm[..od].iter_mut().enumerate() {
-        let z = (obs[i] - p.mean.get(i)) / crate::kernel::sqrt(p.var.get(i) + m.obs_eps);
-        *n = z.clamp(-m.obs_clip, m.obs_clip);
+        *n = normalised(obs[i], p.mean.get(i), p.var.get(i), m.obs_eps, m.obs_clip);
     }
     let mlp = &p.mlp;
     let [robot_buf, env_buf] = &mut ws.emb;

@@ -19,6 +19,11 @@ pub const ID_SYNC: u16 = 0x080;
 pub const ID_STATUS: u16 = 0x0A0;
 /// CAN id of task select.
 pub const ID_TASK: u16 = 0x0F0;
+/// CAN id of the controller's ground estimate.
+pub const ID_GROUND_ESTIMATE: u16 = 0x0A1;
+/// The ground of a [`Message::TaskSelect`] that names none: the controller estimates the
+/// ground with the blob's ground estimator (`crate::estimator`).
+pub const GROUND_ESTIMATE: u16 = 0xFFFF;
 /// CAN id of joint `k`'s sensor frame: `ID_JOINT_SENSOR + k`.
 pub const ID_JOINT_SENSOR: u16 = 0x180;
 /// CAN id of the base pose frame.
@@ -199,6 +204,14 @@ pub enum Message {
         cycle: u16,
         /// Faults raised so far (wrapping).
         faults: u16,
+    },
+    /// The ground the controller's estimator names (controller → bus), sent when a task
+    /// selects [`GROUND_ESTIMATE`] and whenever the estimate changes.
+    GroundEstimate {
+        /// Ground id (embedding row).
+        ground: u16,
+        /// Controller cycle of the estimate.
+        cycle: u16,
     },
 }
 
@@ -397,6 +410,11 @@ pub fn encode_can(msg: &Message) -> Option<CanFrame> {
             put(6, &faults.to_le_bytes());
             (ID_STATUS, 8)
         }
+        Message::GroundEstimate { ground, cycle } => {
+            put(0, &ground.to_le_bytes());
+            put(2, &cycle.to_le_bytes());
+            (ID_GROUND_ESTIMATE, 4)
+        }
     };
     CanFrame::new(id, b.get(..len)?)
 }
@@ -443,6 +461,13 @@ pub fn decode_can(frame: &CanFrame) -> Result<Message, FrameError> {
             need(4)?;
             Message::BaseRate {
                 pitch_rate: f32_at(d, 0),
+            }
+        }
+        ID_GROUND_ESTIMATE => {
+            need(4)?;
+            Message::GroundEstimate {
+                ground: u16_at(d, 0),
+                cycle: u16_at(d, 2),
             }
         }
         ID_STATUS => {

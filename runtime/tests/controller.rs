@@ -518,3 +518,104 @@ fn commands_are_repeated_as_configured() {
         assert!(out.iter().any(|m| matches!(m, Message::Heartbeat { .. })));
     }
 }
+
+/// A task whose ground is `GROUND_ESTIMATE`: with an estimator, the controller names the
+/// ground itself (a GroundEstimate frame before the tick's commands, again whenever it
+/// changes) and acts as the policy does on that ground, its window fed with the
+/// observations and its own previous commands; without one, the task is unknown.
+#[test]
+fn a_task_without_ground_runs_on_the_estimate() {
+    use strider_runtime::estimator::GroundWindow;
+    use strider_runtime::model::{forward, Workspace};
+    use strider_runtime::protocol::GROUND_ESTIMATE;
+    let r = common::random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 31);
+    let task = Message::TaskSelect {
+        robot: 1,
+        ground: GROUND_ESTIMATE,
+    };
+    let mut cfg = ControllerConfig::for_period(PERIOD as u32);
+    cfg.heartbeat_us = 0;
+
+    // No estimator: unknown task, the safe state.
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    let mut c = Controller::new(p, cfg, 0);
+    c.on_message(task, 0);
+    sensors(&mut c, 100, None);
+    let out = drain(&mut c, 200);
+    assert_eq!(commands(&out), vec![0.0; 3]);
+    assert_eq!(c.fault().0, FaultCode::UnknownTask);
+
+    let e = r.with_estimator(3, &[8], 4);
+    let p = Policy::from_bytes(&e.blob).expect("valid");
+    let mut c = Controller::new(p.clone(), cfg, 0);
+    let (mut window, mut ws) = (GroundWindow::new(), Workspace::new());
+    let mut prev = [0.0f32; 3];
+    let mut last_estimate = None;
+    c.on_message(task, 0);
+    let mut t = 0;
+    for k in 0..12 {
+        let angle = 0.05 * k as f32;
+        for j in 0..3u8 {
+            let m = Message::JointSensor {
+                joint: j,
+                angle: angle - 0.1 * j as f32,
+                velocity: 0.3 - 0.1 * k as f32,
+            };
+            c.on_message(m, t + 100);
+        }
+        c.on_message(
+            Message::BasePose {
+                z: 1.2,
+                pitch: angle,
+            },
+            t + 100,
+        );
+        c.on_message(Message::BaseVelocity { vx: 0.2, vz: -0.1 }, t + 100);
+        c.on_message(Message::BaseRate { pitch_rate: 0.05 }, t + 100);
+        let out = drain(&mut c, t + 200);
+        assert_eq!(c.state(), NodeState::Running, "tick {k}");
+        // What the controller saw: [z, pitch, q…, vx, vz, ω, q̇…].
+        let v = 0.3 - 0.1 * k as f32;
+        let obs = [
+            1.2,
+            angle,
+            angle,
+            angle - 0.1,
+            angle - 0.2,
+            0.2,
+            -0.1,
+            0.05,
+            v,
+            v,
+            v,
+        ];
+        window.push(&p, &obs, &prev).expect("push");
+        let ground = window.estimate(&p, 1).expect("estimate");
+        let mut want = [0.0f32; 3];
+        forward(&p, &mut ws, &obs, 1, ground, &mut want).expect("forward");
+        assert_eq!(commands(&out), want.to_vec(), "tick {k}");
+        assert_eq!(c.estimated_ground(), Some(ground));
+        let announced: Vec<u16> = out
+            .iter()
+            .filter_map(|m| match *m {
+                Message::GroundEstimate { ground, .. } => Some(ground),
+                _ => None,
+            })
+            .collect();
+        let changed = last_estimate != Some(ground);
+        assert_eq!(
+            announced,
+            if changed { vec![ground] } else { vec![] },
+            "tick {k}"
+        );
+        if changed {
+            assert!(
+                matches!(out[0], Message::GroundEstimate { .. }),
+                "before the commands"
+            );
+        }
+        last_estimate = Some(ground);
+        prev = want;
+        t += PERIOD;
+    }
+}

@@ -2,11 +2,12 @@
 //! pool's names, and random-weight blobs for benchmarks and tests. The format itself is the
 //! runtime's (`strider_runtime::blob`); nothing here re-derives it.
 
-use anyhow::{anyhow, bail, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use rand::{Rng, SeedableRng};
 use strider_runtime::blob::{
-    encode, encoded_len, manifest_tensors, required_tensors, Activation, Architecture, ExtraGraph,
-    GraphSpec, Manifest, ModelKind, Named, Role, MAX_GRAPHS, MAX_LAYERS,
+    encode, encoded_len, manifest_tensors, required_tensors, Activation, Architecture,
+    EstimatorSpec, ExtraGraph, GraphSpec, Manifest, ModelKind, Named, Policy, Role, MAX_GRAPHS,
+    MAX_LAYERS,
 };
 use strider_sim::robot::RobotDesc;
 
@@ -214,12 +215,7 @@ pub fn build_blob_of_graphs(
     values: &[Vec<f32>],
 ) -> Result<Vec<u8>> {
     let manifest = manifest_of(arch, graphs, robot_graph, parts)?;
-    let len = encoded_len(&manifest).map_err(|e| anyhow!("{e}"))?;
-    let mut out = vec![0u8; len];
-    let refs: Vec<&[f32]> = values.iter().map(|v| v.as_slice()).collect();
-    let n = encode(&manifest, &refs, &mut out).map_err(|e| anyhow!("{e}"))?;
-    out.truncate(n);
-    Ok(out)
+    encode_blob(&manifest, values)
 }
 
 /// The manifest of a blob of `graphs` (see [`build_blob_of_graphs`]), its tensor table
@@ -272,7 +268,41 @@ fn manifest_of<'a>(
         tensors: heapless::Vec::new(),
         extra_graphs,
         robot_graph,
+        estimator: None,
     })
+}
+
+/// `policy` with the ground estimator `spec` whose layers' weights and biases are
+/// `estimator` (in order, weights row-major): the same manifest and tensors, format
+/// version 5. An estimator the policy already has is replaced.
+pub fn with_estimator(
+    policy: &Policy<'_>,
+    spec: EstimatorSpec,
+    estimator: &[Vec<f32>],
+) -> Result<Vec<u8>> {
+    let mut manifest = policy.manifest.clone();
+    manifest.estimator = None;
+    let mut values = Vec::new();
+    for (role, rows, cols) in manifest_tensors(&manifest) {
+        let mut v = vec![0.0f32; rows as usize * cols as usize];
+        policy
+            .logical_values(role, &mut v)
+            .with_context(|| format!("the blob lacks tensor {role:?}"))?;
+        values.push(v);
+    }
+    values.extend(estimator.iter().cloned());
+    manifest.estimator = Some(spec);
+    encode_blob(&manifest, &values)
+}
+
+/// The blob of `manifest` with `values` in `manifest_tensors` order, weights row-major.
+fn encode_blob(manifest: &Manifest<'_>, values: &[Vec<f32>]) -> Result<Vec<u8>> {
+    let len = encoded_len(manifest).map_err(|e| anyhow!("{e}"))?;
+    let mut out = vec![0u8; len];
+    let refs: Vec<&[f32]> = values.iter().map(|v| v.as_slice()).collect();
+    let n = encode(manifest, &refs, &mut out).map_err(|e| anyhow!("{e}"))?;
+    out.truncate(n);
+    Ok(out)
 }
 
 /// Random (Xavier-like) values for `tensors`: unit normalisers and ±1 action limits.

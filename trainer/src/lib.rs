@@ -29,6 +29,7 @@
 pub mod blob_writer;
 pub mod checkpoint;
 pub mod distill;
+pub mod estimator;
 pub mod eval;
 pub mod files;
 pub mod hil;

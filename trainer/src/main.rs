@@ -47,6 +47,9 @@ enum Command {
     Adapt(cmd::adapt::AdaptArgs),
     /// Export a run's checkpoint into a policy blob.
     Export(cmd::export::ExportArgs),
+    /// Fit a ground estimator to a policy blob, so that its controller can pick the ground
+    /// embedding itself from the recent sensor history.
+    Estimator(cmd::estimator::EstimatorArgs),
     /// Show what a policy blob holds, its sizes and RAM needs, and whether it is intact.
     Inspect(cmd::inspect::InspectArgs),
     /// Hardware in the loop: the simulator as the robot on the bus, the runtime as the
@@ -73,6 +76,7 @@ fn main() -> ExitCode {
         Command::Adapt(args) => cmd::adapt::run(args),
         Command::Experiment { command } => cmd::experiment::run(command),
         Command::Export(args) => cmd::export::run(args),
+        Command::Estimator(args) => cmd::estimator::run(args),
         Command::Hil(args) => cmd::hil::run(args),
         Command::Render(args) => cmd::render::run(args),
         Command::Controller(args) => cmd::controller::run(args),

@@ -706,3 +706,134 @@ fn a_mixed_blob_drives_each_skeleton_on_every_transport() {
         assert_eq!(a, b, "{name}: command frames differ");
     }
 }
+
+/// A committed policy trained on courses (`docs/results/ablations`), with a ground
+/// estimator fitted on a few rollouts (once).
+fn estimator_blob() -> &'static Path {
+    static BLOB: OnceLock<PathBuf> = OnceLock::new();
+    BLOB.get_or_init(|| {
+        let out = dir("estimator-blob").join("estimating.blob");
+        let policy = root().join("docs/results/ablations/runs/courses-5m-s1/policy.blob");
+        let v = json(&strider(&[
+            "estimator",
+            "--policy",
+            policy.to_str().expect("utf8"),
+            "--out",
+            out.to_str().expect("utf8"),
+            "--episodes",
+            "1",
+            "--course-episodes",
+            "1",
+            "--epochs",
+            "4",
+            "--json",
+        ]));
+        assert_eq!(v["format_version"], 5, "{v}");
+        assert!(u(&v, &["estimator_macs"]) > 0, "{v}");
+        let rounds = v["rounds"].as_array().expect("rounds");
+        assert_eq!(rounds.len(), 2, "{v}");
+        // Four grounds: chance is 0.25.
+        let held_out = rounds[1]["held_out_accuracy"].as_f64().expect("accuracy");
+        assert!(held_out > 0.35, "the estimator learnt nothing: {v}");
+        out
+    })
+}
+
+#[test]
+fn a_controller_estimating_the_ground_acts_alike_in_process_and_on_qemu() {
+    let blob = estimator_blob();
+    let d = dir("estimator");
+    let run = |transport: &str, log: &Path| {
+        let mut args = vec![
+            "--task",
+            "hopper-03:ice-grass-concrete",
+            "--switch-env",
+            "estimate",
+            "--episodes",
+            "1",
+            "--transport",
+            transport,
+            "--capture",
+            log.to_str().expect("utf8"),
+        ];
+        let elf = firmware();
+        if transport == "qemu" {
+            args.extend(["--firmware", elf.to_str().expect("utf8")]);
+        }
+        let mut v = vec!["hil", "--policy", blob.to_str().expect("utf8"), "--json"];
+        v.extend(args);
+        json(&strider(&v))
+    };
+    let host_log = d.join("host.log");
+    let host = run("inproc", &host_log);
+    let g = &host["ground_estimates"];
+    assert_eq!(g["cycles"], host["cycles"], "every cycle scored: {host}");
+    let accuracy = g["accuracy"].as_f64().expect("accuracy");
+    assert!((0.0..=1.0).contains(&accuracy), "{host}");
+    assert_eq!(u(&host, &["task_switches"]), 0, "no ground label is sent");
+    let estimates = |log: &Path| -> Vec<String> {
+        std::fs::read_to_string(log)
+            .expect("capture")
+            .lines()
+            .filter_map(|l| l.split_once(") can0 0A1#").map(|(_, f)| f.to_string()))
+            .collect()
+    };
+    assert!(!estimates(&host_log).is_empty(), "GroundEstimate frames");
+    let mut attempts = 0;
+    let fw_log = d.join("qemu.log");
+    let fw = loop {
+        attempts += 1;
+        let _timing = wall_clock();
+        let fw = run("qemu", &fw_log);
+        if !controller_was_disturbed(&fw_log) {
+            break fw;
+        }
+        assert!(attempts < 4, "every QEMU run was disturbed: {fw}");
+    };
+    assert_eq!(fw["episodes"], host["episodes"]);
+    assert_eq!(
+        commands(&host_log),
+        commands(&fw_log),
+        "command frames differ"
+    );
+    assert_eq!(estimates(&host_log), estimates(&fw_log), "estimates differ");
+    assert_eq!(fw["ground_estimates"], host["ground_estimates"]);
+}
+
+#[test]
+fn an_estimator_changes_nothing_of_the_labelled_policy() {
+    let blob = estimator_blob();
+    let policy = root().join("docs/results/ablations/runs/courses-5m-s1/policy.blob");
+    let args = |b: &Path| -> Value {
+        json(&strider(&[
+            "hil",
+            "--policy",
+            b.to_str().expect("utf8"),
+            "--task",
+            "hopper-03:ice-grass-concrete",
+            "--switch-env",
+            "--episodes",
+            "2",
+            "--json",
+        ]))
+    };
+    let (a, b) = (args(blob), args(&policy));
+    assert_eq!(a["episodes"], b["episodes"]);
+    assert!(a["ground_estimates"].is_null(), "{a}");
+    // Estimating needs an estimator.
+    let o = strider(&[
+        "hil",
+        "--policy",
+        policy.to_str().expect("utf8"),
+        "--task",
+        "hopper-03:ice-grass-concrete",
+        "--switch-env",
+        "estimate",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("no ground estimator"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

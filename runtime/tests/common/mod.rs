@@ -142,6 +142,7 @@ pub fn random_gnn_policy(
         tensors: heapless::Vec::new(),
         extra_graphs: heapless::Vec::new(),
         robot_graph: &[],
+        estimator: None,
     };
     let req = manifest_tensors(&manifest);
     let tensors: Vec<(Role, u16, u16, Vec<f32>)> = req
@@ -324,5 +325,67 @@ impl Random {
             }
         };
         out.iter().map(|v| v.clamp(-1.0, 1.0)).collect()
+    }
+}
+
+/// A ground estimator added to a random policy: the blob (version 5) and the estimator's
+/// logical tensors (weight, bias per layer).
+pub struct WithEstimator {
+    pub blob: Vec<u8>,
+    pub layers: Vec<(Vec<f32>, Vec<f32>, usize, usize)>,
+}
+
+impl Random {
+    /// This policy with a random ground estimator of `window` steps and `hidden` layers.
+    pub fn with_estimator(&self, window: u8, hidden: &[u16], seed: u64) -> WithEstimator {
+        use strider_runtime::blob::{EstimatorSpec, Policy};
+        let p = Policy::from_bytes(&self.blob).expect("valid");
+        let mut manifest = p.manifest.clone();
+        manifest.estimator = Some(EstimatorSpec {
+            window,
+            hidden: heapless::Vec::from_slice(hidden).expect("hidden"),
+        });
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+        let mut values: Vec<Vec<f32>> = self.tensors.iter().map(|t| t.3.clone()).collect();
+        let mut layers = Vec::new();
+        let req = manifest_tensors(&manifest);
+        for pair in req[self.tensors.len()..].chunks(2) {
+            let (rows, cols) = (pair[0].1 as usize, pair[0].2 as usize);
+            let s = 2.0 / (cols as f32).sqrt();
+            let w: Vec<f32> = (0..rows * cols).map(|_| rng.random_range(-s..s)).collect();
+            let b: Vec<f32> = (0..rows).map(|_| rng.random_range(-0.2..0.2)).collect();
+            values.push(w.clone());
+            values.push(b.clone());
+            layers.push((w, b, rows, cols));
+        }
+        let refs: Vec<&[f32]> = values.iter().map(|v| v.as_slice()).collect();
+        let len = encoded_len(&manifest).expect("len");
+        let mut blob = vec![0u8; len];
+        encode(&manifest, &refs, &mut blob).expect("encode");
+        WithEstimator { blob, layers }
+    }
+}
+
+impl WithEstimator {
+    /// The estimator's logits for the input vector `x`, in f64.
+    pub fn reference_logits(&self, x: &[f32]) -> Vec<f64> {
+        let mut h: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+        for (k, (w, b, rows, cols)) in self.layers.iter().enumerate() {
+            let last = k + 1 == self.layers.len();
+            h = (0..*rows)
+                .map(|r| {
+                    let s = b[r] as f64
+                        + (0..*cols)
+                            .map(|c| w[r * cols + c] as f64 * h[c])
+                            .sum::<f64>();
+                    if last {
+                        s
+                    } else {
+                        s.tanh()
+                    }
+                })
+                .collect();
+        }
+        h
     }
 }

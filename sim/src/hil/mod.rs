@@ -25,7 +25,7 @@ use capture::Capture;
 use faults::{Fate, FaultConfig, FaultCounts, FaultInjector};
 use std::collections::VecDeque;
 use strider_runtime::protocol::{
-    encode_serial, Message, NodeState, SerialDecoder, MAX_SERIAL_FRAME,
+    encode_serial, Message, NodeState, SerialDecoder, GROUND_ESTIMATE, MAX_SERIAL_FRAME,
 };
 use transport::{LinkError, Transport};
 
@@ -58,6 +58,11 @@ pub struct HilConfig {
     /// How far past a segment boundary the torso is when the embedding switches, metres:
     /// the foot trails the torso onto the new ground (0: at the boundary).
     pub switch_lag_m: f64,
+    /// Send no ground label: every TaskSelect names ground `GROUND_ESTIMATE` and the
+    /// controller picks the ground with its blob's estimator. `ground_schedule` (or
+    /// `ground_id`) is then only the truth its GroundEstimate frames are scored against
+    /// ([`HilReport::estimates`]).
+    pub estimate_ground: bool,
 }
 
 impl HilConfig {
@@ -113,6 +118,40 @@ pub struct HilReport {
     pub actions: Vec<f32>,
     /// TaskSelect frames sent because the ground under the robot changed.
     pub task_switches: u64,
+    /// With [`HilConfig::estimate_ground`]: how the controller's estimates compared with
+    /// the ground under the torso.
+    pub estimates: EstimateScore,
+}
+
+/// The controller's ground estimates against the ground under the torso, over the cycles
+/// of a run: the estimate of a cycle is the last GroundEstimate frame received by the time
+/// its commands were applied.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct EstimateScore {
+    /// Cycles scored.
+    pub cycles: u64,
+    /// Cycles whose estimate was the ground under the torso.
+    pub correct: u64,
+    /// Boundaries the torso crossed (within an episode).
+    pub crossings: u64,
+    /// Crossings after which the estimate named the new ground before the next crossing
+    /// or the episode's end.
+    pub resolved: u64,
+    /// Cycles from each resolved crossing to the first estimate naming the new ground,
+    /// summed (0: the first cycle on the new ground already named it).
+    pub delay_cycles: u64,
+}
+
+impl EstimateScore {
+    /// Share of cycles named right (NaN before any).
+    pub fn accuracy(&self) -> f64 {
+        self.correct as f64 / self.cycles as f64
+    }
+    /// Mean cycles from a crossing to the estimate naming the new ground, over the
+    /// resolved crossings (NaN without any).
+    pub fn mean_delay(&self) -> f64 {
+        self.delay_cycles as f64 / self.resolved as f64
+    }
 }
 
 /// Why a run stopped early.
@@ -352,6 +391,9 @@ fn cycles<T: Transport>(
         env.seed(config.seed + episode as u64);
         env.reset();
         let mut ret = 0.0;
+        // The ground under the torso, and cycles since it changed while no estimate named it.
+        let mut truth_before: Option<u16> = None;
+        let mut pending: Option<u64> = None;
         loop {
             let t_k = start + cycle * config.period_us;
             // Until this cycle starts: late frames, status, heartbeats.
@@ -361,7 +403,13 @@ fn cycles<T: Transport>(
             // The task at every episode start, every 25 cycles (it is idempotent, so a lost
             // one costs at most 200 ms of a wrong or missing task), and when the ground under
             // the robot changes.
-            let ground = config.ground_at(env.state().qpos[0]);
+            let x = env.state().qpos[0];
+            let truth = crate::ground::row_at(&config.ground_schedule, x, config.ground_id);
+            let ground = if config.estimate_ground {
+                GROUND_ESTIMATE
+            } else {
+                config.ground_at(x)
+            };
             let switched = env.steps() > 0 && Some(ground) != selected;
             if cycle % 25 == 0 || env.steps() == 0 || switched {
                 bus.send(&Message::TaskSelect {
@@ -402,6 +450,15 @@ fn cycles<T: Transport>(
                     safe = true;
                 }
             }
+            if config.estimate_ground {
+                score_estimate(
+                    &mut report.estimates,
+                    held.estimate,
+                    truth,
+                    &mut truth_before,
+                    &mut pending,
+                );
+            }
             report.deadline_misses += u64::from(!fresh.iter().all(|&f| f));
             report.safe_cycles += u64::from(safe);
             if config.record_actions {
@@ -427,11 +484,40 @@ fn cycles<T: Transport>(
     Ok(())
 }
 
+/// Scores one cycle's estimate against the ground under the torso: `truth_before` is the
+/// previous cycle's ground of this episode, `pending` the cycles since a crossing that no
+/// estimate has resolved yet.
+fn score_estimate(
+    score: &mut EstimateScore,
+    estimate: Option<u16>,
+    truth: u16,
+    truth_before: &mut Option<u16>,
+    pending: &mut Option<u64>,
+) {
+    score.cycles += 1;
+    score.correct += u64::from(estimate == Some(truth));
+    if truth_before.is_some_and(|t| t != truth) {
+        score.crossings += 1;
+        *pending = Some(0);
+    }
+    *truth_before = Some(truth);
+    if let Some(waited) = *pending {
+        if estimate == Some(truth) {
+            score.resolved += 1;
+            score.delay_cycles += waited;
+            *pending = None;
+        } else {
+            *pending = Some(waited + 1);
+        }
+    }
+}
+
 /// What the robot applies: per joint the effort of the last command and the controller
-/// cycle it came from.
+/// cycle it came from; and the controller's last ground estimate.
 struct Applied {
     effort: Vec<f32>,
     cycle: Vec<Option<u16>>,
+    estimate: Option<u16>,
 }
 
 impl Applied {
@@ -439,6 +525,7 @@ impl Applied {
         Applied {
             effort: vec![0.0; joints],
             cycle: vec![None; joints],
+            estimate: None,
         }
     }
 }
@@ -492,6 +579,7 @@ fn track(
             }
             *controller_safe = safe;
         }
+        Message::GroundEstimate { ground, .. } => held.estimate = Some(ground),
         // Heartbeats repeat the state, so a lost status frame is corrected within 100 ms.
         Message::Heartbeat { state, .. } if state != NodeState::Ready => {
             *controller_safe = state == NodeState::SafeStop;
@@ -529,6 +617,7 @@ mod tests {
             startup_timeout_us: 1,
             ground_schedule: Vec::new(),
             switch_lag_m: 0.0,
+            estimate_ground: false,
         };
         assert_eq!(c.ground_at(100.0), 7, "no schedule: the fixed ground");
         c.ground_schedule = vec![(f64::NEG_INFINITY, 0), (2.0, 3), (4.0, 1)];

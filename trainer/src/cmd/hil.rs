@@ -139,10 +139,13 @@ pub struct HilArgs {
     /// CARGO_TARGET_DIR).
     #[arg(long)]
     firmware: Option<PathBuf>,
-    /// Terrain course: switch the ground embedding at each segment boundary (a TaskSelect
-    /// with the segment's ground as the robot crosses it).
-    #[arg(long, conflicts_with = "env_ground")]
-    switch_env: bool,
+    /// How the ground embedding follows the ground. `label` (the default when the flag has
+    /// no value; a terrain course): a TaskSelect with the segment's ground as the robot
+    /// crosses each boundary. `estimate`: the robot sends no ground (TaskSelect ground
+    /// 0xFFFF) and the controller picks it with the blob's ground estimator (`strider
+    /// estimator`); the report scores its estimates against the ground under the torso.
+    #[arg(long, value_enum, num_args = 0..=1, default_missing_value = "label", conflicts_with = "env_ground")]
+    switch_env: Option<SwitchEnv>,
     /// With `--switch-env`: switch when the torso is this far past a boundary, metres (the
     /// foot trails the torso onto the new ground).
     #[arg(long, default_value_t = 0.0, requires = "switch_env", value_parser = crate::cmd::non_negative)]
@@ -255,6 +258,11 @@ fn report_json(
         "faults_raised": r.faults_raised,
         "recoveries": r.recoveries,
         "task_switches": r.task_switches,
+        "ground_estimates": (a.switch_env == Some(SwitchEnv::Estimate)).then(|| json!({
+            "cycles": r.estimates.cycles, "correct": r.estimates.correct,
+            "accuracy": r.estimates.accuracy(), "crossings": r.estimates.crossings,
+            "resolved": r.estimates.resolved, "delay_steps": r.estimates.mean_delay(),
+        })),
         "injected": {"to_controller": r.injected_out, "to_robot": r.injected_in},
         "round_trip_us": {"p50": p50, "p99": p99, "max": max, "samples": r.round_trip_us.len()},
         "wall_s": wall_s,
@@ -309,6 +317,16 @@ fn print_report(v: &serde_json::Value) {
         println!(
             "controller tick (host): p50 {} ns, p99 {} ns, max {} ns",
             s["p50"], s["p99"], s["max"]
+        );
+    }
+    if let Some(g) = v.get("ground_estimates").filter(|g| !g.is_null()) {
+        println!(
+            "ground estimates: {:.3} of {} cycles right; {} of {} boundary crossings named, after {:.1} cycles on average",
+            g["accuracy"].as_f64().unwrap_or(f64::NAN),
+            g["cycles"],
+            g["resolved"],
+            g["crossings"],
+            g["delay_steps"].as_f64().unwrap_or(f64::NAN)
         );
     }
     for key in ["controller", "firmware", "can"] {
@@ -436,6 +454,15 @@ fn connect_retry(addr: &str, within: Duration) -> Result<TcpStream> {
     }
 }
 
+/// How `--switch-env` follows the ground.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum SwitchEnv {
+    /// The robot names each segment's ground.
+    Label,
+    /// The controller estimates the ground.
+    Estimate,
+}
+
 /// The robot stand-in's configuration from the flags: the embedding rows (or the course's
 /// ground schedule with `--switch-env`), the link's faults, the deadline.
 fn robot_config(
@@ -445,10 +472,16 @@ fn robot_config(
     task: &strider_sim::family::Task,
     robot_id: u16,
 ) -> Result<HilConfig> {
-    let schedule = if a.switch_env {
-        env_schedule(policy, pool, &task.ground)?
-    } else {
-        Vec::new()
+    let estimate = a.switch_env == Some(SwitchEnv::Estimate);
+    if estimate && policy.manifest.estimator.is_none() {
+        bail!("--switch-env estimate: the blob has no ground estimator (fit one with `strider estimator`)");
+    }
+    let schedule = match a.switch_env {
+        Some(SwitchEnv::Label) => env_schedule(policy, pool, &task.ground)?,
+        // On a uniform ground the estimates are scored against the task's ground.
+        Some(SwitchEnv::Estimate) if task.ground.segments.is_empty() => Vec::new(),
+        Some(SwitchEnv::Estimate) => env_schedule(policy, pool, &task.ground)?,
+        None => Vec::new(),
     };
     let ground_id = match (&a.env_ground, schedule.first()) {
         (_, Some(first)) => first.1,
@@ -483,6 +516,7 @@ fn robot_config(
     config.faults = faults;
     config.ground_schedule = schedule;
     config.switch_lag_m = a.switch_lag_m;
+    config.estimate_ground = estimate;
     Ok(config)
 }
 

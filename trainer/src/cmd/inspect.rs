@@ -93,7 +93,15 @@ pub fn run(a: InspectArgs) -> Result<()> {
         "max_rounds": blob::MAX_ROUNDS, "max_embed": blob::MAX_EMBED, "max_robots": blob::MAX_ROBOTS,
         "max_grounds": blob::MAX_GROUNDS, "max_layers": blob::MAX_LAYERS, "max_obs": blob::MAX_OBS,
         "max_actions": blob::MAX_ACTIONS, "max_update_layers": blob::MAX_UPDATE_LAYERS,
-        "max_graphs": blob::MAX_GRAPHS,
+        "max_graphs": blob::MAX_GRAPHS, "max_estimator_window": blob::MAX_ESTIMATOR_WINDOW,
+        "max_estimator_layers": blob::MAX_ESTIMATOR_LAYERS,
+    });
+    let estimator = m.estimator.as_ref().map(|e| {
+        json!({
+            "window": e.window, "hidden": e.hidden.iter().collect::<Vec<_>>(),
+            "inputs": m.estimator_input_len(),
+            "macs_per_estimate": strider_runtime::estimator::estimator_macs(&p),
+        })
     });
     let out = json!({
         "file": a.file.display().to_string(),
@@ -121,6 +129,7 @@ pub fn run(a: InspectArgs) -> Result<()> {
         "obs_clip": m.obs_clip,
         "control_period_us": m.control_period_us,
         "macs_per_step": macs(&p),
+        "ground_estimator": estimator,
         "ram_bytes_controller": controller_ram,
         "ram_bytes_workspace": std::mem::size_of::<Workspace>(),
         "ram_bytes_used_by_this_architecture": used_ram,
@@ -190,6 +199,12 @@ pub fn run(a: InspectArgs) -> Result<()> {
             p.tensor_bytes(),
             macs(&p)
         );
+        if let Some(e) = &estimator {
+            println!(
+                "  estimator  names the ground from the last {} steps ({} inputs, hidden {}): {} MACs per estimate",
+                e["window"], e["inputs"], e["hidden"], e["macs_per_estimate"]
+            );
+        }
         println!("  RAM        {} bytes for the controller (workspace {} at capacity; this architecture uses {})", controller_ram, std::mem::size_of::<Workspace>(), used_ram);
         if !m.note.is_empty() {
             println!("  note       {}", m.note);

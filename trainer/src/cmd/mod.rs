@@ -5,6 +5,7 @@ pub mod adapt;
 pub mod bench;
 pub mod controller;
 pub mod demo;
+pub mod estimator;
 pub mod eval;
 pub mod experiment;
 pub mod export;

@@ -185,6 +185,7 @@ pub fn hil_config_ids(
         startup_timeout_us: 10_000_000,
         ground_schedule: Vec::new(),
         switch_lag_m: 0.0,
+        estimate_ground: false,
     }
 }
 

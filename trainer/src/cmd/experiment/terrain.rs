@@ -4,7 +4,10 @@
 //! in-process HIL with the ground embedding switched by the task-select message at each
 //! boundary, against the same blob with each single pool ground's embedding held
 //! throughout (the best of them is `best_fixed`), and against a ground-blind baseline blob
-//! of the same seed (`--ppo`).
+//! of the same seed (`--ppo`). A blob that carries a ground estimator (`strider estimator`)
+//! also runs `estimated`: the robot stand-in sends no ground label and the controller picks
+//! the embedding itself; its return, the share of cycles it named the ground under the
+//! torso and the cycles it took to name a new ground after each boundary are reported.
 
 use super::EVAL_SEED;
 use anyhow::{bail, Context, Result};
@@ -16,6 +19,7 @@ use strider::tasks::load_pool;
 use strider_runtime::blob::Policy;
 use strider_sim::family::{Pool, Task};
 use strider_sim::ground::GroundDesc;
+use strider_sim::hil::EstimateScore;
 
 /// Options of `experiment terrain`.
 #[derive(Args)]
@@ -63,24 +67,37 @@ fn course(pool: &Pool, name: &str, segment_m: f64) -> Result<GroundDesc> {
     pool.course(name, segment_m).map_err(anyhow::Error::msg)
 }
 
-/// Mean return of `episodes` in-process HIL episodes of `policy` on `task`: with `fixed`
-/// the ground row held, otherwise switched along `schedule`.
+/// How the ground embedding is chosen in a run.
+#[derive(Clone, Copy)]
+enum Choice {
+    /// One row throughout.
+    Fixed(u16),
+    /// Switched by TaskSelect at each boundary.
+    Switched,
+    /// Picked by the controller's estimator (no label sent).
+    Estimated,
+}
+
+/// Mean return of `episodes` in-process HIL episodes of `policy` on `task` with the ground
+/// row chosen by `choice` (`schedule`: the course's rows), the task switches sent and the
+/// estimates' score.
 fn run(
     policy: &Policy<'_>,
     task: &Task,
-    fixed: Option<u16>,
+    choice: Choice,
     schedule: &[(f64, u16)],
     a: &TerrainArgs,
-) -> Result<(f64, u64)> {
+) -> Result<(f64, u64, EstimateScore)> {
     let robot = policy
         .robot_id(&task.robot.name)
         .with_context(|| format!("the blob has no robot `{}`", task.robot.name))?;
     let mut config = strider::hil::hil_config_ids(policy, robot, 0, a.episodes, EVAL_SEED);
-    match fixed {
-        Some(id) => config.ground_id = id,
-        None => {
+    match choice {
+        Choice::Fixed(id) => config.ground_id = id,
+        Choice::Switched | Choice::Estimated => {
             config.ground_schedule = schedule.to_vec();
             config.switch_lag_m = a.switch_lag_m;
+            config.estimate_ground = matches!(choice, Choice::Estimated);
         }
     }
     let mut env = strider_sim::env::Env::new(
@@ -102,7 +119,13 @@ fn run(
     Ok((
         r.episodes.iter().map(|e| e.ret).sum::<f64>() / n,
         r.task_switches,
+        r.estimates,
     ))
+}
+
+/// `x`, or `None` (JSON null) if it is not finite.
+fn finite(x: f64) -> Option<f64> {
+    x.is_finite().then_some(x)
 }
 
 /// The training seed a blob's note names (`… seed N …`), else its place in the list.
@@ -148,8 +171,10 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
         "Terrain transitions — `{}`, {} episode(s) per condition, in-process HIL (episode k seeded {} + k); \
          the embedding switches {} m past each boundary. switched: the ground embedding switched at each \
          boundary; best fixed: the best single pool ground's embedding held throughout; ppo: the \
-         ground-blind baseline of the same seed.\n\n\
-         | course | seed | switched | best fixed (ground) | ppo | switched − best fixed |\n|---|---|---|---|---|---|\n",
+         ground-blind baseline of the same seed; estimated (a blob with a ground estimator): the controller \
+         picks the embedding itself — return (share of cycles naming the ground under the torso, mean \
+         cycles to name a new ground after a boundary).\n\n\
+         | course | seed | switched | best fixed (ground) | ppo | switched − best fixed | estimated |\n|---|---|---|---|---|---|---|\n",
         a.robot, a.episodes, EVAL_SEED, a.switch_lag_m
     );
     let mut rows = Vec::new();
@@ -167,14 +192,14 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
             let policy = strider::files::policy_of(&a.policy[k], bytes)?;
             let seed = seed_of(&policy, k);
             let schedule = strider::hil::env_schedule(&policy, &pool, &task.ground)?;
-            let (switched, switches) = run(&policy, &task, None, &schedule, &a)?;
+            let (switched, switches, _) = run(&policy, &task, Choice::Switched, &schedule, &a)?;
             let mut fixed = serde_json::Map::new();
             let mut best = (f64::NEG_INFINITY, String::new());
             for g in &fixed_grounds {
                 let id = policy
                     .ground_id(&g.name)
                     .with_context(|| format!("the blob has no ground `{}`", g.name))?;
-                let (r, _) = run(&policy, &task, Some(id), &schedule, &a)?;
+                let (r, ..) = run(&policy, &task, Choice::Fixed(id), &schedule, &a)?;
                 fixed.insert(g.name.clone(), json!(r));
                 if r > best.0 {
                     best = (r, g.name.clone());
@@ -183,22 +208,41 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
             let ppo = match baselines.get(k) {
                 Some(b) => {
                     let p = strider::files::policy_of(&a.ppo[k], b)?;
-                    Some(run(&p, &task, Some(0), &[], &a)?.0)
+                    Some(run(&p, &task, Choice::Fixed(0), &[], &a)?.0)
+                }
+                None => None,
+            };
+            let estimated = match policy.manifest.estimator {
+                Some(_) => {
+                    let (r, _, score) = run(&policy, &task, Choice::Estimated, &schedule, &a)?;
+                    Some((r, score))
                 }
                 None => None,
             };
             md.push_str(&format!(
-                "| {name} | {seed} | {switched:.1} | {:.1} ({}) | {} | {:+.1} |\n",
+                "| {name} | {seed} | {switched:.1} | {:.1} ({}) | {} | {:+.1} | {} |\n",
                 best.0,
                 best.1,
                 ppo.map_or("—".into(), |r| format!("{r:.1}")),
-                switched - best.0
+                switched - best.0,
+                estimated.as_ref().map_or("—".into(), |(r, s)| format!(
+                    "{r:.1} ({:.2}, {:.1})",
+                    s.accuracy(),
+                    s.mean_delay()
+                )),
             ));
+            let estimated = estimated.map(|(r, s)| {
+                json!({
+                    "return": r, "accuracy": finite(s.accuracy()),
+                    "delay_steps": finite(s.mean_delay()), "score": s,
+                    "estimator_macs": strider_runtime::estimator::estimator_macs(&policy),
+                })
+            });
             rows.push(json!({
                 "course": name, "seed": seed, "policy": a.policy[k],
                 "switched": switched, "task_switches": switches,
                 "best_fixed": best.0, "best_fixed_ground": best.1, "fixed": fixed,
-                "ppo": ppo, "estimated": null,
+                "ppo": ppo, "estimated": estimated,
             }));
         }
     }
