@@ -14,9 +14,10 @@
 //!    ([`blob_writer`] builds the manifest).
 //! 4. [`ppo`] — the hyper-parameters, rollout, GAE, the minibatch update and Adam, and the
 //!    update's two-thread lockstep.
-//! 5. [`train`], [`checkpoint`], [`distill`], [`eval`], [`hil`] — a training run in a
-//!    directory, its checkpoints, its teachers, deterministic evaluation with the runtime's forward pass, and
-//!    hardware-in-the-loop runs; [`tasks`] and [`files`] serve them.
+//! 5. [`train`], [`checkpoint`], [`distill`], [`eval`], [`hil`], [`estimator`] — a training
+//!    run in a directory, its checkpoints, its teachers, deterministic evaluation with the
+//!    runtime's forward pass, hardware-in-the-loop runs, and fitting a ground estimator to a
+//!    frozen policy; [`tasks`] and [`files`] serve them.
 //! 6. [`score`] — the specialist-normalised score and its intervals; [`plot`] and
 //!    [`render`] — learning curves and drawings of episodes.
 //!
