@@ -52,10 +52,10 @@ pub struct FitConfig {
 impl Default for FitConfig {
     fn default() -> Self {
         FitConfig {
-            window: 8,
+            window: 16,
             hidden: vec![64],
-            episodes: 2,
-            course_episodes: 4,
+            episodes: 4,
+            course_episodes: 8,
             segment_m: strider_sim::family::COURSE_SEGMENT_M,
             rounds: 2,
             epochs: 15,

@@ -23,16 +23,16 @@ pub struct EstimatorArgs {
     #[arg(long)]
     pool: Option<PathBuf>,
     /// Control steps the estimator reads (1 to 16).
-    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u8).range(1..=MAX_ESTIMATOR_WINDOW as i64))]
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u8).range(1..=MAX_ESTIMATOR_WINDOW as i64))]
     window: u8,
     /// Hidden layer widths, comma-separated (at most 2 layers; empty: linear).
     #[arg(long, value_delimiter = ',', default_value = "64")]
     hidden: Vec<u16>,
     /// Episodes per robot and pool ground, per round.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 4)]
     episodes: usize,
     /// Course episodes (three grounds in a random order) per robot, per round.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 8)]
     course_episodes: usize,
     /// Rounds of rollouts: from the second on, a third of the episodes drive with the
     /// previous round's estimate.
