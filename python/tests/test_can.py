@@ -42,13 +42,14 @@ def test_every_message_round_trips_and_bad_frames_say_why():
         {"type": "Command", "joint": 1, "effort": -0.75, "cycle": 9},
         {"type": "Heartbeat", "node": 1, "state": 2, "counter": 200},
         {"type": "Status", "state": 3, "fault": 1, "detail": 0x101, "cycle": 4, "faults": 2},
+        {"type": "GroundEstimate", "ground": 2, "cycle": 77},
     ]
     ids = []
     for m in messages:
         can_id, data = strider.encode_can(m)
         assert strider.decode_can(can_id, data) == m
         ids.append(can_id)
-    assert ids == [0x080, 0x0F0, 0x182, 0x190, 0x191, 0x192, 0x201, 0x701, 0x0A0]
+    assert ids == [0x080, 0x0F0, 0x182, 0x190, 0x191, 0x192, 0x201, 0x701, 0x0A0, 0x0A1]
     with pytest.raises(ValueError, match="UnknownId"):
         strider.decode_can(0x7FF, b"")
     with pytest.raises(ValueError, match="BadLength"):
