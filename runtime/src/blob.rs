@@ -292,18 +292,23 @@ pub struct ManifestExtensionV4<'a> {
 /// step's normalised observation followed by the action applied before it (the
 /// controller's previous command; zeros before the first) — then, if the model has one,
 /// the robot's embedding row; tanh hidden layers of the widths in `hidden`, then one
-/// logit per ground of the embedding table. `crate::estimator` runs it.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+/// logit per ground of the embedding table, averaged over time with weight `smoothing`
+/// (`m ← smoothing · m + (1 − smoothing) · logits`, from zeros); the estimate is the ground
+/// of the largest average. `crate::estimator` runs it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EstimatorSpec {
     /// Control steps in the window (1 to [`MAX_ESTIMATOR_WINDOW`]).
     pub window: u8,
     /// Hidden layer widths (at most [`MAX_ESTIMATOR_LAYERS`]); the output layer is implied.
     pub hidden: heapless::Vec<u16, MAX_ESTIMATOR_LAYERS>,
+    /// Weight of the past in the running average of the logits, in [0, 1): 0 names the
+    /// ground from the current window alone.
+    pub smoothing: f32,
 }
 
 /// What a version-5 manifest section holds after the [`Manifest`]: version 4's extension
 /// (the node embedding width may be 0), then the ground estimator.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ManifestExtensionV5<'a> {
     /// [`Architecture::update_layers`].
     pub update_layers: u8,
@@ -866,6 +871,11 @@ fn check_estimator(m: &Manifest<'_>) -> Result<(), BlobError> {
             });
         }
     }
+    if !(0.0..1.0).contains(&e.smoothing) {
+        return Err(BlobError::Architecture {
+            what: "the ground estimator's smoothing must lie in [0, 1)",
+        });
+    }
     if !m.arch.model.uses_env() {
         return Err(BlobError::Architecture {
             what: "a ground estimator needs a model with a ground embedding",
@@ -1175,6 +1185,7 @@ fn write_manifest(m: &Manifest<'_>, out: &mut [u8]) -> Result<usize, EncodeError
                 estimator: m.estimator.clone().unwrap_or(EstimatorSpec {
                     window: 0,
                     hidden: heapless::Vec::new(),
+                    smoothing: 0.0,
                 }),
             },
             rest,

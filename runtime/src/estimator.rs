@@ -6,8 +6,9 @@
 //! normalised observation (graph 0's normaliser, as the forward pass applies it) followed
 //! by the action applied before that step — all zeros after [`GroundWindow::clear`], so a
 //! window that has not filled yet reads as zero-padded. [`GroundWindow::estimate`] runs
-//! the estimator's MLP on the records oldest first, then the robot's embedding row, and
-//! returns the ground of the largest logit (the lowest row on ties). The trainer fits the
+//! the estimator's MLP on the records oldest first, then the robot's embedding row, folds
+//! the logits into their running average (the spec's `smoothing`; zeros after a clear) and
+//! returns the ground of the largest average (the lowest row on ties). The trainer fits the
 //! estimator on exactly [`GroundWindow::write_input`]'s vectors.
 
 use crate::blob::{Policy, Role, MAX_ACTIONS, MAX_ESTIMATOR_WINDOW, MAX_GROUNDS, MAX_HIDDEN};
@@ -29,6 +30,8 @@ pub struct GroundWindow {
     head: usize,
     hidden: [[f32; MAX_HIDDEN]; 2],
     logits: [f32; MAX_GROUNDS],
+    /// The running average of the logits.
+    average: [f32; MAX_GROUNDS],
 }
 
 impl Default for GroundWindow {
@@ -47,6 +50,7 @@ impl GroundWindow {
             head: 0,
             hidden: [[0.0; MAX_HIDDEN]; 2],
             logits: [0.0; MAX_GROUNDS],
+            average: [0.0; MAX_GROUNDS],
         }
     }
 
@@ -54,6 +58,7 @@ impl GroundWindow {
     /// zeros until it fills again.
     pub fn clear(&mut self) {
         self.ring.fill(0.0);
+        self.average.fill(0.0);
         self.head = 0;
     }
 
@@ -221,14 +226,23 @@ impl GroundWindow {
                 ha
             }
         };
-        let mut best = 0usize;
-        for (g, (l, &v)) in self.logits.iter_mut().zip(out).take(grounds).enumerate() {
+        let (keep, add) = (spec.smoothing, 1.0 - spec.smoothing);
+        let mut best = (0usize, f32::NEG_INFINITY);
+        let pairs = self.logits.iter_mut().zip(self.average.iter_mut());
+        for (g, ((l, m), &v)) in pairs.zip(out).take(grounds).enumerate() {
             *l = v;
-            if v > out.get(best).copied().unwrap_or(f32::NEG_INFINITY) {
-                best = g;
+            *m = keep * *m + add * v;
+            if *m > best.1 {
+                best = (g, *m);
             }
         }
-        Ok(best as u16)
+        Ok(best.0 as u16)
+    }
+
+    /// The running average of the logits the last [`GroundWindow::estimate`] chose by.
+    pub fn average(&self, policy: &Policy<'_>) -> &[f32] {
+        let n = policy.manifest.grounds.len().min(MAX_GROUNDS);
+        self.average.get(..n).unwrap_or(&[])
     }
 
     /// The logits of the last [`GroundWindow::estimate`], one per ground row.

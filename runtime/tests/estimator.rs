@@ -125,11 +125,29 @@ fn bad_estimators_and_inputs_are_refused() {
         m.estimator = Some(strider_runtime::blob::EstimatorSpec {
             window,
             hidden: heapless::Vec::new(),
+            smoothing: 0.0,
         });
         let e = strider_runtime::blob::encoded_len(&m);
         assert!(
             matches!(e, Err(EncodeError::Invalid(BlobError::Capacity { .. }))),
             "window {window}: {e:?}"
+        );
+    }
+    // Smoothing outside [0, 1).
+    for smoothing in [-0.1f32, 1.0, f32::NAN] {
+        let p = Policy::from_bytes(&r.blob).expect("valid");
+        let mut m = p.manifest.clone();
+        m.estimator = Some(strider_runtime::blob::EstimatorSpec {
+            window: 2,
+            hidden: heapless::Vec::new(),
+            smoothing,
+        });
+        assert!(
+            matches!(
+                strider_runtime::blob::encoded_len(&m),
+                Err(EncodeError::Invalid(BlobError::Architecture { .. }))
+            ),
+            "smoothing {smoothing}"
         );
     }
     // A model without a ground embedding has nothing to estimate.
@@ -139,6 +157,7 @@ fn bad_estimators_and_inputs_are_refused() {
     m.estimator = Some(strider_runtime::blob::EstimatorSpec {
         window: 2,
         hidden: heapless::Vec::new(),
+        smoothing: 0.0,
     });
     assert!(matches!(
         strider_runtime::blob::encoded_len(&m),
@@ -179,4 +198,44 @@ fn bad_estimators_and_inputs_are_refused() {
         Policy::from_bytes(&bad),
         Err(BlobError::CrcMismatch { .. })
     ));
+}
+
+/// With smoothing λ the estimate follows `m ← λ m + (1 − λ) logits` from zeros (a clear
+/// starts it again).
+#[test]
+fn smoothing_chooses_by_the_running_average_of_the_logits() {
+    let r = policy(41);
+    let base = r.with_estimator(2, &[8], 6);
+    let p0 = Policy::from_bytes(&base.blob).expect("valid");
+    let mut m = p0.manifest.clone();
+    let spec = m.estimator.as_mut().expect("estimator");
+    spec.smoothing = 0.75;
+    // The same tensors with smoothing 0.75.
+    let mut values = Vec::new();
+    for (role, rows, cols) in strider_runtime::blob::manifest_tensors(&m) {
+        let mut v = vec![0.0f32; rows as usize * cols as usize];
+        p0.logical_values(role, &mut v).expect("tensor");
+        values.push(v);
+    }
+    let refs: Vec<&[f32]> = values.iter().map(|v| v.as_slice()).collect();
+    let mut blob = vec![0u8; strider_runtime::blob::encoded_len(&m).expect("len")];
+    strider_runtime::blob::encode(&m, &refs, &mut blob).expect("encode");
+    let p = Policy::from_bytes(&blob).expect("valid");
+    let mut w = GroundWindow::new();
+    let mut average = [0.0f32; 3];
+    for k in 0..8 {
+        let obs: Vec<f32> = (0..11)
+            .map(|i| ((k * 5 + i * 2) % 9) as f32 * 0.5 - 2.0)
+            .collect();
+        w.push(&p, &obs, &[0.0; 3]).expect("push");
+        let g = w.estimate(&p, 0).expect("estimate");
+        for (m, &l) in average.iter_mut().zip(w.logits(&p)) {
+            *m = 0.75 * *m + 0.25 * l;
+        }
+        assert_eq!(w.average(&p), &average[..], "step {k}");
+        let best = (0..3).fold(0, |b, i| if average[i] > average[b] { i } else { b });
+        assert_eq!(g as usize, best, "step {k}");
+    }
+    w.clear();
+    assert!(w.average(&p).iter().all(|&m| m == 0.0));
 }

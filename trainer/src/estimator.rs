@@ -30,6 +30,8 @@ pub struct FitConfig {
     pub window: u8,
     /// Its hidden layer widths.
     pub hidden: Vec<u16>,
+    /// Weight of the past in the running average of its logits, in [0, 1).
+    pub smoothing: f32,
     /// Episodes per robot and pool ground, per round.
     pub episodes: usize,
     /// Course episodes per robot, per round (three grounds in a random order).
@@ -54,6 +56,7 @@ impl Default for FitConfig {
         FitConfig {
             window: 16,
             hidden: vec![64],
+            smoothing: 0.9,
             episodes: 4,
             course_episodes: 8,
             segment_m: strider_sim::family::COURSE_SEGMENT_M,
@@ -161,11 +164,7 @@ fn jobs(policy: &Policy<'_>, pool: &Pool, cfg: &FitConfig, round: usize) -> Resu
         .manifest
         .grounds
         .iter()
-        .filter(|g| {
-            pool.grounds
-                .iter()
-                .any(|p| p.name == g.name && p.segments.is_empty())
-        })
+        .filter(|g| is_pool_ground(policy, pool, g.id as usize))
         .map(|g| (g.id, g.name.to_string()))
         .collect();
     if grounds.len() < 2 {
@@ -319,6 +318,18 @@ impl Net {
         loss / rows as f64
     }
 
+    /// Makes the output rows `rows` constant and far below any other logit: grounds the
+    /// estimator is never to name.
+    fn never(&mut self, rows: &[usize]) {
+        let Some(l) = self.layers.last().copied() else {
+            return;
+        };
+        for &r in rows {
+            self.params[l.w + r * l.inputs..l.w + (r + 1) * l.inputs].fill(0.0);
+            self.params[l.b + r] = NEVER_LOGIT;
+        }
+    }
+
     /// Share of `ds`'s rows whose largest logit is their label.
     fn accuracy(&self, ds: &Dataset) -> f64 {
         if ds.len() == 0 {
@@ -352,6 +363,19 @@ impl Net {
             })
             .collect()
     }
+}
+
+/// The logit of a ground the estimator never names.
+const NEVER_LOGIT: f32 = -30.0;
+
+/// Whether ground row `g` of the blob is a pool ground without segments (one the rollouts
+/// label).
+fn is_pool_ground(policy: &Policy<'_>, pool: &Pool, g: usize) -> bool {
+    policy.manifest.grounds.get(g).is_some_and(|n| {
+        pool.grounds
+            .iter()
+            .any(|p| p.name == n.name && p.segments.is_empty())
+    })
 }
 
 /// The first index of the largest value (as the runtime picks).
@@ -442,12 +466,18 @@ pub fn fit(
     let spec = EstimatorSpec {
         window: cfg.window,
         hidden: cfg.hidden.iter().copied().collect(),
+        smoothing: cfg.smoothing,
     };
     let mut manifest = base.manifest.clone();
     manifest.estimator = Some(spec.clone());
     let width = manifest.estimator_input_len();
     let grounds = manifest.grounds.len();
     let mut net = Net::new(width, &cfg.hidden, grounds, cfg.seed);
+    // Rows no rollout labels (a course's own row) are never named.
+    let unlabelled: Vec<usize> = (0..grounds)
+        .filter(|&g| !is_pool_ground(&base, pool, g))
+        .collect();
+    net.never(&unlabelled);
     let mut current = crate::blob_writer::with_estimator(&base, spec.clone(), &net.tensors())?;
     let (mut train_set, mut held_out) = (Dataset::default(), Dataset::default());
     train_set.width = width;
@@ -471,6 +501,7 @@ pub fn fit(
             }
         }
         let loss = train(&mut net, &train_set, cfg, &mut rng);
+        net.never(&unlabelled);
         current = crate::blob_writer::with_estimator(&base, spec.clone(), &net.tensors())?;
         let report = RoundReport {
             train_steps: train_set.len(),
@@ -509,6 +540,7 @@ mod tests {
             let spec = EstimatorSpec {
                 window: 3,
                 hidden: hidden.iter().copied().collect(),
+                smoothing: 0.0,
             };
             let mut manifest = base.manifest.clone();
             manifest.estimator = Some(spec.clone());

@@ -344,6 +344,7 @@ impl Random {
         manifest.estimator = Some(EstimatorSpec {
             window,
             hidden: heapless::Vec::from_slice(hidden).expect("hidden"),
+            smoothing: 0.0,
         });
         let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
         let mut values: Vec<Vec<f32>> = self.tensors.iter().map(|t| t.3.clone()).collect();

@@ -28,6 +28,10 @@ pub struct EstimatorArgs {
     /// Hidden layer widths, comma-separated (at most 2 layers; empty: linear).
     #[arg(long, value_delimiter = ',', default_value = "64")]
     hidden: Vec<u16>,
+    /// Weight of the past in the running average of the logits the estimate is chosen by,
+    /// in [0, 1) (0: from the current window alone).
+    #[arg(long, default_value_t = 0.9, value_parser = smoothing)]
+    smoothing: f32,
     /// Episodes per robot and pool ground, per round.
     #[arg(long, default_value_t = 4)]
     episodes: usize,
@@ -49,6 +53,14 @@ pub struct EstimatorArgs {
     json: bool,
 }
 
+/// A smoothing weight: a number in [0, 1).
+fn smoothing(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(x) if (0.0..1.0).contains(&x) => Ok(x),
+        _ => Err(format!("{s:?} is not a number in [0, 1)")),
+    }
+}
+
 /// Runs `estimator`.
 pub fn run(a: EstimatorArgs) -> Result<()> {
     if a.hidden.len() > MAX_ESTIMATOR_LAYERS || a.hidden.contains(&0) {
@@ -63,6 +75,7 @@ pub fn run(a: EstimatorArgs) -> Result<()> {
     let cfg = FitConfig {
         window: a.window,
         hidden: a.hidden.clone(),
+        smoothing: a.smoothing,
         episodes: a.episodes,
         course_episodes: a.course_episodes,
         rounds: a.rounds,
@@ -90,6 +103,7 @@ pub fn run(a: EstimatorArgs) -> Result<()> {
     write_atomic(&a.out, &out)?;
     let report = json!({
         "policy": a.policy, "out": a.out, "window": a.window, "hidden": a.hidden,
+        "smoothing": a.smoothing,
         "grounds": policy.manifest.grounds.iter().map(|g| g.name).collect::<Vec<_>>(),
         "estimator_macs": macs, "policy_macs": strider_runtime::model::macs(&fitted),
         "blob_bytes": out.len(), "format_version": fitted.format_version(),
