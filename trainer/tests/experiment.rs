@@ -475,7 +475,42 @@ fn terrain_scores_switching_against_the_best_fixed_embedding_and_the_baseline() 
         assert_eq!(r["best_fixed"].as_f64(), Some(best), "{r}");
         assert!(r["switched"].as_f64().is_some_and(f64::is_finite), "{r}");
         assert!(r["ppo"].as_f64().is_some_and(f64::is_finite), "{r}");
+        assert!(r["estimated"].is_null(), "no estimator in the blob: {r}");
     }
+    // A blob with a ground estimator adds the controller's own pick; the policy's switched
+    // and fixed returns are those of the blob without it.
+    let root = common::root();
+    let plain = root.join("docs/results/ablations/runs/courses-5m-s1/policy.blob");
+    let estimating = root.join("docs/results/terrain/estimators/courses-5m-s1.blob");
+    let run = |blob: &std::path::Path, out: &std::path::Path| {
+        ok(&strider(&[
+            "experiment",
+            "terrain",
+            "--policy",
+            blob.to_str().expect("utf8"),
+            "--robot",
+            "hopper-03",
+            "--course",
+            "ice-grass-concrete",
+            "--episodes",
+            "2",
+            "--out",
+            out.to_str().expect("utf8"),
+        ]));
+        json(&out.join("terrain.json"))["courses"][0].clone()
+    };
+    let (a, b) = (run(&plain, &out), run(&estimating, &out.join("estimating")));
+    assert_eq!(a["switched"], b["switched"]);
+    assert_eq!(a["fixed"], b["fixed"]);
+    let e = &b["estimated"];
+    assert!(e["return"].as_f64().is_some_and(f64::is_finite), "{b}");
+    assert!(
+        e["accuracy"]
+            .as_f64()
+            .is_some_and(|x| (0.0..=1.0).contains(&x)),
+        "{b}"
+    );
+    assert!(e["estimator_macs"].as_u64().is_some_and(|m| m > 0), "{b}");
     let _ = std::fs::remove_dir_all(out);
 }
 

@@ -254,6 +254,23 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
         "\nswitched ≥ best fixed on {held} of {} (course, seed).\n",
         rows.len()
     ));
+    let estimated: Vec<(f64, f64, f64)> = rows
+        .iter()
+        .filter_map(|r| {
+            let e = r["estimated"]["return"].as_f64()?;
+            Some((e, r["switched"].as_f64()?, r["best_fixed"].as_f64()?))
+        })
+        .collect();
+    if !estimated.is_empty() {
+        let n = estimated.len() as f64;
+        md.push_str(&format!(
+            "estimated ≥ best fixed on {} of {}; estimated − switched {:+.1} on average (≥ 0 on {}).\n",
+            estimated.iter().filter(|(e, _, b)| e >= b).count(),
+            estimated.len(),
+            estimated.iter().map(|(e, s, _)| e - s).sum::<f64>() / n,
+            estimated.iter().filter(|(e, s, _)| e >= s).count(),
+        ));
+    }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let v = json!({
         "robot": a.robot, "episodes": a.episodes, "segment_m": a.segment_m,
