@@ -397,6 +397,17 @@ impl Policy {
             d.set_item("obs_eps", m.obs_eps)?;
             d.set_item("control_period_us", m.control_period_us)?;
             d.set_item("note", m.note)?;
+            let estimator = match &m.estimator {
+                Some(e) => {
+                    let g = PyDict::new(py);
+                    g.set_item("window", e.window)?;
+                    g.set_item("hidden", e.hidden.to_vec())?;
+                    g.set_item("smoothing", e.smoothing)?;
+                    Some(g)
+                }
+                None => None,
+            };
+            d.set_item("ground_estimator", estimator)?;
             d.set_item("crc32", p.crc())?;
             Ok(d)
         })

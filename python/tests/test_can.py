@@ -231,3 +231,24 @@ def test_controller_sends_the_configured_copies_of_each_command():
     assert commands(command_repeat=3, extrapolate_held=True) == one * 3
     with pytest.raises(ValueError, match="command_repeat 0: expected 1 to 3"):
         strider.Controller(str(BLOB), command_repeat=0)
+
+
+def test_a_controller_without_a_ground_label_names_the_ground_itself():
+    """A blob with a ground estimator: TaskSelect ground 65535 runs the policy on the
+    ground the controller estimates and announces it in a GroundEstimate frame."""
+    blob = ROOT / "docs/results/terrain/estimators/courses-5m-s1.blob"
+    policy = strider.Policy(blob)
+    assert policy.manifest["ground_estimator"]["window"] == 16
+    assert strider.Policy(BLOB).manifest["ground_estimator"] is None
+    env = strider.make("hopper-03:ice")
+    env.reset(seed=strider.EVAL_SEED)
+    robot, _ = policy.rows("hopper-03:ice")
+    ctrl = strider.Controller(str(blob))
+    msgs = [{"type": "TaskSelect", "robot": robot, "ground": 65535}] + env.sensor_messages()
+    for m in msgs:
+        ctrl.on_frame(*strider.encode_can(m), 0)
+    out = [strider.decode_can(i, d) for i, d in ctrl.poll(ctrl.poll_at())]
+    estimates = [m for m in out if m["type"] == "GroundEstimate"]
+    assert len(estimates) == 1 and 0 <= estimates[0]["ground"] < 4, out
+    assert [m["joint"] for m in out if m["type"] == "Command"] == [0, 1, 2, 0, 1, 2]
+    assert ctrl.state == 2, "running"
