@@ -206,30 +206,9 @@ fn jobs(policy: &Policy<'_>, pool: &Pool, cfg: &FitConfig, round: usize) -> Resu
             }
         }
         for _ in 0..cfg.course_episodes {
-            let mut order: Vec<&str> = grounds.iter().map(|(_, n)| n.as_str()).collect();
-            for i in (1..order.len()).rev() {
-                order.swap(i, rng.random_range(0..=i));
-            }
-            let name = order[..3.min(order.len())].join("-");
-            let ground = pool
-                .course(&name, cfg.segment_m)
-                .map_err(anyhow::Error::msg)?;
-            let (robot_id, robot) = pool
-                .family
-                .by_name(r.name)
-                .cloned()
-                .with_context(|| format!("no robot `{}`", r.name))?;
-            push(
-                Task {
-                    name: format!("{}:{name}", r.name),
-                    robot_id,
-                    ground_id: ground.id,
-                    robot,
-                    course: pool.course_of(&ground),
-                    ground,
-                },
-                &mut rng,
-            )?;
+            let names: Vec<&str> = grounds.iter().map(|(_, n)| n.as_str()).collect();
+            let task = random_course(pool, r.name, &names, cfg.segment_m, &mut rng)?;
+            push(task, &mut rng)?;
         }
     }
     if out.is_empty() {
@@ -238,9 +217,40 @@ fn jobs(policy: &Policy<'_>, pool: &Pool, cfg: &FitConfig, round: usize) -> Resu
     Ok(out)
 }
 
+/// The task `robot` on the uniform `ground`.
 fn task_of(pool: &Pool, robot: &str, ground: &str) -> Result<Task> {
     pool.task(&format!("{robot}:{ground}"))
         .map_err(anyhow::Error::msg)
+}
+
+/// `robot` on a course of three of `grounds` (all, if fewer) in a random order, each
+/// `segment_m` long.
+fn random_course(
+    pool: &Pool,
+    robot: &str,
+    grounds: &[&str],
+    segment_m: f64,
+    rng: &mut rand::rngs::SmallRng,
+) -> Result<Task> {
+    let mut order = grounds.to_vec();
+    for i in (1..order.len()).rev() {
+        order.swap(i, rng.random_range(0..=i));
+    }
+    let name = order[..3.min(order.len())].join("-");
+    let ground = pool.course(&name, segment_m).map_err(anyhow::Error::msg)?;
+    let (robot_id, desc) = pool
+        .family
+        .by_name(robot)
+        .cloned()
+        .with_context(|| format!("no robot `{robot}`"))?;
+    Ok(Task {
+        name: format!("{robot}:{name}"),
+        robot_id,
+        ground_id: ground.id,
+        robot: desc,
+        course: pool.course_of(&ground),
+        ground,
+    })
 }
 
 /// The estimator's MLP as the trainer differentiates it.
