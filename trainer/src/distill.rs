@@ -18,6 +18,9 @@ pub struct DistillConfig {
     /// The env step at which the weight has decayed linearly to zero, from `coef` at the end
     /// of pretraining (default: the run's budget).
     pub decay_steps: Option<u64>,
+    /// The weight's lower bound once it has decayed (0: plain PPO from `decay_steps` on;
+    /// `coef`: the weight held throughout, the student always pulled toward its teachers).
+    pub floor: f64,
     /// Env steps of pure distillation at the start (DAgger: the teacher drives with a
     /// probability falling from 1 to 0, PPO's surrogate is off).
     pub pretrain_steps: u64,
@@ -33,6 +36,7 @@ impl Default for DistillConfig {
             teachers: None,
             coef: 1.0,
             decay_steps: None,
+            floor: 0.0,
             pretrain_steps: 0,
             log_std: None,
         }
@@ -95,6 +99,13 @@ pub fn check(cfg: &DistillConfig) -> Result<()> {
         bail!(
             "[distill] coef must be a finite number ≥ 0, not {}",
             cfg.coef
+        );
+    }
+    if cfg.teachers.is_some() && !(0.0..=cfg.coef).contains(&cfg.floor) {
+        bail!(
+            "[distill] floor must lie in [0, coef = {}], not {}",
+            cfg.coef,
+            cfg.floor
         );
     }
     if cfg.log_std.is_some_and(|v| !(-5.0..=2.0).contains(&v)) {

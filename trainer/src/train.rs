@@ -428,7 +428,8 @@ fn teachers(cfg: &TrainConfig, ppo: &Ppo) -> Result<Option<Teachers>> {
     let dims = (ppo.model.spec.obs_dim(), ppo.model.spec.joints);
     let decay = cfg.distill.decay_steps.unwrap_or(cfg.steps);
     let phases = (decay, cfg.distill.pretrain_steps);
-    Teachers::new(by_task, &ppo.tasks, dims, cfg.distill.coef, phases)
+    let weight = (cfg.distill.coef, cfg.distill.floor);
+    Teachers::new(by_task, &ppo.tasks, dims, weight, phases)
         .map(Some)
         .map_err(|e| anyhow::anyhow!("[distill] teachers in {}: {e}", dir.display()))
 }

@@ -114,6 +114,7 @@ fn bad_teachers_are_refused_before_the_run_is_written() {
         ),
         (Box::new(|c| c.distill.coef = -1.0), "coef"),
         (Box::new(|c| c.distill.log_std = Some(9.0)), "log_std"),
+        (Box::new(|c| c.distill.floor = 2.0), "floor"),
     ];
     for (k, (change, expected)) in cases.into_iter().enumerate() {
         let dir = temp(&format!("bad{k}"));

@@ -3,7 +3,8 @@
 //! specialist), which labels every rollout sample with its deterministic action on the
 //! observation the student saw; the update adds `c · ½ · mean ‖μ(o) − a_teacher(o)‖²` to
 //! PPO's loss ([`super::loss`]). The weight `c` is `coef` while pretraining (below), then
-//! decays linearly to zero at `decay_steps` env steps, after which the run is plain PPO.
+//! decays linearly to `floor` at `decay_steps` env steps and stays there (`floor` 0: the
+//! run is plain PPO from then on).
 //!
 //! The first `pretrain_steps` env steps are pure distillation (DAgger, Ross et al. 2011):
 //! the policy learns from the distillation term alone (PPO's surrogate is off, the
@@ -27,8 +28,10 @@ pub struct Teachers {
     worlds: Vec<(usize, u16, u16)>,
     /// The weight at the start.
     pub coef: f64,
-    /// Env steps over which the weight decays linearly to zero.
+    /// The env step at which the weight has decayed linearly to `floor`.
     pub decay_steps: u64,
+    /// The weight's lower bound after pretraining.
+    pub floor: f64,
     /// Env steps of pure distillation at the start.
     pub pretrain_steps: u64,
 }
@@ -41,7 +44,7 @@ impl Teachers {
         by_task: Vec<(String, Vec<u8>)>,
         worlds: &[WorldTask],
         (obs_dim, action_dim): (usize, usize),
-        coef: f64,
+        (coef, floor): (f64, f64),
         (decay_steps, pretrain_steps): (u64, u64),
     ) -> Result<Teachers, String> {
         // Each teacher's rows for its own task, from one parse of its blob.
@@ -74,6 +77,7 @@ impl Teachers {
             worlds: rows,
             coef,
             decay_steps,
+            floor,
             pretrain_steps,
         })
     }
@@ -92,16 +96,17 @@ impl Teachers {
     }
 
     /// The weight after `env_steps` env steps: `coef` while pretraining, then falling
-    /// linearly to zero at `decay_steps`.
+    /// linearly to `floor` at `decay_steps`.
     pub fn coef_at(&self, env_steps: u64) -> f64 {
         if self.pretraining(env_steps) {
             return self.coef;
         }
         let (from, to) = (self.pretrain_steps as f64, self.decay_steps as f64);
         if to <= from {
-            return 0.0;
+            return self.floor;
         }
-        self.coef * (1.0 - (env_steps as f64 - from) / (to - from)).clamp(0.0, 1.0)
+        let left = (1.0 - (env_steps as f64 - from) / (to - from)).clamp(0.0, 1.0);
+        self.floor + (self.coef - self.floor) * left
     }
 
     /// The teachers' policies, parsed from their validated blobs.
@@ -129,5 +134,34 @@ impl Teachers {
         }
         // Lengths and rows were checked at construction: the pass cannot be refused.
         forward(&policies[k], ws, &obs[..n], robot, ground, out).expect("checked teacher");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn schedule(floor: f64) -> Teachers {
+        Teachers {
+            blobs: Vec::new(),
+            worlds: Vec::new(),
+            coef: 1.0,
+            decay_steps: 300,
+            floor,
+            pretrain_steps: 100,
+        }
+    }
+
+    #[test]
+    fn the_weight_decays_from_coef_to_its_floor_and_stays() {
+        let t = schedule(0.0);
+        assert_eq!(t.coef_at(50), 1.0);
+        assert_eq!(t.coef_at(200), 0.5);
+        assert_eq!(t.coef_at(400), 0.0);
+        let held = schedule(0.4);
+        assert_eq!(held.coef_at(100), 1.0);
+        assert!((held.coef_at(200) - 0.7).abs() < 1e-12);
+        assert_eq!(held.coef_at(300), 0.4);
+        assert_eq!(held.coef_at(10_000), 0.4);
     }
 }
