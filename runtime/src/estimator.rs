@@ -11,7 +11,9 @@
 //! returns the ground of the largest average (the lowest row on ties). The trainer fits the
 //! estimator on exactly [`GroundWindow::write_input`]'s vectors.
 
-use crate::blob::{Policy, Role, MAX_ACTIONS, MAX_ESTIMATOR_WINDOW, MAX_GROUNDS, MAX_HIDDEN};
+use crate::blob::{
+    EstimatorSpec, Policy, Role, MAX_ACTIONS, MAX_ESTIMATOR_WINDOW, MAX_GROUNDS, MAX_HIDDEN,
+};
 use crate::blob::{MAX_EMBED, MAX_ESTIMATOR_LAYERS, MAX_OBS};
 use crate::model::{dense, embedding, normalised, ForwardError, Layer};
 
@@ -162,22 +164,6 @@ impl GroundWindow {
                 want: spec.window as usize * m.estimator_record_len(),
             });
         }
-        let mut layers = [Layer::default(); MAX_ESTIMATOR_LAYERS + 1];
-        for (role, t) in policy.tensors() {
-            match role {
-                Role::EstimatorWeight(l) => {
-                    if let Some(x) = layers.get_mut(l as usize) {
-                        x.w = t;
-                    }
-                }
-                Role::EstimatorBias(l) => {
-                    if let Some(x) = layers.get_mut(l as usize) {
-                        x.b = t;
-                    }
-                }
-                _ => {}
-            }
-        }
         let grounds = m.grounds.len().min(MAX_GROUNDS);
         let mut emb = [0.0f32; MAX_EMBED];
         let row = robot_row(policy, robot, &mut emb);
@@ -191,52 +177,15 @@ impl GroundWindow {
                 count += 1;
             }
         }
-        let layer = |l: usize| layers.get(l).copied().unwrap_or_default();
-        let width = |l: usize| spec.hidden.get(l).map_or(grounds, |&h| h as usize);
-        let [ha, hb] = &mut self.hidden;
-        let first = segs.get(..count).unwrap_or(&[]);
-        dense(&layer(0), width(0), first, ha, !spec.hidden.is_empty());
-        let out: &[f32] = match spec.hidden.len() {
-            0 => ha,
-            1 => {
-                dense(
-                    &layer(1),
-                    grounds,
-                    &[ha.get(..width(0)).unwrap_or(&[])],
-                    hb,
-                    false,
-                );
-                hb
-            }
-            _ => {
-                dense(
-                    &layer(1),
-                    width(1),
-                    &[ha.get(..width(0)).unwrap_or(&[])],
-                    hb,
-                    true,
-                );
-                dense(
-                    &layer(2),
-                    grounds,
-                    &[hb.get(..width(1)).unwrap_or(&[])],
-                    ha,
-                    false,
-                );
-                ha
-            }
-        };
-        let (keep, add) = (spec.smoothing, 1.0 - spec.smoothing);
-        let mut best = (0usize, f32::NEG_INFINITY);
-        let pairs = self.logits.iter_mut().zip(self.average.iter_mut());
-        for (g, ((l, m), &v)) in pairs.zip(out).take(grounds).enumerate() {
-            *l = v;
-            *m = keep * *m + add * v;
-            if *m > best.1 {
-                best = (g, *m);
-            }
-        }
-        Ok(best.0 as u16)
+        let segs = segs.get(..count).unwrap_or(&[]);
+        let out = run_mlp(policy, spec, grounds, segs, &mut self.hidden);
+        let (logits, average) = (&mut self.logits, &mut self.average);
+        Ok(fold(
+            logits,
+            average,
+            out.get(..grounds).unwrap_or(&[]),
+            spec.smoothing,
+        ))
     }
 
     /// The running average of the logits the last [`GroundWindow::estimate`] chose by.
@@ -250,6 +199,61 @@ impl GroundWindow {
         let n = policy.manifest.grounds.len().min(MAX_GROUNDS);
         self.logits.get(..n).unwrap_or(&[])
     }
+}
+
+/// Stores `out`'s logits, folds them into the running `average` (the share `smoothing`
+/// kept) and returns the row of the largest average (the lowest on ties).
+fn fold(logits: &mut [f32], average: &mut [f32], out: &[f32], smoothing: f32) -> u16 {
+    let (keep, add) = (smoothing, 1.0 - smoothing);
+    let mut best = (0usize, f32::NEG_INFINITY);
+    for (g, ((l, m), &v)) in logits
+        .iter_mut()
+        .zip(average.iter_mut())
+        .zip(out)
+        .enumerate()
+    {
+        *l = v;
+        *m = keep * *m + add * v;
+        if *m > best.1 {
+            best = (g, *m);
+        }
+    }
+    best.0 as u16
+}
+
+/// The estimator's layers on `segs` (the window's records, then the robot's row): tanh
+/// hidden layers, then one logit per ground row, alternating between the two `hidden`
+/// buffers; returns the one holding the logits.
+fn run_mlp<'h>(
+    policy: &Policy<'_>,
+    spec: &EstimatorSpec,
+    grounds: usize,
+    segs: &[&[f32]],
+    hidden: &'h mut [[f32; MAX_HIDDEN]; 2],
+) -> &'h [f32] {
+    let mut layers = [Layer::default(); MAX_ESTIMATOR_LAYERS + 1];
+    for (role, t) in policy.tensors() {
+        let slot = match role {
+            Role::EstimatorWeight(l) => layers.get_mut(l as usize).map(|x| &mut x.w),
+            Role::EstimatorBias(l) => layers.get_mut(l as usize).map(|x| &mut x.b),
+            _ => None,
+        };
+        if let Some(slot) = slot {
+            *slot = t;
+        }
+    }
+    let layer = |l: usize| layers.get(l).copied().unwrap_or_default();
+    let width = |l: usize| spec.hidden.get(l).map_or(grounds, |&h| h as usize);
+    let n = spec.hidden.len();
+    let [a, b] = hidden;
+    let (mut src, mut dst) = (a, b);
+    dense(&layer(0), width(0), segs, src, n > 0);
+    for l in 1..=n {
+        let input = src.get(..width(l - 1)).unwrap_or(&[]);
+        dense(&layer(l), width(l), &[input], dst, l < n);
+        core::mem::swap(&mut src, &mut dst);
+    }
+    src
 }
 
 /// The records of a ring whose oldest is at `head`, oldest first, as two slices.
