@@ -220,6 +220,47 @@ fn specialists_quick_train_one_policy_per_task_and_resume() {
         "retrained"
     );
     assert!(!run.join("checkpoint.json").exists(), "retrained");
+    // A task list of its own: a split's finished run is reused, a task of neither split
+    // trained and labelled `other`.
+    let listed = dir("specialists-listed");
+    let o = strider(&[
+        "experiment",
+        "specialists",
+        "--config",
+        "configs/specialists.toml",
+        "--out",
+        listed.to_str().expect("utf8"),
+        "--tasks",
+        "hopper-00:grass,hopper-01:ice",
+        "--runs-from",
+        sps,
+        "--quick",
+        "--quiet",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let v = json(&listed.join("specialists.json"));
+    let splits: Vec<(&str, &str)> = v["tasks"]
+        .as_array()
+        .expect("tasks")
+        .iter()
+        .map(|t| {
+            (
+                t["task"].as_str().unwrap_or(""),
+                t["split"].as_str().unwrap_or(""),
+            )
+        })
+        .collect();
+    assert_eq!(
+        splits,
+        [("hopper-00:grass", "unseen"), ("hopper-01:ice", "other")]
+    );
+    assert!(
+        !listed.join("runs").join("hopper-00_grass-s1").exists(),
+        "reused, not trained"
+    );
+    assert!(listed.join("runs").join("hopper-01_ice-s1").exists());
+    let _ = std::fs::remove_dir_all(listed);
     let _ = std::fs::remove_dir_all(sp);
 }
 

@@ -32,6 +32,11 @@ pub struct SpecialistsArgs {
     /// The tasks.
     #[arg(long, value_enum, default_value = "all")]
     split: Split,
+    /// These tasks instead of a split (`ROBOT:GROUND,…`, as `strider train --tasks`); each
+    /// row's `split` says whether the task is in the pool's training or unseen split or in
+    /// neither (`other`).
+    #[arg(long, conflicts_with = "split")]
+    tasks: Option<String>,
 }
 
 /// One task's specialists: per seed its evaluation (mean return, its spread, mean length).
@@ -58,9 +63,25 @@ pub fn run(args: SpecialistsArgs) -> Result<()> {
         Split::All => &["train", "unseen"],
     };
     let mut todo = Vec::new();
-    for &split in splits {
-        for task in resolve_tasks(&pool, &[split.to_string()])? {
+    if let Some(list) = &args.tasks {
+        let names = |split: &str| -> Result<Vec<String>> {
+            let tasks = resolve_tasks(&pool, &[split.to_string()])?;
+            Ok(tasks.into_iter().map(|t| t.name).collect())
+        };
+        let (train, unseen) = (names("train")?, names("unseen")?);
+        for task in resolve_tasks(&pool, std::slice::from_ref(list))? {
+            let split = match (train.contains(&task.name), unseen.contains(&task.name)) {
+                (true, _) => "train",
+                (_, true) => "unseen",
+                _ => "other",
+            };
             todo.push((split, task.name));
+        }
+    } else {
+        for &split in splits {
+            for task in resolve_tasks(&pool, &[split.to_string()])? {
+                todo.push((split, task.name));
+            }
         }
     }
     std::fs::create_dir_all(&a.out)?;
