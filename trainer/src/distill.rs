@@ -65,12 +65,12 @@ pub fn load_teachers(dir: &Path, tasks: &[String]) -> Result<Vec<(String, Vec<u8
                 .iter()
                 .find(|e| e["task"].as_str() == Some(task))
                 .with_context(|| format!("{}: no specialist for {task}", index.display()))?;
-            let best = best_seed(entry)
+            let (best, run) = best_seed(entry)
                 .with_context(|| format!("{}: {task} has no evaluated seed", index.display()))?;
-            let blob = dir
-                .join("runs")
-                .join(specialist_run_name(task, best))
-                .join("policy.blob");
+            // The run's directory as the table records it (a reused run may lie in
+            // another specialists directory), else the experiment's own name for it.
+            let run = run.unwrap_or_else(|| format!("runs/{}", specialist_run_name(task, best)));
+            let blob = dir.join(run).join("policy.blob");
             let bytes = std::fs::read(&blob)
                 .with_context(|| format!("teacher of {task}: cannot read {}", blob.display()))?;
             Ok((task.clone(), bytes))
@@ -78,19 +78,20 @@ pub fn load_teachers(dir: &Path, tasks: &[String]) -> Result<Vec<(String, Vec<u8
         .collect()
 }
 
-/// The seed with the highest mean return of one `specialists.json` task entry.
-fn best_seed(entry: &serde_json::Value) -> Option<u64> {
+/// The seed with the highest mean return of one `specialists.json` task entry, and its run
+/// directory relative to the table's if recorded.
+fn best_seed(entry: &serde_json::Value) -> Option<(u64, Option<String>)> {
     let seeds = entry["seeds"].as_array()?;
-    let mut best: Option<(u64, f64)> = None;
+    let mut best: Option<(u64, f64, Option<String>)> = None;
     for s in seeds {
         let (Some(seed), Some(r)) = (s["seed"].as_u64(), s["mean_return"].as_f64()) else {
             continue;
         };
-        if best.is_none_or(|(_, b)| r > b) {
-            best = Some((seed, r));
+        if best.as_ref().is_none_or(|&(_, b, _)| r > b) {
+            best = Some((seed, r, s["run"].as_str().map(str::to_owned)));
         }
     }
-    best.map(|(s, _)| s)
+    best.map(|(s, _, run)| (s, run))
 }
 
 /// Checks the settings before a run starts.
@@ -127,8 +128,11 @@ mod tests {
             {"seed": 1, "mean_return": 10.0},
             {"seed": 2, "mean_return": 30.0},
             {"seed": 3, "mean_return": 20.0}]});
-        assert_eq!(best_seed(&e), Some(2));
+        assert_eq!(best_seed(&e), Some((2, None)));
         assert_eq!(best_seed(&serde_json::json!({"seeds": []})), None);
+        let e: serde_json::Value = serde_json::json!({"seeds": [
+            {"seed": 1, "mean_return": 10.0, "run": "../train/runs/a-s1"}]});
+        assert_eq!(best_seed(&e), Some((1, Some("../train/runs/a-s1".into()))));
     }
 
     #[test]

@@ -260,6 +260,17 @@ fn specialists_quick_train_one_policy_per_task_and_resume() {
         "reused, not trained"
     );
     assert!(listed.join("runs").join("hopper-01_ice-s1").exists());
+    // Each seed's run is recorded relative to the table, so a reused run is found as a
+    // teacher where it lies.
+    let first_run = v["tasks"][0]["seeds"][0]["run"].as_str().unwrap_or("");
+    assert!(
+        first_run.starts_with("../") && first_run.ends_with("/runs/hopper-00_grass-s1"),
+        "{first_run}"
+    );
+    assert_eq!(v["tasks"][1]["seeds"][0]["run"], "runs/hopper-01_ice-s1");
+    let tasks = ["hopper-00:grass".to_string(), "hopper-01:ice".to_string()];
+    let teachers = strider::distill::load_teachers(&listed, &tasks).expect("teachers");
+    assert_eq!(teachers.len(), 2);
     let _ = std::fs::remove_dir_all(listed);
     let _ = std::fs::remove_dir_all(sp);
 }

@@ -6,9 +6,10 @@
 //! run is an ordinary training run under `DIR/runs/`, its evaluation cached beside it.
 
 use super::{eval_run, load, mean_std, pm, train_run, ExperimentArgs, Progress};
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use serde_json::json;
+use std::path::Path;
 use strider::files::write_atomic;
 use strider::tasks::{load_pool, resolve_tasks};
 use strider::train::TrainConfig;
@@ -39,11 +40,13 @@ pub struct SpecialistsArgs {
     tasks: Option<String>,
 }
 
-/// One task's specialists: per seed its evaluation (mean return, its spread, mean length).
+/// One task's specialists: per seed its evaluation (mean return, its spread, mean length)
+/// and its run directory relative to the output directory.
 struct TaskRow {
     task: String,
     split: &'static str,
     seeds: Vec<(u64, f64, f64, f64)>,
+    runs: Vec<String>,
 }
 
 /// Runs `experiment specialists`.
@@ -97,6 +100,7 @@ pub fn run(args: SpecialistsArgs) -> Result<()> {
             task: task.clone(),
             split,
             seeds: Vec::new(),
+            runs: Vec::new(),
         };
         for (s, &seed) in cfg.seeds.iter().enumerate() {
             let tc = TrainConfig {
@@ -122,6 +126,7 @@ pub fn run(args: SpecialistsArgs) -> Result<()> {
                 .ok_or_else(|| anyhow::anyhow!("{task}: no evaluation"))?;
             row.seeds
                 .push((seed, e.mean_return, e.std_return, e.mean_length));
+            row.runs.push(relative_to(&dir, &a.out)?);
         }
         rows.push(row);
     }
@@ -167,8 +172,9 @@ fn write_tables(
             "split": r.split,
             "mean_return": {"mean": rm, "std": rs},
             "mean_length": {"mean": lm, "std": ls},
-            "seeds": r.seeds.iter().map(|&(seed, ret, std, len)| json!({
-                "seed": seed, "mean_return": ret, "std_return": std, "mean_length": len
+            "seeds": r.seeds.iter().zip(&r.runs).map(|(&(seed, ret, std, len), run)| json!({
+                "seed": seed, "mean_return": ret, "std_return": std, "mean_length": len,
+                "run": run
             })).collect::<Vec<_>>(),
         }));
     }
@@ -191,4 +197,24 @@ fn write_tables(
     write_atomic(&a.out.join("specialists.md"), md.as_bytes())?;
     print!("{md}");
     Ok(())
+}
+
+/// `path` relative to the directory `base` (both must exist), `/`-separated: where a
+/// reused run lies seen from the output directory, so that the table stays valid wherever
+/// the repository is checked out.
+fn relative_to(path: &Path, base: &Path) -> Result<String> {
+    let canon = |p: &Path| {
+        p.canonicalize()
+            .with_context(|| format!("cannot resolve {}", p.display()))
+    };
+    let (path, base) = (canon(path)?, canon(base)?);
+    let (p, b): (Vec<_>, Vec<_>) = (path.components().collect(), base.components().collect());
+    let common = p.iter().zip(&b).take_while(|(x, y)| x == y).count();
+    let mut parts: Vec<String> = vec!["..".into(); b.len() - common];
+    parts.extend(
+        p[common..]
+            .iter()
+            .map(|c| c.as_os_str().to_string_lossy().into_owned()),
+    );
+    Ok(parts.join("/"))
 }
