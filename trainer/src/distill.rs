@@ -15,8 +15,8 @@ pub struct DistillConfig {
     pub teachers: Option<PathBuf>,
     /// The distillation term's weight at the start.
     pub coef: f64,
-    /// The env step at which the weight has decayed linearly to zero, from `coef` at the end
-    /// of pretraining (default: the run's budget).
+    /// The env step at which the weight has decayed linearly to `floor`, from `coef` at the
+    /// end of pretraining (default: the run's budget).
     pub decay_steps: Option<u64>,
     /// The weight's lower bound once it has decayed (0: plain PPO from `decay_steps` on;
     /// `coef`: the weight held throughout, the student always pulled toward its teachers).

@@ -45,8 +45,7 @@ pub struct SpecialistsArgs {
 struct TaskRow {
     task: String,
     split: &'static str,
-    seeds: Vec<(u64, f64, f64, f64)>,
-    runs: Vec<String>,
+    seeds: Vec<(u64, f64, f64, f64, String)>,
 }
 
 /// Runs `experiment specialists`.
@@ -100,7 +99,6 @@ pub fn run(args: SpecialistsArgs) -> Result<()> {
             task: task.clone(),
             split,
             seeds: Vec::new(),
-            runs: Vec::new(),
         };
         for (s, &seed) in cfg.seeds.iter().enumerate() {
             let tc = TrainConfig {
@@ -124,9 +122,9 @@ pub fn run(args: SpecialistsArgs) -> Result<()> {
             let e = e
                 .first()
                 .ok_or_else(|| anyhow::anyhow!("{task}: no evaluation"))?;
+            let run = relative_to(&dir, &a.out)?;
             row.seeds
-                .push((seed, e.mean_return, e.std_return, e.mean_length));
-            row.runs.push(relative_to(&dir, &a.out)?);
+                .push((seed, e.mean_return, e.std_return, e.mean_length, run));
         }
         rows.push(row);
     }
@@ -172,7 +170,7 @@ fn write_tables(
             "split": r.split,
             "mean_return": {"mean": rm, "std": rs},
             "mean_length": {"mean": lm, "std": ls},
-            "seeds": r.seeds.iter().zip(&r.runs).map(|(&(seed, ret, std, len), run)| json!({
+            "seeds": r.seeds.iter().map(|(seed, ret, std, len, run)| json!({
                 "seed": seed, "mean_return": ret, "std_return": std, "mean_length": len,
                 "run": run
             })).collect::<Vec<_>>(),
