@@ -362,6 +362,11 @@ fn ablations_quick_score_every_variant_against_the_specialists_and_the_baseline(
             let mean = d["mean_diff"].as_f64().expect("mean_diff");
             assert!(lo <= mean && mean <= hi, "{d}");
         }
+        // A variant that extends another carries both sets of keys.
+        if row["variant"] == "distill-three-grounds-20m" {
+            assert_eq!(row["set"]["tasks"].as_array().map(Vec::len), Some(60));
+            assert!(row["set"]["distill"]["teachers"].is_string(), "{row}");
+        }
         // A variant's `compare` list gives one more paired difference each.
         if row["variant"] == "distill-head64-5m" {
             let vs = row["vs"].as_array().expect("vs");

@@ -81,6 +81,10 @@ pub struct Variant {
     /// What it changes, in words.
     #[serde(default)]
     pub about: String,
+    /// Another variant whose configuration this one starts from: its `set` (and its own
+    /// `extends`, in turn) applies to the base first, then this variant's.
+    #[serde(default)]
+    pub extends: Option<String>,
     /// Keys set on the base configuration (`{ steps = …, ppo = { … }, net = { … } }`).
     #[serde(default)]
     pub set: toml::Table,
@@ -166,10 +170,31 @@ impl AblationConfig {
         Ok(cfg)
     }
 
+    /// The keys variant `v` sets on the base: those of the variants it extends, then its own.
+    fn effective_set(&self, v: &Variant) -> Result<toml::Table> {
+        let mut chain = vec![v];
+        while let Some(parent) = &chain[chain.len() - 1].extends {
+            let p = self
+                .variants
+                .iter()
+                .find(|p| &p.name == parent)
+                .with_context(|| format!("extends {parent:?}, which is not a variant"))?;
+            if chain.iter().any(|c| c.name == p.name) {
+                bail!("extends {parent:?}, which extends it back");
+            }
+            chain.push(p);
+        }
+        let mut set = toml::Table::new();
+        for c in chain.iter().rev() {
+            merge(&mut set, &c.set);
+        }
+        Ok(set)
+    }
+
     /// The training configuration of variant `v` at `seed`.
     fn variant_config(&self, v: &Variant, seed: u64) -> Result<TrainConfig> {
         let mut table = toml::Table::try_from(&self.base)?;
-        merge(&mut table, &v.set);
+        merge(&mut table, &self.effective_set(v)?);
         let mut tc: TrainConfig = table
             .try_into()
             .map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
@@ -451,7 +476,7 @@ fn write_tables(
         let mut row = json!({
             "variant": e.variant.name,
             "about": e.variant.about,
-            "set": e.variant.set,
+            "set": cfg.effective_set(&e.variant)?,
             "env_steps": e.steps,
             "mean_return": {"mean": rm, "std": rs},
             "sns": sns_json(s),
@@ -508,4 +533,39 @@ fn write_tables(
     write_atomic(&a.out.join("ablations.md"), md.as_bytes())?;
     print!("{md}");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(variants: &str) -> AblationConfig {
+        let text = format!(
+            "baseline = \"a\"\nseeds = [1]\nspecialists = []\n[base]\nmethod = \"gnn-embedding\"\n{variants}"
+        );
+        toml::from_str(&text).expect("config")
+    }
+
+    #[test]
+    fn a_variant_starts_from_the_one_it_extends() {
+        let cfg = config(
+            "[[variants]]\nname = \"a\"\nset = { steps = 7, ppo = { num_envs = 3, num_steps = 5 } }\n\
+             [[variants]]\nname = \"b\"\nextends = \"a\"\nset = { ppo = { num_steps = 9 } }\n",
+        );
+        let b = cfg.variant_config(&cfg.variants[1], 4).expect("b");
+        assert_eq!((b.steps, b.seed), (7, 4));
+        assert_eq!((b.ppo.num_envs, b.ppo.num_steps), (3, 9));
+    }
+
+    #[test]
+    fn an_unknown_or_circular_parent_is_refused() {
+        let cfg = config("[[variants]]\nname = \"a\"\nextends = \"z\"\n");
+        let err = cfg.variant_config(&cfg.variants[0], 1).unwrap_err();
+        assert!(err.to_string().contains("not a variant"), "{err}");
+        let cfg = config(
+            "[[variants]]\nname = \"a\"\nextends = \"b\"\n[[variants]]\nname = \"b\"\nextends = \"a\"\n",
+        );
+        let err = cfg.variant_config(&cfg.variants[0], 1).unwrap_err();
+        assert!(err.to_string().contains("extends it back"), "{err}");
+    }
 }
