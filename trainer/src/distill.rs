@@ -24,6 +24,10 @@ pub struct DistillConfig {
     /// Env steps of pure distillation at the start (DAgger: the teacher drives with a
     /// probability falling from 1 to 0, PPO's surrogate is off).
     pub pretrain_steps: u64,
+    /// Holds the floor only where the student lags (0: on every task): on a task whose
+    /// training-episode return, a moving average over its last ~20 episodes, is below
+    /// `gate` × its teacher's evaluated mean return; elsewhere the weight decays to 0.
+    pub gate: f64,
     /// The student's initial log standard deviation of its action noise (default: the
     /// network's initialisation, 0): a distilled student explores around its teachers'
     /// actions rather than with unit noise.
@@ -38,6 +42,7 @@ impl Default for DistillConfig {
             decay_steps: None,
             floor: 0.0,
             pretrain_steps: 0,
+            gate: 0.0,
             log_std: None,
         }
     }
@@ -48,8 +53,19 @@ pub fn specialist_run_name(task: &str, seed: u64) -> String {
     format!("{}-s{seed}", task.replace(':', "_"))
 }
 
-/// Each task's teacher blob from the specialists directory `dir`, in `tasks`' order.
-pub fn load_teachers(dir: &Path, tasks: &[String]) -> Result<Vec<(String, Vec<u8>)>> {
+/// One task's teacher, from a specialists directory.
+#[derive(Clone, Debug)]
+pub struct Teacher {
+    /// The task, `ROBOT:GROUND`.
+    pub task: String,
+    /// Its policy blob.
+    pub blob: Vec<u8>,
+    /// Its evaluated mean return (`specialists.json`).
+    pub mean_return: f64,
+}
+
+/// Each task's teacher from the specialists directory `dir`, in `tasks`' order.
+pub fn load_teachers(dir: &Path, tasks: &[String]) -> Result<Vec<Teacher>> {
     let index = dir.join("specialists.json");
     let bytes = std::fs::read(&index)
         .with_context(|| format!("[distill] teachers: cannot read {}", index.display()))?;
@@ -65,7 +81,7 @@ pub fn load_teachers(dir: &Path, tasks: &[String]) -> Result<Vec<(String, Vec<u8
                 .iter()
                 .find(|e| e["task"].as_str() == Some(task))
                 .with_context(|| format!("{}: no specialist for {task}", index.display()))?;
-            let (best, run) = best_seed(entry)
+            let (best, mean_return, run) = best_seed(entry)
                 .with_context(|| format!("{}: {task} has no evaluated seed", index.display()))?;
             // The run's directory as the table records it (a reused run may lie in
             // another specialists directory), else the experiment's own name for it.
@@ -73,14 +89,18 @@ pub fn load_teachers(dir: &Path, tasks: &[String]) -> Result<Vec<(String, Vec<u8
             let blob = dir.join(run).join("policy.blob");
             let bytes = std::fs::read(&blob)
                 .with_context(|| format!("teacher of {task}: cannot read {}", blob.display()))?;
-            Ok((task.clone(), bytes))
+            Ok(Teacher {
+                task: task.clone(),
+                blob: bytes,
+                mean_return,
+            })
         })
         .collect()
 }
 
-/// The seed with the highest mean return of one `specialists.json` task entry, and its run
-/// directory relative to the table's if recorded.
-fn best_seed(entry: &serde_json::Value) -> Option<(u64, Option<String>)> {
+/// The seed with the highest mean return of one `specialists.json` task entry, that return,
+/// and its run directory relative to the table's if recorded.
+fn best_seed(entry: &serde_json::Value) -> Option<(u64, f64, Option<String>)> {
     let seeds = entry["seeds"].as_array()?;
     let mut best: Option<(u64, f64, Option<String>)> = None;
     for s in seeds {
@@ -91,7 +111,7 @@ fn best_seed(entry: &serde_json::Value) -> Option<(u64, Option<String>)> {
             best = Some((seed, r, s["run"].as_str().map(str::to_owned)));
         }
     }
-    best.map(|(s, _, run)| (s, run))
+    best
 }
 
 /// Checks the settings before a run starts.
@@ -108,6 +128,12 @@ pub fn check(cfg: &DistillConfig) -> Result<()> {
             cfg.coef,
             cfg.floor
         );
+    }
+    if cfg.teachers.is_some() && !(cfg.gate.is_finite() && (0.0..=2.0).contains(&cfg.gate)) {
+        bail!("[distill] gate must lie in [0, 2], not {}", cfg.gate);
+    }
+    if cfg.gate > 0.0 && cfg.floor == 0.0 {
+        bail!("[distill] gate holds the floor on the tasks where the student lags: set a floor > 0 (e.g. floor = coef)");
     }
     if cfg.log_std.is_some_and(|v| !(-5.0..=2.0).contains(&v)) {
         bail!("[distill] log_std must lie in [-5, 2]");
@@ -128,11 +154,14 @@ mod tests {
             {"seed": 1, "mean_return": 10.0},
             {"seed": 2, "mean_return": 30.0},
             {"seed": 3, "mean_return": 20.0}]});
-        assert_eq!(best_seed(&e), Some((2, None)));
+        assert_eq!(best_seed(&e), Some((2, 30.0, None)));
         assert_eq!(best_seed(&serde_json::json!({"seeds": []})), None);
         let e: serde_json::Value = serde_json::json!({"seeds": [
             {"seed": 1, "mean_return": 10.0, "run": "../train/runs/a-s1"}]});
-        assert_eq!(best_seed(&e), Some((1, Some("../train/runs/a-s1".into()))));
+        assert_eq!(
+            best_seed(&e),
+            Some((1, 10.0, Some("../train/runs/a-s1".into())))
+        );
     }
 
     #[test]

@@ -424,12 +424,15 @@ fn teachers(cfg: &TrainConfig, ppo: &Ppo) -> Result<Option<Teachers>> {
     let Some(dir) = &cfg.distill.teachers else {
         return Ok(None);
     };
-    let by_task = distill::load_teachers(dir, &ppo.task_names)?;
+    let loaded = distill::load_teachers(dir, &ppo.task_names)?;
+    let returns = loaded.iter().map(|t| t.mean_return).collect();
+    let by_task = loaded.into_iter().map(|t| (t.task, t.blob)).collect();
     let dims = (ppo.model.spec.obs_dim(), ppo.model.spec.joints);
     let decay = cfg.distill.decay_steps.unwrap_or(cfg.steps);
     let phases = (decay, cfg.distill.pretrain_steps);
     let weight = (cfg.distill.coef, cfg.distill.floor);
     Teachers::new(by_task, &ppo.tasks, dims, weight, phases)
+        .and_then(|t| t.gated(cfg.distill.gate, returns))
         .map(Some)
         .map_err(|e| anyhow::anyhow!("[distill] teachers in {}: {e}", dir.display()))
 }
@@ -565,7 +568,10 @@ pub fn train(
             metrics_row(&m, start.elapsed().as_secs_f64(), mean_ret, &last_returns)
         )?;
         csv.flush()?;
-        bar.update(m.env_steps, mean_ret);
+        // With a distillation gate, how many tasks it holds the floor on.
+        let held = (cfg.distill.gate > 0.0)
+            .then(|| shared.parts.iter().map(Ppo::distill_held).sum::<usize>());
+        bar.update(m.env_steps, mean_ret, held);
         let stop = stop_after_iterations.is_some_and(|k| run_iterations >= k);
         let interrupt = INTERRUPTED.load(std::sync::atomic::Ordering::SeqCst);
         if m.iteration.is_multiple_of(10) || m.iteration == total || stop || interrupt {
@@ -709,10 +715,12 @@ impl Progress {
         }
     }
 
-    fn update(&mut self, env_steps: u64, mean_return: f64) {
+    fn update(&mut self, env_steps: u64, mean_return: f64, held: Option<usize>) {
         self.bar
             .set_position(env_steps.min(self.bar.length().unwrap_or(u64::MAX)));
-        self.bar.set_message(format!("return {mean_return:.1}"));
+        let held = held.map_or_else(String::new, |h| format!(", floor held on {h} tasks"));
+        self.bar
+            .set_message(format!("return {mean_return:.1}{held}"));
         let Some((steps, start, at_start, last)) = self.lines.as_mut() else {
             return;
         };
@@ -723,7 +731,7 @@ impl Progress {
         let rate = (env_steps - *at_start) as f64 / start.elapsed().as_secs_f64().max(1e-9);
         let left = steps.saturating_sub(env_steps) as f64 / rate.max(1e-9);
         eprintln!(
-            "{env_steps}/{steps} env steps ({:.0} %), {rate:.0} env-steps/s, mean return {mean_return:.1}, about {left:.0} s left",
+            "{env_steps}/{steps} env steps ({:.0} %), {rate:.0} env-steps/s, mean return {mean_return:.1}{held}, about {left:.0} s left",
             100.0 * env_steps.min(*steps) as f64 / (*steps).max(1) as f64
         );
     }

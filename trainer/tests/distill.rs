@@ -1,6 +1,7 @@
 //! Distillation from the committed training-split specialists while PPO trains: the
-//! teachers are found, pretraining fits them, a run resumes bit for bit, and a bad
-//! `[distill]` section is refused before anything is written.
+//! teachers are found, pretraining fits them, the gate holds the floor only where the
+//! student lags, a run resumes bit for bit, and a bad `[distill]` section is refused before
+//! anything is written.
 
 use std::path::{Path, PathBuf};
 use strider::checkpoint;
@@ -79,11 +80,48 @@ fn pretraining_fits_the_teachers_and_the_log_std_starts_where_set() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Trains `cfg` into a fresh directory and returns its final checkpoint.
+fn trained(cfg: &TrainConfig, name: &str) -> checkpoint::Checkpoint {
+    let dir = temp(name);
+    train(cfg.clone(), &dir, false, None, true).expect(name);
+    let ck = checkpoint::load(&dir.join("checkpoint.json")).expect("checkpoint");
+    let _ = std::fs::remove_dir_all(&dir);
+    ck
+}
+
 #[test]
-fn a_distilling_run_resumes_bit_for_bit() {
-    // Pretraining for 2 of 4 iterations, then PPO with the decaying term.
+fn the_gate_holds_the_floor_only_on_lagging_tasks() {
+    // Pretraining for 2 of 4 iterations, then PPO; the weight held at 1 where gated.
     let mut cfg = student(4);
     cfg.distill.pretrain_steps = 2 * 4 * 128;
+    cfg.distill.floor = 1.0;
+    let held = trained(&cfg, "held");
+    // A gate above any return the student reaches: every task lags, the run is the held one.
+    cfg.distill.gate = 2.0;
+    let lagging = trained(&cfg, "lagging");
+    assert_eq!(held.learner.params, lagging.learner.params);
+    let ema = &lagging.learner.distill_ema;
+    assert!(ema.len() == 2 && ema.iter().all(Option::is_some), "{ema:?}");
+    // A gate below every return: no task lags once its first episode has ended, and the
+    // weight decays to 0 as with no floor at all.
+    cfg.distill.gate = 1e-9;
+    let released = trained(&cfg, "released");
+    let mut plain = cfg.clone();
+    (plain.distill.gate, plain.distill.floor) = (0.0, 0.0);
+    assert_eq!(
+        released.learner.params,
+        trained(&plain, "plain").learner.params
+    );
+    assert_ne!(released.learner.params, held.learner.params);
+}
+
+#[test]
+fn a_distilling_run_resumes_bit_for_bit() {
+    // Pretraining for 2 of 4 iterations, then PPO with the decaying term; gated, so the
+    // resumed part depends on the checkpointed returns of the tasks.
+    let mut cfg = student(4);
+    cfg.distill.pretrain_steps = 2 * 4 * 128;
+    (cfg.distill.floor, cfg.distill.gate) = (1.0, 1e-9);
     let (whole, parts) = (temp("whole"), temp("parts"));
     train(cfg.clone(), &whole, false, None, true).expect("whole run");
     train(cfg.clone(), &parts, false, Some(3), true).expect("first part");
@@ -115,6 +153,8 @@ fn bad_teachers_are_refused_before_the_run_is_written() {
         (Box::new(|c| c.distill.coef = -1.0), "coef"),
         (Box::new(|c| c.distill.log_std = Some(9.0)), "log_std"),
         (Box::new(|c| c.distill.floor = 2.0), "floor"),
+        (Box::new(|c| c.distill.gate = 3.0), "gate must lie"),
+        (Box::new(|c| c.distill.gate = 0.5), "set a floor"),
     ];
     for (k, (change, expected)) in cases.into_iter().enumerate() {
         let dir = temp(&format!("bad{k}"));

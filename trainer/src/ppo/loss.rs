@@ -25,6 +25,8 @@ pub struct Samples<R> {
     pub old_value: Vec<R>,
     /// The teachers' actions `[n × joints]` (empty: no distillation term).
     pub teacher: Vec<R>,
+    /// Each sample's distillation weight (with `teacher`; [`super::teacher`]).
+    pub teacher_weight: Vec<R>,
 }
 
 /// The loss's constants.
@@ -36,8 +38,6 @@ pub struct LossConsts {
     pub vf_coef: f64,
     /// Clip the value loss.
     pub clip_vloss: bool,
-    /// Weight of the distillation term ([`super::teacher`]).
-    pub distill_coef: f64,
     /// Whether the clipped surrogate is part of the loss (off: its statistics are still
     /// reported, its gradient is not applied).
     pub surrogate: bool,
@@ -47,8 +47,8 @@ pub struct LossConsts {
 
 /// PPO's loss on `s` and its gradient with respect to every parameter:
 /// `L = mean(max(−A·r, −A·clip(r, 1±ε))) + c_v · ½·mean(max((v − R)², (v_clip − R)²)) − c_e · H
-/// + c_d · ½·mean ‖μ − a_teacher‖²`, `r = exp(log π − log π_old)` (the last term only with
-/// teachers). Returns (L, [policy loss, value loss, distillation loss, approx KL, clip
+/// + ½·mean c_d ‖μ − a_teacher‖²`, `r = exp(log π − log π_old)` (the last term only with
+/// teachers, `c_d` each sample's weight); the distillation loss reported is unweighted. Returns (L, [policy loss, value loss, distillation loss, approx KL, clip
 /// fraction], ∇L). `ent_coef` weighs the entropy of the state-independent Gaussian.
 #[cfg(test)]
 pub fn ppo_loss<R: Real>(
@@ -131,11 +131,19 @@ pub fn ppo_loss_in<R: Real>(
     let mut dmean = vec![R::ZERO; b * a_dim];
     let mut dls = vec![R::ZERO; a_dim];
     nn::gaussian_log_prob_backward(&c.mean, &log_std, &s.act, a_dim, &w, &mut dmean, &mut dls);
+    let mut distill = 0.0f64;
     if !s.teacher.is_empty() {
-        let cd = R::of(k.distill_coef);
-        for ((d, &mu), &t) in dmean.iter_mut().zip(&c.mean).zip(&s.teacher) {
-            st[2] += (half * (mu - t) * (mu - t)).f64() / k.n as f64;
-            *d += cd * (mu - t) / n;
+        let rows = dmean
+            .chunks_mut(a_dim)
+            .zip(c.mean.chunks(a_dim))
+            .zip(s.teacher.chunks(a_dim));
+        for (((d, mean), teacher), &cd) in rows.zip(&s.teacher_weight) {
+            for ((d, &mu), &t) in d.iter_mut().zip(mean).zip(teacher) {
+                let sq = (half * (mu - t) * (mu - t)).f64() / k.n as f64;
+                st[2] += sq;
+                distill += cd.f64() * sq;
+                *d += cd * (mu - t) / n;
+            }
         }
     }
     model.backward_in(p, &c, &dmean, &dv, &mut grad, pool);
@@ -146,7 +154,7 @@ pub fn ppo_loss_in<R: Real>(
     }
     let entropy = nn::gaussian_entropy(&log_std).f64();
     let surrogate = if k.surrogate { st[0] } else { 0.0 };
-    let loss = surrogate + k.vf_coef * st[1] - ent_coef * entropy + k.distill_coef * st[2];
+    let loss = surrogate + k.vf_coef * st[1] - ent_coef * entropy + distill;
     (loss, st, grad)
 }
 
@@ -202,12 +210,13 @@ mod tests {
             teacher: (0..b * joints)
                 .map(|_| rng.random_range(-1.0..1.0))
                 .collect(),
+            // Different weights per sample, one of them off.
+            teacher_weight: (0..b).map(|i| 0.7 * (i % 3) as f64).collect(),
         };
         let k = LossConsts {
             clip: 0.2,
             vf_coef: 0.5,
             clip_vloss: true,
-            distill_coef: 0.7,
             surrogate: true,
             n: b,
         };

@@ -227,6 +227,10 @@ pub struct Learner {
     /// the first iteration).
     #[serde(default)]
     pub adaptive_lr: Option<f64>,
+    /// Per teacher (task), the moving average of its training-episode returns since
+    /// pretraining ended: what the distillation gate reads ([`teacher`]).
+    #[serde(default)]
+    pub distill_ema: Vec<Option<f64>>,
 }
 
 /// One world's assignment.
@@ -362,6 +366,7 @@ impl Ppo {
                 env_steps: 0,
                 seed,
                 adaptive_lr: None,
+                distill_ema: Vec::new(),
             },
             total_iterations: total_steps.div_ceil(per_iter).max(1),
             scratch: UpdateScratch::default(),
@@ -453,7 +458,7 @@ impl Ppo {
             robot: &r.robot,
             ground: &r.ground,
             teacher: &r.teacher,
-            distill_coef: self.distill_coef(),
+            teacher_weight: &r.teacher_weight,
             surrogate: !self.pretraining(),
         }
     }
@@ -471,6 +476,13 @@ impl Ppo {
         let total = prepared.rollout.logp.len();
         let (var_y, var_res) = target_variances(&prepared.target, &prepared.rollout.vals, total);
         let episodes = self.finished_episodes(&prepared.trajs);
+        if let Some(t) = self.teachers.as_ref().filter(|_| !self.pretraining()) {
+            for (w, tr) in prepared.trajs.iter().enumerate() {
+                for &(ret, _) in &tr.finished {
+                    t.track(&mut self.learner.distill_ema, w, ret);
+                }
+            }
+        }
         self.learner.iteration += 1;
         self.learner.env_steps += total as u64;
         Metrics {
@@ -501,11 +513,19 @@ impl Ppo {
             .is_some_and(|t| t.pretraining(self.learner.env_steps))
     }
 
-    /// This iteration's distillation weight (0 without teachers).
-    fn distill_coef(&self) -> f64 {
+    /// This iteration's distillation weight per world (empty without teachers).
+    fn distill_weights(&self) -> Vec<f64> {
+        self.teachers.as_ref().map_or_else(Vec::new, |t| {
+            t.world_weights(self.learner.env_steps, &self.learner.distill_ema)
+        })
+    }
+
+    /// Tasks on which the distillation gate holds the floor this iteration (none without
+    /// teachers; every task without a gate).
+    pub fn distill_held(&self) -> usize {
         self.teachers
             .as_ref()
-            .map_or(0.0, |t| t.coef_at(self.learner.env_steps))
+            .map_or(0, |t| t.held(&self.learner.distill_ema))
     }
 
     /// This iteration's learning rate: CleanRL's (constant or annealed linearly to 0), or
@@ -600,10 +620,16 @@ impl Ppo {
             robot: Vec::with_capacity(total),
             ground: Vec::with_capacity(total),
             teacher: Vec::new(),
+            teacher_weight: Vec::new(),
         };
+        let weights = self.distill_weights();
         for (w, tr) in trajs.iter().enumerate() {
             f.obs.extend_from_slice(&tr.obs);
             f.teacher.extend_from_slice(&tr.teacher);
+            if let Some(&c) = weights.get(w) {
+                f.teacher_weight
+                    .extend(std::iter::repeat_n(c as f32, tr.rewards.len()));
+            }
             f.act.extend_from_slice(&tr.actions);
             f.logp.extend_from_slice(&tr.logp);
             f.vals.extend_from_slice(&tr.values);
@@ -660,6 +686,8 @@ struct FlatRollout {
     ground: Vec<usize>,
     /// The teachers' actions `[n × joints]` (empty without teachers).
     teacher: Vec<f32>,
+    /// Each sample's distillation weight (empty without teachers).
+    teacher_weight: Vec<f32>,
 }
 
 /// An iteration's samples, ready for the minibatch loop ([`Ppo::prepare`]).

@@ -6,6 +6,12 @@
 //! decays linearly to `floor` at `decay_steps` env steps and stays there (`floor` 0: the
 //! run is plain PPO from then on).
 //!
+//! With a gate, the floor holds only where the student lags: on a task whose training
+//! episodes' return (an exponential moving average over the task's episodes since
+//! pretraining ended) is below `gate` × its teacher's evaluated return; the other tasks'
+//! weight decays to 0, so PPO is free to go beyond the teacher where the student already
+//! matches it and keeps pulling toward the teacher where it does not.
+//!
 //! The first `pretrain_steps` env steps are pure distillation (DAgger, Ross et al. 2011):
 //! the policy learns from the distillation term alone (PPO's surrogate is off, the
 //! learning rate stays at its configured value), and each step's action is the teacher's
@@ -34,7 +40,16 @@ pub struct Teachers {
     pub floor: f64,
     /// Env steps of pure distillation at the start.
     pub pretrain_steps: u64,
+    /// The floor holds on a task while the student's return there is below `gate` × its
+    /// teacher's (0: on every task).
+    pub gate: f64,
+    /// Per teacher, its evaluated mean return (what the gate compares with).
+    returns: Vec<f64>,
 }
+
+/// The weight of each new episode's return in a task's moving average (the gate's): about
+/// the last 20 episodes count.
+pub const GATE_EMA_RATE: f64 = 0.05;
 
 impl Teachers {
     /// Teachers for `worlds` from `(task, blob)` pairs (one per task the worlds run); every
@@ -79,7 +94,24 @@ impl Teachers {
             decay_steps,
             floor,
             pretrain_steps,
+            gate: 0.0,
+            returns: Vec::new(),
         })
+    }
+
+    /// The same teachers with the floor held only on lagging tasks: `returns` are the
+    /// teachers' evaluated mean returns, in the order of construction's `by_task`.
+    pub fn gated(mut self, gate: f64, returns: Vec<f64>) -> Result<Teachers, String> {
+        if gate > 0.0 && returns.len() != self.blobs.len() {
+            return Err(format!(
+                "{} teacher returns for {} teachers",
+                returns.len(),
+                self.blobs.len()
+            ));
+        }
+        self.gate = gate;
+        self.returns = returns;
+        Ok(self)
     }
 
     /// Whether the iteration starting after `env_steps` env steps is pure distillation.
@@ -98,15 +130,60 @@ impl Teachers {
     /// The weight after `env_steps` env steps: `coef` while pretraining, then falling
     /// linearly to `floor` at `decay_steps`.
     pub fn coef_at(&self, env_steps: u64) -> f64 {
+        self.weight_at(env_steps, self.floor)
+    }
+
+    /// The schedule with lower bound `floor`.
+    fn weight_at(&self, env_steps: u64, floor: f64) -> f64 {
         if self.pretraining(env_steps) {
             return self.coef;
         }
         let (from, to) = (self.pretrain_steps as f64, self.decay_steps as f64);
         if to <= from {
-            return self.floor;
+            return floor;
         }
         let left = (1.0 - (env_steps as f64 - from) / (to - from)).clamp(0.0, 1.0);
-        self.floor + (self.coef - self.floor) * left
+        floor + (self.coef - floor) * left
+    }
+
+    /// Whether the gate holds the floor on teacher `k`'s task, given each task's moving
+    /// average `ema` (none yet: held).
+    pub fn holds(&self, k: usize, ema: &[Option<f64>]) -> bool {
+        if self.gate <= 0.0 {
+            return true;
+        }
+        match ema.get(k).copied().flatten() {
+            Some(r) => r < self.gate * self.returns[k],
+            None => true,
+        }
+    }
+
+    /// Each world's weight after `env_steps`: the schedule, with the floor where the gate
+    /// holds it and 0 elsewhere.
+    pub fn world_weights(&self, env_steps: u64, ema: &[Option<f64>]) -> Vec<f64> {
+        self.worlds
+            .iter()
+            .map(|&(k, _, _)| {
+                let floor = if self.holds(k, ema) { self.floor } else { 0.0 };
+                self.weight_at(env_steps, floor)
+            })
+            .collect()
+    }
+
+    /// Tasks (teachers) whose floor the gate holds.
+    pub fn held(&self, ema: &[Option<f64>]) -> usize {
+        (0..self.blobs.len())
+            .filter(|&k| self.holds(k, ema))
+            .count()
+    }
+
+    /// Moves the moving average of world `world`'s task by one finished episode's return.
+    pub fn track(&self, ema: &mut Vec<Option<f64>>, world: usize, ret: f64) {
+        if ema.len() != self.blobs.len() {
+            ema.resize(self.blobs.len(), None);
+        }
+        let e = &mut ema[self.worlds[world].0];
+        *e = Some(e.map_or(ret, |m| m + GATE_EMA_RATE * (ret - m)));
     }
 
     /// The teachers' policies, parsed from their validated blobs.
@@ -149,6 +226,8 @@ mod tests {
             decay_steps: 300,
             floor,
             pretrain_steps: 100,
+            gate: 0.0,
+            returns: Vec::new(),
         }
     }
 
@@ -163,5 +242,35 @@ mod tests {
         assert!((held.coef_at(200) - 0.7).abs() < 1e-12);
         assert_eq!(held.coef_at(300), 0.4);
         assert_eq!(held.coef_at(10_000), 0.4);
+    }
+
+    #[test]
+    fn the_gate_holds_the_floor_only_where_the_student_lags() {
+        let mut t = schedule(1.0);
+        t.blobs = vec![Vec::new(), Vec::new()];
+        // Worlds 0 and 2 run task 0, world 1 task 1.
+        t.worlds = vec![(0, 0, 0), (1, 1, 1), (0, 0, 0)];
+        let t = t.gated(0.8, vec![1000.0, 2000.0]).expect("gated");
+        let mut ema = Vec::new();
+        // No episode yet: every task is held.
+        assert_eq!(t.world_weights(10_000, &ema), [1.0, 1.0, 1.0]);
+        t.track(&mut ema, 0, 900.0);
+        t.track(&mut ema, 1, 1000.0);
+        assert_eq!(ema, [Some(900.0), Some(1000.0)]);
+        // Task 0 matches 0.8 of its teacher and decays to 0; task 1 does not and stays.
+        assert_eq!(t.world_weights(10_000, &ema), [0.0, 1.0, 0.0]);
+        assert_eq!(t.held(&ema), 1);
+        // While pretraining every task gets `coef`; halfway through the decay task 0 is at
+        // half of it.
+        assert_eq!(t.world_weights(50, &ema), [1.0, 1.0, 1.0]);
+        assert_eq!(t.world_weights(200, &ema), [0.5, 1.0, 0.5]);
+        // The average moves by GATE_EMA_RATE of each new episode's difference.
+        // A fall below 0.8 of the teacher holds task 0 again.
+        t.track(&mut ema, 2, -5000.0);
+        assert!((ema[0].unwrap() - (900.0 - GATE_EMA_RATE * 5900.0)).abs() < 1e-9);
+        assert_eq!(t.world_weights(10_000, &ema), [1.0, 1.0, 1.0]);
+        // Without a gate the floor holds everywhere.
+        let plain = schedule(0.4);
+        assert!(plain.holds(0, &[Some(1e9)]));
     }
 }

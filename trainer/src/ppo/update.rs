@@ -470,8 +470,8 @@ pub struct Flat<'a> {
     pub ground: &'a [usize],
     /// The teachers' actions `[n × joints]` (empty: no distillation term).
     pub teacher: &'a [f32],
-    /// The distillation term's weight.
-    pub distill_coef: f64,
+    /// Each sample's distillation weight (with `teacher`).
+    pub teacher_weight: &'a [f32],
     /// Whether PPO's surrogate trains the policy (off while pretraining on teachers).
     pub surrogate: bool,
 }
@@ -511,7 +511,6 @@ fn chunk_gradient(
         clip: cfg.clip_coef,
         vf_coef: cfg.vf_coef,
         clip_vloss: cfg.clip_vloss,
-        distill_coef: s.distill_coef,
         surrogate: s.surrogate,
         n: idx.len(),
     };
@@ -529,6 +528,7 @@ fn chunk_gradient(
         if !s.teacher.is_empty() {
             smp.teacher
                 .extend_from_slice(&s.teacher[i * a_dim..(i + 1) * a_dim]);
+            smp.teacher_weight.push(s.teacher_weight[i]);
         }
     }
     let (_, st, grad) = ppo_loss_in(model, p, &smp, &consts, 0.0, pool);
