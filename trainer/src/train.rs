@@ -527,7 +527,8 @@ pub fn train(
     }
     let mut last_returns = vec![f64::NAN; task_names.len()];
     let metrics_path = out.join("metrics.csv");
-    let mut kept = vec![metrics_header(&task_names)];
+    let gated = cfg.distill.teachers.is_some() && cfg.distill.gate > 0.0;
+    let mut kept = vec![metrics_header(&task_names, gated)];
     if resume {
         last_returns = resume_from(out, &mut shared, last_returns.len())?;
         // Keep the metrics rows up to the checkpoint; the rest is recomputed identically.
@@ -562,15 +563,14 @@ pub fn train(
             bail!("iteration {}: non-finite loss or parameters; the last good checkpoint in {} is kept", m.iteration, out.display());
         }
         let mean_ret = update_returns(&mut last_returns, &m);
-        writeln!(
-            csv,
-            "{}",
-            metrics_row(&m, start.elapsed().as_secs_f64(), mean_ret, &last_returns)
-        )?;
+        // With a distillation gate, how many tasks it holds the floor on from now.
+        let held = gated.then(|| shared.parts.iter().map(Ppo::distill_held).sum::<usize>());
+        let mut row = metrics_row(&m, start.elapsed().as_secs_f64(), mean_ret, &last_returns);
+        if let Some(h) = held {
+            row.push_str(&format!(",{h}"));
+        }
+        writeln!(csv, "{row}")?;
         csv.flush()?;
-        // With a distillation gate, how many tasks it holds the floor on.
-        let held = (cfg.distill.gate > 0.0)
-            .then(|| shared.parts.iter().map(Ppo::distill_held).sum::<usize>());
         bar.update(m.env_steps, mean_ret, held);
         let stop = stop_after_iterations.is_some_and(|k| run_iterations >= k);
         let interrupt = INTERRUPTED.load(std::sync::atomic::Ordering::SeqCst);
@@ -632,11 +632,15 @@ fn resume_from(out: &Path, shared: &mut SharedPpo, tasks: usize) -> Result<Vec<f
     Ok(last_returns)
 }
 
-/// `metrics.csv`'s header: the iteration's metrics, then one return column per task.
-fn metrics_header(task_names: &[String]) -> String {
+/// `metrics.csv`'s header: the iteration's metrics, then one return column per task, then
+/// with a distillation gate the number of tasks it holds the floor on after the iteration.
+fn metrics_header(task_names: &[String], gated: bool) -> String {
     let mut header = String::from("iteration,env_steps,wall_s,mean_return,policy_loss,value_loss,entropy,approx_kl,clipfrac,explained_variance,learning_rate,rollout_s,update_s,distill_loss");
     for t in task_names {
         header.push_str(&format!(",return:{t}"));
+    }
+    if gated {
+        header.push_str(",distill_held");
     }
     header
 }

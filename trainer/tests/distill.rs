@@ -80,13 +80,32 @@ fn pretraining_fits_the_teachers_and_the_log_std_starts_where_set() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Trains `cfg` into a fresh directory and returns its final checkpoint.
-fn trained(cfg: &TrainConfig, name: &str) -> checkpoint::Checkpoint {
+/// A finished run: its learner and, with a gate, `metrics.csv`'s `distill_held` column.
+struct Trained {
+    learner: strider::ppo::Learner,
+    held: Vec<usize>,
+}
+
+/// Trains `cfg` into a fresh directory.
+fn trained(cfg: &TrainConfig, name: &str) -> Trained {
     let dir = temp(name);
     train(cfg.clone(), &dir, false, None, true).expect(name);
     let ck = checkpoint::load(&dir.join("checkpoint.json")).expect("checkpoint");
+    let text = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics");
+    let header: Vec<&str> = text.lines().next().expect("header").split(',').collect();
+    let held = match header.iter().position(|h| *h == "distill_held") {
+        Some(col) => text
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').nth(col).expect("cell").parse().expect("count"))
+            .collect(),
+        None => Vec::new(),
+    };
     let _ = std::fs::remove_dir_all(&dir);
-    ck
+    Trained {
+        learner: ck.learner,
+        held,
+    }
 }
 
 #[test]
@@ -102,6 +121,11 @@ fn the_gate_holds_the_floor_only_on_lagging_tasks() {
     assert_eq!(held.learner.params, lagging.learner.params);
     let ema = &lagging.learner.distill_ema;
     assert!(ema.len() == 2 && ema.iter().all(Option::is_some), "{ema:?}");
+    assert_eq!(
+        lagging.held,
+        [2, 2, 2, 2],
+        "both tasks held after every iteration"
+    );
     // A gate below every return: no task lags once its first episode has ended, and the
     // weight decays to 0 as with no floor at all.
     cfg.distill.gate = 1e-9;
@@ -113,6 +137,10 @@ fn the_gate_holds_the_floor_only_on_lagging_tasks() {
         trained(&plain, "plain").learner.params
     );
     assert_ne!(released.learner.params, held.learner.params);
+    // Pretraining holds both; then none once each task has finished an episode.
+    assert_eq!(&released.held[..2], [2, 2]);
+    assert_eq!(released.held[3], 0, "{:?}", released.held);
+    assert!(held.held.is_empty(), "no gate, no column");
 }
 
 #[test]
