@@ -34,6 +34,7 @@ pub mod estimator;
 pub mod eval;
 pub mod files;
 pub mod hil;
+pub mod init;
 pub mod kernels;
 pub mod model;
 pub mod nn;

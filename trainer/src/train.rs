@@ -6,6 +6,7 @@
 use crate::checkpoint;
 use crate::distill::{self, DistillConfig};
 use crate::files::write_atomic;
+use crate::init::InitConfig;
 use crate::model::{Model, ObsNorm, Spec};
 use crate::ppo::{Metrics, Ppo, PpoConfig, SharedPpo, Teachers, WorldTask};
 use crate::tasks::{load_pool, resolve_tasks};
@@ -133,6 +134,8 @@ pub struct TrainConfig {
     pub ppo: PpoConfig,
     /// Distillation from per-task teachers while PPO trains (off by default).
     pub distill: DistillConfig,
+    /// Where the run starts: a fresh network, or an exported policy's ([`crate::init`]).
+    pub init: InitConfig,
 }
 
 impl TrainConfig {
@@ -156,6 +159,7 @@ impl Default for TrainConfig {
             net: NetConfig::default(),
             ppo: PpoConfig::default(),
             distill: DistillConfig::default(),
+            init: InitConfig::default(),
         }
     }
 }
@@ -345,6 +349,9 @@ fn several_skeletons_allowed(
     if cfg.distill.teachers.is_some() {
         bail!("the tasks span {} skeletons ({examples}); [distill] teachers are not supported across skeletons", by_skeleton.len());
     }
+    if cfg.init.policy.is_some() {
+        bail!("the tasks span {} skeletons ({examples}); [init] policy is not supported across skeletons", by_skeleton.len());
+    }
     Ok(())
 }
 
@@ -371,6 +378,8 @@ pub fn fresh_learner(s: &Setup, cfg: &TrainConfig) -> Result<Ppo> {
         cfg.seed,
         cfg.steps,
     );
+    crate::init::check(&cfg.init)?;
+    crate::init::start_from_blob(&mut ppo, &cfg.init, (&s.robots, &s.grounds))?;
     ppo.teachers = teachers(cfg, &ppo)?;
     if let (Some(_), Some(v)) = (&ppo.teachers, cfg.distill.log_std) {
         let at = ppo.model.layout_log_std();

@@ -394,18 +394,7 @@ fn start_from_blob(
     for v in &mut p[ls..ls + ppo.model.spec.joints] {
         *v = (init_std as f32).ln();
     }
-    let (mean, var) = (
-        policy.tensor(strider_runtime::blob::Role::ObsMean),
-        policy.tensor(strider_runtime::blob::Role::ObsVar),
-    );
-    let (Some(mean), Some(var)) = (mean, var) else {
-        bail!("the blob has no observation normaliser");
-    };
-    let od = ppo.model.spec.obs_dim();
-    ppo.learner.obs_stat.mean = (0..od).map(|i| mean.get(i) as f64).collect();
-    ppo.learner.obs_stat.var = (0..od).map(|i| var.get(i) as f64).collect();
-    ppo.learner.obs_stat.count = 1e6;
-    ppo.freeze_obs_norm = true;
+    strider::init::import_normaliser(ppo, policy)?;
     ppo.frozen = Some(learnable(&ppo.model, new_row, learn));
     Ok(())
 }

@@ -28,6 +28,7 @@ use std::path::{Path, PathBuf};
 use strider::distill::DistillConfig;
 use strider::eval::{evaluate, TaskEval, EVAL_SEED};
 use strider::files::write_atomic;
+use strider::init::InitConfig;
 use strider::plot::{smooth, Line};
 use strider::ppo::PpoConfig;
 use strider::score::{ground_of, paired, Scores, Specialists, Summary, TaskReturns};
@@ -135,6 +136,8 @@ pub struct ExperimentConfig {
     pub ppo: PpoConfig,
     /// Distillation from per-task teachers, for every method's runs.
     pub distill: DistillConfig,
+    /// Where every run starts (a fresh network unless it names a policy blob).
+    pub init: InitConfig,
     /// The `--quick` variant.
     pub quick: QuickConfig,
 }
@@ -157,6 +160,7 @@ impl Default for ExperimentConfig {
             net: NetConfig::default(),
             ppo: PpoConfig::default(),
             distill: DistillConfig::default(),
+            init: InitConfig::default(),
             quick: QuickConfig::default(),
         }
     }
@@ -215,6 +219,7 @@ fn run_config(cfg: &ExperimentConfig, method: Method, seed: u64) -> TrainConfig 
         net: cfg.net.clone(),
         ppo: cfg.ppo.clone(),
         distill: cfg.distill.clone(),
+        init: cfg.init.clone(),
     }
 }
 

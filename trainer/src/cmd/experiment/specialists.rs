@@ -110,6 +110,7 @@ pub fn run(args: SpecialistsArgs) -> Result<()> {
                 net: cfg.net.clone(),
                 ppo: cfg.ppo.clone(),
                 distill: Default::default(),
+                init: cfg.init.clone(),
             };
             let name = strider::distill::specialist_run_name(task, seed);
             let index = k * cfg.seeds.len() + s + 1;

@@ -1,0 +1,121 @@
+//! `[init] policy`: a run starts from a committed multitask blob — the network, embeddings
+//! and normaliser it exports are the blob's until the optimiser moves them — and a blob
+//! that does not fit the run is refused before anything is written.
+
+use std::path::{Path, PathBuf};
+use strider::train::{train, Method, TrainConfig};
+use strider_runtime::blob::Policy;
+use strider_runtime::blob::Role::{ObsMean, ObsVar};
+use strider_runtime::model::{forward, Workspace};
+
+/// The committed three-grounds policy of seed 1 (compact GNN-embedding, the shipped pool).
+fn blob() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../docs/results/ablations/runs/three-grounds-20m-s1/policy.blob")
+}
+
+/// One iteration on one of the blob's tasks with its network sizes, starting from it.
+fn fine_tune() -> TrainConfig {
+    let mut cfg = TrainConfig {
+        method: Method::GnnEmbedding,
+        seed: 2,
+        tasks: vec!["hopper-05:snow".into()],
+        ..TrainConfig::default()
+    };
+    (cfg.net.hidden, cfg.net.rounds, cfg.net.head) = (32, 2, vec![32]);
+    (cfg.ppo.num_envs, cfg.ppo.num_steps, cfg.ppo.num_minibatches) = (2, 128, 2);
+    cfg.steps = 2 * 128;
+    cfg.init.policy = Some(blob());
+    cfg
+}
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("strider-init-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// The blob's deterministic actions on a few observations, for a few robot × ground rows.
+fn actions(bytes: &[u8]) -> Vec<f32> {
+    let p = Policy::from_bytes(bytes).expect("blob");
+    let mut ws = Box::new(Workspace::new());
+    let mut out = Vec::new();
+    for (k, (robot, ground)) in [(0, 0), (5, 1), (19, 3)].into_iter().enumerate() {
+        // Near the normaliser's mean: inside the range the policy was trained on.
+        let (mean, var) = (
+            p.tensor(ObsMean).expect("mean"),
+            p.tensor(ObsVar).expect("var"),
+        );
+        let obs: Vec<f32> = (0..11)
+            .map(|i| mean.get(i) + 0.5 * ((i + k) as f32 * 0.37).sin() * var.get(i).sqrt())
+            .collect();
+        let mut a = [0.0f32; 3];
+        forward(&p, &mut ws, &obs, robot, ground, &mut a).expect("forward");
+        out.extend_from_slice(&a);
+    }
+    out
+}
+
+#[test]
+fn a_run_starts_from_the_blob() {
+    // With a zero learning rate nothing moves: the run exports the blob's policy.
+    let dir = temp("same");
+    let mut cfg = fine_tune();
+    (cfg.ppo.learning_rate, cfg.ppo.anneal_lr) = (0.0, false);
+    train(cfg.clone(), &dir, false, None, true).expect("trains");
+    let start = std::fs::read(blob()).expect("blob");
+    let exported = std::fs::read(dir.join("policy.blob")).expect("exported");
+    assert_eq!(actions(&exported), actions(&start));
+    let _ = std::fs::remove_dir_all(&dir);
+    // It learns from there, and the action noise starts where [init] log_std says.
+    let dir = temp("moves");
+    let mut cfg = fine_tune();
+    cfg.init.log_std = Some(-1.2);
+    train(cfg.clone(), &dir, false, None, true).expect("trains");
+    let exported = std::fs::read(dir.join("policy.blob")).expect("exported");
+    assert_ne!(actions(&exported), actions(&start));
+    let ck = strider::checkpoint::load(&dir.join("checkpoint.json")).expect("checkpoint");
+    let s = strider::train::setup(&cfg).expect("setup");
+    let at = s.model().layout_log_std();
+    assert!(ck.learner.params[at..at + 3]
+        .iter()
+        .all(|&v| (v + 1.2).abs() < 0.05));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_blob_that_does_not_fit_is_refused_before_the_run_is_written() {
+    type Change = Box<dyn Fn(&mut TrainConfig)>;
+    let cases: Vec<(Change, &str)> = vec![
+        (
+            Box::new(|c| c.init.policy = Some(PathBuf::from("no/such.blob"))),
+            "cannot read",
+        ),
+        (Box::new(|c| c.net.hidden = 16), "is not this model's"),
+        (Box::new(|c| c.method = Method::Mlp), "is not this model's"),
+        (
+            Box::new(|c| {
+                c.pool = Some(
+                    Path::new(env!("CARGO_MANIFEST_DIR")).join("../sim/data/walker2d-pool.toml"),
+                );
+                c.tasks = vec!["train".into()];
+            }),
+            "not the run's pool's",
+        ),
+        (
+            Box::new(|c| {
+                c.init.policy = None;
+                c.init.log_std = Some(-1.0);
+            }),
+            "needs an [init] policy",
+        ),
+    ];
+    for (k, (change, expected)) in cases.into_iter().enumerate() {
+        let dir = temp(&format!("bad{k}"));
+        let mut cfg = fine_tune();
+        change(&mut cfg);
+        let err = train(cfg, &dir, false, None, true).expect_err("refused");
+        assert!(format!("{err:#}").contains(expected), "{err:#}");
+        assert!(!dir.exists(), "nothing written for a refused run");
+    }
+}
