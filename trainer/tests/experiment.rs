@@ -276,42 +276,52 @@ fn specialists_quick_train_one_policy_per_task_and_resume() {
 }
 
 /// Fine-tuned specialists, quick: each task's run starts from the committed multitask blob
-/// and is a GNN-embedding policy, usable as a teacher like any other specialist.
+/// its config names and is a GNN-embedding policy, usable as a teacher like any other
+/// specialist.
 #[test]
 fn finetuned_specialists_start_from_the_multitask_blob() {
-    let sp = dir("finetuned");
-    let sps = sp.to_str().expect("utf8");
-    let args = [
-        "experiment",
-        "specialists",
-        "--config",
-        "configs/finetuned-specialists.toml",
-        "--out",
-        sps,
-        "--tasks",
-        "hopper-05:snow,hopper-05:grass",
-        "--quick",
-        "--quiet",
-    ];
-    let table = ok(&strider(&args));
-    assert!(table.contains("hopper-05:grass"), "{table}");
-    let run = sp.join("runs").join("hopper-05_snow-s1");
-    let config = std::fs::read_to_string(run.join("config.toml")).expect("config");
-    assert!(
-        config.contains("three-grounds-20m-s2/policy.blob"),
-        "{config}"
-    );
-    let listed = json(&sp.join("specialists.json"));
-    assert_eq!(listed["tasks"].as_array().map(Vec::len), Some(2));
-    let tasks = ["hopper-05:snow".to_string(), "hopper-05:grass".to_string()];
-    let teachers = strider::distill::load_teachers(&sp, &tasks).expect("teachers");
-    let blob = strider_runtime::blob::Policy::from_bytes(&teachers[0].blob).expect("blob");
-    assert_eq!(
-        blob.manifest.robots.len(),
-        20,
-        "a multitask network's tables"
-    );
-    let _ = std::fs::remove_dir_all(sp);
+    for (config, start) in [
+        (
+            "finetuned-specialists.toml",
+            "three-grounds-20m-s2/policy.blob",
+        ),
+        (
+            "refined-specialists.toml",
+            "distill-head64-20m-s2/policy.blob",
+        ),
+    ] {
+        let sp = dir(&format!("finetuned-{config}"));
+        let sps = sp.to_str().expect("utf8");
+        let config = format!("configs/{config}");
+        let args = [
+            "experiment",
+            "specialists",
+            "--config",
+            &config,
+            "--out",
+            sps,
+            "--tasks",
+            "hopper-05:snow,hopper-05:grass",
+            "--quick",
+            "--quiet",
+        ];
+        let table = ok(&strider(&args));
+        assert!(table.contains("hopper-05:grass"), "{table}");
+        let run = sp.join("runs").join("hopper-05_snow-s1");
+        let written = std::fs::read_to_string(run.join("config.toml")).expect("config");
+        assert!(written.contains(start), "{config}: {written}");
+        let listed = json(&sp.join("specialists.json"));
+        assert_eq!(listed["tasks"].as_array().map(Vec::len), Some(2));
+        let tasks = ["hopper-05:snow".to_string(), "hopper-05:grass".to_string()];
+        let teachers = strider::distill::load_teachers(&sp, &tasks).expect("teachers");
+        let blob = strider_runtime::blob::Policy::from_bytes(&teachers[0].blob).expect("blob");
+        assert_eq!(
+            blob.manifest.robots.len(),
+            20,
+            "{config}: a multitask network's tables"
+        );
+        let _ = std::fs::remove_dir_all(sp);
+    }
 }
 
 fn refs(v: &[String]) -> Vec<&str> {
