@@ -4,7 +4,7 @@
 //! is, so the inputs mean what they meant to the blob); the critic, which no blob carries,
 //! starts fresh.
 
-use crate::ppo::Ppo;
+use crate::ppo::{Ppo, SharedPpo};
 use anyhow::{bail, ensure, Context, Result};
 use std::path::PathBuf;
 use strider_runtime::blob::{Policy, Role};
@@ -19,6 +19,10 @@ pub struct InitConfig {
     /// The action noise's log standard deviation at the start (default: the network's
     /// initialisation, 0; a fine-tuned policy explores less, e.g. ln 0.3 ≈ −1.2).
     pub log_std: Option<f64>,
+    /// Env steps at the start in which only the critic learns (default none): the blob's
+    /// policy acts unchanged while the fresh critic learns its returns, so the first policy
+    /// updates follow advantages of a fitted critic rather than of a random one.
+    pub critic_warmup: Option<u64>,
 }
 
 /// Loads the blob `cfg.policy` into the fresh learner `ppo` of a run over the pool's
@@ -82,5 +86,28 @@ pub fn check(cfg: &InitConfig) -> Result<()> {
     if cfg.log_std.is_some() && cfg.policy.is_none() {
         bail!("[init] log_std needs an [init] policy");
     }
+    if cfg.critic_warmup.is_some() && cfg.policy.is_none() {
+        bail!("[init] critic_warmup needs an [init] policy");
+    }
     Ok(())
+}
+
+/// Freezes every learner's policy and `log σ` while the run is inside its critic warm-up
+/// and thaws them ([`Ppo::thaw`]) at the first iteration after it; `per_iteration` is the
+/// run's env steps per iteration. Decided from the env steps taken, so a resumed run is
+/// where an uninterrupted one would be.
+pub fn apply_critic_warmup(shared: &mut SharedPpo, cfg: &InitConfig, per_iteration: u64) {
+    let Some(warmup) = cfg.critic_warmup else {
+        return;
+    };
+    let steps = shared.env_steps();
+    for ppo in &mut shared.parts {
+        if steps < warmup {
+            ppo.frozen = Some(ppo.model.actor_mask());
+        } else if steps < warmup + per_iteration {
+            // The first iteration after the warm-up (also when resumed right at it).
+            ppo.frozen = Some(ppo.model.actor_mask());
+            ppo.thaw(None);
+        }
+    }
 }

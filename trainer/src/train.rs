@@ -563,6 +563,7 @@ pub fn train(
     let steps_at_start = shared.env_steps();
     let mut run_iterations = 0u64;
     while shared.iteration() < total {
+        crate::init::apply_critic_warmup(&mut shared, &cfg.init, per_iteration);
         let m = shared.iterate();
         run_iterations += 1;
         if !m.policy_loss.is_finite()

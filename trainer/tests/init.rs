@@ -109,6 +109,13 @@ fn a_blob_that_does_not_fit_is_refused_before_the_run_is_written() {
             }),
             "needs an [init] policy",
         ),
+        (
+            Box::new(|c| {
+                c.init.policy = None;
+                c.init.critic_warmup = Some(256);
+            }),
+            "critic_warmup needs an [init] policy",
+        ),
     ];
     for (k, (change, expected)) in cases.into_iter().enumerate() {
         let dir = temp(&format!("bad{k}"));
@@ -118,4 +125,35 @@ fn a_blob_that_does_not_fit_is_refused_before_the_run_is_written() {
         assert!(format!("{err:#}").contains(expected), "{err:#}");
         assert!(!dir.exists(), "nothing written for a refused run");
     }
+}
+
+#[test]
+fn a_critic_warmup_keeps_the_blobs_policy_while_the_critic_learns() {
+    let start = std::fs::read(blob()).expect("blob");
+    // A warm-up over the whole run: the blob's policy and σ unchanged, the critic moved.
+    let dir = temp("warm");
+    let mut cfg = fine_tune();
+    cfg.steps *= 2; // two iterations
+    cfg.init.log_std = Some(-1.2);
+    cfg.init.critic_warmup = Some(cfg.steps);
+    train(cfg.clone(), &dir, false, None, true).expect("trains");
+    let exported = std::fs::read(dir.join("policy.blob")).expect("exported");
+    assert_eq!(actions(&exported), actions(&start));
+    let ck = strider::checkpoint::load(&dir.join("checkpoint.json")).expect("checkpoint");
+    let s = strider::train::setup(&cfg).expect("setup");
+    let fresh = strider::train::fresh_learner(&s, &cfg).expect("learner");
+    let actor = fresh.model.actor_mask();
+    let (trained, initial) = (&ck.learner.params, &fresh.learner.params);
+    assert!((0..actor.len())
+        .filter(|&i| actor[i])
+        .all(|i| trained[i] == initial[i]));
+    assert!((0..actor.len()).any(|i| !actor[i] && trained[i] != initial[i]));
+    let _ = std::fs::remove_dir_all(&dir);
+    // A warm-up of the first iteration only: the second moves the policy.
+    let dir = temp("warm-then-learn");
+    cfg.init.critic_warmup = Some(cfg.steps / 2);
+    train(cfg, &dir, false, None, true).expect("trains");
+    let exported = std::fs::read(dir.join("policy.blob")).expect("exported");
+    assert_ne!(actions(&exported), actions(&start));
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -191,7 +191,7 @@ fn run_marks(
     while ppo.learner.iteration < ppo.total_iterations() {
         if let Some((until, _)) = &warmup {
             if ppo.learner.env_steps >= *until {
-                ppo.frozen = warmup.take().and_then(|(_, mask)| mask);
+                ppo.thaw(warmup.take().and_then(|(_, mask)| mask));
             }
         }
         let m = ppo.iterate();
@@ -270,7 +270,7 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
     );
     start_from_blob(&mut ppo, &policy, new_row, a.init_std, a.learn)?;
     let warmup = (a.critic_warmup > 0).then(|| {
-        let after = ppo.frozen.replace(critic_only(&ppo.model));
+        let after = ppo.frozen.replace(ppo.model.actor_mask());
         (a.critic_warmup, after)
     });
     let (adapted, blob) = run_marks(
@@ -423,16 +423,6 @@ fn learnable(model: &Model, new_row: usize, learn: Learn) -> Vec<bool> {
     for i in model.robot_row(new_row) {
         frozen[i] = false;
     }
-    frozen
-}
-
-/// The mask of a critic warm-up: the policy and σ frozen, only the critic learns.
-fn critic_only(model: &Model) -> Vec<bool> {
-    let mut frozen = model.policy_mask();
-    let ls = model.layout_log_std();
-    frozen[ls..ls + model.spec.joints]
-        .iter_mut()
-        .for_each(|v| *v = true);
     frozen
 }
 

@@ -432,6 +432,16 @@ impl Model {
         m
     }
 
+    /// Everything but the value trunk: `true` at the policy's parameters and at `log σ`. As a
+    /// frozen mask it leaves only the critic learning (a critic warm-up for an imported
+    /// policy, whose blob carries no critic).
+    pub fn actor_mask(&self) -> Vec<bool> {
+        let mut m = self.policy_mask();
+        let ls = self.layout.log_std;
+        m[ls..ls + self.spec.joints].fill(true);
+        m
+    }
+
     /// The policy head's weights and biases (the per-joint decoder of a GNN, the whole
     /// network of an MLP): `true` at those indices.
     pub fn policy_head_mask(&self) -> Vec<bool> {

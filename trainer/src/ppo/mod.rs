@@ -314,7 +314,8 @@ pub struct Ppo {
     /// Distinct task names, in first-seen order (metrics columns).
     pub task_names: Vec<String>,
     /// Parameters kept fixed (`true`): their gradient is zeroed before the clip and Adam
-    /// (few-shot adaptation trains only a new embedding row and the critic).
+    /// (few-shot adaptation trains only a new embedding row and the critic). Change it
+    /// with [`Ppo::thaw`] when parameters start learning mid-run.
     pub frozen: Option<Vec<bool>>,
     /// Keep the observation normaliser as it is (an imported policy's).
     pub freeze_obs_norm: bool,
@@ -382,6 +383,24 @@ impl Ppo {
             tasks,
             task_names,
         }
+    }
+
+    /// Sets the frozen mask to `frozen` for the iterations from now on. Parameters that
+    /// were frozen start learning with Adam moments at zero, which the bias correction of
+    /// a late step count would turn into steps of about 3·lr in the sign of every gradient
+    /// at once; so when any parameter thaws, the step count restarts (the moments of the
+    /// parameters that were learning are kept, and their steps are smaller for a few
+    /// hundred updates).
+    pub fn thaw(&mut self, frozen: Option<Vec<bool>>) {
+        let thaws = match (&self.frozen, &frozen) {
+            (None, _) => false,
+            (Some(_), None) => true,
+            (Some(was), Some(now)) => was.iter().zip(now).any(|(&w, &n)| w && !n),
+        };
+        if thaws {
+            self.learner.t = 0;
+        }
+        self.frozen = frozen;
     }
 
     /// Iterations the budget allows.
