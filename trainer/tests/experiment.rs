@@ -66,7 +66,9 @@ fn multitask_and_transfer_quick_write_the_tables_and_figures_and_resume() {
         "{err}"
     );
 
-    // Transfer, reusing those runs: seen and unseen per method.
+    // Transfer, reusing those runs: seen and unseen per method. A run is found by its
+    // configuration, whatever its directory's name.
+    std::fs::rename(mt.join("runs/mlp-s1"), mt.join("runs/a-variant-s1")).expect("renamed");
     let tr = dir("transfer");
     let out = ok(&strider(&[
         "experiment",
@@ -667,4 +669,39 @@ fn robustness_runs_every_link_condition_and_never_emits_a_bad_command() {
     }
     assert!(out.join("robustness.png").exists());
     let _ = std::fs::remove_dir_all(out);
+}
+
+/// The recipe protocol's GNN-embedding row is the committed `distill-head64-20m` runs: its
+/// configuration matches theirs, so `--runs-from` finds them and only the baselines train.
+#[test]
+fn the_recipe_protocol_reuses_the_committed_distilled_runs() {
+    let d = dir("recipe-multitask");
+    let out = strider(&[
+        "experiment",
+        "multitask",
+        "--config",
+        "configs/recipe-multitask.toml",
+        "--out",
+        d.to_str().expect("utf8"),
+        "--runs-from",
+        "docs/results/ablations",
+        "--stop-after-iterations",
+        "1",
+        "--quiet",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    for seed in 1..=3 {
+        assert!(
+            err.contains(&format!(
+                "gnn-embedding-s{seed}: docs/results/ablations/runs/distill-head64-20m-s{seed}\n"
+            )),
+            "{err}"
+        );
+    }
+    assert!(!d.join("runs/gnn-embedding-s1").exists(), "{err}");
+    assert!(
+        err.contains("mlp-embedding-s1 stopped before its last iteration"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(d);
 }

@@ -77,7 +77,8 @@ pub struct ExperimentArgs {
     #[arg(long)]
     quick: bool,
     /// Reuse the runs of another experiment's output (e.g. transfer from multitask's
-    /// `DIR`): a run there with the same configuration is used instead of training anew.
+    /// `DIR`): a finished run there with the same configuration — the run of the same name,
+    /// else any run under its `runs/` — is used instead of training anew.
     #[arg(long)]
     runs_from: Option<PathBuf>,
     /// No progress bars.
@@ -265,7 +266,7 @@ fn train_all(
             let name = format!("{}-s{seed}", method_name(method));
             let tc = run_config(cfg, method, seed);
             let index = k * cfg.seeds.len() + s + 1;
-            let reuse = a.runs_from.as_ref().map(|d| d.join("runs").join(&name));
+            let reuse = reusable_run(a, &name, &tc);
             let dir = train_run(a, &name, tc, reuse, (index, total), &mut progress)?;
             if !finished(&dir) {
                 bail!("{name} stopped before its last iteration (--stop-after-iterations); run the same command again to continue");
@@ -274,6 +275,25 @@ fn train_all(
         }
     }
     Ok(out)
+}
+
+/// The finished run of `--runs-from` with configuration `tc`: its run `name` if that is
+/// one, else the first (by name) of its `runs/` that is — an ablation variant's run, say,
+/// reused as a method's run of the same settings.
+pub(crate) fn reusable_run(a: &ExperimentArgs, name: &str, tc: &TrainConfig) -> Option<PathBuf> {
+    let runs = a.runs_from.as_ref()?.join("runs");
+    let fits = |d: &PathBuf| same_run(d, tc) && finished(d);
+    let named = runs.join(name);
+    if fits(&named) {
+        return Some(named);
+    }
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&runs)
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|d| d.is_dir())
+        .collect();
+    dirs.sort();
+    dirs.into_iter().find(fits)
 }
 
 /// Trains (or continues, or reuses the finished run in `reuse` when it holds the same

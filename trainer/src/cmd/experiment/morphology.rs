@@ -149,7 +149,7 @@ pub fn run(args: MorphologyArgs) -> Result<()> {
         .filter(|(kind, _, _)| args.only.is_empty() || args.only.contains(kind))
         .collect();
     for (i, (_, name, tc)) in chosen.iter().enumerate() {
-        let reuse = a.runs_from.as_ref().map(|d| d.join("runs").join(name));
+        let reuse = super::reusable_run(a, name, tc);
         let dir = train_run(
             a,
             name,
@@ -179,11 +179,7 @@ pub fn run(args: MorphologyArgs) -> Result<()> {
 /// Where run `name` of configuration `tc` lives: the finished run of `--runs-from` when it
 /// holds the same configuration, else under `DIR/runs/`.
 fn run_dir(a: &ExperimentArgs, name: &str, tc: &TrainConfig) -> PathBuf {
-    a.runs_from
-        .as_ref()
-        .map(|d| d.join("runs").join(name))
-        .filter(|d| super::same_run(d, tc) && super::finished(d))
-        .unwrap_or_else(|| a.out.join("runs").join(name))
+    super::reusable_run(a, name, tc).unwrap_or_else(|| a.out.join("runs").join(name))
 }
 
 /// A run's `[(task, return)]` on `split`, in the order of `names`.

@@ -114,7 +114,7 @@ pub fn run(args: SpecialistsArgs) -> Result<()> {
             };
             let name = strider::distill::specialist_run_name(task, seed);
             let index = k * cfg.seeds.len() + s + 1;
-            let reuse = a.runs_from.as_ref().map(|d| d.join("runs").join(&name));
+            let reuse = super::reusable_run(a, &name, &tc);
             let dir = train_run(a, &name, tc, reuse, (index, total), &mut progress)?;
             if !super::finished(&dir) {
                 bail!("{name} stopped before its last iteration (--stop-after-iterations); run the same command again to continue");
