@@ -671,7 +671,7 @@ fn robustness_runs_every_link_condition_and_never_emits_a_bad_command() {
     let _ = std::fs::remove_dir_all(out);
 }
 
-/// The recipe protocol's GNN-embedding row is the committed `distill-head64-20m` runs: its
+/// The recipe protocol's GNN-embedding row is the committed `distill-gated-20m` runs: its
 /// configuration matches theirs, so `--runs-from` finds them and only the baselines train.
 #[test]
 fn the_recipe_protocol_reuses_the_committed_distilled_runs() {
@@ -693,7 +693,7 @@ fn the_recipe_protocol_reuses_the_committed_distilled_runs() {
     for seed in 1..=3 {
         assert!(
             err.contains(&format!(
-                "gnn-embedding-s{seed}: docs/results/ablations/runs/distill-head64-20m-s{seed}\n"
+                "gnn-embedding-s{seed}: docs/results/ablations/runs/distill-gated-20m-s{seed}\n"
             )),
             "{err}"
         );
