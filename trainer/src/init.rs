@@ -101,12 +101,14 @@ pub fn apply_critic_warmup(shared: &mut SharedPpo, cfg: &InitConfig, per_iterati
         return;
     };
     let steps = shared.env_steps();
+    if steps >= warmup + per_iteration {
+        return; // past the thaw: a resumed run's checkpoint holds the restarted step count
+    }
     for ppo in &mut shared.parts {
-        if steps < warmup {
-            ppo.frozen = Some(ppo.model.actor_mask());
-        } else if steps < warmup + per_iteration {
-            // The first iteration after the warm-up (also when resumed right at it).
-            ppo.frozen = Some(ppo.model.actor_mask());
+        // Frozen for the warm-up; thawed at the first iteration after it, also when a run
+        // resumes right there (this process has frozen nothing yet).
+        ppo.frozen = Some(ppo.model.actor_mask());
+        if steps >= warmup {
             ppo.thaw(None);
         }
     }
