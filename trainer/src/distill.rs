@@ -5,7 +5,10 @@
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 
-/// Distillation settings (off unless `teachers` is set).
+/// Distillation settings (off unless `teachers` is set). The defaults are the multitask
+/// recipe's: 1M env steps of DAgger pretraining, then the weight falling from 1 to 0 over
+/// the run except on the tasks where the student lags its teacher (below 0.9 of its
+/// return), where it stays at 1.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DistillConfig {
@@ -40,9 +43,9 @@ impl Default for DistillConfig {
             teachers: None,
             coef: 1.0,
             decay_steps: None,
-            floor: 0.0,
-            pretrain_steps: 0,
-            gate: 0.0,
+            floor: 1.0,
+            pretrain_steps: 1_000_000,
+            gate: 0.9,
             log_std: None,
         }
     }
@@ -132,7 +135,7 @@ pub fn check(cfg: &DistillConfig) -> Result<()> {
     if cfg.teachers.is_some() && !(cfg.gate.is_finite() && (0.0..=2.0).contains(&cfg.gate)) {
         bail!("[distill] gate must lie in [0, 2], not {}", cfg.gate);
     }
-    if cfg.gate > 0.0 && cfg.floor == 0.0 {
+    if cfg.teachers.is_some() && cfg.gate > 0.0 && cfg.floor == 0.0 {
         bail!("[distill] gate holds the floor on the tasks where the student lags: set a floor > 0 (e.g. floor = coef)");
     }
     if cfg.log_std.is_some_and(|v| !(-5.0..=2.0).contains(&v)) {

@@ -63,7 +63,8 @@ impl Method {
     }
 }
 
-/// Network sizes (defaults: the paper's H 64, T 3, embeddings 16 + 16).
+/// Network sizes. The defaults are the multitask recipe's compact GNN (H 32, T 2, a 64 × 64
+/// head, embeddings 16 + 16); [`NetConfig::paper`] is the paper's size.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct NetConfig {
@@ -97,15 +98,27 @@ pub struct NetConfig {
 impl Default for NetConfig {
     fn default() -> Self {
         NetConfig {
-            hidden: 64,
-            rounds: 3,
-            head: vec![64],
+            hidden: 32,
+            rounds: 2,
+            head: vec![64, 64],
             mlp: vec![64, 64],
             robot_embed: 16,
             env_embed: 16,
             update_layers: 1,
             node_embed: 0,
             critic: Vec::new(),
+        }
+    }
+}
+
+impl NetConfig {
+    /// The paper's network: H 64, T 3, a 64-wide head, embeddings 16 + 16.
+    pub fn paper() -> Self {
+        NetConfig {
+            hidden: 64,
+            rounds: 3,
+            head: vec![64],
+            ..NetConfig::default()
         }
     }
 }
@@ -139,6 +152,25 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
+    /// The configuration with every setting that cannot act on the run reset to its
+    /// default: the `[distill]` weights without teachers, the GNN's sizes for an MLP method
+    /// and the MLP's layers for the GNN. Two configurations train the same policy when their
+    /// effective configurations are equal, whatever defaults each was written with.
+    pub fn effective(&self) -> TrainConfig {
+        let mut c = self.clone();
+        if c.distill.teachers.is_none() {
+            c.distill = DistillConfig::default();
+        }
+        let net = NetConfig::default();
+        if c.method == Method::GnnEmbedding {
+            c.net.mlp = net.mlp;
+        } else {
+            (c.net.hidden, c.net.rounds, c.net.head) = (net.hidden, net.rounds, net.head);
+            c.net.update_layers = net.update_layers;
+        }
+        c
+    }
+
     /// Reads a configuration file; a parse error names the file and the line.
     pub fn load(path: &Path) -> Result<TrainConfig> {
         let text = std::fs::read_to_string(path)
@@ -152,7 +184,7 @@ impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
             method: Method::GnnEmbedding,
-            steps: 1_000_000,
+            steps: 20_000_000,
             seed: 1,
             tasks: vec!["train".into()],
             pool: None,
@@ -558,7 +590,7 @@ pub fn train(
 
     watch_interrupts();
     let total = shared.total_iterations();
-    let mut bar = Progress::new(cfg.steps, shared.env_steps(), quiet);
+    let mut bar = Progress::new(shared.budget_env_steps(), shared.env_steps(), quiet);
     let start = std::time::Instant::now();
     let steps_at_start = shared.env_steps();
     let mut run_iterations = 0u64;

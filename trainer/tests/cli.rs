@@ -426,6 +426,8 @@ fn smoke_training_raises_the_return_and_exports_a_runnable_blob() {
     let out = run_dir("train-mlp");
     let o = strider(&[
         "train",
+        "--config",
+        "configs/hopper-mlp.toml",
         "--method",
         "mlp",
         "--tasks",
@@ -506,8 +508,9 @@ fn gnn_embedding_trains_on_the_split_and_evaluates_unseen_tasks() {
         "--quiet",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // The default batch shape is the recipe's, 40 worlds × 128 steps.
     assert!(
-        stderr(&o).contains("20 tasks: using 20 worlds"),
+        stderr(&o).contains("4096 env steps rounded up to 1 whole iterations of 5120"),
         "{}",
         stderr(&o)
     );
@@ -563,6 +566,8 @@ fn stop_and_resume_continue_bit_for_bit() {
     let split = run_dir("resume-b");
     let common = [
         "train",
+        "--config",
+        "configs/hopper-mlp.toml",
         "--method",
         "mlp",
         "--tasks",
@@ -781,6 +786,26 @@ fn train_refuses_to_overwrite_a_run_and_says_when_it_rounds() {
         stderr(&o)
     );
     assert!(std::fs::read(out.join("checkpoint.json")).expect("new") != before);
+    // More tasks than worlds: one world per task, the samples per iteration kept, said.
+    let o = strider(&[
+        "train",
+        "--config",
+        "configs/hopper-mlp.toml",
+        "--tasks",
+        "train",
+        "--steps",
+        "2040",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--overwrite",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("20 tasks: using 20 worlds × 102 steps per iteration"),
+        "{}",
+        stderr(&o)
+    );
     let _ = std::fs::remove_dir_all(out);
 }
 
@@ -921,10 +946,13 @@ fn training_off_a_terminal_prints_progress_lines() {
     let _ = std::fs::remove_dir_all(out);
 }
 
-/// `strider train` of the MLP on hopper-00:concrete for `steps` into `out`, with `extra`.
+/// `strider train` of the MLP on hopper-00:concrete (CleanRL's settings,
+/// `configs/hopper-mlp.toml`) for `steps` into `out`, with `extra`.
 fn train_mlp(out: &std::path::Path, steps: &str, extra: &[&str]) -> std::process::Output {
     let mut args = vec![
         "train",
+        "--config",
+        "configs/hopper-mlp.toml",
         "--method",
         "mlp",
         "--tasks",

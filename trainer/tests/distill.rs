@@ -5,18 +5,22 @@
 
 use std::path::{Path, PathBuf};
 use strider::checkpoint;
-use strider::train::{train, Method, TrainConfig};
+use strider::ppo::PpoConfig;
+use strider::train::{train, Method, NetConfig, TrainConfig};
 
 fn specialists() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/results/specialists/train")
 }
 
-/// Two tasks, a small GNN-embedding student, pretraining for the whole budget.
+/// Two tasks, a small GNN-embedding student, pretraining for the whole budget, CleanRL's
+/// PPO settings.
 fn student(iterations: u64) -> TrainConfig {
     let mut cfg = TrainConfig {
         method: Method::GnnEmbedding,
         seed: 3,
         tasks: vec!["hopper-00:ice".into(), "hopper-03:concrete".into()],
+        ppo: PpoConfig::cleanrl(),
+        net: NetConfig::paper(),
         ..TrainConfig::default()
     };
     cfg.net.hidden = 16;
@@ -29,6 +33,8 @@ fn student(iterations: u64) -> TrainConfig {
     cfg.steps = iterations * 4 * 128;
     cfg.distill.teachers = Some(specialists());
     cfg.distill.pretrain_steps = cfg.steps;
+    // No floor and no gate: the term decays to 0 over the run unless a test sets them.
+    (cfg.distill.floor, cfg.distill.gate) = (0.0, 0.0);
     cfg.distill.log_std = Some(-1.0);
     cfg
 }

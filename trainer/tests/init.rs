@@ -3,7 +3,8 @@
 //! that does not fit the run is refused before anything is written.
 
 use std::path::{Path, PathBuf};
-use strider::train::{train, Method, TrainConfig};
+use strider::ppo::PpoConfig;
+use strider::train::{train, Method, NetConfig, TrainConfig};
 use strider_runtime::blob::Policy;
 use strider_runtime::blob::Role::{ObsMean, ObsVar};
 use strider_runtime::model::{forward, Workspace};
@@ -20,6 +21,8 @@ fn fine_tune() -> TrainConfig {
         method: Method::GnnEmbedding,
         seed: 2,
         tasks: vec!["hopper-05:snow".into()],
+        ppo: PpoConfig::cleanrl(),
+        net: NetConfig::paper(),
         ..TrainConfig::default()
     };
     (cfg.net.hidden, cfg.net.rounds, cfg.net.head) = (32, 2, vec![32]);

@@ -6,8 +6,8 @@ use strider::checkpoint;
 use strider::eval::{evaluate, EVAL_SEED};
 use strider::files::policy_of;
 use strider::model::ObsNorm;
-use strider::ppo::SkeletonUpdate;
-use strider::train::{run_note, setup, train, Method, TrainConfig};
+use strider::ppo::{PpoConfig, SkeletonUpdate};
+use strider::train::{run_note, setup, train, Method, NetConfig, TrainConfig};
 
 fn tiny_mlp() -> TrainConfig {
     let mut cfg = TrainConfig {
@@ -15,6 +15,8 @@ fn tiny_mlp() -> TrainConfig {
         seed: 7,
         steps: 2 * 4 * 64,
         tasks: vec!["hopper-00:concrete".into()],
+        ppo: PpoConfig::cleanrl(),
+        net: NetConfig::paper(),
         ..TrainConfig::default()
     };
     cfg.ppo.num_envs = 4;
@@ -106,6 +108,8 @@ fn tiny_mixed() -> TrainConfig {
         steps: 2 * 6 * 32,
         tasks: vec!["hopper-00:ice,walker2d-01:snow,half-cheetah-02:grass".into()],
         pool: Some(concat!(env!("CARGO_MANIFEST_DIR"), "/../sim/data/mixed-pool.toml").into()),
+        ppo: PpoConfig::cleanrl(),
+        net: NetConfig::paper(),
         ..TrainConfig::default()
     };
     cfg.net.hidden = 8;
@@ -278,4 +282,49 @@ fn node_embeddings_past_the_capacity_or_outside_a_gnn_are_refused() {
     let e = train(mlp, &dir, false, None, true).expect_err("not a GNN");
     assert!(format!("{e}").contains("gnn-embedding"), "{e}");
     assert!(!dir.exists(), "a refused run writes nothing");
+}
+
+/// `strider train`'s defaults are the measured multitask recipe: configs/gnn-embedding.toml
+/// writes them out (with the committed specialists as teachers), and the committed
+/// `distill-gated-20m` runs, which the results report for it, were trained with exactly it.
+#[test]
+fn the_default_configuration_is_the_measured_recipe() {
+    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+    let load = |p: String| TrainConfig::load(std::path::Path::new(&p)).expect(&p);
+    let written = load(format!("{root}/configs/gnn-embedding.toml"));
+    let mut default = TrainConfig::default();
+    assert_eq!(default.distill.teachers, None, "no teachers are assumed");
+    default.distill.teachers = written.distill.teachers.clone();
+    assert_eq!(written, default);
+    for seed in 1..=3 {
+        let run = format!("{root}/docs/results/ablations/runs/distill-gated-20m-s{seed}");
+        let trained = load(format!("{run}/config.toml"));
+        assert_eq!(
+            trained,
+            TrainConfig {
+                seed,
+                ..default.clone()
+            },
+            "{run}"
+        );
+    }
+}
+
+/// Settings that cannot act on a run do not make two configurations differ.
+#[test]
+fn inert_settings_leave_the_effective_configuration_alone() {
+    let mut a = tiny_mlp();
+    let mut b = a.clone();
+    (b.net.hidden, b.net.rounds, b.net.head) = (7, 5, vec![3]);
+    b.distill.gate = 0.0;
+    assert_ne!(a, b);
+    assert_eq!(a.effective(), b.effective(), "no GNN, no teachers");
+    b.net.mlp = vec![32];
+    assert_ne!(a.effective(), b.effective(), "the MLP's layers act");
+    a.method = Method::GnnEmbedding;
+    b = a.clone();
+    b.net.mlp = vec![32];
+    assert_eq!(a.effective(), b.effective(), "the GNN has no MLP layers");
+    b.distill.teachers = Some("docs/results/specialists/train".into());
+    assert_ne!(a.effective(), b.effective(), "teachers act");
 }

@@ -1,8 +1,8 @@
 //! The update's two-thread lockstep against the one-thread loop, bit for bit, through the
 //! library's training set-up (in process).
 
-use strider::ppo::{Learner, Metrics, PhaseTimes};
-use strider::train::{Method, TrainConfig};
+use strider::ppo::{Learner, Metrics, PhaseTimes, PpoConfig};
+use strider::train::{Method, NetConfig, TrainConfig};
 
 /// `iterations` PPO iterations of a fresh learner for `cfg` on `threads` threads: the
 /// learner and the last iteration's metrics.
@@ -17,6 +17,8 @@ fn small_run(method: Method, seed: u64, steps_per_world: usize, width: usize) ->
     let mut cfg = TrainConfig {
         method,
         seed,
+        ppo: PpoConfig::cleanrl(),
+        net: NetConfig::paper(),
         ..TrainConfig::default()
     };
     cfg.ppo.num_envs = 20;
@@ -62,6 +64,8 @@ fn lockstep_takes_every_minibatch_of_tiny_updates() {
         let mut cfg = TrainConfig {
             method: Method::Mlp,
             seed: 2,
+            ppo: PpoConfig::cleanrl(),
+            net: NetConfig::paper(),
             ..TrainConfig::default()
         };
         cfg.tasks = vec!["hopper-00:concrete".into()];

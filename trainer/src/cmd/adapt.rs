@@ -254,7 +254,7 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
         num_steps: 1024 / tasks.len().max(1),
         learning_rate: a.learning_rate,
         obs_clip: m.obs_clip as f64,
-        ..PpoConfig::default()
+        ..PpoConfig::cleanrl()
     };
 
     // The adapted learner: imported, frozen but for the new row, the critic and σ.
@@ -288,7 +288,7 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
     let scratch = if a.compare_scratch {
         let (batch, world_tasks) = strider::train::worlds(&tasks, &tc);
         let mut s = tc.ppo.clone();
-        s.learning_rate = PpoConfig::default().learning_rate;
+        s.learning_rate = PpoConfig::cleanrl().learning_rate;
         let mut ppo = Ppo::new(
             Model::new(spec.clone()),
             s,

@@ -12,6 +12,7 @@ use clap::Args;
 use std::path::PathBuf;
 use std::time::Instant;
 use strider::eval::{evaluate, EVAL_SEED};
+use strider::ppo::PpoConfig;
 use strider::tasks::load_pool;
 use strider::train::{train, Method, NetConfig, TrainConfig};
 use strider_runtime::controller::TickMode;
@@ -54,7 +55,7 @@ pub struct DemoArgs {
 
 /// The demo's training configuration.
 pub fn demo_config(steps: u64, seed: u64, pool: Option<PathBuf>) -> TrainConfig {
-    let mut cfg = TrainConfig {
+    TrainConfig {
         method: Method::GnnEmbedding,
         steps,
         seed,
@@ -66,12 +67,14 @@ pub fn demo_config(steps: u64, seed: u64, pool: Option<PathBuf>) -> TrainConfig 
             head: vec![32],
             ..NetConfig::default()
         },
+        // Two worlds per task, 2,048 samples per iteration.
+        ppo: PpoConfig {
+            num_envs: 8,
+            num_steps: 256,
+            ..PpoConfig::cleanrl()
+        },
         ..TrainConfig::default()
-    };
-    // Two worlds per task, 2,048 samples per iteration.
-    cfg.ppo.num_envs = 8;
-    cfg.ppo.num_steps = 256;
-    cfg
+    }
 }
 
 /// Runs the demo.

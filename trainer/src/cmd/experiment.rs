@@ -376,11 +376,12 @@ fn read_run_config(dir: &Path) -> Result<Option<TrainConfig>> {
     }
 }
 
-/// Whether a run's stored config is `tc` (up to the world count `train` may raise to one
-/// world per task, which it writes back).
+/// Whether a run's stored config is `tc`: the same effective configuration
+/// ([`TrainConfig::effective`]) up to the world count `train` may raise to one world per
+/// task, which it writes back.
 fn same_config(stored: &TrainConfig, tc: &TrainConfig) -> bool {
-    let mut a = stored.clone();
-    let mut b = tc.clone();
+    let mut a = stored.effective();
+    let mut b = tc.effective();
     a.ppo.num_envs = 0;
     a.ppo.num_steps = 0;
     b.ppo.num_envs = 0;

@@ -6,9 +6,10 @@ use std::path::{Path, PathBuf};
 use strider::checkpoint;
 use strider::train::{train, Method, TrainConfig};
 
-/// Options of `train`. Without `--config`, the defaults are gnn-embedding (H 64, T 3) on
-/// the training split, 1,000,000 env steps, seed 1, CleanRL's PPO settings
-/// (docs/trainer.md); flags override the file.
+/// Options of `train`. Without `--config`, the multitask recipe: gnn-embedding (H 32, T 2,
+/// a 64 × 64 head) on the training split, 20,000,000 env steps, seed 1, 40 worlds × 128
+/// steps, 8 minibatches, the KL-adaptive learning rate (docs/trainer.md); flags override
+/// the file.
 #[derive(Args)]
 pub struct TrainArgs {
     /// Config file (TOML); flags override it.
@@ -17,7 +18,7 @@ pub struct TrainArgs {
     /// Method [default: gnn-embedding].
     #[arg(long, value_enum)]
     method: Option<Method>,
-    /// Env-step budget, rounded up to whole iterations [default: 1000000].
+    /// Env-step budget, rounded up to whole iterations [default: 20000000].
     #[arg(long, value_parser = crate::cmd::positive::<u64>)]
     steps: Option<u64>,
     /// Seed [default: 1].

@@ -33,7 +33,9 @@ use update::{Flat, UpdateScratch};
 
 pub use update::{PathTimes, PhaseTimes, UpdatePath, PHASES};
 
-/// PPO hyper-parameters (defaults: CleanRL's).
+/// PPO hyper-parameters. The defaults are the multitask recipe (docs/results.md): 40 worlds
+/// × 128 steps in 8 minibatches, the KL-adaptive learning rate from 1e-3, otherwise
+/// CleanRL's settings; [`PpoConfig::cleanrl`] is CleanRL's single-task PPO.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {
@@ -97,6 +99,21 @@ pub struct PpoConfig {
 
 impl Default for PpoConfig {
     fn default() -> Self {
+        PpoConfig {
+            num_envs: 40,
+            num_steps: 128,
+            learning_rate: 1e-3,
+            num_minibatches: 8,
+            kl_target: 0.01,
+            ..PpoConfig::cleanrl()
+        }
+    }
+}
+
+impl PpoConfig {
+    /// CleanRL's `ppo_continuous_action.py` settings (its 2,048 samples per iteration as
+    /// 8 worlds × 256 steps): the single-task specialists' PPO.
+    pub fn cleanrl() -> Self {
         PpoConfig {
             num_envs: 8,
             num_steps: 256,

@@ -64,6 +64,17 @@ impl SharedPpo {
         self.parts.iter().map(|p| p.learner.env_steps).sum()
     }
 
+    /// The env steps of all the iterations the budget allows: the budget rounded up to
+    /// whole iterations.
+    pub fn budget_env_steps(&self) -> u64 {
+        let per_iteration: usize = self
+            .parts
+            .iter()
+            .map(|p| p.config.num_envs * p.config.num_steps)
+            .sum();
+        self.total_iterations() * per_iteration as u64
+    }
+
     /// Iterations the budget allows (the same for every part).
     pub fn total_iterations(&self) -> u64 {
         self.parts[0].total_iterations()
@@ -211,7 +222,7 @@ mod tests {
             num_steps: 16,
             num_minibatches: 2,
             update_epochs: 2,
-            ..PpoConfig::default()
+            ..PpoConfig::cleanrl()
         };
         parts_of(seed, [2, 2], &config)
     }
@@ -356,7 +367,7 @@ mod tests {
             num_steps,
             num_minibatches,
             update_epochs: epochs,
-            ..PpoConfig::default()
+            ..PpoConfig::cleanrl()
         };
         let mut shared = SharedPpo::new(parts_of(5, [2, 1], &config)).expect("shared");
         let m = shared.iterate();

@@ -122,8 +122,8 @@ fn bench_config(key: &str) -> strider::train::TrainConfig {
     } else {
         Method::GnnEmbedding
     };
-    cfg.ppo = strider::ppo::PpoConfig::default();
-    cfg.net = strider::train::NetConfig::default();
+    cfg.ppo = strider::ppo::PpoConfig::cleanrl();
+    cfg.net = strider::train::NetConfig::paper();
     if key == "mlp" {
         cfg.tasks = vec!["hopper-00:concrete".into()];
     } else {
