@@ -1,7 +1,7 @@
 //! Evaluation: runs an exported blob through the **runtime's** forward pass
 //! (deterministic actions: the Gaussian mean, clamped) in the simulator, per task.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use rayon::prelude::*;
 use strider_runtime::blob::Policy;
 use strider_runtime::model::{forward, Workspace};
@@ -53,6 +53,52 @@ pub struct TaskEval {
     pub episodes: usize,
 }
 
+/// Which embedding rows an evaluation reads: the task's, or a blob's `any` rows (trained
+/// by embedding dropout, `[ppo] embed_dropout`) for the robot, the ground or both — what
+/// the policy does when it is not told them.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Rows {
+    /// The task's robot and ground rows.
+    #[default]
+    Task,
+    /// The `any` robot row with the task's ground row.
+    AnyRobot,
+    /// The task's robot row with the `any` ground row.
+    AnyGround,
+    /// Both `any` rows.
+    Any,
+}
+
+impl Rows {
+    /// The rows of a task whose own are `(robot, ground)`; its course's ground rows are
+    /// replaced in place.
+    fn apply(
+        self,
+        policy: &Policy<'_>,
+        (robot, ground): (u16, u16),
+        course: &mut [(f64, u16)],
+    ) -> Result<(u16, u16)> {
+        let any = |id: Option<u16>, table: &str| {
+            id.with_context(|| {
+                format!(
+                    "the blob has no `{}` {table} row (a policy trained with [ppo] embed_dropout has one)",
+                    crate::ppo::ANY_ROW
+                )
+            })
+        };
+        let robot = match self {
+            Rows::AnyRobot | Rows::Any => any(policy.robot_id(crate::ppo::ANY_ROW), "robot")?,
+            _ => robot,
+        };
+        if let Rows::AnyGround | Rows::Any = self {
+            let g = any(policy.ground_id(crate::ppo::ANY_ROW), "ground")?;
+            course.iter_mut().for_each(|s| s.1 = g);
+            return Ok((robot, g));
+        }
+        Ok((robot, ground))
+    }
+}
+
 /// Evaluates `policy` on `tasks`, `episodes` each (episode `k` seeded `seed + k`), on all
 /// cores; results in task order.
 pub fn evaluate(
@@ -61,6 +107,17 @@ pub fn evaluate(
     episodes: usize,
     seed: u64,
 ) -> Result<Vec<TaskEval>> {
+    evaluate_rows(policy, tasks, episodes, seed, Rows::Task)
+}
+
+/// [`evaluate`] reading the embedding rows `rows` chooses.
+pub fn evaluate_rows(
+    policy: &Policy<'_>,
+    tasks: &[strider_sim::family::Task],
+    episodes: usize,
+    seed: u64,
+    rows: Rows,
+) -> Result<Vec<TaskEval>> {
     let jobs: Vec<(usize, usize)> = (0..tasks.len())
         .flat_map(|t| (0..episodes).map(move |e| (t, e)))
         .collect();
@@ -68,8 +125,9 @@ pub fn evaluate(
         .par_iter()
         .map(|&(t, e)| {
             let task = &tasks[t];
-            let (robot, ground) = crate::tasks::task_ids(policy, task)?;
-            let course = crate::tasks::course_ids(policy, &task.course)?;
+            let ids = crate::tasks::task_ids(policy, task)?;
+            let mut course = crate::tasks::course_ids(policy, &task.course)?;
+            let (robot, ground) = rows.apply(policy, ids, &mut course)?;
             let mut env = Env::new(
                 &task.robot,
                 &task.ground,

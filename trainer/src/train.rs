@@ -8,7 +8,7 @@ use crate::distill::{self, DistillConfig};
 use crate::files::write_atomic;
 use crate::init::InitConfig;
 use crate::model::{Model, ObsNorm, Spec};
-use crate::ppo::{Metrics, Ppo, PpoConfig, SharedPpo, Teachers, WorldTask};
+use crate::ppo::{Metrics, Ppo, PpoConfig, SharedPpo, Teachers, WorldTask, ANY_ROW};
 use crate::tasks::{load_pool, resolve_tasks};
 use anyhow::{bail, Context, Result};
 use clap::ValueEnum;
@@ -269,8 +269,12 @@ pub fn setup(cfg: &TrainConfig) -> Result<Setup> {
     if by_skeleton.len() > 1 {
         several_skeletons_allowed(cfg, &by_skeleton)?;
     }
-    let robots = pool.robot_names();
-    let grounds = pool.ground_names();
+    let (mut robots, mut grounds) = (pool.robot_names(), pool.ground_names());
+    if cfg.ppo.embed_dropout != 0.0 {
+        any_rows_allowed(cfg, &robots, &grounds, by_skeleton.len())?;
+        robots.push(ANY_ROW.to_owned());
+        grounds.push(ANY_ROW.to_owned());
+    }
     // The widest skeleton lays out the parameters; with several, the log-std block holds
     // every skeleton's joints (each skeleton its own action noise).
     let widest = by_skeleton
@@ -383,6 +387,29 @@ fn several_skeletons_allowed(
     }
     if cfg.init.policy.is_some() {
         bail!("the tasks span {} skeletons ({examples}); [init] policy is not supported across skeletons", by_skeleton.len());
+    }
+    Ok(())
+}
+
+/// Embedding dropout needs embeddings, one skeleton, and no pool row already named `any`.
+fn any_rows_allowed(
+    cfg: &TrainConfig,
+    robots: &[String],
+    grounds: &[String],
+    skeletons: usize,
+) -> Result<()> {
+    let p = cfg.ppo.embed_dropout;
+    if !(p > 0.0 && p <= 1.0) {
+        bail!("[ppo] embed_dropout must lie in [0, 1], not {p}");
+    }
+    if cfg.method == Method::Mlp {
+        bail!("[ppo] embed_dropout replaces embedding rows: method mlp has none");
+    }
+    if skeletons > 1 {
+        bail!("[ppo] embed_dropout is not supported across skeletons");
+    }
+    if robots.iter().chain(grounds).any(|n| n == ANY_ROW) {
+        bail!("[ppo] embed_dropout adds rows named `{ANY_ROW}`: the pool already has one");
     }
     Ok(())
 }

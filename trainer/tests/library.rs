@@ -328,3 +328,106 @@ fn inert_settings_leave_the_effective_configuration_alone() {
     b.distill.teachers = Some("docs/results/specialists/train".into());
     assert_ne!(a.effective(), b.effective(), "teachers act");
 }
+
+/// A small GNN-embedding on two tasks with embedding dropout `p`.
+fn dropout_run(p: f64) -> TrainConfig {
+    let mut cfg = TrainConfig {
+        method: Method::GnnEmbedding,
+        seed: 4,
+        tasks: vec!["hopper-00:ice,hopper-03:concrete".into()],
+        ppo: PpoConfig {
+            num_envs: 4,
+            num_steps: 64,
+            num_minibatches: 2,
+            update_epochs: 2,
+            embed_dropout: p,
+            ..PpoConfig::cleanrl()
+        },
+        ..TrainConfig::default()
+    };
+    (cfg.net.hidden, cfg.net.rounds, cfg.net.head) = (8, 2, vec![8]);
+    cfg.steps = 3 * 4 * 64;
+    cfg
+}
+
+/// Embedding dropout adds an `any` row to each table: with p = 1 every sample reads them,
+/// so no gradient reaches the tasks' rows; with p = 0.5 the run differs from p = 0, resumes
+/// bit for bit and exports the rows by name; bad values are refused.
+#[test]
+fn embedding_dropout_trains_the_any_rows() {
+    let dir = std::env::temp_dir().join(format!("strider-lib-dropout-{}", std::process::id()));
+    let params = |cfg: &TrainConfig, name: &str| {
+        let d = dir.join(name);
+        train(cfg.clone(), &d, false, None, true).expect("trains");
+        checkpoint::load(&d.join("checkpoint.json"))
+            .expect("checkpoint")
+            .learner
+            .params
+    };
+    let cfg = dropout_run(1.0);
+    let s = setup(&cfg).expect("setup");
+    assert_eq!(s.robots.last().map(String::as_str), Some("any"));
+    assert_eq!(s.grounds.last().map(String::as_str), Some("any"));
+    let start = strider::train::fresh_learner(&s, &cfg)
+        .expect("learner")
+        .learner
+        .params;
+    let end = params(&cfg, "all");
+    let m = s.model();
+    let (any_robot, any_ground) = (s.robots.len() - 1, s.grounds.len() - 1);
+    for (robot, ground) in [(0, 0), (3, 3)] {
+        assert_eq!(
+            end[m.robot_row(robot)],
+            start[m.robot_row(robot)],
+            "robot {robot}"
+        );
+        assert_eq!(
+            end[m.ground_row(ground)],
+            start[m.ground_row(ground)],
+            "ground {ground}"
+        );
+    }
+    assert_ne!(end[m.robot_row(any_robot)], start[m.robot_row(any_robot)]);
+    assert_ne!(
+        end[m.ground_row(any_ground)],
+        start[m.ground_row(any_ground)]
+    );
+
+    let half = dropout_run(0.5);
+    let whole = params(&half, "half");
+    assert_ne!(whole, params(&dropout_run(0.0), "off"));
+    let parts = dir.join("parts");
+    train(half.clone(), &parts, false, Some(1), true).expect("first part");
+    train(half.clone(), &parts, true, None, true).expect("resumed");
+    let resumed = checkpoint::load(&parts.join("checkpoint.json")).expect("checkpoint");
+    assert_eq!(resumed.learner.params, whole);
+    let blob = std::fs::read(parts.join("policy.blob")).expect("blob");
+    let policy = strider_runtime::blob::Policy::from_bytes(&blob).expect("parses");
+    assert_eq!(policy.robot_id("any"), Some(any_robot as u16));
+    assert_eq!(policy.ground_id("any"), Some(any_ground as u16));
+    // Evaluated as a robot that is told neither its robot nor its ground; a blob without
+    // the rows says so.
+    use strider::eval::{evaluate_rows, Rows};
+    let told = evaluate_rows(&policy, &s.tasks, 1, EVAL_SEED, Rows::Task).expect("task rows");
+    let blind = evaluate_rows(&policy, &s.tasks, 1, EVAL_SEED, Rows::Any).expect("any rows");
+    assert!(blind.iter().all(|e| e.mean_return.is_finite()));
+    assert_ne!(told[0].mean_return, blind[0].mean_return);
+    let off = std::fs::read(dir.join("off/policy.blob")).expect("blob");
+    let off = strider_runtime::blob::Policy::from_bytes(&off).expect("parses");
+    let err = evaluate_rows(&off, &s.tasks, 1, EVAL_SEED, Rows::AnyGround).expect_err("no row");
+    assert!(format!("{err:#}").contains("embed_dropout"), "{err:#}");
+
+    for (p, method, expected) in [
+        (1.5, Method::GnnEmbedding, "must lie in [0, 1]"),
+        (-0.1, Method::GnnEmbedding, "must lie in [0, 1]"),
+        (0.5, Method::Mlp, "method mlp has none"),
+    ] {
+        let mut bad = dropout_run(p);
+        bad.method = method;
+        let d = dir.join("bad");
+        let err = train(bad, &d, false, None, true).expect_err("refused");
+        assert!(format!("{err:#}").contains(expected), "{err:#}");
+        assert!(!d.exists(), "nothing written for a refused run");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

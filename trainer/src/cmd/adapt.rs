@@ -16,7 +16,7 @@ use std::path::PathBuf;
 use strider::eval::{evaluate, EVAL_SEED};
 use strider::files::{policy_of, read_blob, write_atomic};
 use strider::model::{Model, Spec};
-use strider::ppo::{Ppo, PpoConfig};
+use strider::ppo::{Ppo, PpoConfig, ANY_ROW};
 use strider::tasks::load_pool;
 use strider::train::TrainConfig;
 use strider_runtime::blob::{ModelKind, Policy};
@@ -373,7 +373,8 @@ fn tasks_of(
 }
 
 /// Loads the blob's policy and normaliser into `ppo`, starts the new robot's row at the
-/// mean of the others and the exploration noise at `init_std`, and freezes everything the
+/// blob's `any` row (else the mean of the others) and the exploration noise at `init_std`,
+/// and freezes everything the
 /// blob holds but that row.
 fn start_from_blob(
     ppo: &mut Ppo,
@@ -386,9 +387,19 @@ fn start_from_blob(
     ppo.model.import_policy(p, policy)?;
     let re = policy.manifest.arch.robot_embed as usize;
     let old = ppo.model.robot_row(0).start;
+    let new = ppo.model.robot_row(new_row).start;
+    // A blob trained with embedding dropout has a row for a robot it is not told: the
+    // new robot starts there; otherwise at the mean of the pool's rows.
+    let any = policy
+        .manifest
+        .robots
+        .iter()
+        .position(|r| r.name == ANY_ROW);
     for k in 0..re {
-        let mean = (0..new_row).map(|r| p[old + r * re + k]).sum::<f32>() / new_row.max(1) as f32;
-        p[ppo.model.robot_row(new_row).start + k] = mean;
+        p[new + k] = match any {
+            Some(row) => p[old + row * re + k],
+            None => (0..new_row).map(|r| p[old + r * re + k]).sum::<f32>() / new_row.max(1) as f32,
+        };
     }
     let ls = ppo.model.layout_log_std();
     for v in &mut p[ls..ls + ppo.model.spec.joints] {

@@ -4,7 +4,7 @@ use anyhow::Result;
 use clap::Args;
 use serde_json::json;
 use std::path::PathBuf;
-use strider::eval::{evaluate, EVAL_SEED};
+use strider::eval::{evaluate_rows, Rows, EVAL_SEED};
 use strider::tasks::load_pool;
 
 /// Options of `eval`.
@@ -25,6 +25,10 @@ pub struct EvalArgs {
     /// Pool file (default: the shipped pool).
     #[arg(long)]
     pool: Option<PathBuf>,
+    /// Which embedding rows the policy reads: the task's, or the blob's `any` rows (trained
+    /// by `[ppo] embed_dropout`) for the robot, the ground or both.
+    #[arg(long, value_enum, default_value_t = Rows::Task)]
+    rows: Rows,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -36,7 +40,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let policy = strider::files::policy_of(&a.policy, &bytes)?;
     let pool = load_pool(a.pool.as_deref())?;
     let tasks = strider::tasks::resolve_tasks(&pool, std::slice::from_ref(&a.tasks))?;
-    let rows: Vec<serde_json::Value> = evaluate(&policy, &tasks, a.episodes, a.seed)?
+    let rows: Vec<serde_json::Value> = evaluate_rows(&policy, &tasks, a.episodes, a.seed, a.rows)?
         .into_iter()
         .map(|e| json!({"task": e.task, "mean_return": e.mean_return, "std_return": e.std_return, "mean_length": e.mean_length, "episodes": e.episodes}))
         .collect();

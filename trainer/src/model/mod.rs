@@ -466,6 +466,12 @@ impl Model {
         self.layout.robot_emb + k * re..self.layout.robot_emb + (k + 1) * re
     }
 
+    /// The parameter indices of ground `k`'s embedding row.
+    pub fn ground_row(&self, k: usize) -> std::ops::Range<usize> {
+        let ee = self.spec.ee();
+        self.layout.env_emb + k * ee..self.layout.env_emb + (k + 1) * ee
+    }
+
     /// The log-std slice.
     pub fn log_std<'p, R>(&self, p: &'p [R]) -> &'p [R] {
         &p[self.layout.log_std..self.layout.log_std + self.spec.joints]

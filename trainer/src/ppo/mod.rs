@@ -89,6 +89,13 @@ pub struct PpoConfig {
     /// controller's safe state), and a lost command leaves the joint's previous action
     /// applied, as the robot holds it. See [`link`].
     pub link_drop_pct: f64,
+    /// Embedding dropout: the probability with which a world reads, for one rollout of
+    /// `num_steps`, the robot table's `any` row instead of its robot's, and (independently)
+    /// the ground table's `any` row instead of its ground's (0: off; > 0 adds the two rows,
+    /// named `any`, to the tables and the blob). The `any` rows learn a policy for a robot or
+    /// a ground it is not told, and the task rows what their robot or ground adds to it.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub embed_dropout: f64,
     /// Periods the simulated controller holds a missing reading past its sensor timeout
     /// (`ControllerConfig::hold_periods`).
     pub link_hold_periods: u32,
@@ -135,11 +142,19 @@ impl PpoConfig {
             kl_target: 0.0,
             skeleton_update: SkeletonUpdate::Joint,
             link_drop_pct: 0.0,
+            embed_dropout: 0.0,
             link_hold_periods: strider_runtime::controller::DEFAULT_HOLD_PERIODS,
             link_command_repeat: strider_runtime::controller::DEFAULT_COMMAND_REPEAT,
         }
     }
 }
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
+/// The name of the embedding rows [`PpoConfig::embed_dropout`] adds to each table.
+pub const ANY_ROW: &str = "any";
 
 /// How one set of weights learns from several skeletons' samples ([`SharedPpo`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -670,7 +685,7 @@ impl Ppo {
             f.logp.extend_from_slice(&tr.logp);
             f.vals.extend_from_slice(&tr.values);
             f.robot
-                .extend(std::iter::repeat_n(self.tasks[w].robot, tr.rewards.len()));
+                .extend(std::iter::repeat_n(tr.robot, tr.rewards.len()));
             f.ground.extend_from_slice(&tr.ground[..tr.rewards.len()]);
         }
         f

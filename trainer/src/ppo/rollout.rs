@@ -12,6 +12,9 @@ use strider_sim::batch::{env_seed, Slot};
 #[derive(Clone, Debug, Default)]
 pub(super) struct Trajectory {
     pub(super) obs: Vec<f32>,
+    /// The robot row every sample read (the task's, or the `any` row under embedding
+    /// dropout).
+    pub(super) robot: usize,
     /// The ground row of each sample (its stretch's on a course).
     pub(super) ground: Vec<usize>,
     pub(super) raw_obs: Vec<Vec<f64>>,
@@ -26,6 +29,28 @@ pub(super) struct Trajectory {
     /// The teacher's action on each observation seen (empty without teachers).
     pub(super) teacher: Vec<f32>,
     pub(super) finished: Vec<(f64, usize)>,
+}
+
+/// The robot row a world reads for one rollout, and the ground row it reads throughout
+/// it if dropped: with probability `p` each, the `any` rows (`any_rows`) instead of the
+/// task's. The draws have their own generator, so the policy's noise is the same with
+/// dropout on or off.
+fn dropped_rows(
+    p: f64,
+    any_rows: (usize, usize),
+    task: &super::WorldTask,
+    world_seed: u64,
+) -> (usize, Option<usize>) {
+    if p <= 0.0 {
+        return (task.robot, None);
+    }
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(world_seed ^ 0x414E_5952_4F57);
+    let robot = if rng.random_bool(p) {
+        any_rows.0
+    } else {
+        task.robot
+    };
+    (robot, rng.random_bool(p).then_some(any_rows.1))
 }
 
 /// `raw` (f64, from the simulator) normalised into `out`.
@@ -55,6 +80,11 @@ impl Ppo {
         let log_std: Vec<f32> = model.log_std(params).to_vec();
         let od = model.spec.obs_dim();
         let a_dim = model.spec.joints;
+        // Under embedding dropout each table's last row is its `any` row.
+        let any_rows = (
+            model.spec.robots.saturating_sub(1),
+            model.spec.grounds.saturating_sub(1),
+        );
         // The parameters are fixed for the whole rollout: transpose the weights once, not
         // on every forward pass (the same numbers), and build the normaliser once.
         let wt = model.transposed(params);
@@ -87,7 +117,12 @@ impl Ppo {
                 });
                 // Whether the teacher drives a step has its own generator too.
                 let mut coin = rand::rngs::SmallRng::seed_from_u64(world_seed ^ 0x7EAC_4E55);
-                let mut tr = Trajectory::default();
+                let (robot, any_ground) =
+                    dropped_rows(cfg.embed_dropout, any_rows, task, world_seed);
+                let mut tr = Trajectory {
+                    robot,
+                    ..Trajectory::default()
+                };
                 let mut norm = vec![0.0f32; od];
                 // The policy and value of a raw observation (normalised into `norm`).
                 let evaluate = |raw: &[f64],
@@ -96,14 +131,15 @@ impl Ppo {
                                 pool: &mut BufferPool<f32>|
                  -> Cache<f32> {
                     apply_norm(&obs_norm, raw, norm);
-                    model.forward_with(params, Some(&wt), norm, &[task.robot], &[ground], pool)
+                    model.forward_with(params, Some(&wt), norm, &[robot], &[ground], pool)
                 };
                 for _ in 0..cfg.num_steps {
                     let seen = match link.as_mut() {
                         Some(l) => l.observe(&slot.obs).to_vec(),
                         None => slot.obs.clone(),
                     };
-                    let ground = task.ground_at(slot.env.state().qpos[0]);
+                    let ground =
+                        any_ground.unwrap_or_else(|| task.ground_at(slot.env.state().qpos[0]));
                     let c = evaluate(&seen, ground, &mut norm, &mut pool);
                     if let (Some(t), Some(p)) = (teachers, policies.as_deref()) {
                         t.label(p, &mut ws, slot.index, &seen, &mut label);
@@ -155,7 +191,7 @@ impl Ppo {
                         tr.finished.push((ret, len));
                     }
                 }
-                let ground = task.ground_at(slot.env.state().qpos[0]);
+                let ground = any_ground.unwrap_or_else(|| task.ground_at(slot.env.state().qpos[0]));
                 let c = evaluate(&slot.obs, ground, &mut norm, &mut pool);
                 tr.last_value = c.value[0];
                 c.recycle(&mut pool);
