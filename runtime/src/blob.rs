@@ -22,6 +22,9 @@ pub const FORMAT_VERSION: u16 = 5;
 pub const FIRMWARE_BLOB_ADDRESS: u32 = 0x0010_0000;
 /// Size of the fixed header.
 pub const HEADER_LEN: usize = 24;
+/// The name of a robot or ground table's row for a robot or ground the policy is not told
+/// (a policy trained with embedding dropout has one in each table; an ordinary row).
+pub const ANY_ROW: &str = "any";
 /// Alignment of every tensor (bytes, relative to the blob start).
 pub const TENSOR_ALIGN: usize = 16;
 

@@ -154,7 +154,7 @@ fn is_zero(v: &f64) -> bool {
 }
 
 /// The name of the embedding rows [`PpoConfig::embed_dropout`] adds to each table.
-pub const ANY_ROW: &str = "any";
+pub use strider_runtime::blob::ANY_ROW;
 
 /// How one set of weights learns from several skeletons' samples ([`SharedPpo`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
