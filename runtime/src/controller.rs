@@ -19,7 +19,7 @@
 //! arrived ([`TickMode::SensorSet`], as a CANopen node acts on its synchronous PDOs), which
 //! keeps the observation-to-action latency at the compute time instead of up to a period.
 
-use crate::blob::{Policy, MAX_ACTIONS, MAX_OBS};
+use crate::blob::{Policy, ANY_ROW, MAX_ACTIONS, MAX_OBS};
 use crate::estimator::GroundWindow;
 use crate::graph::{advance_frame, assemble_observation};
 use crate::model::{forward, Workspace};
@@ -535,7 +535,9 @@ impl<'a> Controller<'a> {
             return Err((FaultCode::NoTask, 0));
         };
         let m = &self.policy.manifest;
-        let estimate = ground == GROUND_ESTIMATE && m.estimator.is_some();
+        // A task told no ground runs on the estimator's ground, else the blob's `any` row.
+        let estimate = ground == GROUND_ESTIMATE
+            && (m.estimator.is_some() || self.policy.ground_id(ANY_ROW).is_some());
         if (m.arch.model.uses_robot() && robot as usize >= m.robots.len())
             || (m.arch.model.uses_env() && ground as usize >= m.grounds.len() && !estimate)
             || m.graph_of_robot(robot).map(|v| v.index) != Some(self.graph)
@@ -645,7 +647,10 @@ impl<'a> Controller<'a> {
                 );
             }
             let (robot, mut ground) = self.task.unwrap_or((0, 0));
-            if ground == GROUND_ESTIMATE {
+            if ground == GROUND_ESTIMATE && self.policy.manifest.estimator.is_none() {
+                // No estimator: the row for a ground the policy is not told (`check` found it).
+                ground = self.policy.ground_id(ANY_ROW).unwrap_or(ground);
+            } else if ground == GROUND_ESTIMATE {
                 let joints = self.joints.min(MAX_ACTIONS);
                 let obs = obs.get(..n).unwrap_or(&[]);
                 let prev = self.last_effort.get(..joints).unwrap_or(&[]);

@@ -522,7 +522,8 @@ fn commands_are_repeated_as_configured() {
 /// A task whose ground is `GROUND_ESTIMATE`: with an estimator, the controller names the
 /// ground itself (a GroundEstimate frame before the tick's commands, again whenever it
 /// changes) and acts as the policy does on that ground, its window fed with the
-/// observations and its own previous commands; without one, the task is unknown.
+/// observations and its own previous commands; without one it runs on the blob's `any`
+/// ground row, and without either the task is unknown.
 #[test]
 fn a_task_without_ground_runs_on_the_estimate() {
     use strider_runtime::estimator::GroundWindow;
@@ -544,6 +545,23 @@ fn a_task_without_ground_runs_on_the_estimate() {
     let out = drain(&mut c, 200);
     assert_eq!(commands(&out), vec![0.0; 3]);
     assert_eq!(c.fault().0, FaultCode::UnknownTask);
+
+    // No estimator but a row for a ground the policy is not told: the policy on that row.
+    let named = r.with_ground_named(2, strider_runtime::blob::ANY_ROW);
+    let p = Policy::from_bytes(&named).expect("valid");
+    let mut c = Controller::new(p.clone(), cfg, 0);
+    c.on_message(task, 0);
+    sensors(&mut c, 100, None);
+    let out = drain(&mut c, 200);
+    assert_eq!(c.state(), NodeState::Running);
+    let told = |ground: u16| {
+        let mut c = Controller::new(p.clone(), cfg, 0);
+        c.on_message(Message::TaskSelect { robot: 1, ground }, 0);
+        sensors(&mut c, 100, None);
+        commands(&drain(&mut c, 200))
+    };
+    assert_eq!(commands(&out), told(2));
+    assert_ne!(told(2), told(0), "the rows differ");
 
     let e = r.with_estimator(3, &[8], 4);
     let p = Policy::from_bytes(&e.blob).expect("valid");

@@ -336,6 +336,18 @@ pub struct WithEstimator {
 }
 
 impl Random {
+    /// The same blob with ground row `row` renamed `name` (e.g. the `any` row).
+    pub fn with_ground_named(&self, row: usize, name: &'static str) -> Vec<u8> {
+        use strider_runtime::blob::Policy;
+        let p = Policy::from_bytes(&self.blob).expect("valid");
+        let mut manifest = p.manifest.clone();
+        manifest.grounds[row].name = name;
+        let values: Vec<&[f32]> = self.tensors.iter().map(|t| t.3.as_slice()).collect();
+        let mut blob = vec![0u8; encoded_len(&manifest).expect("len")];
+        encode(&manifest, &values, &mut blob).expect("encode");
+        blob
+    }
+
     /// This policy with a random ground estimator of `window` steps and `hidden` layers.
     pub fn with_estimator(&self, window: u8, hidden: &[u16], seed: u64) -> WithEstimator {
         use strider_runtime::blob::{EstimatorSpec, Policy};
