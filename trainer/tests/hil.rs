@@ -14,13 +14,16 @@ fn dir(name: &str) -> PathBuf {
     common::dir(&format!("hil-{name}"))
 }
 
-/// A policy that hops a little: a short MLP run on the reference Hopper (trained once).
+/// A policy that hops a little: a short MLP run on the reference Hopper with CleanRL's
+/// settings (trained once).
 fn mlp_blob() -> &'static Path {
     static BLOB: OnceLock<PathBuf> = OnceLock::new();
     BLOB.get_or_init(|| {
         let out = dir("mlp");
         let o = strider(&[
             "train",
+            "--config",
+            "configs/hopper-mlp.toml",
             "--method",
             "mlp",
             "--tasks",
