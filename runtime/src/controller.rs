@@ -237,6 +237,9 @@ pub struct Controller<'a> {
     /// the ground it named last (announced in a GroundEstimate frame when it changes).
     window: GroundWindow,
     estimated: Option<u16>,
+    /// The blob's ground row named [`ANY_ROW`], looked up once: a task told no ground
+    /// runs on it when the blob has no estimator.
+    any_ground: Option<u16>,
 }
 
 /// Bits of the base sources in `Controller::updated`.
@@ -253,6 +256,7 @@ impl<'a> Controller<'a> {
     pub fn new(policy: Policy<'a>, config: ControllerConfig, now: u64) -> Self {
         let period = policy.manifest.control_period_us as u64;
         let joints = policy.manifest.arch.action_dim as usize;
+        let any_ground = policy.ground_id(ANY_ROW);
         Controller {
             policy,
             ws: Workspace::new(),
@@ -282,6 +286,7 @@ impl<'a> Controller<'a> {
             set_latest: now,
             window: GroundWindow::new(),
             estimated: None,
+            any_ground,
         }
     }
 
@@ -536,8 +541,8 @@ impl<'a> Controller<'a> {
         };
         let m = &self.policy.manifest;
         // A task told no ground runs on the estimator's ground, else the blob's `any` row.
-        let estimate = ground == GROUND_ESTIMATE
-            && (m.estimator.is_some() || self.policy.ground_id(ANY_ROW).is_some());
+        let estimate =
+            ground == GROUND_ESTIMATE && (m.estimator.is_some() || self.any_ground.is_some());
         if (m.arch.model.uses_robot() && robot as usize >= m.robots.len())
             || (m.arch.model.uses_env() && ground as usize >= m.grounds.len() && !estimate)
             || m.graph_of_robot(robot).map(|v| v.index) != Some(self.graph)
@@ -649,7 +654,7 @@ impl<'a> Controller<'a> {
             let (robot, mut ground) = self.task.unwrap_or((0, 0));
             if ground == GROUND_ESTIMATE && self.policy.manifest.estimator.is_none() {
                 // No estimator: the row for a ground the policy is not told (`check` found it).
-                ground = self.policy.ground_id(ANY_ROW).unwrap_or(ground);
+                ground = self.any_ground.unwrap_or(ground);
             } else if ground == GROUND_ESTIMATE {
                 let joints = self.joints.min(MAX_ACTIONS);
                 let obs = obs.get(..n).unwrap_or(&[]);

@@ -3,7 +3,7 @@
 
 use anyhow::{Context, Result};
 use rayon::prelude::*;
-use strider_runtime::blob::Policy;
+use strider_runtime::blob::{Policy, ANY_ROW};
 use strider_runtime::model::{forward, Workspace};
 use strider_sim::env::{Env, EnvConfig};
 
@@ -82,16 +82,16 @@ impl Rows {
             id.with_context(|| {
                 format!(
                     "the blob has no `{}` {table} row (a policy trained with [ppo] embed_dropout has one)",
-                    crate::ppo::ANY_ROW
+                    ANY_ROW
                 )
             })
         };
         let robot = match self {
-            Rows::AnyRobot | Rows::Any => any(policy.robot_id(crate::ppo::ANY_ROW), "robot")?,
+            Rows::AnyRobot | Rows::Any => any(policy.robot_id(ANY_ROW), "robot")?,
             _ => robot,
         };
         if let Rows::AnyGround | Rows::Any = self {
-            let g = any(policy.ground_id(crate::ppo::ANY_ROW), "ground")?;
+            let g = any(policy.ground_id(ANY_ROW), "ground")?;
             course.iter_mut().for_each(|s| s.1 = g);
             return Ok((robot, g));
         }

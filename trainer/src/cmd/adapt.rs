@@ -16,10 +16,10 @@ use std::path::PathBuf;
 use strider::eval::{evaluate, EVAL_SEED};
 use strider::files::{policy_of, read_blob, write_atomic};
 use strider::model::{Model, Spec};
-use strider::ppo::{Ppo, PpoConfig, ANY_ROW};
+use strider::ppo::{Ppo, PpoConfig};
 use strider::tasks::load_pool;
 use strider::train::TrainConfig;
-use strider_runtime::blob::{ModelKind, Policy};
+use strider_runtime::blob::{ModelKind, Policy, ANY_ROW};
 use strider_sim::family::{RobotFamily, Task};
 use strider_sim::robot::RobotDesc;
 
@@ -374,8 +374,7 @@ fn tasks_of(
 
 /// Loads the blob's policy and normaliser into `ppo`, starts the new robot's row at the
 /// blob's `any` row (else the mean of the others) and the exploration noise at `init_std`,
-/// and freezes everything the
-/// blob holds but that row.
+/// and freezes everything the blob holds but that row.
 fn start_from_blob(
     ppo: &mut Ppo,
     policy: &Policy<'_>,
