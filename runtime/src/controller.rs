@@ -249,9 +249,10 @@ const UPDATED_RATE: u32 = 1 << 18;
 
 impl<'a> Controller<'a> {
     /// A controller for `policy`, whose first tick is due at `now`.
-    // Inlined, so that a caller writing it into a static builds it there: the controller
-    // holds its fixed-size workspace (most of the firmware's 21.9 kB of static RAM), too
-    // much for a stack temporary on a microcontroller.
+    // Inlined, so that a small out-of-line function writing it into a static builds it
+    // there (the firmware's `build_controller`): the controller holds its fixed-size
+    // workspace and ground window (most of the firmware's 26.9 kB of static RAM), too much
+    // for a stack temporary on a microcontroller.
     #[inline(always)]
     pub fn new(policy: Policy<'a>, config: ControllerConfig, now: u64) -> Self {
         let period = policy.manifest.control_period_us as u64;

@@ -405,6 +405,12 @@ fn qemu_firmware_acts_bit_identically_to_the_host_runtime() {
         );
         assert!(u(f, &["stack_high_water_bytes"]) > 256, "{f}");
         assert!(u(f, &["static_ram_bytes"]) < 128 * 1024, "{f}");
+        // The controller is most of the static RAM: a stack above it means a copy of the
+        // controller was built on the stack on the way to its static.
+        assert!(
+            u(f, &["stack_high_water_bytes"]) < u(f, &["static_ram_bytes"]),
+            "{f}"
+        );
         assert_eq!(
             u(f, &["blob_flash_bytes"]),
             std::fs::metadata(blob).expect("blob").len()

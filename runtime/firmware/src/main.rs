@@ -264,17 +264,31 @@ fn main() -> ! {
     // moves a byte per ~85 µs here: wait up to 4 periods for a set to complete.
     cfg.set_wait_us = 4 * policy.manifest.control_period_us as u64;
     cfg.heartbeat_us = 0;
-    // SAFETY: written once here, before any reference to it exists; main never returns.
-    let ctrl: &'static mut Controller<'static> = unsafe {
-        let slot = &mut *addr_of_mut!(CONTROLLER);
-        slot.write(Controller::new(policy.clone(), cfg, now_us()))
-    };
+    // SAFETY: written here, before any reference to it exists; main never returns.
+    let ctrl = build_controller(
+        unsafe { &mut *addr_of_mut!(CONTROLLER) },
+        policy.clone(),
+        cfg,
+    );
     self_test(ctrl, &policy, &mut log);
     probe(ctrl, &policy, &mut log);
     // Start clean, with heartbeats (the first one tells the robot we are up).
     cfg.heartbeat_us = ControllerConfig::for_period(policy.manifest.control_period_us).heartbeat_us;
-    *ctrl = Controller::new(policy, cfg, now_us());
+    // SAFETY: the first controller's reference is not used again, and it holds nothing that
+    // needs dropping (a policy view over flash and fixed-size buffers).
+    let ctrl = build_controller(unsafe { &mut *addr_of_mut!(CONTROLLER) }, policy, cfg);
     serve(ctrl, &mut log)
+}
+
+/// Builds the controller in `slot`: out of line, so that its workspace is written where
+/// it lives and not built on the stack first.
+#[inline(never)]
+fn build_controller(
+    slot: &'static mut MaybeUninit<Controller<'static>>,
+    policy: Policy<'static>,
+    cfg: ControllerConfig,
+) -> &'static mut Controller<'static> {
+    slot.write(Controller::new(policy, cfg, now_us()))
 }
 
 /// The policy blob QEMU's loader wrote into flash at `BLOB_ADDR` (its header's magic and

@@ -21,7 +21,7 @@ pub struct FirmwareBenchArgs {
 }
 
 /// Cycle budgets at 168 MHz: the paper-size policy inside the 8 ms period with 2× margin,
-/// the compact one at 1 kHz.
+/// the compact ones (and the default network) at 1 kHz.
 const BUDGET_PAPER: u64 = 670_000;
 
 const BUDGET_COMPACT: u64 = 168_000;
@@ -91,6 +91,21 @@ fn measure(
     }))
 }
 
+/// The network `strider train` builds by default (`NetConfig::default`).
+fn recipe_shape() -> strider::blob_writer::Shape {
+    let net = strider::train::NetConfig::default();
+    strider::blob_writer::Shape {
+        kind: strider_runtime::blob::ModelKind::GnnEmbedding,
+        hidden: net.hidden as u16,
+        rounds: net.rounds as u8,
+        layers: net.head.iter().map(|&w| w as u16).collect(),
+        robot_embed: net.robot_embed as u16,
+        env_embed: net.env_embed as u16,
+        update_layers: net.update_layers as u8,
+        node_embed: net.node_embed as u16,
+    }
+}
+
 /// Episodes end after this many control steps: enough steps to measure, and a random
 /// HalfCheetah (which never falls) at 20 Hz would otherwise take 50 s per episode.
 const MAX_STEPS: usize = 200;
@@ -119,6 +134,7 @@ pub(super) fn bench_firmware(a: FirmwareBenchArgs) -> Result<()> {
             strider::blob_writer::Shape::gnn_compact(),
             Some(BUDGET_COMPACT),
         ),
+        ("gnn-recipe", recipe_shape(), Some(BUDGET_COMPACT)),
         ("mlp", strider::blob_writer::Shape::mlp(), None),
     ];
     let mut rows = Vec::new();
