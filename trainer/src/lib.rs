@@ -42,5 +42,6 @@ pub mod plot;
 pub mod ppo;
 pub mod render;
 pub mod score;
+pub mod select;
 pub mod tasks;
 pub mod train;

@@ -47,6 +47,9 @@ enum Command {
     Adapt(cmd::adapt::AdaptArgs),
     /// Export a run's checkpoint into a policy blob.
     Export(cmd::export::ExportArgs),
+    /// Pick a run's best snapshot on its own tasks (episodes apart from the reported ones)
+    /// into RUN/selected.blob.
+    Select(cmd::select::SelectArgs),
     /// Fit a ground estimator to a policy blob, so that its controller can pick the ground
     /// embedding itself from the recent sensor history.
     Estimator(cmd::estimator::EstimatorArgs),
@@ -76,6 +79,7 @@ fn main() -> ExitCode {
         Command::Adapt(args) => cmd::adapt::run(args),
         Command::Experiment { command } => cmd::experiment::run(command),
         Command::Export(args) => cmd::export::run(args),
+        Command::Select(args) => cmd::select::run(args),
         Command::Estimator(args) => cmd::estimator::run(args),
         Command::Hil(args) => cmd::hil::run(args),
         Command::Render(args) => cmd::render::run(args),

@@ -139,6 +139,11 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Tasks: `train`, `unseen`, or a list of `ROBOT:GROUND`.
     pub tasks: Vec<String>,
+    /// Policy snapshots to keep for `strider select`: about this many blobs over the last
+    /// quarter of the run and the final one, in `OUT/snapshots/` (0: none). They leave the
+    /// training unchanged.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub snapshots: usize,
     /// Pool file (default: the shipped pool).
     pub pool: Option<PathBuf>,
     /// Network sizes.
@@ -152,12 +157,13 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
-    /// The configuration with every setting that cannot act on the run reset to its
-    /// default: the `[distill]` weights without teachers, the GNN's sizes for an MLP method
+    /// The configuration with every setting that cannot act on the trained policy reset to
+    /// its default: the snapshots kept, the `[distill]` weights without teachers, the GNN's sizes for an MLP method
     /// and the MLP's layers for the GNN. Two configurations train the same policy when their
     /// effective configurations are equal, whatever defaults each was written with.
     pub fn effective(&self) -> TrainConfig {
         let mut c = self.clone();
+        c.snapshots = 0;
         if c.distill.teachers.is_none() {
             c.distill = DistillConfig::default();
         }
@@ -187,6 +193,7 @@ impl Default for TrainConfig {
             steps: 20_000_000,
             seed: 1,
             tasks: vec!["train".into()],
+            snapshots: 0,
             pool: None,
             net: NetConfig::default(),
             ppo: PpoConfig::default(),
@@ -643,10 +650,16 @@ pub fn train(
         bar.update(m.env_steps, mean_ret, held);
         let stop = stop_after_iterations.is_some_and(|k| run_iterations >= k);
         let interrupt = INTERRUPTED.load(std::sync::atomic::Ordering::SeqCst);
-        if m.iteration.is_multiple_of(10) || m.iteration == total || stop || interrupt {
+        let snapshot = crate::select::is_snapshot(m.iteration, total, cfg.snapshots);
+        if m.iteration.is_multiple_of(10) || m.iteration == total || stop || interrupt || snapshot {
             let note = run_note(&cfg, shared.iteration());
             let title = format!("{}, seed {}", cfg.method.name(), cfg.seed);
             checkpoint::save(out, &shared, &s, &last_returns, &note, &title)?;
+        }
+        if snapshot {
+            let path = crate::select::snapshot_path(out, m.iteration);
+            std::fs::create_dir_all(crate::select::snapshot_dir(out))?;
+            write_atomic(&path, &std::fs::read(out.join("policy.blob"))?)?;
         }
         if interrupt {
             bar.finish();

@@ -152,6 +152,13 @@ fn bad_input_exits_non_zero_with_a_clear_message() {
         stderr(&o)
     );
     let _ = std::fs::remove_file(bad);
+    let o = strider(&["select", "--run", "/nonexistent/run"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("/nonexistent/run") && stderr(&o).contains("no config.toml"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 /// The demo end to end on a tiny budget (its skill is measured by hand: README and notes).

@@ -327,6 +327,83 @@ fn inert_settings_leave_the_effective_configuration_alone() {
     assert_eq!(a.effective(), b.effective(), "the GNN has no MLP layers");
     b.distill.teachers = Some("docs/results/specialists/train".into());
     assert_ne!(a.effective(), b.effective(), "teachers act");
+    b = a.clone();
+    b.snapshots = 8;
+    assert_eq!(
+        a.effective(),
+        b.effective(),
+        "snapshots leave the training alone"
+    );
+}
+
+/// Snapshots are copies of the run's blob at their iterations and leave the training bit
+/// for bit as it is; selection scores each one on the run's tasks and copies the best.
+#[test]
+fn snapshots_leave_the_training_alone_and_selection_copies_the_best() {
+    let dir = std::env::temp_dir().join(format!("strider-lib-snap-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut cfg = tiny_mlp();
+    cfg.steps = 12 * 4 * 64;
+    train(cfg.clone(), &dir.join("plain"), false, None, true).expect("train");
+    cfg.snapshots = 3;
+    let run = dir.join("snap");
+    train(cfg.clone(), &run, false, None, true).expect("train");
+    let plain = std::fs::read(dir.join("plain/policy.blob")).expect("blob");
+    assert_eq!(plain, std::fs::read(run.join("policy.blob")).expect("blob"));
+    let snaps = strider::select::snapshots(&run).expect("snapshots");
+    let expected: Vec<u64> = (1..=12)
+        .filter(|&i| strider::select::is_snapshot(i, 12, 3))
+        .collect();
+    assert_eq!(snaps.iter().map(|s| s.0).collect::<Vec<_>>(), expected);
+    assert_eq!(
+        expected,
+        [10, 11, 12],
+        "every window/k-th of the last quarter"
+    );
+    assert_eq!(std::fs::read(&snaps[2].1).expect("last"), plain);
+
+    let tasks = setup(&cfg).expect("setup").tasks;
+    let reference = strider::score::Specialists::from_returns([(tasks[0].name.clone(), 500.0)]);
+    let s = strider::select::select(&run, &tasks, Some(&reference), 2, true).expect("select");
+    assert_eq!(s.candidates.len(), 3);
+    let best = s
+        .candidates
+        .iter()
+        .map(|c| c.score)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let chosen = s
+        .candidates
+        .iter()
+        .find(|c| c.iteration == s.selected)
+        .expect("chosen");
+    assert_eq!(chosen.score, best);
+    for c in &s.candidates {
+        assert!(
+            (c.score - (c.mean_return / 500.0).min(1.2)).abs() < 1e-12,
+            "{c:?}"
+        );
+    }
+    let snap = strider::select::snapshot_path(&run, s.selected);
+    assert_eq!(
+        std::fs::read(run.join("selected.blob")).expect("selected"),
+        std::fs::read(snap).expect("snapshot")
+    );
+    let on_file: strider::select::Selection =
+        serde_json::from_slice(&std::fs::read(run.join("selection.json")).expect("json"))
+            .expect("selection.json");
+    assert_eq!(on_file.selected, s.selected);
+    // The scores are those of `strider eval` at the selection's own episode seeds.
+    let bytes = std::fs::read(run.join("selected.blob")).expect("blob");
+    let policy = policy_of(&run.join("selected.blob"), &bytes).expect("policy");
+    let ev = evaluate(&policy, &tasks, 2, strider::select::SELECT_SEED).expect("eval");
+    assert_eq!(ev[0].mean_return, chosen.mean_return);
+    // A task without a specialist's return is refused; a run without snapshots is named.
+    let other = strider::score::Specialists::from_returns([("hopper-01:snow".to_string(), 1.0)]);
+    let err = strider::select::select(&run, &tasks, Some(&other), 2, true).unwrap_err();
+    assert!(err.to_string().contains("hopper-00:concrete"), "{err}");
+    let err = strider::select::select(&dir.join("plain"), &tasks, None, 2, true).unwrap_err();
+    assert!(err.to_string().contains("snapshots"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// A small GNN-embedding on two tasks with embedding dropout `p`.

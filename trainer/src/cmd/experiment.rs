@@ -32,6 +32,7 @@ use strider::init::InitConfig;
 use strider::plot::{smooth, Line};
 use strider::ppo::PpoConfig;
 use strider::score::{ground_of, paired, Scores, Specialists, Summary, TaskReturns};
+use strider::select::Export;
 use strider::tasks::load_pool;
 use strider::tasks::resolve_tasks;
 use strider::train::{train, Method, NetConfig, TrainConfig};
@@ -139,6 +140,11 @@ pub struct ExperimentConfig {
     pub distill: DistillConfig,
     /// Where every run starts (a fresh network unless it names a policy blob).
     pub init: InitConfig,
+    /// Snapshots each run keeps for selection (`snapshots` of `strider train`).
+    pub snapshots: usize,
+    /// Which blob of each run is evaluated: `final` (`policy.blob`) or `selected` (the best
+    /// snapshot on the run's own tasks, scored against `specialists`, as `strider select`).
+    pub export: Export,
     /// The `--quick` variant.
     pub quick: QuickConfig,
 }
@@ -162,6 +168,8 @@ impl Default for ExperimentConfig {
             ppo: PpoConfig::default(),
             distill: DistillConfig::default(),
             init: InitConfig::default(),
+            snapshots: 0,
+            export: Export::Final,
             quick: QuickConfig::default(),
         }
     }
@@ -216,6 +224,7 @@ fn run_config(cfg: &ExperimentConfig, method: Method, seed: u64) -> TrainConfig 
         steps: cfg.steps,
         seed,
         tasks: cfg.tasks.clone(),
+        snapshots: cfg.snapshots,
         pool: cfg.pool.clone(),
         net: cfg.net.clone(),
         ppo: cfg.ppo.clone(),
@@ -394,22 +403,30 @@ pub(crate) fn same_run(dir: &Path, tc: &TrainConfig) -> bool {
         && dir.join("policy.blob").exists()
 }
 
-/// Evaluates a run's final blob on `split`, cached in the run directory (the cache holds
-/// while the blob, the episodes and the simulator's [`strider_sim::PHYSICS_REVISION`] do).
+/// Evaluates a run's blob (its final one, or with `export = "selected"` its selected
+/// snapshot) on `split`, cached in the run directory (the cache holds while the blob, the
+/// episodes and the simulator's [`strider_sim::PHYSICS_REVISION`] do).
 pub(crate) fn eval_run(
     dir: &Path,
     split: &str,
     cfg: &ExperimentConfig,
     pool: &strider_sim::family::Pool,
 ) -> Result<Vec<TaskEval>> {
-    let blob_path = dir.join("policy.blob");
+    let (blob_name, prefix) = match cfg.export {
+        Export::Final => ("policy.blob", "eval"),
+        Export::Selected => {
+            ensure_selected(dir, cfg)?;
+            ("selected.blob", "eval-selected")
+        }
+    };
+    let blob_path = dir.join(blob_name);
     let bytes = strider::files::read_blob(&blob_path)?;
     let crc = bytes
         .get(bytes.len().saturating_sub(4)..)
         .unwrap_or(&[])
         .to_vec();
     // A task selector may be `ROBOT:GROUND`: no colon in a file name.
-    let cache = dir.join(format!("eval-{}.json", split.replace(':', "_")));
+    let cache = dir.join(format!("{prefix}-{}.json", split.replace(':', "_")));
     let key = json!({
         "episodes": cfg.eval_episodes,
         "seed": EVAL_SEED,
@@ -433,6 +450,38 @@ pub(crate) fn eval_run(
         &serde_json::to_vec_pretty(&json!({"key": key, "tasks": r}))?,
     )?;
     Ok(r)
+}
+
+/// Selects the run's best snapshot on its own tasks ([`strider::select::select`], scored
+/// against `cfg.specialists`) unless `selection.json` already covers its snapshots.
+fn ensure_selected(dir: &Path, cfg: &ExperimentConfig) -> Result<()> {
+    use strider::select::{select, snapshots, Selection, DEFAULT_EPISODES};
+    let snaps = snapshots(dir)?;
+    let done = std::fs::read(dir.join("selection.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Selection>(&b).ok())
+        .is_some_and(|s| {
+            s.episodes == DEFAULT_EPISODES
+                && s.candidates
+                    .iter()
+                    .map(|c| c.iteration)
+                    .eq(snaps.iter().map(|(i, _)| *i))
+        });
+    if done && dir.join("selected.blob").exists() {
+        return Ok(());
+    }
+    let tc = read_run_config(dir)?.with_context(|| format!("{}: no config.toml", dir.display()))?;
+    let tasks = strider::train::setup(&tc)?.tasks;
+    let specialists = (!cfg.specialists.is_empty())
+        .then(|| Specialists::load(&cfg.specialists))
+        .transpose()?;
+    eprintln!(
+        "{}: selecting among {} snapshots",
+        dir.display(),
+        snaps.len()
+    );
+    select(dir, &tasks, specialists.as_ref(), DEFAULT_EPISODES, true)?;
+    Ok(())
 }
 
 /// Mean and sample standard deviation.

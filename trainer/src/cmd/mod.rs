@@ -12,6 +12,7 @@ pub mod export;
 pub mod hil;
 pub mod inspect;
 pub mod render;
+pub mod select;
 pub mod sim;
 pub mod train;
 

@@ -14,6 +14,7 @@ use serde_json::json;
 use std::path::PathBuf;
 use strider::files::write_atomic;
 use strider::score::{paired, Scores, Specialists, TaskReturns};
+use strider::select::Export;
 use strider::tasks::load_pool;
 use strider::train::TrainConfig;
 
@@ -97,6 +98,16 @@ pub struct Variant {
     /// the configuration it changes, the best one before it).
     #[serde(default)]
     pub compare: Vec<String>,
+    /// Which blob of each run is evaluated: `final` or `selected` (the best of the run's
+    /// snapshots on its training tasks, scored against `specialists`; it needs `snapshots`
+    /// in `set`). A `selected` variant with its `final` twin's configuration and `reuse`
+    /// of its runs compares the two on the same training runs.
+    #[serde(default, skip_serializing_if = "is_final")]
+    pub export: Export,
+}
+
+fn is_final(e: &Export) -> bool {
+    *e == Export::Final
 }
 
 impl Variant {
@@ -262,12 +273,14 @@ pub fn run(args: AblationArgs) -> Result<()> {
             }
         }
     }
-    let eval_cfg = super::ExperimentConfig {
-        eval_episodes: cfg.eval_episodes,
-        ..Default::default()
-    };
     let mut done = Vec::new();
     'variants: for v in &cfg.variants {
+        let eval_cfg = super::ExperimentConfig {
+            eval_episodes: cfg.eval_episodes,
+            specialists: cfg.specialists.clone(),
+            export: v.export,
+            ..Default::default()
+        };
         let mut per_seed = Vec::new();
         let mut unseen = Vec::new();
         let mut wall_s = 0.0;

@@ -106,6 +106,7 @@ pub fn run(args: SpecialistsArgs) -> Result<()> {
                 steps: cfg.steps,
                 seed,
                 tasks: vec![task.clone()],
+                snapshots: 0,
                 pool: cfg.pool.clone(),
                 net: cfg.net.clone(),
                 ppo: cfg.ppo.clone(),

@@ -1,0 +1,73 @@
+//! `strider select`: a run's best snapshot, by its score on the run's own tasks with
+//! episodes of its own, into `RUN/selected.blob`.
+
+use anyhow::{bail, Result};
+use clap::Args;
+use std::path::PathBuf;
+use strider::score::Specialists;
+use strider::select::{select, DEFAULT_EPISODES};
+use strider::train::TrainConfig;
+
+/// Options of `select`.
+#[derive(Args)]
+pub struct SelectArgs {
+    /// The run directory (its `config.toml` and `snapshots/`).
+    #[arg(long)]
+    run: PathBuf,
+    /// `specialists.json` files whose returns normalise each task's score (default: the
+    /// run's `[distill] teachers`, if it has them; otherwise the score is the mean return).
+    #[arg(long)]
+    specialists: Vec<PathBuf>,
+    /// Episodes per task and snapshot.
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = DEFAULT_EPISODES)]
+    episodes: usize,
+    /// Print the selection as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `select`.
+pub fn run(a: SelectArgs) -> Result<()> {
+    let config = a.run.join("config.toml");
+    if !config.exists() {
+        bail!("{}: no config.toml (not a run directory)", a.run.display());
+    }
+    let cfg = TrainConfig::load(&config)?;
+    let tasks = strider::train::setup(&cfg)?.tasks;
+    let paths = if a.specialists.is_empty() {
+        cfg.distill
+            .teachers
+            .iter()
+            .map(|d| d.join("specialists.json"))
+            .filter(|p| p.exists())
+            .collect()
+    } else {
+        a.specialists.clone()
+    };
+    let specialists = (!paths.is_empty())
+        .then(|| Specialists::load(&paths))
+        .transpose()?;
+    let s = select(&a.run, &tasks, specialists.as_ref(), a.episodes, a.json)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+        return Ok(());
+    }
+    println!(
+        "{} ({} episodes per task, seeds from {})",
+        s.criterion, s.episodes, s.seed
+    );
+    println!("{:>10} {:>8} {:>12}", "iteration", "score", "mean return");
+    for c in &s.candidates {
+        let mark = if c.iteration == s.selected {
+            " <- selected"
+        } else {
+            ""
+        };
+        println!(
+            "{:>10} {:>8.3} {:>12.1}{mark}",
+            c.iteration, c.score, c.mean_return
+        );
+    }
+    println!("wrote {}", a.run.join("selected.blob").display());
+    Ok(())
+}
