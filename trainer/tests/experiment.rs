@@ -165,6 +165,49 @@ fn a_foreign_run_directory_is_refused_untouched() {
     let _ = std::fs::remove_dir_all(d);
 }
 
+/// An experiment that asks for snapshots trains a run that finished without them again —
+/// the same run, its final blob bit for bit — and then evaluates the selected snapshots.
+#[test]
+fn a_run_finished_without_snapshots_trains_again_to_keep_them() {
+    let d = dir("snapshots");
+    let ds = d.to_str().expect("utf8");
+    let run = |config: &str| {
+        strider(&[
+            "experiment",
+            "multitask",
+            "--config",
+            config,
+            "--out",
+            ds,
+            "--quick",
+            "--quiet",
+        ])
+    };
+    ok(&run("configs/paper-multitask.toml"));
+    let blob = d.join("runs/gnn-embedding-s1/policy.blob");
+    let before = std::fs::read(&blob).expect("blob");
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/paper-multitask.toml"),
+    )
+    .expect("config");
+    let selected = d.with_extension("toml");
+    std::fs::write(
+        &selected,
+        format!("snapshots = 2\nexport = \"selected\"\n{text}"),
+    )
+    .expect("write");
+    let o = run(selected.to_str().expect("utf8"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("training it again to keep them"), "{err}");
+    assert_eq!(std::fs::read(&blob).expect("blob"), before);
+    let r = d.join("runs/gnn-embedding-s1");
+    assert!(r.join("selected.blob").exists() && r.join("selection.json").exists());
+    assert!(r.join("eval-selected-train.json").exists());
+    let _ = std::fs::remove_file(selected);
+    let _ = std::fs::remove_dir_all(d);
+}
+
 /// Specialists, quick, on the unseen split: one run per task and seed, the tables, and a
 /// second invocation that trains nothing (every run finished, every evaluation cached).
 #[test]

@@ -291,7 +291,7 @@ fn train_all(
 /// reused as a method's run of the same settings.
 pub(crate) fn reusable_run(a: &ExperimentArgs, name: &str, tc: &TrainConfig) -> Option<PathBuf> {
     let runs = a.runs_from.as_ref()?.join("runs");
-    let fits = |d: &PathBuf| same_run(d, tc) && finished(d);
+    let fits = |d: &PathBuf| same_run(d, tc) && complete(d, tc);
     let named = runs.join(name);
     if fits(&named) {
         return Some(named);
@@ -316,14 +316,20 @@ pub(crate) fn train_run(
     (index, total): (usize, usize),
     progress: &mut Progress,
 ) -> Result<PathBuf> {
-    let reused = reuse.filter(|d| same_run(d, &tc) && finished(d));
+    let reused = reuse.filter(|d| same_run(d, &tc) && complete(d, &tc));
     let dir = reused.unwrap_or_else(|| a.out.join("runs").join(name));
     // The mean of every run recorded so far (this invocation's and, with `--only`, other
     // invocations' into the same directory) times the runs this invocation has left.
     let recorded = progress.wall_s.len();
     // A blob of the last iteration is a finished run, with or without its checkpoint.
-    let done = finished(&dir);
-    let resume = !done && dir.join("checkpoint.json").exists();
+    let done = complete(&dir, &tc);
+    // A run finished without the snapshots asked for trains again from the start: the same
+    // run bit for bit (snapshots leave the training alone), now keeping them.
+    let again = !done && finished(&dir);
+    if again {
+        eprintln!("{name}: finished without snapshots; training it again to keep them");
+    }
+    let resume = !done && !again && dir.join("checkpoint.json").exists();
     let eta = if recorded > 0 && !done {
         let per_run = progress.total_s() / recorded as f64;
         format!(
@@ -359,6 +365,21 @@ pub(crate) fn train_run(
         &serde_json::to_vec_pretty(progress)?,
     )?;
     Ok(dir)
+}
+
+/// Whether the run in `dir` finished with what `tc` asks to keep: with `snapshots`, its
+/// last iteration's snapshot among them.
+pub(crate) fn complete(dir: &Path, tc: &TrainConfig) -> bool {
+    finished(dir) && (tc.snapshots == 0 || last_snapshot(dir).is_some())
+}
+
+/// The snapshot of a run's last iteration, if it kept one.
+fn last_snapshot(dir: &Path) -> Option<PathBuf> {
+    let cfg = read_run_config(dir).ok()??;
+    let per_iteration = (cfg.ppo.num_envs * cfg.ppo.num_steps).max(1) as u64;
+    let last = cfg.steps.div_ceil(per_iteration).max(1);
+    let path = strider::select::snapshot_path(dir, last);
+    path.exists().then_some(path)
 }
 
 /// Whether the run in `dir` finished: its `policy.blob` is the one its configuration's last
