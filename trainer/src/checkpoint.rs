@@ -53,7 +53,7 @@ impl Checkpoint {
 
 /// Writes `out/checkpoint.json`, then `out/policy.blob` (carrying `note`), then
 /// `out/curves.png` from the run's metrics (titled `title`; a plot that cannot be drawn is
-/// a warning, not an error).
+/// a warning, not an error). Returns the blob's bytes.
 pub fn save(
     out: &Path,
     shared: &SharedPpo,
@@ -61,7 +61,7 @@ pub fn save(
     last_returns: &[f64],
     note: &str,
     title: &str,
-) -> Result<()> {
+) -> Result<Vec<u8>> {
     let fresh = shared.learner();
     let mut learner = shared.parts[0].learner.clone();
     learner.params.clone_from(&fresh.params);
@@ -94,7 +94,7 @@ pub fn save(
     if let Err(e) = crate::plot::write_curves(out, title) {
         eprintln!("warning: curves.png not written: {e:#}");
     }
-    Ok(())
+    Ok(blob)
 }
 
 /// Restores `shared` from `ck` (read from `path`); returns the last returns per task.

@@ -1,7 +1,7 @@
 //! Choosing the policy a run exports among its snapshots (a run configured with
-//! `snapshots = N` keeps blobs in `RUN/snapshots/`). Each snapshot is evaluated on the run's tasks with episode seeds of
-//! its own, disjoint from the ones `strider eval` and the experiments report with, so the
-//! reported evaluation of the chosen blob stays an unbiased one. The best by the mean
+//! `snapshots = N` keeps blobs in `RUN/snapshots/`). Each snapshot is evaluated on the
+//! run's tasks with episode seeds of its own, disjoint from the ones `strider eval` and the
+//! experiments report with, so the reported evaluation of the chosen blob stays unbiased. The best by the mean
 //! specialist-normalised score (`min(R / R_specialist, 1.2)` averaged over tasks; the mean
 //! return when no specialists are given) is copied to `RUN/selected.blob`, every score to
 //! `RUN/selection.json`.
@@ -26,6 +26,13 @@ pub enum Export {
     Final,
     /// `selected.blob`: the best snapshot ([`select`]).
     Selected,
+}
+
+impl Export {
+    /// Whether this is the default, the final blob.
+    pub fn is_final(&self) -> bool {
+        *self == Export::Final
+    }
 }
 
 /// Episodes per task and snapshot when none are asked for.
@@ -104,6 +111,24 @@ pub struct Selection {
     pub candidates: Vec<Candidate>,
     /// The chosen snapshot's iteration.
     pub selected: u64,
+}
+
+/// The run's `selection.json` if it is current: made with `episodes` per task over the
+/// snapshots the run holds now, its `selected.blob` written.
+pub fn current(run: &Path, episodes: usize) -> Result<Option<Selection>> {
+    let snaps = snapshots(run)?;
+    let Ok(bytes) = std::fs::read(run.join("selection.json")) else {
+        return Ok(None);
+    };
+    let Ok(s) = serde_json::from_slice::<Selection>(&bytes) else {
+        return Ok(None);
+    };
+    let same = s.episodes == episodes
+        && s.candidates
+            .iter()
+            .map(|c| c.iteration)
+            .eq(snaps.iter().map(|(i, _)| *i));
+    Ok((same && run.join("selected.blob").exists()).then_some(s))
 }
 
 /// Evaluates every snapshot of `run` on `tasks` and writes `selected.blob` and

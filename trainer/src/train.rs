@@ -177,6 +177,13 @@ impl TrainConfig {
         c
     }
 
+    /// The run's whole iterations: the env-step budget rounded up to whole batches of
+    /// `num_envs × num_steps`, at least one.
+    pub fn iterations(&self) -> u64 {
+        let per_iteration = (self.ppo.num_envs * self.ppo.num_steps).max(1) as u64;
+        self.steps.div_ceil(per_iteration).max(1)
+    }
+
     /// Reads a configuration file; a parse error names the file and the line.
     pub fn load(path: &Path) -> Result<TrainConfig> {
         let text = std::fs::read_to_string(path)
@@ -462,8 +469,7 @@ pub fn fresh_shared(s: &Setup, cfg: &TrainConfig) -> Result<SharedPpo> {
     if s.skeletons.len() == 1 {
         return SharedPpo::new(vec![fresh_learner(s, cfg)?]);
     }
-    let per_iteration = (cfg.ppo.num_envs * cfg.ppo.num_steps) as u64;
-    let iterations = cfg.steps.div_ceil(per_iteration).max(1);
+    let iterations = cfg.iterations();
     let (total, n) = (s.tasks.len(), cfg.ppo.num_envs);
     // Worlds as the tasks split; the first skeletons take an uneven split's remainder.
     let mut split: Vec<usize> = s
@@ -654,12 +660,11 @@ pub fn train(
         if m.iteration.is_multiple_of(10) || m.iteration == total || stop || interrupt || snapshot {
             let note = run_note(&cfg, shared.iteration());
             let title = format!("{}, seed {}", cfg.method.name(), cfg.seed);
-            checkpoint::save(out, &shared, &s, &last_returns, &note, &title)?;
-        }
-        if snapshot {
-            let path = crate::select::snapshot_path(out, m.iteration);
-            std::fs::create_dir_all(crate::select::snapshot_dir(out))?;
-            write_atomic(&path, &std::fs::read(out.join("policy.blob"))?)?;
+            let blob = checkpoint::save(out, &shared, &s, &last_returns, &note, &title)?;
+            if snapshot {
+                std::fs::create_dir_all(crate::select::snapshot_dir(out))?;
+                write_atomic(&crate::select::snapshot_path(out, m.iteration), &blob)?;
+            }
         }
         if interrupt {
             bar.finish();

@@ -376,9 +376,7 @@ pub(crate) fn complete(dir: &Path, tc: &TrainConfig) -> bool {
 /// The snapshot of a run's last iteration, if it kept one.
 fn last_snapshot(dir: &Path) -> Option<PathBuf> {
     let cfg = read_run_config(dir).ok()??;
-    let per_iteration = (cfg.ppo.num_envs * cfg.ppo.num_steps).max(1) as u64;
-    let last = cfg.steps.div_ceil(per_iteration).max(1);
-    let path = strider::select::snapshot_path(dir, last);
+    let path = strider::select::snapshot_path(dir, cfg.iterations());
     path.exists().then_some(path)
 }
 
@@ -392,9 +390,7 @@ pub(crate) fn finished(dir: &Path) -> bool {
     let Ok(policy) = strider_runtime::blob::Policy::from_bytes(&bytes) else {
         return false;
     };
-    let per_iteration = (cfg.ppo.num_envs * cfg.ppo.num_steps).max(1) as u64;
-    let last = cfg.steps.div_ceil(per_iteration).max(1);
-    policy.manifest.note == strider::train::run_note(&cfg, last)
+    policy.manifest.note == strider::train::run_note(&cfg, cfg.iterations())
 }
 
 fn read_run_config(dir: &Path) -> Result<Option<TrainConfig>> {
@@ -476,19 +472,8 @@ pub(crate) fn eval_run(
 /// Selects the run's best snapshot on its own tasks ([`strider::select::select`], scored
 /// against `cfg.specialists`) unless `selection.json` already covers its snapshots.
 fn ensure_selected(dir: &Path, cfg: &ExperimentConfig) -> Result<()> {
-    use strider::select::{select, snapshots, Selection, DEFAULT_EPISODES};
-    let snaps = snapshots(dir)?;
-    let done = std::fs::read(dir.join("selection.json"))
-        .ok()
-        .and_then(|b| serde_json::from_slice::<Selection>(&b).ok())
-        .is_some_and(|s| {
-            s.episodes == DEFAULT_EPISODES
-                && s.candidates
-                    .iter()
-                    .map(|c| c.iteration)
-                    .eq(snaps.iter().map(|(i, _)| *i))
-        });
-    if done && dir.join("selected.blob").exists() {
+    use strider::select::{current, select, DEFAULT_EPISODES};
+    if current(dir, DEFAULT_EPISODES)?.is_some() {
         return Ok(());
     }
     let tc = read_run_config(dir)?.with_context(|| format!("{}: no config.toml", dir.display()))?;
@@ -496,11 +481,7 @@ fn ensure_selected(dir: &Path, cfg: &ExperimentConfig) -> Result<()> {
     let specialists = (!cfg.specialists.is_empty())
         .then(|| Specialists::load(&cfg.specialists))
         .transpose()?;
-    eprintln!(
-        "{}: selecting among {} snapshots",
-        dir.display(),
-        snaps.len()
-    );
+    eprintln!("{}: selecting among its snapshots", dir.display());
     select(dir, &tasks, specialists.as_ref(), DEFAULT_EPISODES, true)?;
     Ok(())
 }

@@ -3,8 +3,24 @@
 //! the robot's graph; [`Model::import_policy`] loads a blob's policy into a parameter vector
 //! (few-shot adaptation starts from it).
 
-use super::Model;
+use super::{Model, Spec};
 use strider_runtime::blob::{ModelKind, Policy};
+
+impl Spec {
+    /// The blob's shape of this network (what its manifest's architecture records).
+    pub fn shape(&self) -> crate::blob_writer::Shape {
+        crate::blob_writer::Shape {
+            kind: self.kind,
+            hidden: self.hidden as u16,
+            rounds: self.rounds as u8,
+            layers: self.layers.iter().map(|&l| l as u16).collect(),
+            robot_embed: self.robot_embed as u16,
+            env_embed: self.env_embed as u16,
+            update_layers: self.update_layers as u8,
+            node_embed: self.ne() as u16,
+        }
+    }
+}
 
 /// The observation normaliser as the runtime applies it:
 /// `clamp((o − mean) / sqrt(var + eps), ±clip)`.
@@ -159,9 +175,7 @@ impl Model {
         (robots, grounds): (&[String], &[String]),
         note: &str,
     ) -> anyhow::Result<Vec<u8>> {
-        use crate::blob_writer::{
-            architecture, build_blob_of_graphs, BlobParts, GraphBytes, Shape,
-        };
+        use crate::blob_writer::{architecture, build_blob_of_graphs, BlobParts, GraphBytes};
         let Some(&(first, norm, control_period_us)) = skeletons.first() else {
             anyhow::bail!("export: no skeleton");
         };
@@ -174,17 +188,7 @@ impl Model {
             s.robots,
             s.grounds
         );
-        let shape = Shape {
-            kind: s.kind,
-            hidden: s.hidden as u16,
-            rounds: s.rounds as u8,
-            layers: s.layers.iter().map(|&l| l as u16).collect(),
-            robot_embed: s.robot_embed as u16,
-            env_embed: s.env_embed as u16,
-            update_layers: s.update_layers as u8,
-            node_embed: s.ne() as u16,
-        };
-        let arch = architecture(&shape, s.joints)?;
+        let arch = architecture(&s.shape(), s.joints)?;
         let mut values: Vec<Vec<f32>> = vec![norm.mean.clone(), norm.var.clone()];
         let (re, ee) = (s.re(), s.ee());
         if s.kind.uses_robot() {

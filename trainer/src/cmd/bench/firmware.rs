@@ -91,19 +91,10 @@ fn measure(
     }))
 }
 
-/// The network `strider train` builds by default (`NetConfig::default`).
-fn recipe_shape() -> strider::blob_writer::Shape {
-    let net = strider::train::NetConfig::default();
-    strider::blob_writer::Shape {
-        kind: strider_runtime::blob::ModelKind::GnnEmbedding,
-        hidden: net.hidden as u16,
-        rounds: net.rounds as u8,
-        layers: net.head.iter().map(|&w| w as u16).collect(),
-        robot_embed: net.robot_embed as u16,
-        env_embed: net.env_embed as u16,
-        update_layers: net.update_layers as u8,
-        node_embed: net.node_embed as u16,
-    }
+/// The network `strider train` builds with its defaults, as its blobs record it.
+fn recipe_shape() -> Result<strider::blob_writer::Shape> {
+    let setup = strider::train::setup(&strider::train::TrainConfig::default())?;
+    Ok(setup.model().spec.shape())
 }
 
 /// Episodes end after this many control steps: enough steps to measure, and a random
@@ -134,7 +125,7 @@ pub(super) fn bench_firmware(a: FirmwareBenchArgs) -> Result<()> {
             strider::blob_writer::Shape::gnn_compact(),
             Some(BUDGET_COMPACT),
         ),
-        ("gnn-recipe", recipe_shape(), Some(BUDGET_COMPACT)),
+        ("gnn-recipe", recipe_shape()?, Some(BUDGET_COMPACT)),
         ("mlp", strider::blob_writer::Shape::mlp(), None),
     ];
     let mut rows = Vec::new();

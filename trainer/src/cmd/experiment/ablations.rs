@@ -102,12 +102,8 @@ pub struct Variant {
     /// snapshots on its training tasks, scored against `specialists`; it needs `snapshots`
     /// in `set`). A `selected` variant with its `final` twin's configuration and `reuse`
     /// of its runs compares the two on the same training runs.
-    #[serde(default, skip_serializing_if = "is_final")]
+    #[serde(default, skip_serializing_if = "Export::is_final")]
     pub export: Export,
-}
-
-fn is_final(e: &Export) -> bool {
-    *e == Export::Final
 }
 
 impl Variant {
