@@ -91,9 +91,12 @@ fn measure(
     }))
 }
 
-/// The network `strider train` builds with its defaults, as its blobs record it.
-fn recipe_shape() -> Result<strider::blob_writer::Shape> {
-    let setup = strider::train::setup(&strider::train::TrainConfig::default())?;
+/// The network `strider train` builds with its defaults and the GNN head `head`, as its
+/// blobs record it.
+fn recipe_shape(head: &[usize]) -> Result<strider::blob_writer::Shape> {
+    let mut cfg = strider::train::TrainConfig::default();
+    cfg.net.head = head.to_vec();
+    let setup = strider::train::setup(&cfg)?;
     Ok(setup.model().spec.shape())
 }
 
@@ -125,7 +128,17 @@ pub(super) fn bench_firmware(a: FirmwareBenchArgs) -> Result<()> {
             strider::blob_writer::Shape::gnn_compact(),
             Some(BUDGET_COMPACT),
         ),
-        ("gnn-recipe", recipe_shape()?, Some(BUDGET_COMPACT)),
+        (
+            "gnn-recipe",
+            recipe_shape(&strider::train::NetConfig::default().head)?,
+            Some(BUDGET_COMPACT),
+        ),
+        // The recipe with a 128 × 128 head: inside the Hopper's 8 ms period with 2× margin.
+        (
+            "gnn-recipe-128",
+            recipe_shape(&[128, 128])?,
+            Some(BUDGET_PAPER),
+        ),
         ("mlp", strider::blob_writer::Shape::mlp(), None),
     ];
     let mut rows = Vec::new();
