@@ -714,37 +714,44 @@ fn robustness_runs_every_link_condition_and_never_emits_a_bad_command() {
     let _ = std::fs::remove_dir_all(out);
 }
 
-/// The recipe protocol's GNN-embedding row is the committed `distill-gated-20m` runs: its
-/// configuration matches theirs, so `--runs-from` finds them and only the baselines train.
+/// The recipe protocols' GNN-embedding rows are committed ablation runs (`distill-gated-20m`,
+/// and `distill-gated-head128-20m` with its snapshots for the 128-wide protocol): their
+/// configurations match, so `--runs-from` finds them and only the baselines train.
 #[test]
-fn the_recipe_protocol_reuses_the_committed_distilled_runs() {
-    let d = dir("recipe-multitask");
-    let out = strider(&[
-        "experiment",
-        "multitask",
-        "--config",
-        "configs/recipe-multitask.toml",
-        "--out",
-        d.to_str().expect("utf8"),
-        "--runs-from",
-        "docs/results/ablations",
-        "--stop-after-iterations",
-        "1",
-        "--quiet",
-    ]);
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    for seed in 1..=3 {
+fn the_recipe_protocols_reuse_the_committed_distilled_runs() {
+    for (config, variant) in [
+        ("recipe-multitask", "distill-gated-20m"),
+        ("recipe-multitask-128", "distill-gated-head128-20m"),
+    ] {
+        let d = dir(config);
+        let path = format!("configs/{config}.toml");
+        let out = strider(&[
+            "experiment",
+            "multitask",
+            "--config",
+            &path,
+            "--out",
+            d.to_str().expect("utf8"),
+            "--runs-from",
+            "docs/results/ablations",
+            "--stop-after-iterations",
+            "1",
+            "--quiet",
+        ]);
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        for seed in 1..=3 {
+            assert!(
+                err.contains(&format!(
+                    "gnn-embedding-s{seed}: docs/results/ablations/runs/{variant}-s{seed}\n"
+                )),
+                "{config}: {err}"
+            );
+        }
+        assert!(!d.join("runs/gnn-embedding-s1").exists(), "{err}");
         assert!(
-            err.contains(&format!(
-                "gnn-embedding-s{seed}: docs/results/ablations/runs/distill-gated-20m-s{seed}\n"
-            )),
-            "{err}"
+            err.contains("mlp-embedding-s1 stopped before its last iteration"),
+            "{config}: {err}"
         );
+        let _ = std::fs::remove_dir_all(d);
     }
-    assert!(!d.join("runs/gnn-embedding-s1").exists(), "{err}");
-    assert!(
-        err.contains("mlp-embedding-s1 stopped before its last iteration"),
-        "{err}"
-    );
-    let _ = std::fs::remove_dir_all(d);
 }
