@@ -20,8 +20,9 @@ pub struct FirmwareBenchArgs {
     json: bool,
 }
 
-/// Cycle budgets at 168 MHz: the paper-size policy inside the 8 ms period with 2× margin,
-/// the compact ones (and the default network) at 1 kHz.
+/// Cycle budgets at 168 MHz: the paper-size policy and the default network with a 128 × 128
+/// head inside the 8 ms period with 2× margin, the compact ones (and the default network) at
+/// 1 kHz.
 const BUDGET_PAPER: u64 = 670_000;
 
 const BUDGET_COMPACT: u64 = 168_000;
@@ -133,7 +134,6 @@ pub(super) fn bench_firmware(a: FirmwareBenchArgs) -> Result<()> {
             recipe_shape(&strider::train::NetConfig::default().head)?,
             Some(BUDGET_COMPACT),
         ),
-        // The recipe with a 128 × 128 head: inside the Hopper's 8 ms period with 2× margin.
         (
             "gnn-recipe-128",
             recipe_shape(&[128, 128])?,
