@@ -63,7 +63,7 @@ impl Method {
     }
 }
 
-/// Network sizes. The defaults are the multitask recipe's compact GNN (H 32, T 2, a 64 × 64
+/// Network sizes. The defaults are the multitask recipe's compact GNN (H 32, T 2, a 128 × 128
 /// head, embeddings 16 + 16); [`NetConfig::paper`] is the paper's size.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -100,7 +100,7 @@ impl Default for NetConfig {
         NetConfig {
             hidden: 32,
             rounds: 2,
-            head: vec![64, 64],
+            head: vec![128, 128],
             mlp: vec![64, 64],
             robot_embed: 16,
             env_embed: 16,
@@ -126,6 +126,11 @@ impl NetConfig {
 fn is_zero(v: &usize) -> bool {
     *v == 0
 }
+
+/// Snapshots the recipe keeps ([`TrainConfig::recipe`]): the best of them on the run's tasks
+/// scored above the last iteration's blob on the 20-task pool (docs/results.md, "Recipe
+/// ablations").
+pub const RECIPE_SNAPSHOTS: usize = 8;
 
 /// A training run's configuration file (`configs/*.toml`).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -182,6 +187,15 @@ impl TrainConfig {
     pub fn iterations(&self) -> u64 {
         let per_iteration = (self.ppo.num_envs * self.ppo.num_steps).max(1) as u64;
         self.steps.div_ceil(per_iteration).max(1)
+    }
+
+    /// `strider train`'s configuration without a file: the defaults, keeping
+    /// [`RECIPE_SNAPSHOTS`] snapshots to select the exported policy among.
+    pub fn recipe() -> TrainConfig {
+        TrainConfig {
+            snapshots: RECIPE_SNAPSHOTS,
+            ..TrainConfig::default()
+        }
     }
 
     /// Reads a configuration file; a parse error names the file and the line.
@@ -604,6 +618,7 @@ pub fn train(
     let task_names = shared.task_names();
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     if !resume {
+        clear_selection(out)?;
         write_atomic(&out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
     }
     let mut last_returns = vec![f64::NAN; task_names.len()];
@@ -685,6 +700,22 @@ pub fn train(
         "trained {} for {} env steps in {:.1} s ({:.0} env-steps/s), now at iteration {}/{}; wrote {}",
         cfg.method.name(), done, secs, done as f64 / secs.max(1e-9), shared.iteration(), total, out.display()
     );
+    Ok(())
+}
+
+/// A fresh run in `out` drops the snapshots and the selection an earlier run left there, so
+/// that selection only ever chooses among this run's blobs.
+fn clear_selection(out: &Path) -> Result<()> {
+    let dir = crate::select::snapshot_dir(out);
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
+    }
+    for name in ["selected.blob", "selection.json"] {
+        let p = out.join(name);
+        if p.exists() {
+            std::fs::remove_file(&p).with_context(|| format!("removing {}", p.display()))?;
+        }
+    }
     Ok(())
 }
 

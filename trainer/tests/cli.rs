@@ -552,6 +552,70 @@ fn gnn_embedding_trains_on_the_split_and_evaluates_unseen_tasks() {
     let _ = std::fs::remove_dir_all(out);
 }
 
+/// `strider train` without a config keeps the recipe's snapshots and, once the run has
+/// finished (not when it stops early), writes the best of them to `selected.blob`; a run
+/// replaced with `--overwrite` selects among its own snapshots only.
+#[test]
+fn train_without_a_config_keeps_snapshots_and_selects_the_best() {
+    let out = run_dir("train-select");
+    let train = |steps: &str, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "--tasks",
+            "hopper-00:concrete",
+            "--steps",
+            steps,
+            "--out",
+            out.to_str().expect("utf8"),
+        ];
+        args.extend_from_slice(extra);
+        strider(&args)
+    };
+    let selection = || -> serde_json::Value {
+        let text = std::fs::read_to_string(out.join("selection.json")).expect("selection");
+        serde_json::from_str(&text).expect("json")
+    };
+    // 8 iterations of 40 × 128: snapshots at 7 and 8 (the last quarter, and the last).
+    let o = train("40960", &["--stop-after-iterations", "4", "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        !out.join("selected.blob").exists(),
+        "stopped early: nothing selected"
+    );
+    let cfg = std::fs::read_to_string(out.join("config.toml")).expect("config");
+    assert!(
+        cfg.contains("snapshots = 8") && cfg.contains("head = [128, 128]"),
+        "{cfg}"
+    );
+    let o = strider(&["train", "--resume", "--out", out.to_str().expect("utf8")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("<- selected"), "{}", stdout(&o));
+    let s = selection();
+    let iterations: Vec<u64> = s["candidates"]
+        .as_array()
+        .expect("candidates")
+        .iter()
+        .map(|c| c["iteration"].as_u64().expect("iteration"))
+        .collect();
+    assert_eq!(iterations, [7, 8]);
+    let chosen = s["selected"].as_u64().expect("selected");
+    assert_eq!(
+        std::fs::read(out.join("selected.blob")).expect("selected.blob"),
+        std::fs::read(out.join(format!("snapshots/iter-{chosen:06}.blob"))).expect("snapshot"),
+    );
+    let o = train("5120", &["--overwrite", "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        selection()["candidates"]
+            .as_array()
+            .expect("candidates")
+            .len(),
+        1
+    );
+    assert_eq!(selection()["selected"], 1);
+    let _ = std::fs::remove_dir_all(out);
+}
+
 /// Metrics rows without the wall-clock columns.
 fn stable_rows(metrics: &std::path::Path) -> Vec<String> {
     let text = std::fs::read_to_string(metrics).expect("metrics.csv");

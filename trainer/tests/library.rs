@@ -284,20 +284,21 @@ fn node_embeddings_past_the_capacity_or_outside_a_gnn_are_refused() {
     assert!(!dir.exists(), "a refused run writes nothing");
 }
 
-/// `strider train`'s defaults are the measured multitask recipe: configs/gnn-embedding.toml
-/// writes them out (with the committed specialists as teachers), and the committed
-/// `distill-gated-20m` runs, which the results report for it, were trained with exactly it.
+/// `strider train`'s configuration without a file is the measured multitask recipe:
+/// configs/gnn-embedding.toml writes it out (with the committed specialists as teachers),
+/// and the committed `distill-gated-head128-20m` runs, which the results report for it,
+/// were trained with exactly it.
 #[test]
 fn the_default_configuration_is_the_measured_recipe() {
     let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
     let load = |p: String| TrainConfig::load(std::path::Path::new(&p)).expect(&p);
     let written = load(format!("{root}/configs/gnn-embedding.toml"));
-    let mut default = TrainConfig::default();
+    let mut default = TrainConfig::recipe();
     assert_eq!(default.distill.teachers, None, "no teachers are assumed");
     default.distill.teachers = written.distill.teachers.clone();
     assert_eq!(written, default);
     for seed in 1..=3 {
-        let run = format!("{root}/docs/results/ablations/runs/distill-gated-20m-s{seed}");
+        let run = format!("{root}/docs/results/ablations/runs/distill-gated-head128-20m-s{seed}");
         let trained = load(format!("{run}/config.toml"));
         assert_eq!(
             trained,

@@ -3,9 +3,9 @@
 
 use anyhow::{bail, Result};
 use clap::Args;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use strider::score::Specialists;
-use strider::select::{select, DEFAULT_EPISODES};
+use strider::select::{select, Selection, DEFAULT_EPISODES};
 use strider::train::TrainConfig;
 
 /// Options of `select`.
@@ -33,8 +33,28 @@ pub fn run(a: SelectArgs) -> Result<()> {
         bail!("{}: no config.toml (not a run directory)", a.run.display());
     }
     let cfg = TrainConfig::load(&config)?;
-    let tasks = strider::train::setup(&cfg)?.tasks;
-    let paths = if a.specialists.is_empty() {
+    let s = select_run(&a.run, &cfg, &a.specialists, a.episodes, a.json)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+        return Ok(());
+    }
+    print_selection(&s);
+    println!("wrote {}", a.run.join("selected.blob").display());
+    Ok(())
+}
+
+/// Selects among the snapshots of the run `cfg` trained in `run`, scored against
+/// `specialists` (none given: the run's `[distill] teachers`' `specialists.json`, where they
+/// have one; otherwise the score is the mean return).
+pub(crate) fn select_run(
+    run: &Path,
+    cfg: &TrainConfig,
+    specialists: &[PathBuf],
+    episodes: usize,
+    quiet: bool,
+) -> Result<Selection> {
+    let tasks = strider::train::setup(cfg)?.tasks;
+    let paths: Vec<PathBuf> = if specialists.is_empty() {
         cfg.distill
             .teachers
             .iter()
@@ -42,16 +62,16 @@ pub fn run(a: SelectArgs) -> Result<()> {
             .filter(|p| p.exists())
             .collect()
     } else {
-        a.specialists.clone()
+        specialists.to_vec()
     };
     let specialists = (!paths.is_empty())
         .then(|| Specialists::load(&paths))
         .transpose()?;
-    let s = select(&a.run, &tasks, specialists.as_ref(), a.episodes, a.json)?;
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&s)?);
-        return Ok(());
-    }
+    select(run, &tasks, specialists.as_ref(), episodes, quiet)
+}
+
+/// Prints every candidate's score, the chosen one marked.
+pub(crate) fn print_selection(s: &Selection) {
     println!(
         "{} ({} episodes per task, seeds from {})",
         s.criterion, s.episodes, s.seed
@@ -68,6 +88,4 @@ pub fn run(a: SelectArgs) -> Result<()> {
             c.iteration, c.score, c.mean_return
         );
     }
-    println!("wrote {}", a.run.join("selected.blob").display());
-    Ok(())
 }

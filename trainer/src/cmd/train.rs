@@ -4,12 +4,14 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
 use strider::checkpoint;
+use strider::select::DEFAULT_EPISODES;
 use strider::train::{train, Method, TrainConfig};
 
 /// Options of `train`. Without `--config`, the multitask recipe: gnn-embedding (H 32, T 2,
-/// a 64 × 64 head) on the training split, 20,000,000 env steps, seed 1, 40 worlds × 128
-/// steps, 8 minibatches, the KL-adaptive learning rate (docs/trainer.md); flags override
-/// the file.
+/// a 128 × 128 head) on the training split, 20,000,000 env steps, seed 1, 40 worlds × 128
+/// steps, 8 minibatches, the KL-adaptive learning rate, 8 snapshots (docs/trainer.md);
+/// flags override the file. A run that keeps snapshots ends by selecting the best of them
+/// into `OUT/selected.blob`, as `strider select` does.
 #[derive(Args)]
 pub struct TrainArgs {
     /// Config file (TOML); flags override it.
@@ -55,7 +57,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         refuse_or_clear(&a.out, a.overwrite)?;
         let mut cfg = match &a.config {
             Some(p) => TrainConfig::load(p)?,
-            None => TrainConfig::default(),
+            None => TrainConfig::recipe(),
         };
         if let Some(m) = a.method {
             cfg.method = m;
@@ -71,7 +73,34 @@ pub fn run(a: TrainArgs) -> Result<()> {
         }
         cfg
     };
-    train(cfg, &a.out, resume, a.stop_after_iterations, a.quiet)
+    let snapshots = cfg.snapshots;
+    train(cfg, &a.out, resume, a.stop_after_iterations, a.quiet)?;
+    if snapshots > 0 {
+        select_if_finished(&a.out, a.quiet)?;
+    }
+    Ok(())
+}
+
+/// Once the run in `out` has written its last iteration's snapshot, selects the best
+/// snapshot into `OUT/selected.blob` (a run stopped early selects when it finishes).
+fn select_if_finished(out: &Path, quiet: bool) -> Result<()> {
+    let cfg = TrainConfig::load(&out.join("config.toml"))?;
+    if !strider::select::snapshot_path(out, cfg.iterations()).exists() {
+        return Ok(());
+    }
+    if !quiet {
+        eprintln!("selecting the exported policy among the run's snapshots");
+    }
+    let s = super::select::select_run(out, &cfg, &[], DEFAULT_EPISODES, quiet)?;
+    if !quiet {
+        super::select::print_selection(&s);
+        println!(
+            "wrote {} (iteration {}; the last iteration's is policy.blob)",
+            out.join("selected.blob").display(),
+            s.selected
+        );
+    }
+    Ok(())
 }
 
 /// A directory that holds a run's checkpoint is refused, untouched — unless `overwrite`,

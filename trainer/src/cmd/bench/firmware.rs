@@ -20,9 +20,9 @@ pub struct FirmwareBenchArgs {
     json: bool,
 }
 
-/// Cycle budgets at 168 MHz: the paper-size policy and the default network with a 128 × 128
-/// head inside the 8 ms period with 2× margin, the compact ones (and the default network) at
-/// 1 kHz.
+/// Cycle budgets at 168 MHz: the paper-size policy and the default network (its 128 × 128
+/// head) inside the 8 ms period with 2× margin, the compact ones (and the default network
+/// with a 64 × 64 head) at 1 kHz.
 const BUDGET_PAPER: u64 = 670_000;
 
 const BUDGET_COMPACT: u64 = 168_000;
@@ -132,12 +132,12 @@ pub(super) fn bench_firmware(a: FirmwareBenchArgs) -> Result<()> {
         (
             "gnn-recipe",
             recipe_shape(&strider::train::NetConfig::default().head)?,
-            Some(BUDGET_COMPACT),
+            Some(BUDGET_PAPER),
         ),
         (
-            "gnn-recipe-128",
-            recipe_shape(&[128, 128])?,
-            Some(BUDGET_PAPER),
+            "gnn-recipe-64",
+            recipe_shape(&[64, 64])?,
+            Some(BUDGET_COMPACT),
         ),
         ("mlp", strider::blob_writer::Shape::mlp(), None),
     ];
