@@ -33,6 +33,16 @@ impl Export {
     pub fn is_final(&self) -> bool {
         *self == Export::Final
     }
+
+    /// What the evaluated blob is, for a table's header.
+    pub fn describe(&self) -> &'static str {
+        match self {
+            Export::Final => "the final iteration's blob",
+            Export::Selected => {
+                "the blob of each run's best snapshot on its own tasks (episode seeds apart from the reported ones)"
+            }
+        }
+    }
 }
 
 /// Episodes per task and snapshot when none are asked for.

@@ -7,7 +7,8 @@
 //! - multitask: Table I — per method, the mean over seeds of Avg.Bottom5, Avg.Top5 and
 //!   Ratio.Avg = Bottom5 / Top5 of the per-task returns on the training tasks, each from the
 //!   final checkpoint (the same iteration for every method: the same env-step budget and
-//!   samples per iteration), evaluated with the runtime's deterministic forward pass; and
+//!   samples per iteration) or, with `export = "selected"`, each run's best snapshot,
+//!   evaluated with the runtime's deterministic forward pass; and
 //!   the learning curves (Fig. 4: mean return against iteration per method; Fig. 5: one
 //!   panel per task).
 //! - morphology ([`morphology`]): one policy across skeletons against one per skeleton.
@@ -719,6 +720,7 @@ fn multitask(a: ExperimentArgs) -> Result<()> {
         "tasks": split,
         "eval_episodes": cfg.eval_episodes,
         "eval_seed": EVAL_SEED,
+        "export": cfg.export,
         "quick": a.quick,
     });
     let table = json!({"meta": meta, "methods": rows});
@@ -728,8 +730,11 @@ fn multitask(a: ExperimentArgs) -> Result<()> {
     )?;
     let header = format!(
         "Table I — multi-task training on `{split}`: {} env steps per method and seed, seeds {:?}; \
-         per-task returns of the final checkpoint's blob, {} deterministic episode(s) each; mean ± std over seeds.\n\n",
-        cfg.steps, cfg.seeds, cfg.eval_episodes
+         per-task returns of {}, {} deterministic episode(s) each; mean ± std over seeds.\n\n",
+        cfg.steps,
+        cfg.seeds,
+        cfg.export.describe(),
+        cfg.eval_episodes
     );
     write_atomic(&a.out.join("table1.md"), (header.clone() + &md).as_bytes())?;
     curves(&a.out, &cfg, &runs)?;
