@@ -132,6 +132,12 @@ fn is_zero(v: &usize) -> bool {
 /// ablations").
 pub const RECIPE_SNAPSHOTS: usize = 8;
 
+/// The MLP methods' hidden layers in the recipe ([`TrainConfig::recipe`]): at 128 × 128 the
+/// distilled MLP baselines scored above their 64 × 64 runs (docs/results.md, Table I on the
+/// default recipe). [`NetConfig::default`] keeps CleanRL's 64 × 64, which the paper
+/// protocol's configurations are written against.
+pub const RECIPE_MLP: [usize; 2] = [128, 128];
+
 /// A training run's configuration file (`configs/*.toml`).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -190,10 +196,15 @@ impl TrainConfig {
     }
 
     /// `strider train`'s configuration without a file: the defaults, keeping
-    /// [`RECIPE_SNAPSHOTS`] snapshots to select the exported policy among.
+    /// [`RECIPE_SNAPSHOTS`] snapshots to select the exported policy among, with
+    /// [`RECIPE_MLP`] layers for the MLP methods.
     pub fn recipe() -> TrainConfig {
         TrainConfig {
             snapshots: RECIPE_SNAPSHOTS,
+            net: NetConfig {
+                mlp: RECIPE_MLP.to_vec(),
+                ..NetConfig::default()
+            },
             ..TrainConfig::default()
         }
     }

@@ -286,8 +286,9 @@ fn node_embeddings_past_the_capacity_or_outside_a_gnn_are_refused() {
 
 /// `strider train`'s configuration without a file is the measured multitask recipe:
 /// configs/gnn-embedding.toml writes it out (with the committed specialists as teachers),
-/// and the committed `distill-gated-head128-20m` runs, which the results report for it,
-/// were trained with exactly it.
+/// and the committed runs of Table I on the default recipe — the `distill-gated-head128-20m`
+/// ablation for GNN-embedding, `multitask-recipe-128` for the baselines — were trained with
+/// exactly it and their method.
 #[test]
 fn the_default_configuration_is_the_measured_recipe() {
     let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
@@ -297,17 +298,25 @@ fn the_default_configuration_is_the_measured_recipe() {
     assert_eq!(default.distill.teachers, None, "no teachers are assumed");
     default.distill.teachers = written.distill.teachers.clone();
     assert_eq!(written, default);
-    for seed in 1..=3 {
-        let run = format!("{root}/docs/results/ablations/runs/distill-gated-head128-20m-s{seed}");
-        let trained = load(format!("{run}/config.toml"));
-        assert_eq!(
-            trained,
-            TrainConfig {
+    let runs = [
+        (Method::GnnEmbedding, "ablations/runs/distill-gated-head128-20m"),
+        (Method::MlpEmbedding, "multitask-recipe-128/runs/mlp-embedding"),
+        (Method::HcpI, "multitask-recipe-128/runs/hcp-i"),
+        (Method::Mlp, "multitask-recipe-128/runs/mlp"),
+    ];
+    for (method, prefix) in runs {
+        for seed in 1..=3 {
+            let run = format!("{root}/docs/results/{prefix}-s{seed}");
+            let trained = load(format!("{run}/config.toml"));
+            let asked = TrainConfig {
+                method,
                 seed,
                 ..default.clone()
-            },
-            "{run}"
-        );
+            };
+            // Compared on what acts on the policy: a GNN run's MLP layers are inert.
+            assert_eq!(trained.effective(), asked.effective(), "{run}");
+            assert_eq!(trained.snapshots, asked.snapshots, "{run}");
+        }
     }
 }
 
