@@ -85,8 +85,18 @@ fn multitask_and_transfer_quick_write_the_tables_and_figures_and_resume() {
     assert!(out.contains("unseen"), "{out}");
     let t2 = json(&tr.join("table2.json"));
     let rows = t2["methods"].as_array().expect("methods");
-    assert_eq!(rows.len(), 2);
+    assert_eq!(rows.len(), 4, "the paper's four methods");
     for r in rows {
+        // Each robot trains on one ground: four routes, five unseen tasks each.
+        let routes = r["unseen"]["per_route"].as_object().expect("per_route");
+        assert_eq!(routes.len(), 4, "{routes:?}");
+        assert!(routes.contains_key("ice → grass"), "{routes:?}");
+        let ratio = r["unseen"]["sns_ratio_to_seen"].as_f64().expect("ratio");
+        let (u, s) = (
+            r["unseen"]["sns_mean"]["mean"].as_f64().expect("unseen"),
+            r["seen"]["sns_mean"]["mean"].as_f64().expect("seen"),
+        );
+        assert!((ratio - u / s).abs() < 1e-9, "{ratio} {u} {s}");
         for split in ["seen", "unseen"] {
             assert!(r[split]["mean_return"]["mean"]
                 .as_f64()

@@ -903,6 +903,7 @@ fn transfer(a: ExperimentArgs) -> Result<()> {
             }
         }
     }
+    md.push_str(&transfer_routes(&cfg, &evaluated, &mut rows)?);
     let meta = json!({
         "experiment": "transfer",
         "trained_on": seen,
@@ -925,6 +926,78 @@ fn transfer(a: ExperimentArgs) -> Result<()> {
     write_atomic(&a.out.join("table2.md"), (header.clone() + &md).as_bytes())?;
     println!("{header}{md}");
     Ok(())
+}
+
+/// Zero-shot by route: the unseen tasks grouped by their robot's training ground(s) and the
+/// unseen ground (`ice → grass`, `ice+snow+concrete → grass`), each method's sns_mean and
+/// worst task per route, and its unseen sns_mean over its seen one; added to `rows` as
+/// `unseen.per_route` and `unseen.sns_ratio_to_seen`. Empty without specialists.
+fn transfer_routes(
+    cfg: &ExperimentConfig,
+    evaluated: &[Vec<(String, Vec<TaskReturns>)>; 2],
+    rows: &mut [serde_json::Value],
+) -> Result<String> {
+    if cfg.specialists.is_empty() {
+        return Ok(String::new());
+    }
+    let specialists = Specialists::load(&cfg.specialists)?;
+    let score = |e: &[(String, Vec<TaskReturns>)]| -> Result<Vec<Scores>> {
+        e.iter()
+            .map(|(_, r)| Scores::new(r, &specialists))
+            .collect()
+    };
+    let (seen, unseen) = (score(&evaluated[0])?, score(&evaluated[1])?);
+    let robot_of = |t: &str| t.split_once(':').map_or(t, |(r, _)| r).to_owned();
+    let mut trained: std::collections::BTreeMap<String, Vec<String>> = Default::default();
+    for t in seen.first().map_or(&[][..], |s| &s.tasks[..]) {
+        let grounds = trained.entry(robot_of(t)).or_default();
+        if !grounds.iter().any(|g| g == ground_of(t)) {
+            grounds.push(ground_of(t).to_owned());
+        }
+    }
+    let route = |t: &str| {
+        let from = trained
+            .get(&robot_of(t))
+            .map_or("—".into(), |g| g.join("+"));
+        format!("{from} → {}", ground_of(t))
+    };
+    let mut routes: Vec<String> = Vec::new();
+    for t in unseen.first().map_or(&[][..], |s| &s.tasks[..]) {
+        if !routes.contains(&route(t)) {
+            routes.push(route(t));
+        }
+    }
+    let mut md = format!(
+        "\n### unseen tasks by route\n\nPer robot's training ground(s) → unseen ground, sns_mean \
+         (sns_worst); and the unseen sns_mean over the seen one:\n\n| method |{} unseen / seen |\n|---|{}---|\n",
+        routes.iter().map(|r| format!(" {r} |")).collect::<String>(),
+        "---|".repeat(routes.len())
+    );
+    for (k, ((name, _), u)) in evaluated[1].iter().zip(&unseen).enumerate() {
+        md.push_str(&format!("| {name} |"));
+        let mut per_route = serde_json::Map::new();
+        for r in &routes {
+            let sum = u.subset(|t| route(t) == *r).summary();
+            md.push_str(&format!(
+                " {} ({:.3}) |",
+                pm(sum.sns_mean.mean, sum.sns_mean.std, 3),
+                sum.sns_worst
+            ));
+            per_route.insert(
+                r.clone(),
+                json!({"sns_mean": sum.sns_mean, "sns_worst": sum.sns_worst}),
+            );
+        }
+        let ratio = u.summary().sns_mean.mean / seen[k].summary().sns_mean.mean;
+        md.push_str(&format!(" {ratio:.2} |\n"));
+        if let Some(row) = rows.get_mut(k) {
+            merge_json(
+                &mut row["unseen"],
+                json!({"per_route": per_route, "sns_ratio_to_seen": ratio}),
+            );
+        }
+    }
+    Ok(md)
 }
 
 #[cfg(test)]
