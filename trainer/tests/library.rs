@@ -299,8 +299,14 @@ fn the_default_configuration_is_the_measured_recipe() {
     default.distill.teachers = written.distill.teachers.clone();
     assert_eq!(written, default);
     let runs = [
-        (Method::GnnEmbedding, "ablations/runs/distill-gated-head128-20m"),
-        (Method::MlpEmbedding, "multitask-recipe-128/runs/mlp-embedding"),
+        (
+            Method::GnnEmbedding,
+            "ablations/runs/distill-gated-head128-20m",
+        ),
+        (
+            Method::MlpEmbedding,
+            "multitask-recipe-128/runs/mlp-embedding",
+        ),
         (Method::HcpI, "multitask-recipe-128/runs/hcp-i"),
         (Method::Mlp, "multitask-recipe-128/runs/mlp"),
     ];
