@@ -80,6 +80,68 @@ fn adapt_learns_only_the_new_row_and_compares_with_scratch() {
     let _ = std::fs::remove_dir_all(run);
 }
 
+/// `--start-row best`: the search runs short episodes of the mean start and every pool
+/// row, counts them in the budget (the curve starts where the search ended, the run ends at
+/// the budget), keeps the best, and a budget the search would use up is refused.
+#[test]
+fn adapt_start_row_search_is_counted_in_the_budget() {
+    let run = common::dir("adapt-search");
+    let base = compact_gnn_blob();
+    let out = run.join("adapted.blob");
+    let args = |steps: &'static str| {
+        vec![
+            "adapt".to_string(),
+            "--policy".into(),
+            base.to_str().expect("utf8").into(),
+            "--robot".into(),
+            "configs/new-robot.toml".into(),
+            "--steps".into(),
+            steps.into(),
+            "--eval-at".into(),
+            "8192".into(),
+            "--eval-episodes".into(),
+            "1".into(),
+            "--start-row".into(),
+            "best".into(),
+            "--search-horizon".into(),
+            "50".into(),
+            "--out".into(),
+            out.to_str().expect("utf8").into(),
+            "--json".into(),
+        ]
+    };
+    let a: Vec<String> = args("16384");
+    let v: serde_json::Value = serde_json::from_str(&ok(&strider(
+        &a.iter().map(String::as_str).collect::<Vec<_>>(),
+    )))
+    .expect("json");
+    let search = &v["search"];
+    let spent = search["env_steps"].as_u64().expect("search steps");
+    let policy = std::fs::read(&base).expect("base");
+    let pool_rows = Policy::from_bytes(&policy)
+        .expect("valid")
+        .manifest
+        .robots
+        .len() as u64;
+    // At most 50 steps per candidate (the mean start and the pool's rows) and ground.
+    assert!(spent > 0 && spent <= (pool_rows + 1) * 4 * 50, "{v}");
+    let row = search["row"].as_str().expect("row");
+    assert!(row == "mean" || row.starts_with("hopper-"), "{v}");
+    let curve = v["adapted"].as_array().expect("curve");
+    assert_eq!(curve[0]["env_steps"].as_u64(), Some(spent), "{v}");
+    let end = curve.last().expect("end")["env_steps"]
+        .as_u64()
+        .expect("end");
+    assert!((16384..16384 + 2048).contains(&end), "{end}: {v}");
+    assert!(Policy::from_bytes(&std::fs::read(&out).expect("out")).is_ok());
+
+    let o = strider(&args("256").iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("start-row search ran"), "{err}");
+    let _ = std::fs::remove_dir_all(run);
+}
+
 /// `experiment adapt --quick` end to end: the out-of-family robots' specialists, then each
 /// robot adapted (only its row) and trained from scratch; every robot's `adapt.json` has
 /// its final figures, the pool's robots lose nothing, and a second run is served from the

@@ -1,7 +1,8 @@
 //! `strider adapt`: few-shot adaptation to a brand-new robot. The blob's network, its
 //! embedding rows and its observation normaliser are loaded; the new robot's embedding row
-//! starts at the mean of the others, with a fresh critic and exploration noise, neither of
-//! which a blob holds. What else PPO may change is [`Learn`]: nothing (every other robot's
+//! starts at the mean of the others (or, with `--start-row best`, at whichever of that and
+//! the pool's rows does best in short episodes on the new robot), with a fresh critic and
+//! exploration noise, neither of which a blob holds. What else PPO may change is [`Learn`]: nothing (every other robot's
 //! policy stays bit for bit), the policy head, or every network weight. The result is the
 //! network with one more robot row, written as a new blob.
 //!
@@ -13,13 +14,15 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde_json::json;
 use std::path::PathBuf;
-use strider::eval::{evaluate, EVAL_SEED};
+use strider::eval::{episode, evaluate, EVAL_SEED};
 use strider::files::{policy_of, read_blob, write_atomic};
 use strider::model::{Model, Spec};
 use strider::ppo::{Ppo, PpoConfig};
+use strider::select::SELECT_SEED;
 use strider::tasks::load_pool;
 use strider::train::TrainConfig;
 use strider_runtime::blob::{ModelKind, Policy, ANY_ROW};
+use strider_sim::env::{Env, EnvConfig};
 use strider_sim::family::{RobotFamily, Task};
 use strider_sim::robot::RobotDesc;
 
@@ -71,6 +74,15 @@ pub struct AdaptArgs {
     /// blob has it (they count toward `--steps`).
     #[arg(long, default_value_t = 0)]
     pub(crate) critic_warmup: u64,
+    /// Where the new robot's embedding row starts: the mean of the pool's rows (the blob's
+    /// `any` row if it has one), or whichever of that and the pool's rows scores best on the
+    /// new robot — one deterministic episode of at most `--search-horizon` steps per row and
+    /// ground, whose env steps count toward `--steps`.
+    #[arg(long, value_enum, default_value_t = StartRow::Mean)]
+    pub(crate) start_row: StartRow,
+    /// Longest episode of the `--start-row best` search, in control steps.
+    #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = SEARCH_HORIZON)]
+    pub(crate) search_horizon: usize,
     /// Also train the same network from scratch on the same tasks, for comparison.
     #[arg(long)]
     pub(crate) compare_scratch: bool,
@@ -94,6 +106,55 @@ pub enum Learn {
     Head,
     /// The row and every network weight; the other embedding rows stay as they are.
     All,
+}
+
+/// Where the new robot's embedding row starts.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum StartRow {
+    /// The blob's `any` row, else the mean of the pool's rows.
+    #[default]
+    Mean,
+    /// The best-scoring of the mean start and the pool's rows on the new robot, over short
+    /// episodes on every ground.
+    Best,
+}
+
+/// The `--start-row best` search's longest episode, in control steps: long enough to show
+/// whether a row keeps the robot up and moving (at 200 the search preferred rows whose
+/// robots fall soon after), short enough that the robots' early falls keep the whole
+/// search near 10–14k env steps for a 20-robot pool on four grounds.
+pub const SEARCH_HORIZON: usize = 400;
+
+/// [`RowSearch::row`] when the search keeps the `--start-row mean` start.
+pub const START_CANDIDATE: &str = "mean";
+
+impl StartRow {
+    /// Whether this is the default.
+    pub fn is_mean(&self) -> bool {
+        *self == StartRow::Mean
+    }
+}
+
+/// What the `--start-row best` search found.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RowSearch {
+    /// The pool robot whose row the new robot starts from, or [`START_CANDIDATE`].
+    pub row: String,
+    /// Its mean return over the grounds' search episodes.
+    pub mean_return: f64,
+    /// Env steps the search ran (part of the budget).
+    pub env_steps: u64,
 }
 
 /// One evaluation on a learning curve.
@@ -128,6 +189,8 @@ pub struct Outcome {
     pub adapted: Vec<Mark>,
     /// The same network's from scratch (with `--compare-scratch`).
     pub scratch: Option<Vec<Mark>>,
+    /// The start-row search (with `--start-row best`).
+    pub search: Option<RowSearch>,
     /// Robot rows of the written blob.
     pub robots: usize,
 }
@@ -171,9 +234,12 @@ fn eval_now(
 /// Trains `ppo` to its budget, evaluating at `marks`; returns (env steps, mean return) and
 /// the final blob. With `warmup = (steps, mask)`, `ppo.frozen` becomes `mask` once that
 /// many env steps have run.
+/// `offset` env steps ran before `ppo`'s first (a start-row search): they count on the
+/// curve and toward the marks.
 #[allow(clippy::too_many_arguments)]
 fn run_marks(
     ppo: &mut Ppo,
+    offset: u64,
     mut warmup: Option<(u64, Option<Vec<bool>>)>,
     marks: &[u64],
     robots: &[String],
@@ -184,8 +250,12 @@ fn run_marks(
 ) -> Result<(Vec<Mark>, Vec<u8>)> {
     let mut out = Vec::new();
     let mut next = 0;
-    let (start, _) = eval_now(ppo, robots, grounds, tasks, episodes)?;
-    eprintln!("{label}: 0 env steps, mean return {:.1}", start.mean_return);
+    let (mut start, _) = eval_now(ppo, robots, grounds, tasks, episodes)?;
+    start.env_steps += offset;
+    eprintln!(
+        "{label}: {offset} env steps, mean return {:.1}",
+        start.mean_return
+    );
     out.push(start);
     let mut blob = Vec::new();
     while ppo.learner.iteration < ppo.total_iterations() {
@@ -199,14 +269,16 @@ fn run_marks(
             bail!("{label}: non-finite loss at iteration {}", m.iteration);
         }
         let last = ppo.learner.iteration == ppo.total_iterations();
-        if next < marks.len() && m.env_steps >= marks[next] || last {
-            while next < marks.len() && m.env_steps >= marks[next] {
+        let steps = m.env_steps + offset;
+        if next < marks.len() && steps >= marks[next] || last {
+            while next < marks.len() && steps >= marks[next] {
                 next += 1;
             }
-            let (mark, b) = eval_now(ppo, robots, grounds, tasks, episodes)?;
+            let (mut mark, b) = eval_now(ppo, robots, grounds, tasks, episodes)?;
+            mark.env_steps += offset;
             eprintln!(
-                "{label}: {} env steps, mean return {:.1}",
-                m.env_steps, mark.mean_return
+                "{label}: {steps} env steps, mean return {:.1}",
+                mark.mean_return
             );
             out.push(mark);
             blob = b;
@@ -258,23 +330,50 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
     };
 
     // The adapted learner: imported, frozen but for the new row, the critic and σ.
-    let (batch, world_tasks) = strider::train::worlds(&tasks, &tc);
-    let model = Model::new(spec.clone());
-    let mut ppo = Ppo::new(
-        model,
-        tc.ppo.clone(),
-        batch,
-        world_tasks.clone(),
-        a.seed,
-        a.steps,
-    );
-    start_from_blob(&mut ppo, &policy, new_row, a.init_std, a.learn)?;
+    let learner = |steps: u64| -> Result<Ppo> {
+        let (batch, world_tasks) = strider::train::worlds(&tasks, &tc);
+        let mut ppo = Ppo::new(
+            Model::new(spec.clone()),
+            tc.ppo.clone(),
+            batch,
+            world_tasks,
+            a.seed,
+            steps,
+        );
+        start_from_blob(&mut ppo, &policy, new_row, a.init_std, a.learn)?;
+        Ok(ppo)
+    };
+    let mut ppo = learner(a.steps)?;
+    let search = match a.start_row {
+        StartRow::Mean => None,
+        StartRow::Best => {
+            let found = search_start_row(&mut ppo, &robots, &grounds, &tasks, a.search_horizon)?;
+            if found.env_steps >= a.steps {
+                bail!(
+                    "the start-row search ran {} env steps of the {} budget: raise --steps or lower --search-horizon",
+                    found.env_steps,
+                    a.steps
+                );
+            }
+            let row = ppo.learner.params[ppo.model.robot_row(new_row)].to_vec();
+            ppo = learner(a.steps - found.env_steps)?;
+            let at = ppo.model.robot_row(new_row);
+            ppo.learner.params[at].copy_from_slice(&row);
+            eprintln!(
+                "start row: {}'s (mean return {:.1} over {} env steps of search)",
+                found.row, found.mean_return, found.env_steps
+            );
+            Some(found)
+        }
+    };
+    let offset = search.as_ref().map_or(0, |f| f.env_steps);
     let warmup = (a.critic_warmup > 0).then(|| {
         let after = ppo.frozen.replace(ppo.model.actor_mask());
         (a.critic_warmup, after)
     });
     let (adapted, blob) = run_marks(
         &mut ppo,
+        offset,
         warmup,
         &marks,
         &robots,
@@ -299,6 +398,7 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
         );
         let (curve, _) = run_marks(
             &mut ppo,
+            0,
             None,
             &marks,
             &robots,
@@ -317,7 +417,76 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
         grounds: ground_names,
         adapted,
         scratch,
+        search,
         robots: robots.len(),
+    })
+}
+
+/// Tries the mean start and each of the pool's robot rows (not `any`) as the new robot's: one deterministic
+/// episode of at most `horizon` control steps per ground, the episode seeds apart from
+/// the evaluation's. Leaves the best row (by mean return over the grounds) in the new
+/// robot's place in `ppo` and says which it was and what the search cost.
+fn search_start_row(
+    ppo: &mut Ppo,
+    robots: &[String],
+    grounds: &[String],
+    tasks: &[Task],
+    horizon: usize,
+) -> Result<RowSearch> {
+    let new_row = robots.len() - 1;
+    let new = ppo.model.robot_row(new_row);
+    // The candidates: the start `--start-row mean` takes (the new row as it is), then
+    // every pool robot's row.
+    let start = ppo.learner.params[new.clone()].to_vec();
+    let candidates = std::iter::once((START_CANDIDATE.to_owned(), start)).chain(
+        robots[..new_row]
+            .iter()
+            .enumerate()
+            .filter(|(_, name)| *name != ANY_ROW)
+            .map(|(r, name)| {
+                (
+                    name.clone(),
+                    ppo.learner.params[ppo.model.robot_row(r)].to_vec(),
+                )
+            }),
+    );
+    let candidates: Vec<(String, Vec<f32>)> = candidates.collect();
+    let mut best: Option<(f64, usize)> = None;
+    let mut env_steps = 0u64;
+    for (k, (_, row)) in candidates.iter().enumerate() {
+        ppo.learner.params[new.clone()].copy_from_slice(row);
+        let blob = ppo.model.export(
+            &ppo.learner.params,
+            &ppo.obs_norm(),
+            robots,
+            grounds,
+            strider::blob_writer::control_period_us(&tasks[0].robot),
+            "strider adapt, start-row search",
+        )?;
+        let policy = Policy::from_bytes(&blob).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let mut total = 0.0;
+        for task in tasks {
+            let (robot, ground) = strider::tasks::task_ids(&policy, task)?;
+            let cfg = EnvConfig {
+                max_episode_steps: horizon,
+                ..EnvConfig::of(&task.robot)
+            };
+            let mut env = Env::new(&task.robot, &task.ground, cfg, SELECT_SEED);
+            let (ret, len) = episode(&policy, &mut env, robot, ground, &[])?;
+            total += ret;
+            env_steps += len as u64;
+        }
+        let mean = total / tasks.len().max(1) as f64;
+        if best.is_none_or(|(b, _)| mean > b) {
+            best = Some((mean, k));
+        }
+    }
+    let (mean_return, k) = best.context("no row to start from")?;
+    ppo.learner.params[new].copy_from_slice(&candidates[k].1);
+    Ok(RowSearch {
+        row: candidates[k].0.clone(),
+        mean_return,
+        env_steps,
     })
 }
 
@@ -441,7 +610,8 @@ fn print_report(a: &AdaptArgs, o: &Outcome) -> Result<()> {
     let kind = strider::train::Method::of_kind(o.model).name();
     let report = json!({
         "policy": a.policy, "robot": o.robot, "method": kind, "grounds": o.grounds,
-        "learn": a.learn, "critic_warmup": a.critic_warmup,
+        "learn": a.learn, "critic_warmup": a.critic_warmup, "start_row": a.start_row,
+        "search": o.search,
         "steps": a.steps, "seed": a.seed, "eval_episodes": a.eval_episodes,
         "adapted": o.adapted, "scratch": o.scratch, "out": a.out,
     });

@@ -11,7 +11,7 @@
 //! continues where it stopped.
 
 use super::mean_std;
-use crate::cmd::adapt::{adapt, AdaptArgs, Learn, Mark};
+use crate::cmd::adapt::{adapt, AdaptArgs, Learn, Mark, StartRow, SEARCH_HORIZON};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde_json::json;
@@ -40,6 +40,14 @@ pub struct AdaptExperimentArgs {
     only: Vec<String>,
 }
 
+fn default_search_horizon() -> usize {
+    SEARCH_HORIZON
+}
+
+fn is_default_search_horizon(h: &usize) -> bool {
+    *h == SEARCH_HORIZON
+}
+
 /// `configs/out-of-family/adapt.toml`.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -65,6 +73,16 @@ pub struct AdaptConfig {
     /// `strider adapt --critic-warmup`.
     #[serde(default)]
     pub critic_warmup: u64,
+    /// `strider adapt --start-row` (left out of the cache key when `mean`, so a
+    /// configuration without the key keeps its cached runs).
+    #[serde(default, skip_serializing_if = "StartRow::is_mean")]
+    pub start_row: StartRow,
+    /// `strider adapt --search-horizon` (read with `start_row = "best"`).
+    #[serde(
+        default = "default_search_horizon",
+        skip_serializing_if = "is_default_search_horizon"
+    )]
+    pub search_horizon: usize,
     /// Adam learning rate of the adaptation.
     pub learning_rate: f64,
     /// Exploration noise σ at the start.
@@ -271,6 +289,8 @@ fn run_one(
         learning_rate: cfg.learning_rate,
         learn: cfg.learn,
         critic_warmup: cfg.critic_warmup,
+        start_row: cfg.start_row,
+        search_horizon: cfg.search_horizon,
         compare_scratch: true,
         pool: cfg.pool.clone(),
         json: false,
