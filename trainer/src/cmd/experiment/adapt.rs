@@ -438,7 +438,7 @@ fn markdown(cfg: &AdaptConfig, robots: &[(String, Vec<RunResult>, serde_json::Va
     let mut md = format!(
         "# Few-shot adaptation to robots outside the family\n\n\
          `strider experiment adapt`: {} env steps per run on every pool ground, {learn} \
-         learning; seeds {:?}, each from its own multitask blob; {} deterministic episodes per \
+         learning (Adam at {}{}{}); seeds {:?}, each from its own multitask blob; {} deterministic episodes per \
          ground at each evaluation. The specialists: 1M-step single-task PPO per robot and \
          ground (`{}`). Fraction: the adapted return over the specialists' (both mean over \
          the robot's grounds); sns: the mean over grounds and seeds of min(return / \
@@ -447,6 +447,21 @@ fn markdown(cfg: &AdaptConfig, robots: &[(String, Vec<RunResult>, serde_json::Va
          | robot | adapted | from scratch | specialist | fraction | sns | ahead of scratch at every point | pool before → after |\n\
          |---|---|---|---|---|---|---|---|\n",
         cfg.steps,
+        cfg.learning_rate,
+        if cfg.critic_warmup > 0 {
+            format!(", the critic alone for the first {} env steps", cfg.critic_warmup)
+        } else {
+            String::new()
+        },
+        if cfg.start_row == StartRow::Best {
+            format!(
+                ", the row started at the best of the mean row and the pool's rows in \
+                 episodes of at most {} steps, counted in the budget",
+                cfg.search_horizon
+            )
+        } else {
+            String::new()
+        },
         cfg.seeds,
         cfg.eval_episodes,
         cfg.specialists.display()
