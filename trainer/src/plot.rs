@@ -16,10 +16,56 @@ pub struct Curves {
     pub tasks: Vec<(String, Vec<f64>)>,
 }
 
+/// The compressed copy of a run's `metrics.csv` that experiments keep beside their
+/// committed results (the plain file is not committed: its size).
+pub const METRICS_GZ: &str = "metrics.csv.gz";
+
+/// Whether the run in `dir` has its metrics, plain or compressed.
+pub fn has_run_metrics(dir: &Path) -> bool {
+    dir.join("metrics.csv").exists() || dir.join(METRICS_GZ).exists()
+}
+
+/// Reads the metrics of the run in `dir`: its `metrics.csv`, else its [`METRICS_GZ`].
+pub fn read_run_metrics(dir: &Path) -> Result<Curves> {
+    let plain = dir.join("metrics.csv");
+    if plain.exists() {
+        return read_metrics(&plain);
+    }
+    let path = dir.join(METRICS_GZ);
+    let file =
+        std::fs::File::open(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut text = String::new();
+    std::io::Read::read_to_string(&mut flate2::read::GzDecoder::new(file), &mut text)
+        .with_context(|| format!("cannot decompress {}", path.display()))?;
+    parse_metrics(&text, &path)
+}
+
+/// Writes `dir`'s [`METRICS_GZ`] from its `metrics.csv` (atomically), unless the copy is
+/// already as new as the file.
+pub fn keep_compressed_metrics(dir: &Path) -> Result<()> {
+    let (plain, gz) = (dir.join("metrics.csv"), dir.join(METRICS_GZ));
+    let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    let Some(source) = modified(&plain) else {
+        return Ok(());
+    };
+    if modified(&gz).is_some_and(|t| t >= source) {
+        return Ok(());
+    }
+    let text = std::fs::read(&plain).with_context(|| format!("cannot read {}", plain.display()))?;
+    let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+    std::io::Write::write_all(&mut enc, &text)?;
+    crate::files::write_atomic(&gz, &enc.finish()?)
+}
+
 /// Reads a run's `metrics.csv`.
 pub fn read_metrics(path: &Path) -> Result<Curves> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    parse_metrics(&text, path)
+}
+
+/// Parses the text of `path`, a `metrics.csv`.
+fn parse_metrics(text: &str, path: &Path) -> Result<Curves> {
     let mut lines = text.lines();
     let header: Vec<&str> = lines
         .next()

@@ -57,6 +57,14 @@ fn multitask_and_transfer_quick_write_the_tables_and_figures_and_resume() {
             "{run}"
         );
     }
+    // The compressed metrics a clean clone has draw the same figures without the plain ones.
+    let fig4 = std::fs::read(mt.join("fig4.png")).expect("fig4");
+    for entry in std::fs::read_dir(mt.join("runs")).expect("runs") {
+        let run = entry.expect("run").path();
+        assert!(run.join("metrics.csv.gz").exists(), "{}", run.display());
+        std::fs::remove_file(run.join("metrics.csv")).expect("plain metrics");
+    }
+    std::fs::remove_file(mt.join("fig4.png")).expect("fig4");
     // Again: everything is there, nothing retrains, the same table comes out.
     let again = strider(&args);
     let err = String::from_utf8_lossy(&again.stderr).into_owned();
@@ -65,6 +73,7 @@ fn multitask_and_transfer_quick_write_the_tables_and_figures_and_resume() {
         err.contains("not trained again") && !err.contains("trained gnn-embedding for"),
         "{err}"
     );
+    assert_eq!(std::fs::read(mt.join("fig4.png")).expect("redrawn"), fig4);
 
     // Transfer, reusing those runs: seen and unseen per method. A run is found by its
     // configuration, whatever its directory's name.

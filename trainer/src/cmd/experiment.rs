@@ -351,10 +351,12 @@ pub(crate) fn train_run(
     }
     if done {
         eprintln!("{name}: finished (its blob is the last iteration's), not trained again");
+        strider::plot::keep_compressed_metrics(&dir)?;
         return Ok(dir);
     }
     let t = std::time::Instant::now();
     train(tc, &dir, resume, a.stop_after_iterations, a.quiet)?;
+    strider::plot::keep_compressed_metrics(&dir)?;
     // Another invocation may have recorded its runs meanwhile (`--only` on other cores).
     let spent = progress.wall_s.get(name).copied().unwrap_or(0.0);
     *progress = Progress::load(&a.out);
@@ -753,7 +755,7 @@ fn multitask(a: ExperimentArgs) -> Result<()> {
 fn seed_curve(label: String, runs: &[&PathBuf], column: &str) -> Result<Line> {
     let mut per: Vec<Vec<f64>> = Vec::new();
     for dir in runs {
-        let c = strider::plot::read_metrics(&dir.join("metrics.csv"))?;
+        let c = strider::plot::read_run_metrics(dir)?;
         let v = if column == "mean" {
             c.mean
         } else {
@@ -793,11 +795,11 @@ const SMOOTH: usize = 25;
 
 /// Fig. 4 (mean return per method against iteration) and Fig. 5 (one panel per task).
 fn curves(out: &Path, cfg: &ExperimentConfig, runs: &[(Method, u64, PathBuf)]) -> Result<()> {
-    if let Some(r) = runs.iter().find(|r| !r.2.join("metrics.csv").exists()) {
-        // Per-iteration metrics are not committed with the results (their size).
+    if let Some(r) = runs.iter().find(|r| !strider::plot::has_run_metrics(&r.2)) {
         eprintln!(
-            "{} has no metrics.csv: fig4.png and fig5.png are left as they are",
-            r.2.display()
+            "{} has no metrics.csv or {}: fig4.png and fig5.png are left as they are",
+            r.2.display(),
+            strider::plot::METRICS_GZ
         );
         return Ok(());
     }
@@ -819,9 +821,8 @@ fn curves(out: &Path, cfg: &ExperimentConfig, runs: &[(Method, u64, PathBuf)]) -
         1,
         (960, 560),
     )?;
-    let first = runs.first().map(|r| r.2.join("metrics.csv"));
-    let tasks: Vec<String> = match first {
-        Some(p) => strider::plot::read_metrics(&p)?
+    let tasks: Vec<String> = match runs.first() {
+        Some(r) => strider::plot::read_run_metrics(&r.2)?
             .tasks
             .into_iter()
             .map(|t| t.0)
