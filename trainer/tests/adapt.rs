@@ -117,7 +117,7 @@ fn adapt_start_row_search_is_counted_in_the_budget() {
     .expect("json");
     let search = &v["search"];
     let spent = search["env_steps"].as_u64().expect("search steps");
-    let policy = std::fs::read(&base).expect("base");
+    let policy = std::fs::read(base).expect("base");
     let pool_rows = Policy::from_bytes(&policy)
         .expect("valid")
         .manifest
