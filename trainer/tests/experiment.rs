@@ -734,19 +734,21 @@ fn robustness_runs_every_link_condition_and_never_emits_a_bad_command() {
 }
 
 /// The recipe protocols' GNN-embedding rows are committed ablation runs (`distill-gated-20m`,
-/// and `distill-gated-head128-20m` with its snapshots for the 128-wide protocol): their
-/// configurations match, so `--runs-from` finds them and only the baselines train.
+/// `distill-gated-head128-20m` with its snapshots for the 128-wide protocol, and
+/// `three-grounds-20m` for the three-grounds transfer): their configurations match, so
+/// `--runs-from` finds them and only the baselines train.
 #[test]
 fn the_recipe_protocols_reuse_the_committed_distilled_runs() {
-    for (config, variant) in [
-        ("recipe-multitask", "distill-gated-20m"),
-        ("recipe-multitask-128", "distill-gated-head128-20m"),
+    for (experiment, config, variant) in [
+        ("multitask", "recipe-multitask", "distill-gated-20m"),
+        ("multitask", "recipe-multitask-128", "distill-gated-head128-20m"),
+        ("transfer", "three-grounds-transfer", "three-grounds-20m"),
     ] {
         let d = dir(config);
         let path = format!("configs/{config}.toml");
         let out = strider(&[
             "experiment",
-            "multitask",
+            experiment,
             "--config",
             &path,
             "--out",
