@@ -741,7 +741,11 @@ fn robustness_runs_every_link_condition_and_never_emits_a_bad_command() {
 fn the_recipe_protocols_reuse_the_committed_distilled_runs() {
     for (experiment, config, variant) in [
         ("multitask", "recipe-multitask", "distill-gated-20m"),
-        ("multitask", "recipe-multitask-128", "distill-gated-head128-20m"),
+        (
+            "multitask",
+            "recipe-multitask-128",
+            "distill-gated-head128-20m",
+        ),
         ("transfer", "three-grounds-transfer", "three-grounds-20m"),
     ] {
         let d = dir(config);
