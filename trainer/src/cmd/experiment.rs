@@ -370,6 +370,21 @@ pub(crate) fn train_run(
     Ok(dir)
 }
 
+/// The file-name part of an evaluation cache for the task selector `split`: the selector
+/// itself with no colon (`train`, `hopper-00_ice`), or for a list too long for a file name
+/// (a 60-task pool), `tasks-` and the list's CRC-32.
+fn cache_name(split: &str) -> String {
+    const LONGEST: usize = 96;
+    if split.len() <= LONGEST {
+        split.replace(':', "_")
+    } else {
+        format!(
+            "tasks-{:08x}",
+            strider_runtime::blob::crc32(split.as_bytes())
+        )
+    }
+}
+
 /// Whether the run in `dir` finished with what `tc` asks to keep: with `snapshots`, its
 /// last iteration's snapshot among them.
 pub(crate) fn complete(dir: &Path, tc: &TrainConfig) -> bool {
@@ -445,8 +460,7 @@ pub(crate) fn eval_run(
         .get(bytes.len().saturating_sub(4)..)
         .unwrap_or(&[])
         .to_vec();
-    // A task selector may be `ROBOT:GROUND`: no colon in a file name.
-    let cache = dir.join(format!("{prefix}-{}.json", split.replace(':', "_")));
+    let cache = dir.join(format!("{prefix}-{}.json", cache_name(split)));
     let key = json!({
         "episodes": cfg.eval_episodes,
         "seed": EVAL_SEED,
@@ -1004,6 +1018,16 @@ fn transfer_routes(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_long_task_list_names_its_cache_by_its_checksum() {
+        assert_eq!(cache_name("train"), "train");
+        assert_eq!(cache_name("hopper-00:ice"), "hopper-00_ice");
+        let long: Vec<String> = (0..60).map(|i| format!("hopper-{i:02}:ice")).collect();
+        let name = cache_name(&long.join(","));
+        assert!(name.starts_with("tasks-") && name.len() == 14, "{name}");
+        assert_ne!(name, cache_name(&long[1..].join(",")));
+    }
 
     #[test]
     fn bottom_top_follows_the_paper() {
