@@ -2,8 +2,9 @@
 //! embedding rows and its observation normaliser are loaded; the new robot's embedding row
 //! starts at the mean of the others (or, with `--start-row best`, at whichever of that and
 //! the pool's rows does best in short episodes on the new robot), with a fresh critic and
-//! exploration noise, neither of which a blob holds. What else PPO may change is [`Learn`]: nothing (every other robot's
-//! policy stays bit for bit), the policy head, or every network weight. The result is the
+//! exploration noise, neither of which a blob holds. What else PPO may change is
+//! [`Learn`]: nothing (every other robot's policy stays bit for bit), the policy head, or
+//! every network weight. The result is the
 //! network with one more robot row, written as a new blob.
 //!
 //! With `--compare-scratch` the same network is also trained from scratch on the same tasks
@@ -195,6 +196,26 @@ pub struct Outcome {
     pub robots: usize,
 }
 
+/// `ppo`'s current policy as a blob with the note `note`.
+fn export_now(
+    ppo: &Ppo,
+    robots: &[String],
+    grounds: &[String],
+    tasks: &[Task],
+    note: &str,
+) -> Result<Vec<u8>> {
+    ppo.model.export(
+        &ppo.learner.params,
+        &ppo.obs_norm(),
+        robots,
+        grounds,
+        strider::blob_writer::control_period_us(
+            &tasks.first().context("no task to evaluate")?.robot,
+        ),
+        note,
+    )
+}
+
 /// `ppo`'s current policy, exported as a blob, evaluated on `tasks`.
 fn eval_now(
     ppo: &Ppo,
@@ -203,16 +224,8 @@ fn eval_now(
     tasks: &[Task],
     episodes: usize,
 ) -> Result<(Mark, Vec<u8>)> {
-    let blob = ppo.model.export(
-        &ppo.learner.params,
-        &ppo.obs_norm(),
-        robots,
-        grounds,
-        strider::blob_writer::control_period_us(
-            &tasks.first().context("no task to evaluate")?.robot,
-        ),
-        &format!("strider adapt, {} env steps", ppo.learner.env_steps),
-    )?;
+    let note = format!("strider adapt, {} env steps", ppo.learner.env_steps);
+    let blob = export_now(ppo, robots, grounds, tasks, &note)?;
     let ev = {
         let policy = Policy::from_bytes(&blob).map_err(|e| anyhow::anyhow!("{e}"))?;
         evaluate(&policy, tasks, episodes, EVAL_SEED)?
@@ -422,9 +435,9 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
     })
 }
 
-/// Tries the mean start and each of the pool's robot rows (not `any`) as the new robot's: one deterministic
-/// episode of at most `horizon` control steps per ground, the episode seeds apart from
-/// the evaluation's. Leaves the best row (by mean return over the grounds) in the new
+/// Tries the mean start and each of the pool's robot rows (not `any`) as the new robot's:
+/// one deterministic episode of at most `horizon` control steps per ground, the episode
+/// seeds apart from the evaluation's. Leaves the best row (by mean return over the grounds) in the new
 /// robot's place in `ppo` and says which it was and what the search cost.
 fn search_start_row(
     ppo: &mut Ppo,
@@ -455,12 +468,11 @@ fn search_start_row(
     let mut env_steps = 0u64;
     for (k, (_, row)) in candidates.iter().enumerate() {
         ppo.learner.params[new.clone()].copy_from_slice(row);
-        let blob = ppo.model.export(
-            &ppo.learner.params,
-            &ppo.obs_norm(),
+        let blob = export_now(
+            ppo,
             robots,
             grounds,
-            strider::blob_writer::control_period_us(&tasks[0].robot),
+            tasks,
             "strider adapt, start-row search",
         )?;
         let policy = Policy::from_bytes(&blob).map_err(|e| anyhow::anyhow!("{e}"))?;
