@@ -80,6 +80,79 @@ fn adapt_learns_only_the_new_row_and_compares_with_scratch() {
     let _ = std::fs::remove_dir_all(run);
 }
 
+/// `--anchor`: with every weight learning, a full pull back after each iteration leaves
+/// the blob's weights as they were (only the new row and what a blob does not hold moved),
+/// and without the pull they move.
+#[test]
+fn adapt_anchor_pulls_the_shared_weights_back_to_the_blob() {
+    let run = common::dir("adapt-anchor");
+    let base = compact_gnn_blob();
+    let adapted = |anchor: &str| {
+        let out = run.join(format!("anchor-{anchor}.blob"));
+        ok(&strider(&[
+            "adapt",
+            "--policy",
+            base.to_str().expect("utf8"),
+            "--robot",
+            "configs/new-robot.toml",
+            "--steps",
+            "4096",
+            "--eval-at",
+            "4096",
+            "--eval-episodes",
+            "1",
+            "--learn",
+            "all",
+            "--kl-target",
+            "0.01",
+            "--anchor",
+            anchor,
+            "--out",
+            out.to_str().expect("utf8"),
+        ]));
+        std::fs::read(out).expect("out")
+    };
+    let a = std::fs::read(&base).expect("base");
+    let pa = Policy::from_bytes(&a).expect("valid");
+    let changed = |b: &[u8]| -> Vec<Role> {
+        let pb = Policy::from_bytes(b).expect("valid");
+        pa.manifest
+            .tensors
+            .iter()
+            .filter(|t| {
+                let (x, y) = (pa.tensor(t.role).expect("a"), pb.tensor(t.role).expect("b"));
+                x.bytes() != &y.bytes()[..x.bytes().len()]
+            })
+            .map(|t| t.role)
+            .collect()
+    };
+    let pulled = adapted("1");
+    assert_eq!(
+        changed(&pulled),
+        vec![],
+        "a full pull keeps the blob's weights"
+    );
+    let free = adapted("0");
+    assert!(
+        !changed(&free).is_empty(),
+        "without the pull the weights move"
+    );
+    let o = strider(&[
+        "adapt",
+        "--policy",
+        base.to_str().expect("utf8"),
+        "--robot",
+        "configs/new-robot.toml",
+        "--anchor",
+        "1.5",
+        "--out",
+        run.join("refused.blob").to_str().expect("utf8"),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("0..=1"));
+    let _ = std::fs::remove_dir_all(run);
+}
+
 /// `--start-row best`: the search runs short episodes of the mean start and every pool
 /// row, counts them in the budget (the curve starts where the search ended, the run ends at
 /// the budget), keeps the best, and a budget the search would use up is refused.

@@ -68,6 +68,17 @@ pub struct AdaptArgs {
     /// Adam learning rate.
     #[arg(long, value_parser = crate::cmd::positive_number, default_value_t = 1e-3)]
     pub(crate) learning_rate: f64,
+    /// KL-adaptive learning rate (the multitask recipe's rule) when positive: the rate starts
+    /// at `--learning-rate` and after each iteration is divided by 1.5 if the iteration's
+    /// mean approximate KL exceeded twice this target, multiplied by 1.5 if it stayed below
+    /// half of it. 0: the rate anneals linearly to 0 over the budget (CleanRL's schedule).
+    #[arg(long, value_parser = crate::cmd::non_negative, default_value_t = 0.0)]
+    pub(crate) kl_target: f64,
+    /// Pull toward the blob: after each PPO iteration every adapted weight the blob holds
+    /// (not the new row, not σ) moves this fraction of the way back to its value in the
+    /// blob — a decoupled penalty toward the shared weights. 0: off.
+    #[arg(long, value_parser = crate::cmd::unit_fraction, default_value_t = 0.0)]
+    pub(crate) anchor: f64,
     /// What learns besides the new robot's embedding row (the critic and σ always do).
     #[arg(long, value_enum, default_value_t = Learn::Row)]
     pub(crate) learn: Learn,
@@ -248,12 +259,14 @@ fn eval_now(
 /// the final blob. With `warmup = (steps, mask)`, `ppo.frozen` becomes `mask` once that
 /// many env steps have run.
 /// `offset` env steps ran before `ppo`'s first (a start-row search): they count on the
-/// curve and toward the marks.
+/// curve and toward the marks. `anchor` pulls the weights back toward the blob's after
+/// every iteration.
 #[allow(clippy::too_many_arguments)]
 fn run_marks(
     ppo: &mut Ppo,
     offset: u64,
     mut warmup: Option<(u64, Option<Vec<bool>>)>,
+    anchor: Option<&Anchor>,
     marks: &[u64],
     robots: &[String],
     grounds: &[String],
@@ -280,6 +293,9 @@ fn run_marks(
         let m = ppo.iterate();
         if !m.policy_loss.is_finite() {
             bail!("{label}: non-finite loss at iteration {}", m.iteration);
+        }
+        if let Some(anchor) = anchor {
+            anchor.pull(&mut ppo.learner.params);
         }
         let last = ppo.learner.iteration == ppo.total_iterations();
         let steps = m.env_steps + offset;
@@ -338,6 +354,7 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
         num_envs: 2 * tasks.len(),
         num_steps: 1024 / tasks.len().max(1),
         learning_rate: a.learning_rate,
+        kl_target: a.kl_target,
         obs_clip: m.obs_clip as f64,
         ..PpoConfig::cleanrl()
     };
@@ -380,6 +397,7 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
         }
     };
     let offset = search.as_ref().map_or(0, |f| f.env_steps);
+    let anchor = (a.anchor > 0.0).then(|| Anchor::of(&ppo, new_row, a.anchor));
     let warmup = (a.critic_warmup > 0).then(|| {
         let after = ppo.frozen.replace(ppo.model.actor_mask());
         (a.critic_warmup, after)
@@ -388,6 +406,7 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
         &mut ppo,
         offset,
         warmup,
+        anchor.as_ref(),
         &marks,
         &robots,
         &grounds,
@@ -412,6 +431,7 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
         let (curve, _) = run_marks(
             &mut ppo,
             0,
+            None,
             None,
             &marks,
             &robots,
@@ -590,6 +610,41 @@ fn start_from_blob(
     Ok(())
 }
 
+/// The blob's weights that adaptation pulls the adapted ones back toward (`--anchor`).
+struct Anchor {
+    /// Indices into the parameters: every weight the blob holds but the new robot's row.
+    at: Vec<usize>,
+    /// Their values in the blob.
+    values: Vec<f32>,
+    /// The fraction of the way back per iteration.
+    rate: f32,
+}
+
+impl Anchor {
+    /// The anchor of `ppo`'s parameters as they are now (the blob's, before any update).
+    fn of(ppo: &Ppo, new_row: usize, rate: f64) -> Anchor {
+        let mut mask = ppo.model.policy_mask();
+        mask[ppo.model.robot_row(new_row)].fill(false);
+        let at: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
+        let values = at.iter().map(|&i| ppo.learner.params[i]).collect();
+        Anchor {
+            at,
+            values,
+            rate: rate as f32,
+        }
+    }
+
+    /// Moves every anchored weight `rate` of the way back to the blob's value (frozen
+    /// weights have not moved, so they stay bit for bit).
+    fn pull(&self, params: &mut [f32]) {
+        for (&i, &v) in self.at.iter().zip(&self.values) {
+            let p = &mut params[i];
+            // Written from the anchor so that a rate of 1 restores it exactly.
+            *p = v + (1.0 - self.rate) * (*p - v);
+        }
+    }
+}
+
 /// The frozen-parameter mask of `learn`: the blob's parameters are frozen but for the new
 /// robot's row and, for `Head` and `All`, the network weights named.
 fn learnable(model: &Model, new_row: usize, learn: Learn) -> Vec<bool> {
@@ -622,7 +677,8 @@ fn print_report(a: &AdaptArgs, o: &Outcome) -> Result<()> {
     let kind = strider::train::Method::of_kind(o.model).name();
     let report = json!({
         "policy": a.policy, "robot": o.robot, "method": kind, "grounds": o.grounds,
-        "learn": a.learn, "critic_warmup": a.critic_warmup, "start_row": a.start_row,
+        "learn": a.learn, "critic_warmup": a.critic_warmup,
+        "learning_rate": a.learning_rate, "kl_target": a.kl_target, "anchor": a.anchor, "start_row": a.start_row,
         "search": o.search,
         "steps": a.steps, "seed": a.seed, "eval_episodes": a.eval_episodes,
         "adapted": o.adapted, "scratch": o.scratch, "out": a.out,

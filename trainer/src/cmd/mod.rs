@@ -45,6 +45,14 @@ pub fn positive_number(s: &str) -> Result<f64, String> {
     }
 }
 
+/// A fraction, 0 to 1.
+pub fn unit_fraction(s: &str) -> Result<f64, String> {
+    match non_negative(s)? {
+        v if v <= 1.0 => Ok(v),
+        _ => Err("must be in 0..=1".into()),
+    }
+}
+
 /// A percentage, 0 to 100.
 pub fn percent(s: &str) -> Result<f64, String> {
     match non_negative(s)? {

@@ -48,6 +48,25 @@ fn is_default_search_horizon(h: &usize) -> bool {
     *h == SEARCH_HORIZON
 }
 
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
+/// What `adapt.md` says of the KL-adaptive rate and the pull toward the blob, if set.
+fn rate_rules(cfg: &AdaptConfig) -> String {
+    let mut s = String::new();
+    if cfg.kl_target > 0.0 {
+        s += &format!(", the rate KL-adaptive to {}", cfg.kl_target);
+    }
+    if cfg.anchor > 0.0 {
+        s += &format!(
+            ", the weights pulled {} of the way back to the blob's after each iteration",
+            cfg.anchor
+        );
+    }
+    s
+}
+
 /// `configs/out-of-family/adapt.toml`.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -83,8 +102,15 @@ pub struct AdaptConfig {
         skip_serializing_if = "is_default_search_horizon"
     )]
     pub search_horizon: usize,
-    /// Adam learning rate of the adaptation.
+    /// Adam learning rate of the adaptation (the start of the KL-adaptive rate with
+    /// `kl_target`).
     pub learning_rate: f64,
+    /// `strider adapt --kl-target` (left out of the cache key when 0, as `anchor`).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub kl_target: f64,
+    /// `strider adapt --anchor`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub anchor: f64,
     /// Exploration noise σ at the start.
     pub init_std: f64,
     /// The pool file of the blobs' robots (default: the shipped pool).
@@ -287,6 +313,8 @@ fn run_one(
         eval_episodes: cfg.eval_episodes,
         init_std: cfg.init_std,
         learning_rate: cfg.learning_rate,
+        kl_target: cfg.kl_target,
+        anchor: cfg.anchor,
         learn: cfg.learn,
         critic_warmup: cfg.critic_warmup,
         start_row: cfg.start_row,
@@ -438,7 +466,7 @@ fn markdown(cfg: &AdaptConfig, robots: &[(String, Vec<RunResult>, serde_json::Va
     let mut md = format!(
         "# Few-shot adaptation to robots outside the family\n\n\
          `strider experiment adapt`: {} env steps per run on every pool ground, {learn} \
-         learning (Adam at {}{}{}); seeds {:?}, each from its own multitask blob; {} deterministic episodes per \
+         learning (Adam at {}{}{}{}); seeds {:?}, each from its own multitask blob; {} deterministic episodes per \
          ground at each evaluation. The specialists: 1M-step single-task PPO per robot and \
          ground (`{}`). Fraction: the adapted return over the specialists' (both mean over \
          the robot's grounds); sns: the mean over grounds and seeds of min(return / \
@@ -448,6 +476,7 @@ fn markdown(cfg: &AdaptConfig, robots: &[(String, Vec<RunResult>, serde_json::Va
          |---|---|---|---|---|---|---|---|\n",
         cfg.steps,
         cfg.learning_rate,
+        rate_rules(cfg),
         if cfg.critic_warmup > 0 {
             format!(", the critic alone for the first {} env steps", cfg.critic_warmup)
         } else {
