@@ -539,30 +539,39 @@ fn merge_json(row: &mut serde_json::Value, extra: serde_json::Value) {
     }
 }
 
-/// The specialist-normalised score of each method's per-seed evaluations `[(method,
-/// [seed] → [(task, return)])]`, every pair of methods compared: the Markdown tables and,
-/// per method, the JSON keys; `None` when the configuration names no specialists.
-fn sns_section(
+/// Each method's per-seed evaluations `[(method, [seed] → [(task, return)])]` scored
+/// against the configuration's specialists; `None` when it names none.
+fn scores_of(
     cfg: &ExperimentConfig,
     evaluated: &[(String, Vec<TaskReturns>)],
-) -> Result<Option<(String, Vec<serde_json::Value>)>> {
+) -> Result<Option<Vec<Scores>>> {
     if cfg.specialists.is_empty() {
         return Ok(None);
     }
     let specialists = Specialists::load(&cfg.specialists)?;
-    let scores: Vec<Scores> = evaluated
+    let scores = evaluated
         .iter()
         .map(|(_, r)| Scores::new(r, &specialists))
         .collect::<Result<_>>()?;
+    Ok(Some(scores))
+}
+
+/// The specialist-normalised score of each method (`scores`, in the order of
+/// `evaluated`), every pair of methods compared: the Markdown tables and, per method, the
+/// JSON keys.
+fn sns_section(
+    evaluated: &[(String, Vec<TaskReturns>)],
+    scores: &[Scores],
+) -> Result<(String, Vec<serde_json::Value>)> {
     let mut md = String::from(
         "\nSpecialist-normalised score (s = return / the task's specialist's return; \
          `docs/results.md` defines each column):\n\n\
          | method | sns_mean | sns_iqm [95 % CI] | sns_worst (task) | sns_coverage_80 |\n|---|---|---|---|---|\n",
     );
-    for ((name, _), s) in evaluated.iter().zip(&scores) {
+    for ((name, _), s) in evaluated.iter().zip(scores) {
         md.push_str(&format!("| {name} | {} |\n", sns_cells(&s.summary())));
     }
-    md.push_str(&per_ground_table(evaluated, &scores));
+    md.push_str(&per_ground_table(evaluated, scores));
     md.push_str(
         "\nPaired difference of min(s, 1.2), row − column, over (task, seed) [95 % CI]:\n\n|  |",
     );
@@ -571,10 +580,10 @@ fn sns_section(
     }
     md.push_str(&format!("\n|---|{}\n", "---|".repeat(evaluated.len())));
     let mut rows = Vec::new();
-    for ((name, _), s) in evaluated.iter().zip(&scores) {
+    for ((name, _), s) in evaluated.iter().zip(scores) {
         md.push_str(&format!("| {name} |"));
         let mut vs = serde_json::Map::new();
-        for ((other, _), o) in evaluated.iter().zip(&scores) {
+        for ((other, _), o) in evaluated.iter().zip(scores) {
             if other == name {
                 md.push_str(" — |");
                 continue;
@@ -594,7 +603,7 @@ fn sns_section(
         row["paired_sns"] = serde_json::Value::Object(vs);
         rows.push(row);
     }
-    Ok(Some((md, rows)))
+    Ok((md, rows))
 }
 
 /// Per ground (in the order the tasks first name them), each method's `sns_mean` and
@@ -723,7 +732,8 @@ fn multitask(a: ExperimentArgs) -> Result<()> {
         }));
         evaluated.push((method_name(method), returns));
     }
-    if let Some((sns_md, sns_rows)) = sns_section(&cfg, &evaluated)? {
+    if let Some(scores) = scores_of(&cfg, &evaluated)? {
+        let (sns_md, sns_rows) = sns_section(&evaluated, &scores)?;
         md.push_str(&sns_md);
         for (row, extra) in rows.iter_mut().zip(sns_rows) {
             merge_json(row, extra);
@@ -910,15 +920,20 @@ fn transfer(a: ExperimentArgs) -> Result<()> {
         js.insert("method".into(), json!(method_name(method)));
         rows.push(serde_json::Value::Object(js));
     }
-    for (k, key) in ["seen", "unseen"].into_iter().enumerate() {
-        if let Some((sns_md, sns_rows)) = sns_section(&cfg, &evaluated[k])? {
+    if let (Some(seen_scores), Some(unseen_scores)) = (
+        scores_of(&cfg, &evaluated[0])?,
+        scores_of(&cfg, &evaluated[1])?,
+    ) {
+        let scores = [seen_scores, unseen_scores];
+        for (k, key) in ["seen", "unseen"].into_iter().enumerate() {
+            let (sns_md, sns_rows) = sns_section(&evaluated[k], &scores[k])?;
             md.push_str(&format!("\n### {key} tasks\n{sns_md}"));
             for (row, extra) in rows.iter_mut().zip(sns_rows) {
                 merge_json(&mut row[key], extra);
             }
         }
+        md.push_str(&transfer_routes(&evaluated, &scores, &mut rows));
     }
-    md.push_str(&transfer_routes(&cfg, &evaluated, &mut rows)?);
     let meta = json!({
         "experiment": "transfer",
         "trained_on": seen,
@@ -946,22 +961,13 @@ fn transfer(a: ExperimentArgs) -> Result<()> {
 /// Zero-shot by route: the unseen tasks grouped by their robot's training ground(s) and the
 /// unseen ground (`ice → grass`, `ice+snow+concrete → grass`), each method's sns_mean and
 /// worst task per route, and its unseen sns_mean over its seen one; added to `rows` as
-/// `unseen.per_route` and `unseen.sns_ratio_to_seen`. Empty without specialists.
+/// `unseen.per_route` and `unseen.sns_ratio_to_seen`. `scores` are the seen and the unseen
+/// evaluations' scores.
 fn transfer_routes(
-    cfg: &ExperimentConfig,
     evaluated: &[Vec<(String, Vec<TaskReturns>)>; 2],
+    [seen, unseen]: &[Vec<Scores>; 2],
     rows: &mut [serde_json::Value],
-) -> Result<String> {
-    if cfg.specialists.is_empty() {
-        return Ok(String::new());
-    }
-    let specialists = Specialists::load(&cfg.specialists)?;
-    let score = |e: &[(String, Vec<TaskReturns>)]| -> Result<Vec<Scores>> {
-        e.iter()
-            .map(|(_, r)| Scores::new(r, &specialists))
-            .collect()
-    };
-    let (seen, unseen) = (score(&evaluated[0])?, score(&evaluated[1])?);
+) -> String {
     let robot_of = |t: &str| t.split_once(':').map_or(t, |(r, _)| r).to_owned();
     let mut trained: std::collections::BTreeMap<String, Vec<String>> = Default::default();
     for t in seen.first().map_or(&[][..], |s| &s.tasks[..]) {
@@ -988,7 +994,7 @@ fn transfer_routes(
         routes.iter().map(|r| format!(" {r} |")).collect::<String>(),
         "---|".repeat(routes.len())
     );
-    for (k, ((name, _), u)) in evaluated[1].iter().zip(&unseen).enumerate() {
+    for (k, ((name, _), u)) in evaluated[1].iter().zip(unseen).enumerate() {
         md.push_str(&format!("| {name} |"));
         let mut per_route = serde_json::Map::new();
         for r in &routes {
@@ -1012,7 +1018,7 @@ fn transfer_routes(
             );
         }
     }
-    Ok(md)
+    md
 }
 
 #[cfg(test)]
