@@ -112,7 +112,7 @@ fn adapt_anchor_pulls_the_shared_weights_back_to_the_blob() {
         ]));
         std::fs::read(out).expect("out")
     };
-    let a = std::fs::read(&base).expect("base");
+    let a = std::fs::read(base).expect("base");
     let pa = Policy::from_bytes(&a).expect("valid");
     let changed = |b: &[u8]| -> Vec<Role> {
         let pb = Policy::from_bytes(b).expect("valid");
