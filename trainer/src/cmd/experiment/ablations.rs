@@ -198,7 +198,8 @@ impl AblationConfig {
         Ok(set)
     }
 
-    /// The training configuration of variant `v` at `seed`.
+    /// The training configuration of variant `v` at `seed`. An `[init] policy` path with
+    /// `{seed}` in it names each seed's own blob (`runs/recipe-s{seed}/policy.blob`).
     fn variant_config(&self, v: &Variant, seed: u64) -> Result<TrainConfig> {
         let mut table = toml::Table::try_from(&self.base)?;
         merge(&mut table, &self.effective_set(v)?);
@@ -206,6 +207,10 @@ impl AblationConfig {
             .try_into()
             .map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
         tc.seed = seed;
+        if let Some(p) = &tc.init.policy {
+            let path = p.to_string_lossy().replace("{seed}", &seed.to_string());
+            tc.init.policy = Some(PathBuf::from(path));
+        }
         Ok(tc)
     }
 }
@@ -564,6 +569,18 @@ mod tests {
         let b = cfg.variant_config(&cfg.variants[1], 4).expect("b");
         assert_eq!((b.steps, b.seed), (7, 4));
         assert_eq!((b.ppo.num_envs, b.ppo.num_steps), (3, 9));
+    }
+
+    #[test]
+    fn an_init_policy_names_each_seeds_blob() {
+        let cfg = config(
+            "[[variants]]\nname = \"a\"\nset = { init = { policy = \"runs/r-s{seed}/p.blob\" } }\n\
+             [[variants]]\nname = \"b\"\nset = { init = { policy = \"one.blob\" } }\n",
+        );
+        let a = cfg.variant_config(&cfg.variants[0], 3).expect("a");
+        assert_eq!(a.init.policy, Some(PathBuf::from("runs/r-s3/p.blob")));
+        let b = cfg.variant_config(&cfg.variants[1], 3).expect("b");
+        assert_eq!(b.init.policy, Some(PathBuf::from("one.blob")));
     }
 
     #[test]
