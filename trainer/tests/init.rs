@@ -78,6 +78,7 @@ fn a_run_starts_from_the_blob() {
     let exported = std::fs::read(dir.join("policy.blob")).expect("exported");
     assert_ne!(actions(&exported), actions(&start));
     let ck = strider::checkpoint::load(&dir.join("checkpoint.json")).expect("checkpoint");
+    assert_eq!(ck.learner.adaptive_lr, None, "the rate moved while the policy was held");
     let s = strider::train::setup(&cfg).expect("setup");
     let at = s.model().layout_log_std();
     assert!(ck.learner.params[at..at + 3]
@@ -133,16 +134,19 @@ fn a_blob_that_does_not_fit_is_refused_before_the_run_is_written() {
 #[test]
 fn a_critic_warmup_keeps_the_blobs_policy_while_the_critic_learns() {
     let start = std::fs::read(blob()).expect("blob");
-    // A warm-up over the whole run: the blob's policy and σ unchanged, the critic moved.
+    // A warm-up over the whole run: the blob's policy and σ unchanged, the critic moved,
+    // and the KL-adaptive rate left where it starts (a held policy's KL of 0 says nothing).
     let dir = temp("warm");
     let mut cfg = fine_tune();
     cfg.steps *= 2; // two iterations
     cfg.init.log_std = Some(-1.2);
     cfg.init.critic_warmup = Some(cfg.steps);
+    cfg.ppo.kl_target = 0.01;
     train(cfg.clone(), &dir, false, None, true).expect("trains");
     let exported = std::fs::read(dir.join("policy.blob")).expect("exported");
     assert_eq!(actions(&exported), actions(&start));
     let ck = strider::checkpoint::load(&dir.join("checkpoint.json")).expect("checkpoint");
+    assert_eq!(ck.learner.adaptive_lr, None, "the rate moved while the policy was held");
     let s = strider::train::setup(&cfg).expect("setup");
     let fresh = strider::train::fresh_learner(&s, &cfg).expect("learner");
     let actor = fresh.model.actor_mask();

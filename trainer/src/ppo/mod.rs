@@ -435,6 +435,15 @@ impl Ppo {
         self.frozen = frozen;
     }
 
+    /// Whether the policy is held this iteration: `log σ` frozen, which only a critic
+    /// warm-up does (it freezes the whole actor).
+    fn policy_held(&self) -> bool {
+        let ls = self.model.layout_log_std();
+        self.frozen
+            .as_ref()
+            .is_some_and(|f| f[ls..ls + self.model.spec.joints].iter().all(|&v| v))
+    }
+
     /// Iterations the budget allows.
     pub fn total_iterations(&self) -> u64 {
         self.total_iterations
@@ -599,9 +608,11 @@ impl Ppo {
 
     /// The KL-adaptive rule (`kl_target`): the next iteration's rate from this one's `lr`
     /// and mean approximate KL.
+    /// While the policy is held (a critic warm-up: `log σ` frozen with it) the KL is 0 by
+    /// construction and says nothing of the rate, which keeps its value for the thaw.
     pub(super) fn adapt_learning_rate(&mut self, lr: f64, approx_kl: f64) {
         let target = self.config.kl_target;
-        if target <= 0.0 {
+        if target <= 0.0 || self.policy_held() {
             return;
         }
         let next = if approx_kl > 2.0 * target {
