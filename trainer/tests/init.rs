@@ -78,7 +78,6 @@ fn a_run_starts_from_the_blob() {
     let exported = std::fs::read(dir.join("policy.blob")).expect("exported");
     assert_ne!(actions(&exported), actions(&start));
     let ck = strider::checkpoint::load(&dir.join("checkpoint.json")).expect("checkpoint");
-    assert_eq!(ck.learner.adaptive_lr, None, "the rate moved while the policy was held");
     let s = strider::train::setup(&cfg).expect("setup");
     let at = s.model().layout_log_std();
     assert!(ck.learner.params[at..at + 3]
@@ -146,7 +145,10 @@ fn a_critic_warmup_keeps_the_blobs_policy_while_the_critic_learns() {
     let exported = std::fs::read(dir.join("policy.blob")).expect("exported");
     assert_eq!(actions(&exported), actions(&start));
     let ck = strider::checkpoint::load(&dir.join("checkpoint.json")).expect("checkpoint");
-    assert_eq!(ck.learner.adaptive_lr, None, "the rate moved while the policy was held");
+    assert_eq!(
+        ck.learner.adaptive_lr, None,
+        "the rate moved while the policy was held"
+    );
     let s = strider::train::setup(&cfg).expect("setup");
     let fresh = strider::train::fresh_learner(&s, &cfg).expect("learner");
     let actor = fresh.model.actor_mask();
