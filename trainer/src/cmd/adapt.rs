@@ -4,8 +4,9 @@
 //! the pool's rows does best in short episodes on the new robot), with a fresh critic and
 //! exploration noise, neither of which a blob holds. What else PPO may change is
 //! [`Learn`]: nothing (every other robot's policy stays bit for bit), the policy head, or
-//! every network weight. The result is the
-//! network with one more robot row, written as a new blob.
+//! every network weight, optionally pulled back toward the blob's values after each
+//! iteration (`--anchor`). The result is the network with one more robot row, written as a
+//! new blob.
 //!
 //! With `--compare-scratch` the same network is also trained from scratch on the same tasks
 //! with the same budget, and both are evaluated (deterministic, the runtime's forward pass)
