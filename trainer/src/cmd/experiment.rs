@@ -539,21 +539,25 @@ fn merge_json(row: &mut serde_json::Value, extra: serde_json::Value) {
     }
 }
 
-/// Each method's per-seed evaluations `[(method, [seed] → [(task, return)])]` scored
-/// against the configuration's specialists; `None` when it names none.
-fn scores_of(
-    cfg: &ExperimentConfig,
-    evaluated: &[(String, Vec<TaskReturns>)],
-) -> Result<Option<Vec<Scores>>> {
+/// The configuration's specialists, loaded once for every split they score; `None` when it
+/// names none.
+fn specialists_of(cfg: &ExperimentConfig) -> Result<Option<Specialists>> {
     if cfg.specialists.is_empty() {
         return Ok(None);
     }
-    let specialists = Specialists::load(&cfg.specialists)?;
-    let scores = evaluated
+    Specialists::load(&cfg.specialists).map(Some)
+}
+
+/// Each method's per-seed evaluations `[(method, [seed] → [(task, return)])]` scored
+/// against `specialists`.
+fn scores_of(
+    specialists: &Specialists,
+    evaluated: &[(String, Vec<TaskReturns>)],
+) -> Result<Vec<Scores>> {
+    evaluated
         .iter()
-        .map(|(_, r)| Scores::new(r, &specialists))
-        .collect::<Result<_>>()?;
-    Ok(Some(scores))
+        .map(|(_, r)| Scores::new(r, specialists))
+        .collect()
 }
 
 /// The specialist-normalised score of each method (`scores`, in the order of
@@ -732,7 +736,8 @@ fn multitask(a: ExperimentArgs) -> Result<()> {
         }));
         evaluated.push((method_name(method), returns));
     }
-    if let Some(scores) = scores_of(&cfg, &evaluated)? {
+    if let Some(specialists) = specialists_of(&cfg)? {
+        let scores = scores_of(&specialists, &evaluated)?;
         let (sns_md, sns_rows) = sns_section(&evaluated, &scores)?;
         md.push_str(&sns_md);
         for (row, extra) in rows.iter_mut().zip(sns_rows) {
@@ -920,11 +925,11 @@ fn transfer(a: ExperimentArgs) -> Result<()> {
         js.insert("method".into(), json!(method_name(method)));
         rows.push(serde_json::Value::Object(js));
     }
-    if let (Some(seen_scores), Some(unseen_scores)) = (
-        scores_of(&cfg, &evaluated[0])?,
-        scores_of(&cfg, &evaluated[1])?,
-    ) {
-        let scores = [seen_scores, unseen_scores];
+    if let Some(specialists) = specialists_of(&cfg)? {
+        let scores = [
+            scores_of(&specialists, &evaluated[0])?,
+            scores_of(&specialists, &evaluated[1])?,
+        ];
         for (k, key) in ["seen", "unseen"].into_iter().enumerate() {
             let (sns_md, sns_rows) = sns_section(&evaluated[k], &scores[k])?;
             md.push_str(&format!("\n### {key} tasks\n{sns_md}"));
