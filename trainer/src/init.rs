@@ -23,6 +23,12 @@ pub struct InitConfig {
     /// policy acts unchanged while the fresh critic learns its returns, so the first policy
     /// updates follow advantages of a fitted critic rather than of a random one.
     pub critic_warmup: Option<u64>,
+    /// During `critic_warmup`, hold the policy in place with its Adam moments learning from
+    /// its gradients (`ppo::Held`) instead of freezing it: at the thaw its first updates are
+    /// of Adam's steady size, where moments at 0 move every weight by about the learning
+    /// rate at once. Default off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub warm_moments: bool,
 }
 
 /// Loads the blob `cfg.policy` into the fresh learner `ppo` of a run over the pool's
@@ -89,11 +95,15 @@ pub fn check(cfg: &InitConfig) -> Result<()> {
     if cfg.critic_warmup.is_some() && cfg.policy.is_none() {
         bail!("[init] critic_warmup needs an [init] policy");
     }
+    if cfg.warm_moments && cfg.critic_warmup.is_none() {
+        bail!("[init] warm_moments needs an [init] critic_warmup");
+    }
     Ok(())
 }
 
 /// Freezes every learner's policy and `log σ` while the run is inside its critic warm-up
-/// and thaws them ([`Ppo::thaw`]) at the first iteration after it; `per_iteration` is the
+/// and thaws them ([`Ppo::thaw`]) at the first iteration after it (with `warm_moments`,
+/// holds and releases them: [`Ppo::hold`]); `per_iteration` is the
 /// run's env steps per iteration. Decided from the env steps taken, so a resumed run is
 /// where an uninterrupted one would be.
 pub fn apply_critic_warmup(shared: &mut SharedPpo, cfg: &InitConfig, per_iteration: u64) {
@@ -105,8 +115,16 @@ pub fn apply_critic_warmup(shared: &mut SharedPpo, cfg: &InitConfig, per_iterati
         return; // past the thaw: a resumed run's checkpoint holds the restarted step count
     }
     for ppo in &mut shared.parts {
-        // Frozen for the warm-up; thawed at the first iteration after it, also when a run
-        // resumes right there (this process has frozen nothing yet).
+        // Held for the warm-up; released at the first iteration after it, also when a run
+        // resumes right there (this process has held nothing yet).
+        if cfg.warm_moments {
+            if steps >= warmup {
+                ppo.hold(None);
+            } else if ppo.held.is_none() {
+                ppo.hold(Some(ppo.model.actor_mask()));
+            }
+            continue;
+        }
         ppo.frozen = Some(ppo.model.actor_mask());
         if steps >= warmup {
             ppo.thaw(None);

@@ -635,7 +635,8 @@ pub fn train(
     let mut last_returns = vec![f64::NAN; task_names.len()];
     let metrics_path = out.join("metrics.csv");
     let gated = cfg.distill.teachers.is_some() && cfg.distill.gate > 0.0;
-    let mut kept = vec![metrics_header(&task_names, gated)];
+    let early_stop = cfg.ppo.target_kl > 0.0;
+    let mut kept = vec![metrics_header(&task_names, gated, early_stop)];
     if resume {
         last_returns = resume_from(out, &mut shared, last_returns.len())?;
         // Keep the metrics rows up to the checkpoint; the rest is recomputed identically.
@@ -676,6 +677,9 @@ pub fn train(
         let mut row = metrics_row(&m, start.elapsed().as_secs_f64(), mean_ret, &last_returns);
         if let Some(h) = held {
             row.push_str(&format!(",{h}"));
+        }
+        if early_stop {
+            row.push_str(&format!(",{}", m.epochs));
         }
         writeln!(csv, "{row}")?;
         csv.flush()?;
@@ -762,14 +766,18 @@ fn resume_from(out: &Path, shared: &mut SharedPpo, tasks: usize) -> Result<Vec<f
 }
 
 /// `metrics.csv`'s header: the iteration's metrics, then one return column per task, then
-/// with a distillation gate the number of tasks it holds the floor on after the iteration.
-fn metrics_header(task_names: &[String], gated: bool) -> String {
+/// with a distillation gate the number of tasks it holds the floor on after the iteration,
+/// then with `target_kl` the epochs the update ran.
+fn metrics_header(task_names: &[String], gated: bool, early_stop: bool) -> String {
     let mut header = String::from("iteration,env_steps,wall_s,mean_return,policy_loss,value_loss,entropy,approx_kl,clipfrac,explained_variance,learning_rate,rollout_s,update_s,distill_loss");
     for t in task_names {
         header.push_str(&format!(",return:{t}"));
     }
     if gated {
         header.push_str(",distill_held");
+    }
+    if early_stop {
+        header.push_str(",epochs");
     }
     header
 }

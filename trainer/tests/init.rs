@@ -119,6 +119,10 @@ fn a_blob_that_does_not_fit_is_refused_before_the_run_is_written() {
             }),
             "critic_warmup needs an [init] policy",
         ),
+        (
+            Box::new(|c| c.init.warm_moments = true),
+            "warm_moments needs an [init] critic_warmup",
+        ),
     ];
     for (k, (change, expected)) in cases.into_iter().enumerate() {
         let dir = temp(&format!("bad{k}"));
@@ -165,4 +169,65 @@ fn a_critic_warmup_keeps_the_blobs_policy_while_the_critic_learns() {
     let exported = std::fs::read(dir.join("policy.blob")).expect("exported");
     assert_ne!(actions(&exported), actions(&start));
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The actor's parameters of the checkpoint in `dir` and of the fresh learner of `cfg`
+/// (the blob's), and the checkpoint's Adam second moments.
+fn actor_before_after(cfg: &TrainConfig, dir: &Path) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let ck = strider::checkpoint::load(&dir.join("checkpoint.json")).expect("checkpoint");
+    let s = strider::train::setup(cfg).expect("setup");
+    let fresh = strider::train::fresh_learner(&s, cfg).expect("learner");
+    let actor = fresh.model.actor_mask();
+    let pick = |v: &[f32]| -> Vec<f32> {
+        v.iter()
+            .zip(&actor)
+            .filter(|(_, &a)| a)
+            .map(|(&x, _)| x)
+            .collect()
+    };
+    (
+        pick(&fresh.learner.params),
+        pick(&ck.learner.params),
+        pick(&ck.learner.v),
+    )
+}
+
+#[test]
+fn warm_moments_hold_the_policy_and_shrink_its_first_steps() {
+    // Held over the whole run: the policy bit for bit, its Adam moments learnt.
+    let dir = temp("moments-held");
+    let mut cfg = fine_tune();
+    cfg.steps *= 2;
+    cfg.init.log_std = Some(-1.2);
+    cfg.init.critic_warmup = Some(cfg.steps);
+    cfg.init.warm_moments = true;
+    train(cfg.clone(), &dir, false, None, true).expect("trains");
+    let (initial, trained, v) = actor_before_after(&cfg, &dir);
+    assert_eq!(initial, trained, "a held parameter moved");
+    assert!(
+        v.iter().any(|&x| x > 0.0),
+        "the held policy's moments stayed at 0"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+    // Released after the first iteration: the second moves the policy, and by less than
+    // the same iteration after a frozen warm-up, whose first Adam steps are about the
+    // learning rate on every weight.
+    let mean_move = |warm: bool| -> f64 {
+        let dir = temp(&format!("moments-{warm}"));
+        let mut c = cfg.clone();
+        c.init.critic_warmup = Some(cfg.steps / 2);
+        c.init.warm_moments = warm;
+        train(c.clone(), &dir, false, None, true).expect("trains");
+        let (initial, trained, _) = actor_before_after(&c, &dir);
+        let _ = std::fs::remove_dir_all(&dir);
+        let sum: f64 = initial
+            .iter()
+            .zip(&trained)
+            .map(|(a, b)| (a - b).abs() as f64)
+            .sum();
+        sum / initial.len() as f64
+    };
+    let (warm, frozen) = (mean_move(true), mean_move(false));
+    assert!(warm > 0.0, "the released policy did not learn");
+    assert!(warm < frozen, "warm {warm} against frozen {frozen}");
 }

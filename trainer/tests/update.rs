@@ -244,3 +244,25 @@ fn the_measured_path_choice_keeps_the_bits() {
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(&one), bits(&auto));
 }
+
+/// `target_kl` stops the update after the epoch whose last minibatch passed it: with a
+/// target below any update's KL, one epoch of minibatches (Adam steps) per iteration, the
+/// same on one and two threads; with the target off, every epoch.
+#[test]
+fn target_kl_stops_the_epochs_once_the_kl_passes_it() {
+    let mut cfg = small_run(Method::GnnEmbedding, 3, 24, 16);
+    cfg.ppo.num_minibatches = 4;
+    let (all, m) = iterate_on(1, &cfg, 2);
+    assert_eq!(m.epochs, cfg.ppo.update_epochs);
+    assert_eq!(all.t, 2 * 4 * cfg.ppo.update_epochs as u64);
+    cfg.ppo.target_kl = 1e-12;
+    let ((one, m1), (two, m2)) = (iterate_on(1, &cfg, 2), iterate_on(2, &cfg, 2));
+    assert_eq!((m1.epochs, m2.epochs), (1, 1));
+    assert_eq!(
+        (one.t, two.t),
+        (2 * 4, 2 * 4),
+        "one epoch of 4 minibatches per iteration"
+    );
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&one.params), bits(&two.params));
+}

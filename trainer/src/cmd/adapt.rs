@@ -75,6 +75,11 @@ pub struct AdaptArgs {
     /// half of it. 0: the rate anneals linearly to 0 over the budget (CleanRL's schedule).
     #[arg(long, value_parser = crate::cmd::non_negative, default_value_t = 0.0)]
     pub(crate) kl_target: f64,
+    /// Early stop of each PPO update on the KL (CleanRL's `target_kl`) when positive: the
+    /// iteration's remaining epochs are skipped once an epoch's last minibatch has moved
+    /// the policy by an approximate KL above this. 0: every epoch runs.
+    #[arg(long, value_parser = crate::cmd::non_negative, default_value_t = 0.0)]
+    pub(crate) target_kl: f64,
     /// Pull toward the blob: after each PPO iteration every adapted weight the blob holds
     /// (not the new row, not σ) moves this fraction of the way back to its value in the
     /// blob — a decoupled penalty toward the shared weights. 0: off.
@@ -87,6 +92,11 @@ pub struct AdaptArgs {
     /// blob has it (they count toward `--steps`).
     #[arg(long, default_value_t = 0)]
     pub(crate) critic_warmup: u64,
+    /// During `--critic-warmup`, hold the policy in place with its Adam moments learning
+    /// from its gradients instead of freezing it, so its first updates after the warm-up
+    /// are of Adam's steady size rather than about the learning rate on every weight at once.
+    #[arg(long)]
+    pub(crate) warm_moments: bool,
     /// Where the new robot's embedding row starts: the mean of the pool's rows (the blob's
     /// `any` row if it has one), or whichever of that and the pool's rows scores best on the
     /// new robot — one deterministic episode of at most `--search-horizon` steps per row and
@@ -257,8 +267,8 @@ fn eval_now(
 }
 
 /// Trains `ppo` to its budget, evaluating at `marks`; returns (env steps, mean return) and
-/// the final blob. With `warmup = (steps, mask)`, `ppo.frozen` becomes `mask` once that
-/// many env steps have run.
+/// the final blob. With `warmup = (steps, mask)`, `ppo.frozen` becomes `mask` and the held
+/// parameters are released once that many env steps have run.
 /// `offset` env steps ran before `ppo`'s first (a start-row search): they count on the
 /// curve and toward the marks. `anchor` pulls the weights back toward the blob's after
 /// every iteration.
@@ -289,6 +299,7 @@ fn run_marks(
         if let Some((until, _)) = &warmup {
             if ppo.learner.env_steps >= *until {
                 ppo.thaw(warmup.take().and_then(|(_, mask)| mask));
+                ppo.hold(None);
             }
         }
         let m = ppo.iterate();
@@ -326,6 +337,9 @@ pub fn run(a: AdaptArgs) -> Result<()> {
 /// Adapts `a.policy` to `a.robot` (and trains from scratch with `a.compare_scratch`),
 /// writes the adapted blob to `a.out` and returns the curves.
 pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
+    if a.warm_moments && a.critic_warmup == 0 {
+        bail!("--warm-moments holds the policy during the critic warm-up: give --critic-warmup N");
+    }
     let bytes = read_blob(&a.policy)?;
     let policy = policy_of(&a.policy, &bytes)?;
     let pool = load_pool(a.pool.as_deref())?;
@@ -356,6 +370,7 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
         num_steps: 1024 / tasks.len().max(1),
         learning_rate: a.learning_rate,
         kl_target: a.kl_target,
+        target_kl: a.target_kl,
         obs_clip: m.obs_clip as f64,
         ..PpoConfig::cleanrl()
     };
@@ -400,6 +415,10 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
     let offset = search.as_ref().map_or(0, |f| f.env_steps);
     let anchor = (a.anchor > 0.0).then(|| Anchor::of(&ppo, new_row, a.anchor));
     let warmup = (a.critic_warmup > 0).then(|| {
+        if a.warm_moments {
+            ppo.hold(Some(ppo.model.actor_mask()));
+            return (a.critic_warmup, ppo.frozen.clone());
+        }
         let after = ppo.frozen.replace(ppo.model.actor_mask());
         (a.critic_warmup, after)
     });
@@ -678,8 +697,8 @@ fn print_report(a: &AdaptArgs, o: &Outcome) -> Result<()> {
     let kind = strider::train::Method::of_kind(o.model).name();
     let report = json!({
         "policy": a.policy, "robot": o.robot, "method": kind, "grounds": o.grounds,
-        "learn": a.learn, "critic_warmup": a.critic_warmup,
-        "learning_rate": a.learning_rate, "kl_target": a.kl_target, "anchor": a.anchor, "start_row": a.start_row,
+        "learn": a.learn, "critic_warmup": a.critic_warmup, "warm_moments": a.warm_moments,
+        "learning_rate": a.learning_rate, "kl_target": a.kl_target, "target_kl": a.target_kl, "anchor": a.anchor, "start_row": a.start_row,
         "search": o.search,
         "steps": a.steps, "seed": a.seed, "eval_episodes": a.eval_episodes,
         "adapted": o.adapted, "scratch": o.scratch, "out": a.out,

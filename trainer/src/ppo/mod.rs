@@ -79,6 +79,13 @@ pub struct PpoConfig {
     /// by 1.5 if it stayed below half of it, within [1e-5, 1e-2]; `anneal_lr` is then
     /// ignored. 0 keeps CleanRL's schedule.
     pub kl_target: f64,
+    /// Early stop of the update on the KL (CleanRL's `target_kl`) when positive: after each
+    /// epoch, the iteration's remaining epochs are skipped if the approximate KL of the
+    /// epoch's last minibatch exceeds this. It bounds how far one iteration moves the policy
+    /// whatever the learning rate, where `kl_target` corrects the rate only between
+    /// iterations. 0: every epoch runs.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub target_kl: f64,
     /// How a run of tasks of several skeletons updates its one set of weights (one
     /// skeleton: no difference); see [`SkeletonUpdate`].
     pub skeleton_update: SkeletonUpdate,
@@ -140,6 +147,7 @@ impl PpoConfig {
             reward_clip: 10.0,
             task_adv_norm: false,
             kl_target: 0.0,
+            target_kl: 0.0,
             skeleton_update: SkeletonUpdate::Joint,
             link_drop_pct: 0.0,
             embed_dropout: 0.0,
@@ -300,6 +308,32 @@ impl WorldTask {
     }
 }
 
+/// Parameters held where they are while their Adam moments learn: every gradient goes into
+/// their `m` and `v`, then they are put back to `values`. Released, they take Adam's usual
+/// steps at once; parameters frozen instead (gradient zeroed, moments at 0) take their first
+/// steps of about `lr` in the sign of every gradient together, which moves a trained policy
+/// far in one update.
+#[derive(Clone, Debug)]
+pub struct Held {
+    /// `true`: held.
+    pub mask: Vec<bool>,
+    /// The held parameters' values (the whole vector; only the held entries are read).
+    pub values: Vec<f32>,
+}
+
+impl Held {
+    /// Puts the held parameters of `params[range]` (indices into the whole vector) back.
+    pub(super) fn restore(&self, params: &mut [f32], range: std::ops::Range<usize>) {
+        let mask = &self.mask[range.clone()];
+        let values = &self.values[range.clone()];
+        for ((p, &v), &h) in params[range].iter_mut().zip(values).zip(mask) {
+            if h {
+                *p = v;
+            }
+        }
+    }
+}
+
 /// Per-iteration metrics (the literature's names).
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct Metrics {
@@ -323,6 +357,8 @@ pub struct Metrics {
     pub explained_variance: f64,
     /// Learning rate used.
     pub learning_rate: f64,
+    /// Epochs the update ran (`update_epochs` unless `target_kl` stopped it early).
+    pub epochs: usize,
     /// Episodes finished in this rollout, per task: (return sum, count, length sum).
     pub episodes: Vec<(f64, usize, f64)>,
     /// Seconds spent in the rollout.
@@ -349,6 +385,9 @@ pub struct Ppo {
     /// (few-shot adaptation trains only a new embedding row and the critic). Change it
     /// with [`Ppo::thaw`] when parameters start learning mid-run.
     pub frozen: Option<Vec<bool>>,
+    /// Parameters held in place while their Adam moments learn ([`Held`]; set with
+    /// [`Ppo::hold`]).
+    pub held: Option<Held>,
     /// Keep the observation normaliser as it is (an imported policy's).
     pub freeze_obs_norm: bool,
     /// Per-task teachers to distil while training (none: plain PPO).
@@ -407,6 +446,7 @@ impl Ppo {
             update_path: UpdatePath::Auto,
             path_times: PathTimes::default(),
             frozen: None,
+            held: None,
             freeze_obs_norm: false,
             teachers: None,
             model,
@@ -435,13 +475,22 @@ impl Ppo {
         self.frozen = frozen;
     }
 
-    /// Whether the policy is held this iteration: `log σ` frozen, which only a critic
-    /// warm-up does (it freezes the whole actor).
+    /// Holds the parameters of `mask` at their current values, their Adam moments learning
+    /// ([`Held`]); `None` releases them (the step count goes on: their moments are warm).
+    pub fn hold(&mut self, mask: Option<Vec<bool>>) {
+        self.held = mask.map(|mask| Held {
+            mask,
+            values: self.learner.params.clone(),
+        });
+    }
+
+    /// Whether the policy is held this iteration: `log σ` frozen or held, which only a
+    /// critic warm-up does (with the whole actor).
     fn policy_held(&self) -> bool {
-        let ls = self.model.layout_log_std();
-        self.frozen
-            .as_ref()
-            .is_some_and(|f| f[ls..ls + self.model.spec.joints].iter().all(|&v| v))
+        let log_std =
+            self.model.layout_log_std()..self.model.layout_log_std() + self.model.spec.joints;
+        let all = |m: &[bool]| m[log_std.clone()].iter().all(|&v| v);
+        self.frozen.as_deref().is_some_and(all) || self.held.as_ref().is_some_and(|h| all(&h.mask))
     }
 
     /// Iterations the budget allows.
@@ -460,7 +509,7 @@ impl Ppo {
         let prepared = self.prepare();
         let minibatches = prepared.minibatches(&self.config);
         let samples = self.samples(&prepared);
-        let stats = self.minibatches(&minibatches, &samples, prepared.lr);
+        let stats = self.epochs(&minibatches, &samples, prepared.lr);
         // Whether this iteration pretrained, before `finish` counts its steps.
         let pretraining = self.pretraining();
         let metrics = self.finish(prepared, &stats);
@@ -468,6 +517,25 @@ impl Ppo {
             self.adapt_learning_rate(metrics.learning_rate, metrics.approx_kl);
         }
         metrics
+    }
+
+    /// The update's epochs over `minibatches` (every epoch's in order), stopped after an
+    /// epoch whose last minibatch's approximate KL exceeds `target_kl` (none while
+    /// distilling, whose loss moves the policy on purpose).
+    fn epochs(&mut self, minibatches: &[&[usize]], s: &Flat<'_>, lr: f64) -> Vec<[f64; 5]> {
+        let target = self.config.target_kl;
+        if target <= 0.0 || self.pretraining() {
+            return self.minibatches(minibatches, s, lr);
+        }
+        let per_epoch = minibatches.len().div_ceil(self.config.update_epochs.max(1));
+        let mut stats = Vec::with_capacity(minibatches.len());
+        for epoch in minibatches.chunks(per_epoch.max(1)) {
+            stats.extend(self.minibatches(epoch, s, lr));
+            if stats.last().is_some_and(|st| st[3] > target) {
+                break;
+            }
+        }
+        stats
     }
 
     /// Steps 1–2 of an iteration: the rollout, the normalisers' updates, GAE, the flattened
@@ -560,6 +628,9 @@ impl Ppo {
                 f64::NAN
             },
             learning_rate: prepared.lr,
+            epochs: stats
+                .len()
+                .div_ceil(prepared.minibatches_per_epoch(&self.config)),
             episodes,
             rollout_s: prepared.rollout_s,
             update_s: prepared.update_start.elapsed().as_secs_f64(),
@@ -767,6 +838,14 @@ pub(super) struct Prepared {
 }
 
 impl Prepared {
+    /// Minibatches in one epoch of [`Prepared::minibatches`].
+    pub(super) fn minibatches_per_epoch(&self, cfg: &PpoConfig) -> usize {
+        let total = self.rollout.logp.len();
+        total
+            .div_ceil((total / cfg.num_minibatches.max(1)).max(1))
+            .max(1)
+    }
+
     /// The minibatches in order: each epoch's permutation cut into `num_minibatches`.
     pub(super) fn minibatches(&self, cfg: &PpoConfig) -> Vec<&[usize]> {
         let mb = (self.rollout.logp.len() / cfg.num_minibatches.max(1)).max(1);

@@ -140,7 +140,7 @@ impl SharedPpo {
             .zip(&self.parts)
             .map(|(pr, p)| p.samples(pr))
             .collect();
-        let stats = super::update::joint_minibatches(&mut self.parts, &minibatches, &samples, lr);
+        let (stats, epochs) = self.joint_epochs(&minibatches, &samples, lr);
         drop((minibatches, samples));
         let shared = self.parts[0].learner.clone();
         for p in &mut self.parts[1..] {
@@ -158,7 +158,48 @@ impl SharedPpo {
         for p in &mut self.parts {
             p.adapt_learning_rate(lr, kl);
         }
-        self.merge(metrics)
+        let mut merged = self.merge(metrics);
+        merged.epochs = epochs;
+        merged
+    }
+
+    /// The joint update's epochs (each epoch's minibatches of every part, `num_minibatches`
+    /// per epoch), stopped after an epoch in which the largest of the parts' last-minibatch
+    /// KLs exceeds `target_kl` ([`super::PpoConfig::target_kl`]); returns each part's
+    /// statistics and the epochs run.
+    fn joint_epochs(
+        &mut self,
+        minibatches: &[Vec<&[usize]>],
+        samples: &[super::update::Flat<'_>],
+        lr: f64,
+    ) -> (Vec<Vec<[f64; 5]>>, usize) {
+        let cfg = &self.parts[0].config;
+        let (target, per_epoch) = (cfg.target_kl, cfg.num_minibatches.max(1));
+        let epochs = minibatches.first().map_or(0, Vec::len).div_ceil(per_epoch);
+        if target <= 0.0 || self.parts[0].pretraining() {
+            let stats = super::update::joint_minibatches(&mut self.parts, minibatches, samples, lr);
+            return (stats, epochs);
+        }
+        let mut stats = vec![Vec::new(); self.parts.len()];
+        for e in 0..epochs {
+            let window = e * per_epoch..(e + 1) * per_epoch;
+            let epoch: Vec<Vec<&[usize]>> = minibatches
+                .iter()
+                .map(|m| m[window.clone()].to_vec())
+                .collect();
+            let part_stats = super::update::joint_minibatches(&mut self.parts, &epoch, samples, lr);
+            let kl = part_stats
+                .iter()
+                .filter_map(|st| st.last().map(|v| v[3]))
+                .fold(0.0, f64::max);
+            for (all, part) in stats.iter_mut().zip(part_stats) {
+                all.extend(part);
+            }
+            if kl > target {
+                return (stats, e + 1);
+            }
+        }
+        (stats, epochs)
     }
 
     /// The parts' metrics as one: losses weighted by each part's samples, episodes in
@@ -179,6 +220,7 @@ impl SharedPpo {
             if k == 0 {
                 merged.learning_rate = m.learning_rate;
             }
+            merged.epochs = merged.epochs.max(m.epochs);
             merged.episodes.extend(m.episodes);
             merged.rollout_s += m.rollout_s;
             merged.update_s += m.update_s;

@@ -4,7 +4,7 @@
 
 use super::lockstep::Flag;
 use super::loss::{ppo_loss_in, LossConsts, Samples};
-use super::{Learner, Ppo, PpoConfig};
+use super::{Held, Learner, Ppo, PpoConfig};
 use crate::kernels::simd;
 use crate::model::{BufferPool, Model};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -173,6 +173,7 @@ impl Ppo {
     ) -> Vec<[f64; 5]> {
         let mut stats = Vec::with_capacity(minibatches.len());
         let (model, config, frozen) = (&self.model, &self.config, self.frozen.as_deref());
+        let held = self.held.as_ref();
         let mut scratch = std::mem::take(&mut self.scratch);
         let (mut grad, pool) = (Vec::new(), &mut scratch.pools[0]);
         for idx in minibatches {
@@ -185,7 +186,7 @@ impl Ppo {
                 &mut self.learner,
                 model,
                 config,
-                frozen,
+                (frozen, held),
                 (&parts[0].0, second),
                 lr,
                 &mut grad,
@@ -216,6 +217,7 @@ impl Ppo {
             model: &self.model,
             config: &self.config,
             frozen: self.frozen.as_deref(),
+            held: self.held.as_ref(),
             minibatches,
             samples: s,
             lr,
@@ -277,13 +279,12 @@ impl Ppo {
 
     /// Sums the chunks' gradients (in order; `second` is empty for a one-chunk minibatch)
     /// into `grad`, adds the entropy bonus, zeroes frozen parameters' gradients, clips the
-    /// global norm and takes one Adam step.
-    #[allow(clippy::too_many_arguments)]
+    /// global norm and takes one Adam step (held parameters put back after it).
     fn adam_step(
         l: &mut Learner,
         model: &Model,
         cfg: &PpoConfig,
-        frozen: Option<&[bool]>,
+        (frozen, held): (Option<&[bool]>, Option<&Held>),
         parts: (&[f32], &[f32]),
         lr: f64,
         grad: &mut Vec<f32>,
@@ -292,7 +293,7 @@ impl Ppo {
         let estimate = Self::sum_gradient(cfg, frozen, parts, ls..ls + model.spec.joints, grad);
         let scale = simd::clip_factor_with(grad, estimate, cfg.max_grad_norm);
         let all = 0..l.params.len();
-        Self::adam_on(l, all, grad, scale, lr);
+        Self::adam_on(l, all, grad, scale, lr, held);
     }
 
     /// A stretch of the summed gradient: `grad = (0 + first) + second` (`second` empty for
@@ -328,13 +329,15 @@ impl Ppo {
     }
 
     /// One Adam step (ε 1e-5 as CleanRL's) on the parameters in `range`, with their summed
-    /// gradient `grad` scaled by the global-norm clip's factor `scale` (if it applies).
+    /// gradient `grad` scaled by the global-norm clip's factor `scale` (if it applies); the
+    /// `held` parameters' moments move, the parameters are put back.
     fn adam_on(
         l: &mut Learner,
         range: std::ops::Range<usize>,
         grad: &[f32],
         scale: Option<f32>,
         lr: f64,
+        held: Option<&Held>,
     ) {
         l.t += 1;
         let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-5f64);
@@ -344,7 +347,7 @@ impl Ppo {
         simd::adam(
             &mut l.params[range.clone()],
             &mut l.m[range.clone()],
-            &mut l.v[range],
+            &mut l.v[range.clone()],
             grad,
             scale,
             b1 as f32,
@@ -352,6 +355,9 @@ impl Ppo {
             step,
             eps as f32,
         );
+        if let Some(h) = held {
+            h.restore(&mut l.params, range);
+        }
     }
 }
 
@@ -410,7 +416,15 @@ pub(super) fn joint_minibatches(
         let estimate = simd::sum_squares_8(&grad);
         let scale = simd::clip_factor_with(&grad, estimate, parts[0].config.max_grad_norm);
         let all = 0..grad.len();
-        Ppo::adam_on(&mut parts[0].learner, all, &grad, scale, lr);
+        let first = &mut parts[0];
+        Ppo::adam_on(
+            &mut first.learner,
+            all,
+            &grad,
+            scale,
+            lr,
+            first.held.as_ref(),
+        );
     }
     for (p, pool) in parts.iter_mut().zip(pools) {
         p.scratch.pools[0] = pool;
@@ -561,6 +575,7 @@ struct Lockstep<'a> {
     model: &'a Model,
     config: &'a PpoConfig,
     frozen: Option<&'a [bool]>,
+    held: Option<&'a Held>,
     minibatches: &'a [&'a [usize]],
     samples: &'a Flat<'a>,
     lr: f64,
@@ -654,7 +669,7 @@ impl Lockstep<'_> {
             let scale = self.clip_scale(n);
             {
                 let g = self.summed[side].read().unwrap_or_else(|e| e.into_inner());
-                Ppo::adam_on(l, mine.clone(), &g, scale, self.lr);
+                Ppo::adam_on(l, mine.clone(), &g, scale, self.lr, self.held);
                 let mut out = self.mailbox[side]
                     .write()
                     .unwrap_or_else(|e| e.into_inner());

@@ -58,6 +58,12 @@ fn rate_rules(cfg: &AdaptConfig) -> String {
     if cfg.kl_target > 0.0 {
         s += &format!(", the rate KL-adaptive to {}", cfg.kl_target);
     }
+    if cfg.target_kl > 0.0 {
+        s += &format!(
+            ", each update's epochs stopped once the KL passes {}",
+            cfg.target_kl
+        );
+    }
     if cfg.anchor > 0.0 {
         s += &format!(
             ", the weights pulled {} of the way back to the blob's after each iteration",
@@ -92,6 +98,9 @@ pub struct AdaptConfig {
     /// `strider adapt --critic-warmup`.
     #[serde(default)]
     pub critic_warmup: u64,
+    /// `strider adapt --warm-moments` (left out of the cache key when false).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub warm_moments: bool,
     /// `strider adapt --start-row` (left out of the cache key when `mean`, so a
     /// configuration without the key keeps its cached runs).
     #[serde(default, skip_serializing_if = "StartRow::is_mean")]
@@ -108,6 +117,9 @@ pub struct AdaptConfig {
     /// `strider adapt --kl-target` (left out of the cache key when 0, as `anchor`).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub kl_target: f64,
+    /// `strider adapt --target-kl` (left out of the cache key when 0).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub target_kl: f64,
     /// `strider adapt --anchor`.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub anchor: f64,
@@ -314,9 +326,11 @@ fn run_one(
         init_std: cfg.init_std,
         learning_rate: cfg.learning_rate,
         kl_target: cfg.kl_target,
+        target_kl: cfg.target_kl,
         anchor: cfg.anchor,
         learn: cfg.learn,
         critic_warmup: cfg.critic_warmup,
+        warm_moments: cfg.warm_moments,
         start_row: cfg.start_row,
         search_horizon: cfg.search_horizon,
         compare_scratch: true,
@@ -478,7 +492,11 @@ fn markdown(cfg: &AdaptConfig, robots: &[(String, Vec<RunResult>, serde_json::Va
         cfg.learning_rate,
         rate_rules(cfg),
         if cfg.critic_warmup > 0 {
-            format!(", the critic alone for the first {} env steps", cfg.critic_warmup)
+            format!(
+                ", the critic alone for the first {} env steps{}",
+                cfg.critic_warmup,
+                if cfg.warm_moments { " (the policy's Adam moments learning)" } else { "" }
+            )
         } else {
             String::new()
         },
