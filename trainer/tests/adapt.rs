@@ -50,14 +50,19 @@ fn adapt_learns_only_the_new_row_and_compares_with_scratch() {
         Some(pa.manifest.robots.len() as u16)
     );
     // Every tensor of the old blob is unchanged, bit for bit; the robot table grew one row.
-    for t in pa.manifest.tensors.iter() {
-        let (x, y) = (pa.tensor(t.role).expect("a"), pb.tensor(t.role).expect("b"));
-        if t.role == Role::RobotEmbedding {
-            assert_eq!(&y.bytes()[..x.bytes().len()], x.bytes(), "old robot rows");
-            assert!(y.len() > x.len());
-        } else {
-            assert_eq!(x.bytes(), y.bytes(), "{:?} changed", t.role);
-        }
+    assert_eq!(changed_tensors(&pa, &pb), vec![]);
+    let table = |p: &Policy| p.tensor(Role::RobotEmbedding).expect("robot table").len();
+    assert!(table(&pb) > table(&pa));
+    for t in pa
+        .manifest
+        .tensors
+        .iter()
+        .filter(|t| t.role != Role::RobotEmbedding)
+    {
+        assert_eq!(
+            pa.tensor(t.role).expect("a").len(),
+            pb.tensor(t.role).expect("b").len()
+        );
     }
     // The new blob drives the new robot through the runtime.
     let o = strider(&["inspect", out.to_str().expect("utf8")]);
@@ -78,6 +83,20 @@ fn adapt_learns_only_the_new_row_and_compares_with_scratch() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("already has a robot"));
     let _ = std::fs::remove_dir_all(run);
+}
+
+/// The tensors of blob `a` whose bytes differ from the same stretch of `b`'s (a table that
+/// grew rows compares its old rows).
+fn changed_tensors(a: &Policy, b: &Policy) -> Vec<Role> {
+    a.manifest
+        .tensors
+        .iter()
+        .filter(|t| {
+            let (x, y) = (a.tensor(t.role).expect("a"), b.tensor(t.role).expect("b"));
+            y.bytes().get(..x.bytes().len()) != Some(x.bytes())
+        })
+        .map(|t| t.role)
+        .collect()
 }
 
 /// `--anchor`: with every weight learning, a full pull back after each iteration leaves
@@ -114,18 +133,7 @@ fn adapt_anchor_pulls_the_shared_weights_back_to_the_blob() {
     };
     let a = std::fs::read(base).expect("base");
     let pa = Policy::from_bytes(&a).expect("valid");
-    let changed = |b: &[u8]| -> Vec<Role> {
-        let pb = Policy::from_bytes(b).expect("valid");
-        pa.manifest
-            .tensors
-            .iter()
-            .filter(|t| {
-                let (x, y) = (pa.tensor(t.role).expect("a"), pb.tensor(t.role).expect("b"));
-                x.bytes() != &y.bytes()[..x.bytes().len()]
-            })
-            .map(|t| t.role)
-            .collect()
-    };
+    let changed = |b: &[u8]| changed_tensors(&pa, &Policy::from_bytes(b).expect("valid"));
     let pulled = adapted("1");
     assert_eq!(
         changed(&pulled),
@@ -150,6 +158,78 @@ fn adapt_anchor_pulls_the_shared_weights_back_to_the_blob() {
     ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("0..=1"));
+    let _ = std::fs::remove_dir_all(run);
+}
+
+/// `--warm-moments`: a policy held by the warm-up over the whole budget keeps every weight
+/// of the blob though all of them learn (their Adam moments move, the weights are put
+/// back); released after one iteration it ends elsewhere than after a frozen warm-up; without a
+/// warm-up it is refused.
+#[test]
+fn adapt_warm_moments_hold_every_weight_through_the_warmup() {
+    let run = common::dir("adapt-warm-moments");
+    let base = compact_gnn_blob();
+    let out = run.join("held.blob");
+    let args = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = [
+            "adapt",
+            "--policy",
+            base.to_str().expect("utf8"),
+            "--robot",
+            "configs/new-robot.toml",
+            "--steps",
+            "6144",
+            "--eval-at",
+            "6144",
+            "--eval-episodes",
+            "1",
+            "--learn",
+            "all",
+            "--warm-moments",
+            "--out",
+            out.to_str().expect("utf8"),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    let argv = args(&["--critic-warmup", "8192"]);
+    ok(&strider(
+        &argv.iter().map(String::as_str).collect::<Vec<_>>(),
+    ));
+    let (a, b) = (
+        std::fs::read(base).expect("base"),
+        std::fs::read(&out).expect("out"),
+    );
+    let (pa, pb) = (
+        Policy::from_bytes(&a).expect("valid"),
+        Policy::from_bytes(&b).expect("valid"),
+    );
+    assert_eq!(changed_tensors(&pa, &pb), vec![], "a held weight moved");
+    // Released after the first of three iterations (2048 env steps each: 4 grounds × 2
+    // worlds × 256 steps), the warm moments step the policy otherwise than fresh ones do.
+    let argv = args(&["--critic-warmup", "2048"]);
+    ok(&strider(
+        &argv.iter().map(String::as_str).collect::<Vec<_>>(),
+    ));
+    let warm = std::fs::read(&out).expect("out");
+    let argv: Vec<String> = args(&["--critic-warmup", "2048"])
+        .into_iter()
+        .filter(|a| a != "--warm-moments")
+        .collect();
+    ok(&strider(
+        &argv.iter().map(String::as_str).collect::<Vec<_>>(),
+    ));
+    let frozen = std::fs::read(&out).expect("out");
+    assert!(warm != frozen, "--warm-moments changed nothing");
+    std::fs::remove_file(&out).expect("written");
+    let argv = args(&[]);
+    let o = strider(&argv.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--critic-warmup"));
+    assert!(!out.exists(), "nothing written for a refused run");
     let _ = std::fs::remove_dir_all(run);
 }
 

@@ -471,6 +471,28 @@ fn lines(runs: &[RunResult], summary: &serde_json::Value) -> Vec<Line> {
     ]
 }
 
+/// Which blob each seed starts from, in words.
+fn blob_rule(cfg: &AdaptConfig) -> String {
+    let used = &cfg.policies[..cfg.seeds.len().min(cfg.policies.len())];
+    let distinct: std::collections::BTreeSet<_> = used.iter().collect();
+    if distinct.len() == used.len() {
+        return "each from its own multitask blob".into();
+    }
+    let list: Vec<String> = cfg
+        .seeds
+        .iter()
+        .zip(used)
+        .map(|(s, p)| {
+            let run = p
+                .parent()
+                .and_then(|d| d.file_name())
+                .unwrap_or(p.as_os_str());
+            format!("{s}: {}", run.to_string_lossy())
+        })
+        .collect();
+    format!("from the multitask blobs {}", list.join(", "))
+}
+
 fn markdown(cfg: &AdaptConfig, robots: &[(String, Vec<RunResult>, serde_json::Value)]) -> String {
     let learn = match cfg.learn {
         Learn::Row => "only the new robot's embedding row",
@@ -480,7 +502,7 @@ fn markdown(cfg: &AdaptConfig, robots: &[(String, Vec<RunResult>, serde_json::Va
     let mut md = format!(
         "# Few-shot adaptation to robots outside the family\n\n\
          `strider experiment adapt`: {} env steps per run on every pool ground, {learn} \
-         learning (Adam at {}{}{}{}); seeds {:?}, each from its own multitask blob; {} deterministic episodes per \
+         learning (Adam at {}{}{}{}); seeds {:?}, {}; {} deterministic episodes per \
          ground at each evaluation. The specialists: 1M-step single-task PPO per robot and \
          ground (`{}`). Fraction: the adapted return over the specialists' (both mean over \
          the robot's grounds); sns: the mean over grounds and seeds of min(return / \
@@ -495,7 +517,7 @@ fn markdown(cfg: &AdaptConfig, robots: &[(String, Vec<RunResult>, serde_json::Va
             format!(
                 ", the critic alone for the first {} env steps{}",
                 cfg.critic_warmup,
-                if cfg.warm_moments { " (the policy's Adam moments learning)" } else { "" }
+                if cfg.warm_moments { " with the held policy's Adam moments learning" } else { "" }
             )
         } else {
             String::new()
@@ -510,6 +532,7 @@ fn markdown(cfg: &AdaptConfig, robots: &[(String, Vec<RunResult>, serde_json::Va
             String::new()
         },
         cfg.seeds,
+        blob_rule(cfg),
         cfg.eval_episodes,
         cfg.specialists.display()
     );
