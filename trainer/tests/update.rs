@@ -266,3 +266,26 @@ fn target_kl_stops_the_epochs_once_the_kl_passes_it() {
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(&one.params), bits(&two.params));
 }
+
+/// `log_std_min` bounds the action noise after every update: a bound above the fresh
+/// network's `log σ` of 0 lifts every joint's to it, and without one the update moves them
+/// elsewhere.
+#[test]
+fn log_std_min_bounds_the_noise_after_each_update() {
+    let mut cfg = small_run(Method::GnnEmbedding, 3, 24, 16);
+    let s = strider::train::setup(&cfg).unwrap();
+    let model = strider::train::fresh_learner(&s, &cfg)
+        .expect("learner")
+        .model;
+    let at = model.layout_log_std()..model.layout_log_std() + model.spec.joints;
+    let log_std = |learner: &Learner| learner.params[at.clone()].to_vec();
+    let (free, _) = iterate_on(1, &cfg, 1);
+    assert!(log_std(&free).iter().all(|&v| v != 0.5));
+    cfg.ppo.log_std_min = Some(0.5);
+    let (bounded, _) = iterate_on(1, &cfg, 1);
+    assert!(
+        log_std(&bounded).iter().all(|&v| v == 0.5),
+        "{:?}",
+        log_std(&bounded)
+    );
+}

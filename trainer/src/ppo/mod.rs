@@ -86,6 +86,11 @@ pub struct PpoConfig {
     /// iterations. 0: every epoch runs.
     #[serde(skip_serializing_if = "is_zero")]
     pub target_kl: f64,
+    /// Lower bound of the action noise's `log σ`, applied after every update (none: no
+    /// bound). Without one, multitask PPO's noise keeps shrinking (σ ≈ 0.02 by 20M env
+    /// steps on the three-grounds pool) and the KL-adaptive rate shrinks with it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub log_std_min: Option<f64>,
     /// How a run of tasks of several skeletons updates its one set of weights (one
     /// skeleton: no difference); see [`SkeletonUpdate`].
     pub skeleton_update: SkeletonUpdate,
@@ -148,6 +153,7 @@ impl PpoConfig {
             task_adv_norm: false,
             kl_target: 0.0,
             target_kl: 0.0,
+            log_std_min: None,
             skeleton_update: SkeletonUpdate::Joint,
             link_drop_pct: 0.0,
             embed_dropout: 0.0,
@@ -510,6 +516,7 @@ impl Ppo {
         let minibatches = prepared.minibatches(&self.config);
         let samples = self.samples(&prepared);
         let stats = self.epochs(&minibatches, &samples, prepared.lr);
+        self.floor_log_std();
         // Whether this iteration pretrained, before `finish` counts its steps.
         let pretraining = self.pretraining();
         let metrics = self.finish(prepared, &stats);
@@ -517,6 +524,17 @@ impl Ppo {
             self.adapt_learning_rate(metrics.learning_rate, metrics.approx_kl);
         }
         metrics
+    }
+
+    /// Raises every `log σ` below `log_std_min` to it (no bound: nothing).
+    pub(super) fn floor_log_std(&mut self) {
+        let Some(min) = self.config.log_std_min else {
+            return;
+        };
+        let ls = self.model.layout_log_std();
+        for p in &mut self.learner.params[ls..ls + self.model.spec.joints] {
+            *p = p.max(min as f32);
+        }
     }
 
     /// The update's epochs over `minibatches` (every epoch's in order), stopped after an

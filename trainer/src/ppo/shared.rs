@@ -142,6 +142,7 @@ impl SharedPpo {
             .collect();
         let (stats, epochs) = self.joint_epochs(&minibatches, &samples, lr);
         drop((minibatches, samples));
+        self.parts[0].floor_log_std();
         let shared = self.parts[0].learner.clone();
         for p in &mut self.parts[1..] {
             take_shared(&mut p.learner, &shared);
