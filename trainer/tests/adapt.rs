@@ -170,11 +170,12 @@ fn adapt_warm_moments_hold_every_weight_through_the_warmup() {
     let run = common::dir("adapt-warm-moments");
     let base = compact_gnn_blob();
     let out = run.join("held.blob");
-    let args = |extra: &[&str]| -> Vec<String> {
-        let mut v: Vec<String> = [
+    let (base_s, out_s) = (base.to_str().expect("utf8"), out.to_str().expect("utf8"));
+    let adapt = |extra: &[&'static str]| {
+        let mut argv = vec![
             "adapt",
             "--policy",
-            base.to_str().expect("utf8"),
+            base_s,
             "--robot",
             "configs/new-robot.toml",
             "--steps",
@@ -185,48 +186,32 @@ fn adapt_warm_moments_hold_every_weight_through_the_warmup() {
             "1",
             "--learn",
             "all",
-            "--warm-moments",
             "--out",
-            out.to_str().expect("utf8"),
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-        v.extend(extra.iter().map(|s| s.to_string()));
-        v
+            out_s,
+        ];
+        argv.extend_from_slice(extra);
+        strider(&argv)
     };
-    let argv = args(&["--critic-warmup", "8192"]);
-    ok(&strider(
-        &argv.iter().map(String::as_str).collect::<Vec<_>>(),
-    ));
+    ok(&adapt(&["--warm-moments", "--critic-warmup", "8192"]));
     let (a, b) = (
         std::fs::read(base).expect("base"),
         std::fs::read(&out).expect("out"),
     );
-    let (pa, pb) = (
-        Policy::from_bytes(&a).expect("valid"),
-        Policy::from_bytes(&b).expect("valid"),
+    let parse = |bytes| Policy::from_bytes(bytes).expect("valid");
+    assert_eq!(
+        changed_tensors(&parse(&a), &parse(&b)),
+        vec![],
+        "a held weight moved"
     );
-    assert_eq!(changed_tensors(&pa, &pb), vec![], "a held weight moved");
     // Released after the first of three iterations (2048 env steps each: 4 grounds × 2
     // worlds × 256 steps), the warm moments step the policy otherwise than fresh ones do.
-    let argv = args(&["--critic-warmup", "2048"]);
-    ok(&strider(
-        &argv.iter().map(String::as_str).collect::<Vec<_>>(),
-    ));
+    ok(&adapt(&["--warm-moments", "--critic-warmup", "2048"]));
     let warm = std::fs::read(&out).expect("out");
-    let argv: Vec<String> = args(&["--critic-warmup", "2048"])
-        .into_iter()
-        .filter(|a| a != "--warm-moments")
-        .collect();
-    ok(&strider(
-        &argv.iter().map(String::as_str).collect::<Vec<_>>(),
-    ));
+    ok(&adapt(&["--critic-warmup", "2048"]));
     let frozen = std::fs::read(&out).expect("out");
     assert!(warm != frozen, "--warm-moments changed nothing");
     std::fs::remove_file(&out).expect("written");
-    let argv = args(&[]);
-    let o = strider(&argv.iter().map(String::as_str).collect::<Vec<_>>());
+    let o = adapt(&["--warm-moments"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--critic-warmup"));
     assert!(!out.exists(), "nothing written for a refused run");

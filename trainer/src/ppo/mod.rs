@@ -515,11 +515,12 @@ impl Ppo {
         let prepared = self.prepare();
         let minibatches = prepared.minibatches(&self.config);
         let samples = self.samples(&prepared);
-        let stats = self.epochs(&minibatches, &samples, prepared.lr);
+        let (stats, epochs) = self.epochs(&minibatches, &samples, prepared.lr);
         self.floor_log_std();
         // Whether this iteration pretrained, before `finish` counts its steps.
         let pretraining = self.pretraining();
-        let metrics = self.finish(prepared, &stats);
+        let mut metrics = self.finish(prepared, &stats);
+        metrics.epochs = epochs;
         if !pretraining {
             self.adapt_learning_rate(metrics.learning_rate, metrics.approx_kl);
         }
@@ -539,21 +540,27 @@ impl Ppo {
 
     /// The update's epochs over `minibatches` (every epoch's in order), stopped after an
     /// epoch whose last minibatch's approximate KL exceeds `target_kl` (none while
-    /// distilling, whose loss moves the policy on purpose).
-    fn epochs(&mut self, minibatches: &[&[usize]], s: &Flat<'_>, lr: f64) -> Vec<[f64; 5]> {
-        let target = self.config.target_kl;
+    /// distilling, whose loss moves the policy on purpose); returns the minibatches'
+    /// statistics and the epochs run.
+    fn epochs(
+        &mut self,
+        minibatches: &[&[usize]],
+        s: &Flat<'_>,
+        lr: f64,
+    ) -> (Vec<[f64; 5]>, usize) {
+        let (target, epochs) = (self.config.target_kl, self.config.update_epochs);
         if target <= 0.0 || self.pretraining() {
-            return self.minibatches(minibatches, s, lr);
+            return (self.minibatches(minibatches, s, lr), epochs);
         }
-        let per_epoch = minibatches.len().div_ceil(self.config.update_epochs.max(1));
+        let per_epoch = minibatches.len().div_ceil(epochs.max(1)).max(1);
         let mut stats = Vec::with_capacity(minibatches.len());
-        for epoch in minibatches.chunks(per_epoch.max(1)) {
+        for (e, epoch) in minibatches.chunks(per_epoch).enumerate() {
             stats.extend(self.minibatches(epoch, s, lr));
             if stats.last().is_some_and(|st| st[3] > target) {
-                break;
+                return (stats, e + 1);
             }
         }
-        stats
+        (stats, epochs)
     }
 
     /// Steps 1–2 of an iteration: the rollout, the normalisers' updates, GAE, the flattened
@@ -646,9 +653,8 @@ impl Ppo {
                 f64::NAN
             },
             learning_rate: prepared.lr,
-            epochs: stats
-                .len()
-                .div_ceil(prepared.minibatches_per_epoch(&self.config)),
+            // Every epoch; an update that stopped early says so (`iterate`, the joint one).
+            epochs: self.config.update_epochs,
             episodes,
             rollout_s: prepared.rollout_s,
             update_s: prepared.update_start.elapsed().as_secs_f64(),
@@ -856,14 +862,6 @@ pub(super) struct Prepared {
 }
 
 impl Prepared {
-    /// Minibatches in one epoch of [`Prepared::minibatches`].
-    pub(super) fn minibatches_per_epoch(&self, cfg: &PpoConfig) -> usize {
-        let total = self.rollout.logp.len();
-        total
-            .div_ceil((total / cfg.num_minibatches.max(1)).max(1))
-            .max(1)
-    }
-
     /// The minibatches in order: each epoch's permutation cut into `num_minibatches`.
     pub(super) fn minibatches(&self, cfg: &PpoConfig) -> Vec<&[usize]> {
         let mb = (self.rollout.logp.len() / cfg.num_minibatches.max(1)).max(1);
