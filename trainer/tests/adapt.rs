@@ -161,6 +161,70 @@ fn adapt_anchor_pulls_the_shared_weights_back_to_the_blob() {
     let _ = std::fs::remove_dir_all(run);
 }
 
+/// `--critic`: a separate MLP critic is trained, never exported — the blob's tensors come
+/// out bit for bit — and its advantages, not the network's own value head's, move the new
+/// row; a zero width is refused.
+#[test]
+fn adapt_critic_trains_a_separate_value_net_and_moves_the_row_by_it() {
+    let run = common::dir("adapt-critic");
+    let base = compact_gnn_blob();
+    let adapted = |critic: &[&str]| {
+        let out = run.join(format!("critic{}.blob", critic.len()));
+        let mut args = vec![
+            "adapt",
+            "--policy",
+            base.to_str().expect("utf8"),
+            "--robot",
+            "configs/new-robot.toml",
+            "--steps",
+            "4096",
+            "--eval-at",
+            "4096",
+            "--eval-episodes",
+            "1",
+            "--out",
+            out.to_str().expect("utf8"),
+            "--json",
+        ];
+        args.extend_from_slice(critic);
+        let v: serde_json::Value = serde_json::from_str(&ok(&strider(&args))).expect("json");
+        (v, std::fs::read(out).expect("out"))
+    };
+    let (v, with) = adapted(&["--critic", "16,16"]);
+    assert_eq!(v["critic"], serde_json::json!([16, 16]), "{v}");
+    let (_, without) = adapted(&[]);
+    let a = std::fs::read(base).expect("base");
+    let pa = Policy::from_bytes(&a).expect("valid");
+    let (pw, po) = (
+        Policy::from_bytes(&with).expect("valid"),
+        Policy::from_bytes(&without).expect("valid"),
+    );
+    assert_eq!(changed_tensors(&pa, &pw), vec![]);
+    let row = |p: &Policy| {
+        let t = p.tensor(Role::RobotEmbedding).expect("robot table").bytes();
+        let old = pa
+            .tensor(Role::RobotEmbedding)
+            .expect("table")
+            .bytes()
+            .len();
+        t[old..].to_vec()
+    };
+    assert_ne!(row(&pw), row(&po), "the critic's advantages move the row");
+    let o = strider(&[
+        "adapt",
+        "--policy",
+        base.to_str().expect("utf8"),
+        "--robot",
+        "configs/new-robot.toml",
+        "--critic",
+        "16,0",
+        "--out",
+        run.join("refused.blob").to_str().expect("utf8"),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let _ = std::fs::remove_dir_all(run);
+}
+
 /// `--warm-moments`: a policy held by the warm-up over the whole budget keeps every weight
 /// of the blob though all of them learn (their Adam moments move, the weights are put
 /// back); released after one iteration it ends elsewhere than after a frozen warm-up; without a

@@ -97,6 +97,12 @@ pub struct AdaptArgs {
     /// are of Adam's steady size rather than about the learning rate on every weight at once.
     #[arg(long)]
     pub(crate) warm_moments: bool,
+    /// Hidden widths of a separate MLP critic on the observation and both embeddings (as
+    /// `[net] critic` in training), for the adapted and the from-scratch network alike,
+    /// comma-separated. Empty: the network's own value head (for gnn-embedding, a GNN).
+    /// A blob holds no critic: either way it starts fresh.
+    #[arg(long, value_delimiter = ',', value_parser = crate::cmd::positive::<usize>)]
+    pub(crate) critic: Vec<usize>,
     /// Where the new robot's embedding row starts: the mean of the pool's rows (the blob's
     /// `any` row if it has one), or whichever of that and the pool's rows scores best on the
     /// new robot — one deterministic episode of at most `--search-horizon` steps per row and
@@ -358,7 +364,8 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
     };
     let tasks = tasks_of(&robot, new_row, &ground_names, &pool, &policy)?;
     let marks = a.eval_at.clone();
-    let spec = spec_of(&policy, &robot, robots.len(), grounds.len());
+    let mut spec = spec_of(&policy, &robot, robots.len(), grounds.len());
+    spec.critic = a.critic.clone();
     let mut tc = TrainConfig {
         method: strider::train::Method::GnnEmbedding,
         steps: a.steps,
@@ -697,7 +704,7 @@ fn print_report(a: &AdaptArgs, o: &Outcome) -> Result<()> {
     let kind = strider::train::Method::of_kind(o.model).name();
     let report = json!({
         "policy": a.policy, "robot": o.robot, "method": kind, "grounds": o.grounds,
-        "learn": a.learn, "critic_warmup": a.critic_warmup, "warm_moments": a.warm_moments,
+        "learn": a.learn, "critic": a.critic, "critic_warmup": a.critic_warmup, "warm_moments": a.warm_moments,
         "learning_rate": a.learning_rate, "kl_target": a.kl_target, "target_kl": a.target_kl, "anchor": a.anchor, "start_row": a.start_row,
         "search": o.search,
         "steps": a.steps, "seed": a.seed, "eval_episodes": a.eval_episodes,

@@ -52,7 +52,8 @@ fn is_zero(v: &f64) -> bool {
     *v == 0.0
 }
 
-/// What `adapt.md` says of the KL-adaptive rate and the pull toward the blob, if set.
+/// What `adapt.md` says of the KL-adaptive rate, the pull toward the blob and a separate
+/// critic, if set.
 fn rate_rules(cfg: &AdaptConfig) -> String {
     let mut s = String::new();
     if cfg.kl_target > 0.0 {
@@ -69,6 +70,10 @@ fn rate_rules(cfg: &AdaptConfig) -> String {
             ", the weights pulled {} of the way back to the blob's after each iteration",
             cfg.anchor
         );
+    }
+    if !cfg.critic.is_empty() {
+        let widths: Vec<String> = cfg.critic.iter().map(usize::to_string).collect();
+        s += &format!(", a separate {} MLP critic", widths.join(" × "));
     }
     s
 }
@@ -95,6 +100,9 @@ pub struct AdaptConfig {
     pub eval_episodes: usize,
     /// What learns (`strider adapt --learn`).
     pub learn: Learn,
+    /// `strider adapt --critic` (left out of the cache key when empty).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub critic: Vec<usize>,
     /// `strider adapt --critic-warmup`.
     #[serde(default)]
     pub critic_warmup: u64,
@@ -329,6 +337,7 @@ fn run_one(
         target_kl: cfg.target_kl,
         anchor: cfg.anchor,
         learn: cfg.learn,
+        critic: cfg.critic.clone(),
         critic_warmup: cfg.critic_warmup,
         warm_moments: cfg.warm_moments,
         start_row: cfg.start_row,
