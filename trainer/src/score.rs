@@ -234,12 +234,19 @@ pub fn paired(a: &Scores, b: &Scores) -> Result<Paired> {
     let per_task = (0..a.tasks.len())
         .map(|k| (a.tasks[k].clone(), d.iter().map(|r| r[k]).sum::<f64>() / n))
         .collect();
-    let flat: Vec<f64> = d.iter().flatten().copied().collect();
+    let (mean_diff, ci95) = paired_diffs(&d);
     Ok(Paired {
-        mean_diff: mean(&flat),
-        ci95: bootstrap(&d, mean),
+        mean_diff,
+        ci95,
         per_task,
     })
+}
+
+/// Mean and two-level bootstrap 95 % interval (as [`paired`]'s) of differences
+/// `d[seed][unit]` already taken, for units that are not tasks — robots, say.
+pub fn paired_diffs(d: &[Vec<f64>]) -> (f64, [f64; 2]) {
+    let flat: Vec<f64> = d.iter().flatten().copied().collect();
+    (mean(&flat), bootstrap(d, mean))
 }
 
 fn mean(v: &[f64]) -> f64 {

@@ -431,5 +431,58 @@ fn experiment_adapt_quick_scores_each_robot_and_costs_the_pool_nothing_with_rows
     let o = strider(&one);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("`hopper-nope` is not in"));
+
+    // `compare`: against a copy whose heavy robot ends 0.3 specialists lower, the pairs
+    // differ by exactly that there and by nothing elsewhere; no run is trained again.
+    let other = run.join("other");
+    for robot in ["hopper-heavy", "hopper-light", "hopper-long"] {
+        let mut v: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(out.join(robot).join("adapt.json")).expect("adapt.json"),
+        )
+        .expect("json");
+        if robot == "hopper-heavy" {
+            let spec = v["final"]["specialist_return"]
+                .as_f64()
+                .expect("specialist");
+            let last = v["runs"][0]["adapted"]
+                .as_array_mut()
+                .and_then(|c| c.last_mut())
+                .expect("a curve");
+            let r = last["mean_return"].as_f64().expect("return");
+            last["mean_return"] = serde_json::json!(r - 0.3 * spec);
+        }
+        std::fs::create_dir_all(other.join(robot)).expect("dir");
+        std::fs::write(other.join(robot).join("adapt.json"), v.to_string()).expect("write");
+    }
+    let compared = |against: &std::path::Path| {
+        let text = std::fs::read_to_string(&cfg).expect("config");
+        let with = run.join("adapt-compare.toml");
+        std::fs::write(
+            &with,
+            format!("compare = [\"{}\"]\n{text}", against.display()),
+        )
+        .expect("config");
+        let mut args = args.to_vec();
+        args[3] = with.to_str().expect("utf8");
+        strider(&args)
+    };
+    ok(&compared(&other));
+    let p: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("paired.json")).expect("paired.json"))
+            .expect("json");
+    let d = |k: &str| p[0]["per_robot"][k].as_f64().expect("per robot");
+    assert!((d("hopper-heavy") - 0.3).abs() < 1e-9, "{p}");
+    assert_eq!((d("hopper-light"), d("hopper-long")), (0.0, 0.0), "{p}");
+    assert!(
+        (p[0]["mean_diff"].as_f64().expect("mean") - 0.1).abs() < 1e-9,
+        "{p}"
+    );
+    assert_eq!(p[0]["seeds"], serde_json::json!([1]));
+    assert!(std::fs::read_to_string(out.join("adapt.md"))
+        .expect("md")
+        .contains("+0.300"));
+    let o = compared(&run.join("nowhere"));
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("compare: cannot read"));
     let _ = std::fs::remove_dir_all(run);
 }

@@ -136,6 +136,10 @@ pub struct AdaptConfig {
     /// The pool file of the blobs' robots (default: the shipped pool).
     #[serde(default)]
     pub pool: Option<PathBuf>,
+    /// Other `experiment adapt` output directories to compare with, paired by robot and
+    /// seed (`DIR/paired.json`); no part of a run's cache key.
+    #[serde(default, skip_serializing)]
+    pub compare: Vec<PathBuf>,
     /// `--quick`: these replace the budget, the seeds and the evaluation.
     #[serde(default, skip_serializing)]
     pub quick: Option<Quick>,
@@ -277,7 +281,24 @@ pub fn run(a: AdaptExperimentArgs) -> Result<()> {
         panels.len().min(3),
         (480, 340),
     )?;
-    let md = markdown(&cfg, &robots);
+    let mut md = markdown(&cfg, &robots);
+    if !cfg.compare.is_empty() {
+        let paired = cfg
+            .compare
+            .iter()
+            .map(|other| paired_against(&robots, other, a.quick))
+            .collect::<Result<Vec<_>>>()?
+            .into_iter()
+            .flatten()
+            .collect::<Vec<_>>();
+        if !paired.is_empty() {
+            write_atomic(
+                &a.out.join("paired.json"),
+                serde_json::to_string_pretty(&paired)?.as_bytes(),
+            )?;
+            md += &paired_markdown(&robots, &paired);
+        }
+    }
     write_atomic(&a.out.join("adapt.md"), md.as_bytes())?;
     println!("{md}");
     Ok(())
@@ -566,5 +587,130 @@ fn markdown(cfg: &AdaptConfig, robots: &[(String, Vec<RunResult>, serde_json::Va
         );
     }
     md += "\nCurves per robot: `ROBOT/curves.png`; all robots: `adapt.png`.\n";
+    md
+}
+
+/// The part of another experiment's `ROBOT/adapt.json` a comparison reads.
+#[derive(serde::Deserialize)]
+struct OtherRobot {
+    steps: u64,
+    runs: Vec<OtherRun>,
+}
+
+/// One run of it.
+#[derive(serde::Deserialize)]
+struct OtherRun {
+    seed: u64,
+    adapted: Vec<Mark>,
+}
+
+/// This experiment against the `experiment adapt` output `other`: per robot and seed the
+/// difference in the fraction of this robot's specialist at the last evaluation (this −
+/// that), over the seeds both ran for every robot, with the two-level bootstrap interval
+/// the other experiments use (robots with replacement, then seeds). An experiment of
+/// another budget is an error, or with `--quick` (whose budget is not the full one) left
+/// out with a note.
+fn paired_against(
+    robots: &[(String, Vec<RunResult>, serde_json::Value)],
+    other: &Path,
+    quick: bool,
+) -> Result<Option<serde_json::Value>> {
+    let final_return = |marks: &[Mark]| marks.last().map_or(f64::NAN, |m| m.mean_return);
+    let mut diffs = Vec::new();
+    for (name, runs, summary) in robots {
+        let path = other.join(name).join("adapt.json");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("compare: cannot read {}", path.display()))?;
+        let theirs: OtherRobot = serde_json::from_str(&text)
+            .with_context(|| format!("compare: {} is not an adapt.json", path.display()))?;
+        let steps = summary["steps"].as_u64().unwrap_or(0);
+        if theirs.steps != steps {
+            let why = format!(
+                "compare: {} ran {} env steps per run, this experiment {steps}",
+                path.display(),
+                theirs.steps
+            );
+            if quick {
+                eprintln!("{why}: left out of the --quick tables");
+                return Ok(None);
+            }
+            bail!(why);
+        }
+        let specialist = summary["final"]["specialist_return"]
+            .as_f64()
+            .unwrap_or(f64::NAN);
+        let by_seed: std::collections::BTreeMap<u64, f64> = runs
+            .iter()
+            .filter_map(|r| {
+                let t = theirs.runs.iter().find(|t| t.seed == r.seed)?;
+                Some((
+                    r.seed,
+                    (final_return(&r.adapted) - final_return(&t.adapted)) / specialist,
+                ))
+            })
+            .collect();
+        diffs.push((name.clone(), by_seed));
+    }
+    let seeds: Vec<u64> = diffs
+        .first()
+        .map(|(_, d)| d.keys().copied())
+        .into_iter()
+        .flatten()
+        .filter(|s| diffs.iter().all(|(_, d)| d.contains_key(s)))
+        .collect();
+    if seeds.is_empty() {
+        bail!(
+            "compare: {} has no seed in common with this experiment for every robot",
+            other.display()
+        );
+    }
+    let d: Vec<Vec<f64>> = seeds
+        .iter()
+        .map(|s| diffs.iter().map(|(_, d)| d[s]).collect())
+        .collect();
+    let (mean_diff, ci95) = strider::score::paired_diffs(&d);
+    let per_robot: serde_json::Map<String, serde_json::Value> = diffs
+        .iter()
+        .map(|(name, by_seed)| {
+            let v: Vec<f64> = seeds.iter().map(|s| by_seed[s]).collect();
+            (name.clone(), json!(mean_std(&v).0))
+        })
+        .collect();
+    Ok(Some(json!({
+        "against": other, "seeds": seeds, "mean_diff": mean_diff, "ci95": ci95,
+        "per_robot": per_robot,
+    })))
+}
+
+/// The `compare` section of `adapt.md`.
+fn paired_markdown(
+    robots: &[(String, Vec<RunResult>, serde_json::Value)],
+    paired: &[serde_json::Value],
+) -> String {
+    let names: Vec<&str> = robots.iter().map(|(n, _, _)| n.as_str()).collect();
+    let mut md = format!(
+        "\nPaired against other experiments (`compare`): this − that in the fraction of the \
+         specialist at the last evaluation, per robot the mean over the seeds both ran; \
+         overall over every (robot, seed), with a two-level bootstrap 95 % interval (robots, \
+         then seeds).\n\n| against | seeds | {} | all [95 % CI] |\n|---|---|{}---|\n",
+        names.join(" | "),
+        "---|".repeat(names.len())
+    );
+    for p in paired {
+        let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+        let cells: Vec<String> = names
+            .iter()
+            .map(|n| format!("{:+.3}", f(&p["per_robot"][*n])))
+            .collect();
+        md += &format!(
+            "| `{}` | {} | {} | {:+.3} [{:+.3}, {:+.3}] |\n",
+            p["against"].as_str().unwrap_or("?"),
+            p["seeds"].as_array().map_or(0, Vec::len),
+            cells.join(" | "),
+            f(&p["mean_diff"]),
+            f(&p["ci95"][0]),
+            f(&p["ci95"][1]),
+        );
+    }
     md
 }
