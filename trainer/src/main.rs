@@ -43,7 +43,8 @@ enum Command {
         #[command(subcommand)]
         command: cmd::experiment::ExperimentCommand,
     },
-    /// Few-shot adaptation to a new robot: learn only its embedding, the network frozen.
+    /// Few-shot adaptation to a new robot: a new embedding row learns, and with `--learn` the
+    /// policy head or every weight too.
     Adapt(cmd::adapt::AdaptArgs),
     /// Export a run's checkpoint into a policy blob.
     Export(cmd::export::ExportArgs),

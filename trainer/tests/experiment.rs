@@ -684,6 +684,68 @@ fn terrain_scores_switching_against_the_best_fixed_embedding_and_the_baseline() 
     let _ = std::fs::remove_dir_all(out);
 }
 
+/// `experiment terrain-paired`: a real terrain output against a copy whose switched return
+/// is 100 higher differs by exactly that; outputs of different rows are refused.
+#[test]
+fn terrain_paired_differences_rows_and_refuses_unmatched_ones() {
+    let out = dir("terrain-paired");
+    let blob = common::root().join("docs/results/ablations/runs/courses-5m-s1/policy.blob");
+    let (a, b, c) = (out.join("a"), out.join("b"), out.join("c"));
+    ok(&strider(&[
+        "experiment",
+        "terrain",
+        "--policy",
+        blob.to_str().expect("utf8"),
+        "--robot",
+        "hopper-03",
+        "--course",
+        "ice-grass-concrete",
+        "--episodes",
+        "1",
+        "--out",
+        a.to_str().expect("utf8"),
+    ]));
+    let v = json(&a.join("terrain.json"));
+    let mut shifted = v.clone();
+    let x = shifted["courses"][0]["switched"]
+        .as_f64()
+        .expect("a number");
+    shifted["courses"][0]["switched"] = serde_json::json!(x + 100.0);
+    let mut other_seed = v.clone();
+    other_seed["courses"][0]["seed"] = serde_json::json!(2);
+    for (d, w) in [(&b, shifted), (&c, other_seed)] {
+        std::fs::create_dir_all(d).expect("dir");
+        std::fs::write(d.join("terrain.json"), w.to_string()).expect("write");
+    }
+    let paired = |that: &std::path::Path| {
+        strider(&[
+            "experiment",
+            "terrain-paired",
+            "--this",
+            a.to_str().expect("utf8"),
+            "--that",
+            that.to_str().expect("utf8"),
+            "--json",
+        ])
+    };
+    let p: serde_json::Value = serde_json::from_str(&ok(&paired(&b))).expect("json");
+    assert_eq!(p["rows"], 1);
+    for k in ["switched_minus_best_fixed_diff", "switched_diff"] {
+        let m = p[k]["mean"].as_f64().expect("mean");
+        assert!((m + 100.0).abs() < 1e-9, "{k}: {p}");
+    }
+    let gap = |side: &str| {
+        p[side]["mean_switched_minus_best_fixed"]
+            .as_f64()
+            .expect("gap")
+    };
+    assert!((gap("that") - gap("this") - 100.0).abs() < 1e-9, "{p}");
+    let o = paired(&c);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("different (robot, course, seed) rows"));
+    let _ = std::fs::remove_dir_all(out);
+}
+
 #[test]
 fn robustness_runs_every_link_condition_and_never_emits_a_bad_command() {
     let out = dir("robustness");

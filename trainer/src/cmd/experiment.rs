@@ -64,6 +64,9 @@ pub enum ExperimentCommand {
     /// switched at each boundary by the task-select message, against the best single
     /// embedding held throughout and a ground-blind baseline (in-process HIL).
     Terrain(terrain::TerrainArgs),
+    /// Two sets of `experiment terrain` outputs paired row by row (robot, course, seed):
+    /// switched − best fixed and the switched return, this − that, with intervals.
+    TerrainPaired(terrain::TerrainPairedArgs),
 }
 
 /// Options of both experiments.
@@ -192,6 +195,7 @@ pub fn run(cmd: ExperimentCommand) -> Result<()> {
         ExperimentCommand::Adapt(a) => adapt::run(a),
         ExperimentCommand::Morphology(a) => morphology::run(a),
         ExperimentCommand::Terrain(a) => terrain::run_terrain(a),
+        ExperimentCommand::TerrainPaired(a) => terrain::run_terrain_paired(a),
     }
 }
 

@@ -8,11 +8,13 @@
 //! also runs `estimated`: the robot stand-in sends no ground label and the controller picks
 //! the embedding itself; its return, the share of cycles it named the ground under the
 //! torso and the cycles it took to name a new ground after each boundary are reported.
+//! `strider experiment terrain-paired` pairs two sets of such outputs row by row.
 
 use super::EVAL_SEED;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde_json::json;
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use strider::files::write_atomic;
 use strider::tasks::load_pool;
@@ -279,5 +281,138 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
     write_atomic(&a.out.join("terrain.json"), &serde_json::to_vec_pretty(&v)?)?;
     write_atomic(&a.out.join("terrain.md"), md.as_bytes())?;
     println!("{md}");
+    Ok(())
+}
+
+/// Options of `experiment terrain-paired`.
+#[derive(Args)]
+pub struct TerrainPairedArgs {
+    /// `experiment terrain` output directories of the policies compared (their rows are
+    /// pooled: one robot each, or several).
+    #[arg(long, required = true, num_args = 1..)]
+    this: Vec<PathBuf>,
+    /// The directories of the policies they are compared with: the same robots, courses
+    /// and seeds.
+    #[arg(long, required = true, num_args = 1..)]
+    that: Vec<PathBuf>,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The part of a `terrain.json` the pairing reads.
+#[derive(serde::Deserialize)]
+struct TerrainFile {
+    robot: String,
+    courses: Vec<CourseRow>,
+}
+
+/// One (course, seed) row of it.
+#[derive(serde::Deserialize)]
+struct CourseRow {
+    course: String,
+    seed: u64,
+    switched: f64,
+    best_fixed: f64,
+    ppo: Option<f64>,
+}
+
+/// Rows by (robot, course) and seed.
+type Rows = BTreeMap<(String, String), BTreeMap<u64, CourseRow>>;
+
+/// The rows of `dirs`' `terrain.json`, pooled.
+fn pooled(dirs: &[PathBuf]) -> Result<Rows> {
+    let mut rows = Rows::new();
+    for d in dirs {
+        let path = d.join("terrain.json");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let f: TerrainFile = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a terrain.json", path.display()))?;
+        for r in f.courses {
+            let unit = rows.entry((f.robot.clone(), r.course.clone())).or_default();
+            if unit.insert(r.seed, r).is_some() {
+                bail!("{}: a (robot, course, seed) row twice", path.display());
+            }
+        }
+    }
+    Ok(rows)
+}
+
+/// What one side's rows show: how often switching reaches the best fixed row, by how much
+/// on average, and how often it beats the ground-blind baseline.
+fn side(rows: &Rows) -> serde_json::Value {
+    let all: Vec<&CourseRow> = rows.values().flat_map(|s| s.values()).collect();
+    let n = all.len().max(1) as f64;
+    json!({
+        "switched_at_least_best_fixed": all.iter().filter(|r| r.switched >= r.best_fixed).count(),
+        "mean_switched_minus_best_fixed": all.iter().map(|r| r.switched - r.best_fixed).sum::<f64>() / n,
+        "switched_above_ppo": all.iter().filter(|r| r.ppo.is_some_and(|p| r.switched > p)).count(),
+        "mean_switched": all.iter().map(|r| r.switched).sum::<f64>() / n,
+    })
+}
+
+/// Runs `experiment terrain-paired`: this − that over the (robot, course, seed) rows both
+/// have, in switched − best fixed and in the switched return, with the two-level bootstrap
+/// of the other paired comparisons ((robot, course) units, then seeds).
+pub fn run_terrain_paired(a: TerrainPairedArgs) -> Result<()> {
+    let (this, that) = (pooled(&a.this)?, pooled(&a.that)?);
+    let keys = |r: &Rows| -> Vec<(String, String, u64)> {
+        r.iter()
+            .flat_map(|((robot, course), s)| {
+                s.keys().map(|&seed| (robot.clone(), course.clone(), seed))
+            })
+            .collect()
+    };
+    if keys(&this) != keys(&that) {
+        bail!("--this and --that hold different (robot, course, seed) rows: pair runs of the same robots, courses and seeds");
+    }
+    let seeds: Vec<u64> = this
+        .values()
+        .next()
+        .map_or(Vec::new(), |s| s.keys().copied().collect());
+    if seeds.is_empty() || this.values().any(|s| !s.keys().eq(seeds.iter())) {
+        bail!("every (robot, course) needs the same seeds for the paired interval");
+    }
+    let diff = |f: fn(&CourseRow) -> f64| -> (f64, [f64; 2]) {
+        let d: Vec<Vec<f64>> = seeds
+            .iter()
+            .map(|s| {
+                this.iter()
+                    .map(|(unit, rows)| f(&rows[s]) - f(&that[unit][s]))
+                    .collect()
+            })
+            .collect();
+        strider::score::paired_diffs(&d)
+    };
+    let (gap, gap_ci) = diff(|r| r.switched - r.best_fixed);
+    let (sw, sw_ci) = diff(|r| r.switched);
+    let rows = this.values().map(BTreeMap::len).sum::<usize>();
+    let v = json!({
+        "rows": rows, "seeds": seeds, "this": side(&this), "that": side(&that),
+        "switched_minus_best_fixed_diff": {"mean": gap, "ci95": gap_ci},
+        "switched_diff": {"mean": sw, "ci95": sw_ci},
+    });
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    for (name, s) in [("this", &v["this"]), ("that", &v["that"])] {
+        println!(
+            "{name}: switched ≥ best fixed on {} of {rows}, switched − best fixed {:+.0} on average, above ppo on {}",
+            s["switched_at_least_best_fixed"],
+            s["mean_switched_minus_best_fixed"].as_f64().unwrap_or(f64::NAN),
+            s["switched_above_ppo"],
+        );
+    }
+    println!("this − that, paired over the {rows} (robot, course, seed) rows [95 % CI, two-level bootstrap]:");
+    println!(
+        "  switched − best fixed {gap:+.0} [{:+.0}, {:+.0}]",
+        gap_ci[0], gap_ci[1]
+    );
+    println!(
+        "  switched return {sw:+.0} [{:+.0}, {:+.0}]",
+        sw_ci[0], sw_ci[1]
+    );
     Ok(())
 }
