@@ -127,6 +127,63 @@ fn multitask_and_transfer_quick_write_the_tables_and_figures_and_resume() {
     let _ = std::fs::remove_dir_all(tr);
 }
 
+/// `[net_by_method]`: a method's runs take its keys over `[net]`'s while the others keep
+/// `[net]`'s; keys for a method the experiment does not run, or that `[net]` does not
+/// have, are refused before anything trains.
+#[test]
+fn net_by_method_sets_one_methods_network_and_refuses_what_fits_none() {
+    let base = std::fs::read_to_string(common::root().join("configs/paper-transfer.toml"))
+        .expect("config");
+    let d = dir("net-by-method");
+    let first_run = |methods: &str, extra: &str| {
+        let text = base.replace(
+            "methods = [\"gnn-embedding\", \"mlp-embedding\", \"mlp\", \"hcp-i\"]",
+            &format!("methods = {methods}"),
+        ) + extra;
+        let cfg = d.join("experiment.toml");
+        std::fs::create_dir_all(&d).expect("dir");
+        std::fs::write(&cfg, text).expect("config");
+        let out = d.join("out");
+        let _ = std::fs::remove_dir_all(&out);
+        let o = strider(&[
+            "experiment",
+            "transfer",
+            "--config",
+            cfg.to_str().expect("utf8"),
+            "--out",
+            out.to_str().expect("utf8"),
+            "--quick",
+            "--stop-after-iterations",
+            "1",
+            "--quiet",
+        ]);
+        let run =
+            |name: &str| std::fs::read_to_string(out.join("runs").join(name).join("config.toml"));
+        (o, run("mlp-s1"), run("gnn-embedding-s1"))
+    };
+    let critic = "\n[net_by_method.mlp]\ncritic = [8]\n";
+    let (_, mlp, _) = first_run("[\"mlp\", \"gnn-embedding\"]", critic);
+    assert!(mlp.expect("mlp-s1").contains("critic = [8]"));
+    let (_, _, gnn) = first_run("[\"gnn-embedding\", \"mlp\"]", critic);
+    let gnn = gnn.expect("gnn-embedding-s1");
+    assert!(!gnn.contains("critic = [8]"), "{gnn}");
+    for (methods, extra, says) in [
+        ("[\"gnn-embedding\"]", critic, "names no method"),
+        (
+            "[\"mlp\"]",
+            "\n[net_by_method.mlp]\nwidth = 3\n",
+            "[net_by_method.mlp]",
+        ),
+    ] {
+        let (o, mlp, gnn) = first_run(methods, extra);
+        assert_eq!(o.status.code(), Some(1));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(says), "{err}");
+        assert!(mlp.is_err() && gnn.is_err(), "nothing trained");
+    }
+    let _ = std::fs::remove_dir_all(d);
+}
+
 #[test]
 fn a_foreign_run_directory_is_refused_untouched() {
     let d = dir("foreign");

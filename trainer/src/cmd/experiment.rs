@@ -25,6 +25,7 @@ mod terrain;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use serde_json::json;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use strider::distill::DistillConfig;
 use strider::eval::{evaluate, TaskEval, EVAL_SEED};
@@ -81,11 +82,12 @@ pub struct ExperimentArgs {
     /// The small variant of the config's `[quick]` section (for CI: minutes, not hours).
     #[arg(long)]
     quick: bool,
-    /// Reuse the runs of another experiment's output (e.g. transfer from multitask's
-    /// `DIR`): a finished run there with the same configuration — the run of the same name,
-    /// else any run under its `runs/` — is used instead of training anew.
-    #[arg(long)]
-    runs_from: Option<PathBuf>,
+    /// Reuse the runs of other experiments' outputs (e.g. transfer from multitask's `DIR`;
+    /// several after the flag, or the flag repeated, are searched in order): a finished run
+    /// there with the same configuration — the run of the same name, else any run under its
+    /// `runs/` — is used instead of training anew.
+    #[arg(long, num_args = 1..)]
+    runs_from: Vec<PathBuf>,
     /// No progress bars.
     #[arg(long)]
     quiet: bool,
@@ -138,6 +140,10 @@ pub struct ExperimentConfig {
     pub specialists: Vec<PathBuf>,
     /// Network sizes.
     pub net: NetConfig,
+    /// Per method, `[net]` keys that replace the experiment's for that method's runs
+    /// (`[net_by_method.mlp]` with `critic = []`): each method at the sizes that suit it.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub net_by_method: BTreeMap<String, toml::Table>,
     /// PPO hyper-parameters.
     pub ppo: PpoConfig,
     /// Distillation from per-task teachers, for every method's runs.
@@ -169,6 +175,7 @@ impl Default for ExperimentConfig {
             pool: None,
             specialists: Vec::new(),
             net: NetConfig::default(),
+            net_by_method: BTreeMap::new(),
             ppo: PpoConfig::default(),
             distill: DistillConfig::default(),
             init: InitConfig::default(),
@@ -219,7 +226,39 @@ pub(crate) fn load(a: &ExperimentArgs) -> Result<ExperimentConfig> {
     if cfg.eval_episodes == 0 {
         bail!("{}: eval_episodes must be at least 1", a.config.display());
     }
+    for name in cfg.net_by_method.keys() {
+        let Some(&method) = cfg.methods.iter().find(|m| m.name() == name) else {
+            bail!(
+                "{}: [net_by_method.{name}] names no method of `methods`",
+                a.config.display()
+            );
+        };
+        net_of(&cfg, method)
+            .with_context(|| format!("{}: [net_by_method.{name}]", a.config.display()))?;
+    }
     Ok(cfg)
+}
+
+/// Recursively sets `set`'s keys in `base` (tables merge, anything else replaces).
+pub(crate) fn merge_toml(base: &mut toml::Table, set: &toml::Table) {
+    for (k, v) in set {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(s)) => merge_toml(b, s),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+/// `[net]` with `method`'s `[net_by_method]` keys set.
+fn net_of(cfg: &ExperimentConfig, method: Method) -> Result<NetConfig> {
+    let Some(set) = cfg.net_by_method.get(method.name()) else {
+        return Ok(cfg.net.clone());
+    };
+    let mut net = toml::Table::try_from(&cfg.net)?;
+    merge_toml(&mut net, set);
+    Ok(net.try_into()?)
 }
 
 /// The training configuration of one (method, seed).
@@ -231,7 +270,8 @@ fn run_config(cfg: &ExperimentConfig, method: Method, seed: u64) -> TrainConfig 
         tasks: cfg.tasks.clone(),
         snapshots: cfg.snapshots,
         pool: cfg.pool.clone(),
-        net: cfg.net.clone(),
+        // Checked when the configuration loaded.
+        net: net_of(cfg, method).unwrap_or_else(|_| cfg.net.clone()),
         ppo: cfg.ppo.clone(),
         distill: cfg.distill.clone(),
         init: cfg.init.clone(),
@@ -291,23 +331,25 @@ fn train_all(
     Ok(out)
 }
 
-/// The finished run of `--runs-from` with configuration `tc`: its run `name` if that is
-/// one, else the first (by name) of its `runs/` that is — an ablation variant's run, say,
-/// reused as a method's run of the same settings.
+/// The finished run of `--runs-from` with configuration `tc`: in the first directory that
+/// has one, its run `name` if that is one, else the first (by name) of its `runs/` that is
+/// — an ablation variant's run, say, reused as a method's run of the same settings.
 pub(crate) fn reusable_run(a: &ExperimentArgs, name: &str, tc: &TrainConfig) -> Option<PathBuf> {
-    let runs = a.runs_from.as_ref()?.join("runs");
     let fits = |d: &PathBuf| same_run(d, tc) && complete(d, tc);
-    let named = runs.join(name);
-    if fits(&named) {
-        return Some(named);
-    }
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&runs)
-        .ok()?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|d| d.is_dir())
-        .collect();
-    dirs.sort();
-    dirs.into_iter().find(fits)
+    a.runs_from.iter().find_map(|from| {
+        let runs = from.join("runs");
+        let named = runs.join(name);
+        if fits(&named) {
+            return Some(named);
+        }
+        let mut dirs: Vec<PathBuf> = std::fs::read_dir(&runs)
+            .ok()?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|d| d.is_dir())
+            .collect();
+        dirs.sort();
+        dirs.into_iter().find(fits)
+    })
 }
 
 /// Trains (or continues, or reuses the finished run in `reuse` when it holds the same

@@ -116,16 +116,6 @@ impl Variant {
 }
 
 /// Sets every key of `set` on `base`, recursing into tables.
-fn merge(base: &mut toml::Table, set: &toml::Table) {
-    for (k, v) in set {
-        match (base.get_mut(k), v) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(s)) => merge(b, s),
-            _ => {
-                base.insert(k.clone(), v.clone());
-            }
-        }
-    }
-}
 
 impl AblationConfig {
     /// Reads `path`, applying `[quick]` when asked; checks the variants.
@@ -193,7 +183,7 @@ impl AblationConfig {
         }
         let mut set = toml::Table::new();
         for c in chain.iter().rev() {
-            merge(&mut set, &c.set);
+            super::merge_toml(&mut set, &c.set);
         }
         Ok(set)
     }
@@ -202,7 +192,7 @@ impl AblationConfig {
     /// `{seed}` in it names each seed's own blob (`runs/recipe-s{seed}/policy.blob`).
     fn variant_config(&self, v: &Variant, seed: u64) -> Result<TrainConfig> {
         let mut table = toml::Table::try_from(&self.base)?;
-        merge(&mut table, &self.effective_set(v)?);
+        super::merge_toml(&mut table, &self.effective_set(v)?);
         let mut tc: TrainConfig = table
             .try_into()
             .map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
