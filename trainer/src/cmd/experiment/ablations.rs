@@ -115,8 +115,6 @@ impl Variant {
     }
 }
 
-/// Sets every key of `set` on `base`, recursing into tables.
-
 impl AblationConfig {
     /// Reads `path`, applying `[quick]` when asked; checks the variants.
     fn load(path: &std::path::Path, quick: bool) -> Result<AblationConfig> {
