@@ -742,11 +742,12 @@ fn terrain_scores_switching_against_the_best_fixed_embedding_and_the_baseline() 
 }
 
 /// `experiment terrain-paired`: a real terrain output against a copy whose switched return
-/// is 100 higher differs by exactly that; outputs of different rows are refused.
+/// is 100 higher differs by exactly that; the estimator's condition pairs with the switched
+/// one of the same runs; unmatched rows and a missing condition are refused.
 #[test]
 fn terrain_paired_differences_rows_and_refuses_unmatched_ones() {
     let out = dir("terrain-paired");
-    let blob = common::root().join("docs/results/ablations/runs/courses-5m-s1/policy.blob");
+    let blob = common::root().join("docs/results/terrain/estimators/courses-5m-s1.blob");
     let (a, b, c) = (out.join("a"), out.join("b"), out.join("c"));
     ok(&strider(&[
         "experiment",
@@ -764,42 +765,51 @@ fn terrain_paired_differences_rows_and_refuses_unmatched_ones() {
     ]));
     let v = json(&a.join("terrain.json"));
     let mut shifted = v.clone();
-    let x = shifted["courses"][0]["switched"]
-        .as_f64()
-        .expect("a number");
-    shifted["courses"][0]["switched"] = serde_json::json!(x + 100.0);
+    let row = &mut shifted["courses"][0];
+    let x = row["switched"].as_f64().expect("a number");
+    row["switched"] = serde_json::json!(x + 100.0);
+    row["estimated"] = serde_json::Value::Null;
     let mut other_seed = v.clone();
     other_seed["courses"][0]["seed"] = serde_json::json!(2);
     for (d, w) in [(&b, shifted), (&c, other_seed)] {
         std::fs::create_dir_all(d).expect("dir");
         std::fs::write(d.join("terrain.json"), w.to_string()).expect("write");
     }
-    let paired = |that: &std::path::Path| {
-        strider(&[
+    let paired = |this: &std::path::Path, rest: &[&str]| {
+        let mut args = vec![
             "experiment",
             "terrain-paired",
             "--this",
-            a.to_str().expect("utf8"),
-            "--that",
-            that.to_str().expect("utf8"),
+            this.to_str().expect("utf8"),
             "--json",
-        ])
+        ];
+        args.extend_from_slice(rest);
+        strider(&args)
     };
-    let p: serde_json::Value = serde_json::from_str(&ok(&paired(&b))).expect("json");
+    let p: serde_json::Value =
+        serde_json::from_str(&ok(&paired(&a, &["--that", b.to_str().expect("utf8")])))
+            .expect("json");
     assert_eq!(p["rows"], 1);
-    for k in ["switched_minus_best_fixed_diff", "switched_diff"] {
+    for k in ["minus_best_fixed_diff", "return_diff"] {
         let m = p[k]["mean"].as_f64().expect("mean");
         assert!((m + 100.0).abs() < 1e-9, "{k}: {p}");
     }
-    let gap = |side: &str| {
-        p[side]["mean_switched_minus_best_fixed"]
-            .as_f64()
-            .expect("gap")
-    };
+    let gap = |side: &str| p[side]["mean_minus_best_fixed"].as_f64().expect("gap");
     assert!((gap("that") - gap("this") - 100.0).abs() < 1e-9, "{p}");
-    let o = paired(&c);
+    // The estimator against the switched embedding, both of `a`.
+    let e: serde_json::Value =
+        serde_json::from_str(&ok(&paired(&a, &["--this-condition", "estimated"]))).expect("json");
+    let r = &v["courses"][0];
+    let expected = r["estimated"]["return"].as_f64().expect("estimated") - x;
+    let got = e["return_diff"]["mean"].as_f64().expect("diff");
+    assert!((got - expected).abs() < 1e-9, "{e}");
+    assert_eq!(e["this"]["condition"], "estimated");
+    let o = paired(&a, &["--that", c.to_str().expect("utf8")]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("different (robot, course, seed) rows"));
+    let o = paired(&b, &["--this-condition", "estimated"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no estimated return"));
     let _ = std::fs::remove_dir_all(out);
 }
 

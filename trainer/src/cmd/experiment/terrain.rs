@@ -291,13 +291,29 @@ pub struct TerrainPairedArgs {
     /// pooled: one robot each, or several).
     #[arg(long, required = true, num_args = 1..)]
     this: Vec<PathBuf>,
-    /// The directories of the policies they are compared with: the same robots, courses
-    /// and seeds.
-    #[arg(long, required = true, num_args = 1..)]
+    /// The directories they are compared with, holding the same (robot, course, seed) rows
+    /// (default: the `--this` directories, to compare two conditions of the same runs).
+    #[arg(long, num_args = 1..)]
     that: Vec<PathBuf>,
+    /// Which return of `--this` is compared.
+    #[arg(long, value_enum, default_value_t = Condition::Switched)]
+    this_condition: Condition,
+    /// Which return of `--that` it is compared with.
+    #[arg(long, value_enum, default_value_t = Condition::Switched)]
+    that_condition: Condition,
     /// Print JSON.
     #[arg(long)]
     json: bool,
+}
+
+/// A return of a terrain row.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Condition {
+    /// The ground embedding switched at each boundary by TaskSelect.
+    Switched,
+    /// The controller's ground estimator picking the embedding (a blob with one).
+    Estimated,
 }
 
 /// The part of a `terrain.json` the pairing reads.
@@ -315,6 +331,32 @@ struct CourseRow {
     switched: f64,
     best_fixed: f64,
     ppo: Option<f64>,
+    estimated: Option<EstimatedRow>,
+}
+
+/// The estimated condition of a row.
+#[derive(serde::Deserialize)]
+struct EstimatedRow {
+    #[serde(rename = "return")]
+    ret: f64,
+}
+
+impl Condition {
+    fn name(self) -> &'static str {
+        match self {
+            Condition::Switched => "switched",
+            Condition::Estimated => "estimated",
+        }
+    }
+}
+
+impl CourseRow {
+    fn of(&self, c: Condition) -> Option<f64> {
+        match c {
+            Condition::Switched => Some(self.switched),
+            Condition::Estimated => self.estimated.as_ref().map(|e| e.ret),
+        }
+    }
 }
 
 /// Rows by (robot, course) and seed.
@@ -339,80 +381,102 @@ fn pooled(dirs: &[PathBuf]) -> Result<Rows> {
     Ok(rows)
 }
 
-/// What one side's rows show: how often switching reaches the best fixed row, by how much
-/// on average, and how often it beats the ground-blind baseline.
-fn side(rows: &Rows) -> serde_json::Value {
-    let all: Vec<&CourseRow> = rows.values().flat_map(|s| s.values()).collect();
-    let n = all.len().max(1) as f64;
+/// One condition's return per (robot, course, seed), beside its row.
+type Returns<'a> = BTreeMap<(String, String, u64), (f64, &'a CourseRow)>;
+
+/// `c`'s return per (robot, course) and seed, or an error naming a row without it.
+fn returns_of(rows: &Rows, c: Condition) -> Result<Returns<'_>> {
+    let mut out = BTreeMap::new();
+    for ((robot, course), seeds) in rows {
+        for (&seed, r) in seeds {
+            let v = r.of(c).with_context(|| {
+                format!(
+                    "{robot} on {course}, seed {seed}: no {} return (a blob without a ground estimator)",
+                    c.name()
+                )
+            })?;
+            out.insert((robot.clone(), course.clone(), seed), (v, r));
+        }
+    }
+    Ok(out)
+}
+
+/// What one side's returns show: how often they reach the best fixed row, by how much on
+/// average, how often they beat the ground-blind baseline, and their mean.
+fn side(c: Condition, v: &Returns<'_>) -> serde_json::Value {
+    let n = v.len().max(1) as f64;
     json!({
-        "switched_at_least_best_fixed": all.iter().filter(|r| r.switched >= r.best_fixed).count(),
-        "mean_switched_minus_best_fixed": all.iter().map(|r| r.switched - r.best_fixed).sum::<f64>() / n,
-        "switched_above_ppo": all.iter().filter(|r| r.ppo.is_some_and(|p| r.switched > p)).count(),
-        "mean_switched": all.iter().map(|r| r.switched).sum::<f64>() / n,
+        "condition": c,
+        "at_least_best_fixed": v.values().filter(|(x, r)| *x >= r.best_fixed).count(),
+        "mean_minus_best_fixed": v.values().map(|(x, r)| x - r.best_fixed).sum::<f64>() / n,
+        "above_ppo": v.values().filter(|(x, r)| r.ppo.is_some_and(|p| *x > p)).count(),
+        "mean_return": v.values().map(|(x, _)| x).sum::<f64>() / n,
     })
 }
 
 /// Runs `experiment terrain-paired`: this − that over the (robot, course, seed) rows both
-/// have, in switched − best fixed and in the switched return, with the two-level bootstrap
-/// of the other paired comparisons ((robot, course) units, then seeds).
+/// have, in return − best fixed and in the return, with the two-level bootstrap of the
+/// other paired comparisons ((robot, course) units, then seeds).
 pub fn run_terrain_paired(a: TerrainPairedArgs) -> Result<()> {
-    let (this, that) = (pooled(&a.this)?, pooled(&a.that)?);
-    let keys = |r: &Rows| -> Vec<(String, String, u64)> {
-        r.iter()
-            .flat_map(|((robot, course), s)| {
-                s.keys().map(|&seed| (robot.clone(), course.clone(), seed))
-            })
-            .collect()
-    };
-    if keys(&this) != keys(&that) {
+    let that_dirs = if a.that.is_empty() { &a.this } else { &a.that };
+    let (this_rows, that_rows) = (pooled(&a.this)?, pooled(that_dirs)?);
+    let this = returns_of(&this_rows, a.this_condition)?;
+    let that = returns_of(&that_rows, a.that_condition)?;
+    if !this.keys().eq(that.keys()) {
         bail!("--this and --that hold different (robot, course, seed) rows: pair runs of the same robots, courses and seeds");
     }
-    let seeds: Vec<u64> = this
+    let seeds: Vec<u64> = this_rows
         .values()
         .next()
         .map_or(Vec::new(), |s| s.keys().copied().collect());
-    if seeds.is_empty() || this.values().any(|s| !s.keys().eq(seeds.iter())) {
+    if seeds.is_empty() || this_rows.values().any(|s| !s.keys().eq(seeds.iter())) {
         bail!("every (robot, course) needs the same seeds for the paired interval");
     }
-    let diff = |f: fn(&CourseRow) -> f64| -> (f64, [f64; 2]) {
+    let diff = |f: fn(f64, &CourseRow) -> f64| -> (f64, [f64; 2]) {
         let d: Vec<Vec<f64>> = seeds
             .iter()
-            .map(|s| {
-                this.iter()
-                    .map(|(unit, rows)| f(&rows[s]) - f(&that[unit][s]))
+            .map(|&s| {
+                this_rows
+                    .keys()
+                    .map(|(robot, course)| {
+                        let k = (robot.clone(), course.clone(), s);
+                        let ((x, r), (y, q)) = (this[&k], that[&k]);
+                        f(x, r) - f(y, q)
+                    })
                     .collect()
             })
             .collect();
         strider::score::paired_diffs(&d)
     };
-    let (gap, gap_ci) = diff(|r| r.switched - r.best_fixed);
-    let (sw, sw_ci) = diff(|r| r.switched);
-    let rows = this.values().map(BTreeMap::len).sum::<usize>();
+    let (gap, gap_ci) = diff(|x, r| x - r.best_fixed);
+    let (ret, ret_ci) = diff(|x, _| x);
+    let rows = this.len();
     let v = json!({
-        "rows": rows, "seeds": seeds, "this": side(&this), "that": side(&that),
-        "switched_minus_best_fixed_diff": {"mean": gap, "ci95": gap_ci},
-        "switched_diff": {"mean": sw, "ci95": sw_ci},
+        "rows": rows, "seeds": seeds,
+        "this": side(a.this_condition, &this), "that": side(a.that_condition, &that),
+        "minus_best_fixed_diff": {"mean": gap, "ci95": gap_ci},
+        "return_diff": {"mean": ret, "ci95": ret_ci},
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
-    for (name, s) in [("this", &v["this"]), ("that", &v["that"])] {
+    for name in ["this", "that"] {
+        let s = &v[name];
         println!(
-            "{name}: switched ≥ best fixed on {} of {rows}, switched − best fixed {:+.0} on average, above ppo on {}",
-            s["switched_at_least_best_fixed"],
-            s["mean_switched_minus_best_fixed"].as_f64().unwrap_or(f64::NAN),
-            s["switched_above_ppo"],
+            "{name} ({}): ≥ best fixed on {} of {rows}, − best fixed {:+.0} on average, above ppo on {}, mean {:.0}",
+            s["condition"].as_str().unwrap_or("?"),
+            s["at_least_best_fixed"],
+            s["mean_minus_best_fixed"].as_f64().unwrap_or(f64::NAN),
+            s["above_ppo"],
+            s["mean_return"].as_f64().unwrap_or(f64::NAN),
         );
     }
     println!("this − that, paired over the {rows} (robot, course, seed) rows [95 % CI, two-level bootstrap]:");
     println!(
-        "  switched − best fixed {gap:+.0} [{:+.0}, {:+.0}]",
+        "  return − best fixed {gap:+.0} [{:+.0}, {:+.0}]",
         gap_ci[0], gap_ci[1]
     );
-    println!(
-        "  switched return {sw:+.0} [{:+.0}, {:+.0}]",
-        sw_ci[0], sw_ci[1]
-    );
+    println!("  return {ret:+.0} [{:+.0}, {:+.0}]", ret_ci[0], ret_ci[1]);
     Ok(())
 }
