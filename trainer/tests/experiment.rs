@@ -876,6 +876,11 @@ fn the_recipe_protocols_reuse_the_committed_distilled_runs() {
             "distill-gated-head128-20m",
         ),
         ("transfer", "three-grounds-transfer", "three-grounds-20m"),
+        (
+            "transfer",
+            "three-grounds-transfer-critic",
+            "three-grounds-critic-20m",
+        ),
     ] {
         let d = dir(config);
         let path = format!("configs/{config}.toml");
