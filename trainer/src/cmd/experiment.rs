@@ -153,7 +153,8 @@ pub struct ExperimentConfig {
     /// Snapshots each run keeps for selection (`snapshots` of `strider train`).
     pub snapshots: usize,
     /// Which blob of each run is evaluated: `final` (`policy.blob`) or `selected` (the best
-    /// snapshot on the run's own tasks, scored against `specialists`, as `strider select`).
+    /// snapshot on the run's own tasks, scored against `specialists` when they cover them,
+    /// else by the mean return, as `strider select`).
     pub export: Export,
     /// The `--quick` variant.
     pub quick: QuickConfig,
@@ -541,9 +542,12 @@ fn ensure_selected(dir: &Path, cfg: &ExperimentConfig) -> Result<()> {
     }
     let tc = read_run_config(dir)?.with_context(|| format!("{}: no config.toml", dir.display()))?;
     let tasks = strider::train::setup(&tc)?.tasks;
+    // Scored against the specialists when they cover every task the run trains on, else by
+    // the mean return (as a run without teachers selects at its end).
     let specialists = (!cfg.specialists.is_empty())
         .then(|| Specialists::load(&cfg.specialists))
-        .transpose()?;
+        .transpose()?
+        .filter(|s| tasks.iter().all(|t| s.get(&t.name).is_some()));
     eprintln!("{}: selecting among its snapshots", dir.display());
     select(dir, &tasks, specialists.as_ref(), DEFAULT_EPISODES, true)?;
     Ok(())
