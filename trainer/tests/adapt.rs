@@ -4,7 +4,23 @@
 mod common;
 
 use common::{compact_gnn_blob, ok, strider};
+use std::path::Path;
+use std::process::Output;
 use strider_runtime::blob::{Policy, Role};
+
+/// `strider adapt` of `policy` to `configs/new-robot.toml` with `flags`, into `out`.
+fn adapt_new_robot(policy: &Path, flags: &[&str], out: &Path) -> Output {
+    let mut args = vec![
+        "adapt",
+        "--policy",
+        policy.to_str().expect("utf8"),
+        "--robot",
+        "configs/new-robot.toml",
+    ];
+    args.extend_from_slice(flags);
+    args.extend(["--out", out.to_str().expect("utf8")]);
+    strider(&args)
+}
 
 #[test]
 fn adapt_learns_only_the_new_row_and_compares_with_scratch() {
@@ -69,17 +85,7 @@ fn adapt_learns_only_the_new_row_and_compares_with_scratch() {
     assert!(ok(&o).contains("hopper-new"));
 
     // Refusals: a robot the blob already has; a policy without robot embeddings.
-    let o = strider(&[
-        "adapt",
-        "--policy",
-        out.to_str().expect("utf8"),
-        "--robot",
-        "configs/new-robot.toml",
-        "--steps",
-        "2048",
-        "--out",
-        run.join("again.blob").to_str().expect("utf8"),
-    ]);
+    let o = adapt_new_robot(&out, &["--steps", "2048"], &run.join("again.blob"));
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("already has a robot"));
     let _ = std::fs::remove_dir_all(run);
@@ -145,17 +151,7 @@ fn adapt_anchor_pulls_the_shared_weights_back_to_the_blob() {
         !changed(&free).is_empty(),
         "without the pull the weights move"
     );
-    let o = strider(&[
-        "adapt",
-        "--policy",
-        base.to_str().expect("utf8"),
-        "--robot",
-        "configs/new-robot.toml",
-        "--anchor",
-        "1.5",
-        "--out",
-        run.join("refused.blob").to_str().expect("utf8"),
-    ]);
+    let o = adapt_new_robot(base, &["--anchor", "1.5"], &run.join("refused.blob"));
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("0..=1"));
     let _ = std::fs::remove_dir_all(run);
@@ -210,17 +206,7 @@ fn adapt_critic_trains_a_separate_value_net_and_moves_the_row_by_it() {
         t[old..].to_vec()
     };
     assert_ne!(row(&pw), row(&po), "the critic's advantages move the row");
-    let o = strider(&[
-        "adapt",
-        "--policy",
-        base.to_str().expect("utf8"),
-        "--robot",
-        "configs/new-robot.toml",
-        "--critic",
-        "16,0",
-        "--out",
-        run.join("refused.blob").to_str().expect("utf8"),
-    ]);
+    let o = adapt_new_robot(base, &["--critic", "16,0"], &run.join("refused.blob"));
     assert_eq!(o.status.code(), Some(2));
     let _ = std::fs::remove_dir_all(run);
 }

@@ -710,20 +710,7 @@ fn terrain_scores_switching_against_the_best_fixed_embedding_and_the_baseline() 
     let plain = root.join("docs/results/ablations/runs/courses-5m-s1/policy.blob");
     let estimating = root.join("docs/results/terrain/estimators/courses-5m-s1.blob");
     let run = |blob: &std::path::Path, out: &std::path::Path| {
-        ok(&strider(&[
-            "experiment",
-            "terrain",
-            "--policy",
-            blob.to_str().expect("utf8"),
-            "--robot",
-            "hopper-03",
-            "--course",
-            "ice-grass-concrete",
-            "--episodes",
-            "2",
-            "--out",
-            out.to_str().expect("utf8"),
-        ]));
+        terrain_on_hopper_03(blob, 2, out);
         json(&out.join("terrain.json"))["courses"][0].clone()
     };
     let (a, b) = (run(&plain, &out), run(&estimating, &out.join("estimating")));
@@ -741,14 +728,9 @@ fn terrain_scores_switching_against_the_best_fixed_embedding_and_the_baseline() 
     let _ = std::fs::remove_dir_all(out);
 }
 
-/// `experiment terrain-paired`: a real terrain output against a copy whose switched return
-/// is 100 higher differs by exactly that; the estimator's condition pairs with the switched
-/// one of the same runs; unmatched rows and a missing condition are refused.
-#[test]
-fn terrain_paired_differences_rows_and_refuses_unmatched_ones() {
-    let out = dir("terrain-paired");
-    let blob = common::root().join("docs/results/terrain/estimators/courses-5m-s1.blob");
-    let (a, b, c) = (out.join("a"), out.join("b"), out.join("c"));
+/// `experiment terrain` of `blob` on hopper-03 over ice → grass → concrete into `out`.
+fn terrain_on_hopper_03(blob: &Path, episodes: u32, out: &Path) {
+    let episodes = episodes.to_string();
     ok(&strider(&[
         "experiment",
         "terrain",
@@ -759,10 +741,21 @@ fn terrain_paired_differences_rows_and_refuses_unmatched_ones() {
         "--course",
         "ice-grass-concrete",
         "--episodes",
-        "1",
+        &episodes,
         "--out",
-        a.to_str().expect("utf8"),
+        out.to_str().expect("utf8"),
     ]));
+}
+
+/// `experiment terrain-paired`: a real terrain output against a copy whose switched return
+/// is 100 higher differs by exactly that; the estimator's condition pairs with the switched
+/// one of the same runs; unmatched rows and a missing condition are refused.
+#[test]
+fn terrain_paired_differences_rows_and_refuses_unmatched_ones() {
+    let out = dir("terrain-paired");
+    let blob = common::root().join("docs/results/terrain/estimators/courses-5m-s1.blob");
+    let (a, b, c) = (out.join("a"), out.join("b"), out.join("c"));
+    terrain_on_hopper_03(&blob, 1, &a);
     let v = json(&a.join("terrain.json"));
     let mut shifted = v.clone();
     let row = &mut shifted["courses"][0];
