@@ -263,20 +263,19 @@ fn net_of(cfg: &ExperimentConfig, method: Method) -> Result<NetConfig> {
 }
 
 /// The training configuration of one (method, seed).
-fn run_config(cfg: &ExperimentConfig, method: Method, seed: u64) -> TrainConfig {
-    TrainConfig {
+fn run_config(cfg: &ExperimentConfig, method: Method, seed: u64) -> Result<TrainConfig> {
+    Ok(TrainConfig {
         method,
         steps: cfg.steps,
         seed,
         tasks: cfg.tasks.clone(),
         snapshots: cfg.snapshots,
         pool: cfg.pool.clone(),
-        // Checked when the configuration loaded.
-        net: net_of(cfg, method).unwrap_or_else(|_| cfg.net.clone()),
+        net: net_of(cfg, method)?,
         ppo: cfg.ppo.clone(),
         distill: cfg.distill.clone(),
         init: cfg.init.clone(),
-    }
+    })
 }
 
 /// Progress of an experiment, kept in `DIR/progress.json`: wall time spent per run.
@@ -319,7 +318,7 @@ fn train_all(
     for (k, &method) in methods.iter().enumerate() {
         for (s, &seed) in cfg.seeds.iter().enumerate() {
             let name = format!("{}-s{seed}", method_name(method));
-            let tc = run_config(cfg, method, seed);
+            let tc = run_config(cfg, method, seed)?;
             let index = k * cfg.seeds.len() + s + 1;
             let reuse = reusable_run(a, &name, &tc);
             let dir = train_run(a, &name, tc, reuse, (index, total), &mut progress)?;

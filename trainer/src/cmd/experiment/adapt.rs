@@ -286,7 +286,7 @@ pub fn run(a: AdaptExperimentArgs) -> Result<()> {
         let paired = cfg
             .compare
             .iter()
-            .map(|other| paired_against(&robots, other, a.quick))
+            .map(|other| paired_against(&robots, cfg.steps, other, a.quick))
             .collect::<Result<Vec<_>>>()?
             .into_iter()
             .flatten()
@@ -612,6 +612,7 @@ struct OtherRun {
 /// out with a note.
 fn paired_against(
     robots: &[(String, Vec<RunResult>, serde_json::Value)],
+    steps: u64,
     other: &Path,
     quick: bool,
 ) -> Result<Option<serde_json::Value>> {
@@ -623,7 +624,6 @@ fn paired_against(
             .with_context(|| format!("compare: cannot read {}", path.display()))?;
         let theirs: OtherRobot = serde_json::from_str(&text)
             .with_context(|| format!("compare: {} is not an adapt.json", path.display()))?;
-        let steps = summary["steps"].as_u64().unwrap_or(0);
         if theirs.steps != steps {
             let why = format!(
                 "compare: {} ran {} env steps per run, this experiment {steps}",
