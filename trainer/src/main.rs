@@ -69,6 +69,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    restore_sigpipe();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Sim { command } => cmd::sim::run(command),
@@ -99,3 +100,18 @@ fn main() -> ExitCode {
         }
     }
 }
+
+/// Rust starts a program with SIGPIPE ignored, so a closed stdout (`strider … | head`) makes
+/// the next `println!` panic. A command-line tool ends quietly instead, as `cat` does. Sockets
+/// are unaffected: the standard library sends with `MSG_NOSIGNAL`, so a dropped TCP peer is
+/// still an error the controller handles.
+#[cfg(unix)]
+fn restore_sigpipe() {
+    // SAFETY: called first in `main`, before any thread exists; SIG_DFL is a valid handler.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
+#[cfg(not(unix))]
+fn restore_sigpipe() {}

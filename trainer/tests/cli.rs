@@ -117,6 +117,24 @@ fn tasks_json_lists_the_splits() {
     assert_eq!(v["unseen"].as_array().expect("unseen").len(), 20);
 }
 
+/// `strider … | head`: output into a closed pipe ends the process by SIGPIPE, as `cat`'s
+/// would, without a panic message.
+#[cfg(unix)]
+#[test]
+fn a_closed_stdout_ends_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    let (reader, writer) = std::io::pipe().expect("pipe");
+    drop(reader);
+    let o = Command::new(common::exe())
+        .args(["sim", "tasks", "--json"])
+        .current_dir(common::root())
+        .stdout(writer)
+        .output()
+        .expect("runs");
+    assert_eq!(o.status.signal(), Some(13), "{}", stderr(&o));
+    assert!(o.stderr.is_empty(), "{}", stderr(&o));
+}
+
 #[test]
 fn bad_input_exits_non_zero_with_a_clear_message() {
     let o = strider(&["sim", "import-mjcf", "/nonexistent/robot.xml"]);
