@@ -637,6 +637,9 @@ pub fn train(
     let gated = cfg.distill.teachers.is_some() && cfg.distill.gate > 0.0;
     let early_stop = cfg.ppo.target_kl > 0.0;
     let mut kept = vec![metrics_header(&task_names, gated, early_stop)];
+    // Seconds of training before this invocation: the last kept row's, so that `wall_s`
+    // counts the run's training over every invocation.
+    let mut wall_before = 0.0;
     if resume {
         last_returns = resume_from(out, &mut shared, last_returns.len())?;
         // Keep the metrics rows up to the checkpoint; the rest is recomputed identically.
@@ -648,6 +651,11 @@ pub fn train(
                     .map(str::to_owned),
             );
         }
+        wall_before = kept
+            .last()
+            .and_then(|row| row.split(',').nth(2))
+            .and_then(|w| w.parse::<f64>().ok())
+            .unwrap_or(0.0);
     }
     write_atomic(&metrics_path, (kept.join("\n") + "\n").as_bytes())?;
     let mut csv = std::fs::OpenOptions::new()
@@ -674,7 +682,12 @@ pub fn train(
         let mean_ret = update_returns(&mut last_returns, &m);
         // With a distillation gate, how many tasks it holds the floor on from now.
         let held = gated.then(|| shared.parts.iter().map(Ppo::distill_held).sum::<usize>());
-        let mut row = metrics_row(&m, start.elapsed().as_secs_f64(), mean_ret, &last_returns);
+        let mut row = metrics_row(
+            &m,
+            wall_before + start.elapsed().as_secs_f64(),
+            mean_ret,
+            &last_returns,
+        );
         if let Some(h) = held {
             row.push_str(&format!(",{h}"));
         }

@@ -717,6 +717,20 @@ fn stop_and_resume_continue_bit_for_bit() {
         stable_rows(&straight.join("metrics.csv")),
         stable_rows(&split.join("metrics.csv"))
     );
+    // `wall_s` counts the training of both invocations: it never falls at the resume.
+    let wall: Vec<f64> = std::fs::read_to_string(split.join("metrics.csv"))
+        .expect("metrics.csv")
+        .lines()
+        .skip(1)
+        .map(|l| {
+            l.split(',')
+                .nth(2)
+                .expect("wall_s")
+                .parse()
+                .expect("number")
+        })
+        .collect();
+    assert!(wall.windows(2).all(|w| w[1] >= w[0]), "{wall:?}");
     assert!(
         std::fs::read(straight.join("policy.blob")).expect("a")
             == std::fs::read(split.join("policy.blob")).expect("b")
