@@ -396,7 +396,7 @@ pub(crate) fn train_run(
         }
     }
     if done {
-        eprintln!("{name}: finished (its blob is the last iteration's), not trained again");
+        eprintln!("{name}: finished (at its last iteration), not trained again");
         strider::plot::keep_compressed_metrics(&dir)?;
         return Ok(dir);
     }
