@@ -114,12 +114,7 @@ fn adapt_anchor_pulls_the_shared_weights_back_to_the_blob() {
     let base = compact_gnn_blob();
     let adapted = |anchor: &str| {
         let out = run.join(format!("anchor-{anchor}.blob"));
-        ok(&strider(&[
-            "adapt",
-            "--policy",
-            base.to_str().expect("utf8"),
-            "--robot",
-            "configs/new-robot.toml",
+        let flags = [
             "--steps",
             "4096",
             "--eval-at",
@@ -132,9 +127,8 @@ fn adapt_anchor_pulls_the_shared_weights_back_to_the_blob() {
             "0.01",
             "--anchor",
             anchor,
-            "--out",
-            out.to_str().expect("utf8"),
-        ]));
+        ];
+        ok(&adapt_new_robot(base, &flags, &out));
         std::fs::read(out).expect("out")
     };
     let a = std::fs::read(base).expect("base");
@@ -166,24 +160,18 @@ fn adapt_critic_trains_a_separate_value_net_and_moves_the_row_by_it() {
     let base = compact_gnn_blob();
     let adapted = |critic: &[&str]| {
         let out = run.join(format!("critic{}.blob", critic.len()));
-        let mut args = vec![
-            "adapt",
-            "--policy",
-            base.to_str().expect("utf8"),
-            "--robot",
-            "configs/new-robot.toml",
+        let mut flags = vec![
             "--steps",
             "4096",
             "--eval-at",
             "4096",
             "--eval-episodes",
             "1",
-            "--out",
-            out.to_str().expect("utf8"),
             "--json",
         ];
-        args.extend_from_slice(critic);
-        let v: serde_json::Value = serde_json::from_str(&ok(&strider(&args))).expect("json");
+        flags.extend_from_slice(critic);
+        let v: serde_json::Value =
+            serde_json::from_str(&ok(&adapt_new_robot(base, &flags, &out))).expect("json");
         (v, std::fs::read(out).expect("out"))
     };
     let (v, with) = adapted(&["--critic", "16,16"]);
@@ -220,14 +208,8 @@ fn adapt_warm_moments_hold_every_weight_through_the_warmup() {
     let run = common::dir("adapt-warm-moments");
     let base = compact_gnn_blob();
     let out = run.join("held.blob");
-    let (base_s, out_s) = (base.to_str().expect("utf8"), out.to_str().expect("utf8"));
     let adapt = |extra: &[&'static str]| {
-        let mut argv = vec![
-            "adapt",
-            "--policy",
-            base_s,
-            "--robot",
-            "configs/new-robot.toml",
+        let mut flags = vec![
             "--steps",
             "6144",
             "--eval-at",
@@ -236,11 +218,9 @@ fn adapt_warm_moments_hold_every_weight_through_the_warmup() {
             "1",
             "--learn",
             "all",
-            "--out",
-            out_s,
         ];
-        argv.extend_from_slice(extra);
-        strider(&argv)
+        flags.extend_from_slice(extra);
+        adapt_new_robot(base, &flags, &out)
     };
     ok(&adapt(&["--warm-moments", "--critic-warmup", "8192"]));
     let (a, b) = (
