@@ -527,6 +527,13 @@ pub enum BlobError {
         /// Index of the first bad value.
         index: usize,
     },
+    /// An action's lower limit lies above its upper one.
+    ActionLimits {
+        /// The lower limits' role.
+        role: Role,
+        /// Index of the first such action.
+        index: usize,
+    },
 }
 
 impl core::fmt::Display for BlobError {
@@ -545,6 +552,7 @@ impl core::fmt::Display for BlobError {
             BlobError::Shape { role, expected, found } => write!(f, "tensor {role:?} has shape {found:?}, the architecture needs {expected:?}"),
             BlobError::OutOfBounds { role } => write!(f, "tensor {role:?} is misaligned or outside the data section"),
             BlobError::NonFinite { role, index } => write!(f, "tensor {role:?} holds a non-finite value at index {index}"),
+            BlobError::ActionLimits { role, index } => write!(f, "tensor {role:?}: action {index}'s lower limit is above its upper limit"),
         }
     }
 }
@@ -1003,6 +1011,19 @@ impl<'a> Policy<'a> {
                 return Err(BlobError::NonFinite { role, index });
             }
         }
+        // The forward pass clamps each action into `[low, high]`.
+        for (role, low) in self.tensors() {
+            let Some(high_role) = upper_limit_of(role) else {
+                continue;
+            };
+            let high = self
+                .tensor(high_role)
+                .ok_or(BlobError::MissingTensor { role: high_role })?;
+            let n = low.len().min(high.len());
+            if let Some(index) = (0..n).find(|&i| low.get(i) > high.get(i)) {
+                return Err(BlobError::ActionLimits { role, index });
+            }
+        }
         Ok(())
     }
 
@@ -1262,6 +1283,15 @@ pub fn encode(
         if let Some(index) = v.iter().position(|x| !x.is_finite()) {
             return Err(EncodeError::Invalid(BlobError::NonFinite { role, index }));
         }
+        let upper = upper_limit_of(role).and_then(|h| req.iter().position(|r| r.0 == h));
+        if let Some(high) = upper.and_then(|i| values.get(i)) {
+            if let Some(index) = v.iter().zip(high.iter()).position(|(l, h)| l > h) {
+                return Err(EncodeError::Invalid(BlobError::ActionLimits {
+                    role,
+                    index,
+                }));
+            }
+        }
     }
     let mut scratch = [0u8; 4096];
     let total = layout(&mut m, &mut scratch)?;
@@ -1307,6 +1337,15 @@ pub fn encode(
         s.copy_from_slice(&crc.to_le_bytes());
     }
     Ok(total)
+}
+
+/// The upper action limits that pair with `role`, if `role` is a lower one.
+fn upper_limit_of(role: Role) -> Option<Role> {
+    match role {
+        Role::ActionLow => Some(Role::ActionHigh),
+        Role::GraphActionLow(g) => Some(Role::GraphActionHigh(g)),
+        _ => None,
+    }
 }
 
 /// Where a blob's parts lie, from its validated header.

@@ -249,6 +249,48 @@ fn shape_mismatch_is_its_own_error() {
 }
 
 #[test]
+fn action_limits_out_of_order_are_refused() {
+    use strider_runtime::blob::{encode, encoded_len};
+    let r = random_policy(ModelKind::GnnEmbedding, 3, 8, 1, &[8], 4, false, 6);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    // Decoding: a low limit above its high, with a valid CRC (the forward pass clamps into
+    // [low, high], which has no meaning then).
+    let low = p
+        .manifest
+        .tensors
+        .iter()
+        .find(|t| t.role == Role::ActionLow)
+        .expect("low")
+        .offset as usize;
+    let mut b = r.blob.clone();
+    b[low + 4..low + 8].copy_from_slice(&2.5f32.to_le_bytes());
+    fix_crc(&mut b);
+    assert_eq!(
+        Policy::from_bytes(&b).err(),
+        Some(BlobError::ActionLimits {
+            role: Role::ActionLow,
+            index: 1
+        })
+    );
+    // Encoding: the same limits are refused before a byte is written.
+    let mut values: Vec<Vec<f32>> = r.tensors.iter().map(|t| t.3.clone()).collect();
+    let at = r
+        .tensors
+        .iter()
+        .position(|t| t.0 == Role::ActionLow)
+        .expect("low");
+    values[at][1] = 2.5;
+    let values: Vec<&[f32]> = values.iter().map(Vec::as_slice).collect();
+    let mut out = vec![0u8; encoded_len(&p.manifest).expect("len")];
+    assert!(matches!(
+        encode(&p.manifest, &values, &mut out),
+        Err(strider_runtime::blob::EncodeError::Invalid(
+            BlobError::ActionLimits { index: 1, .. }
+        ))
+    ));
+}
+
+#[test]
 fn flipping_any_single_byte_is_rejected() {
     let r = random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 11);
     for i in 0..r.blob.len() {
