@@ -22,7 +22,7 @@
 use crate::blob::{Policy, ANY_ROW, MAX_ACTIONS, MAX_OBS};
 use crate::estimator::GroundWindow;
 use crate::graph::{advance_frame, assemble_observation};
-use crate::model::{forward, Workspace};
+use crate::model::{forward, forward_blended, GroundRow, Workspace};
 use crate::protocol::{FaultCode, Message, NodeState, GROUND_ESTIMATE};
 
 /// When the controller ticks.
@@ -77,6 +77,13 @@ pub struct ControllerConfig {
     pub heartbeat_us: u64,
     /// This node's id in heartbeats.
     pub node_id: u8,
+    /// Control cycles over which a change of ground row (a TaskSelect naming another
+    /// ground, or the estimator naming one) is eased in: the policy reads
+    /// `w × e_old + (1 − w) × e_new` with `w` = K/(K+1), …, 1/(K+1), then the new row alone.
+    /// 0: the new row at once. A change during a blend starts a new one from the row the
+    /// blend was heading to. The controller knows no episodes: a robot reset onto another
+    /// ground eases in the same way. Default: [`DEFAULT_GROUND_BLEND_CYCLES`].
+    pub ground_blend_cycles: u16,
 }
 
 impl ControllerConfig {
@@ -95,6 +102,7 @@ impl ControllerConfig {
             max_height: 10.0,
             heartbeat_us: 100_000,
             node_id: 1,
+            ground_blend_cycles: DEFAULT_GROUND_BLEND_CYCLES,
         }
     }
 }
@@ -112,6 +120,10 @@ pub const DEFAULT_EXTRAPOLATE_HELD: bool = false;
 /// Copies of each command frame by default (see [`ControllerConfig::command_repeat`];
 /// chosen by the lossy-link measurement in `docs/results/robustness/`).
 pub const DEFAULT_COMMAND_REPEAT: u8 = 2;
+
+/// Cycles a change of ground row is eased over by default (see
+/// [`ControllerConfig::ground_blend_cycles`]).
+pub const DEFAULT_GROUND_BLEND_CYCLES: u16 = 0;
 
 /// Most copies of each command frame per tick (the outbox holds them all).
 pub const MAX_COMMAND_REPEAT: u8 = 3;
@@ -240,6 +252,10 @@ pub struct Controller<'a> {
     /// The blob's ground row named [`ANY_ROW`], looked up once: a task told no ground
     /// runs on it when the blob has no estimator.
     any_ground: Option<u16>,
+    /// The ground row the last policy tick read (its target, during a blend), and the
+    /// blend under way: the row left and the cycles of it still to run.
+    last_ground: Option<u16>,
+    blend: Option<(u16, u16)>,
 }
 
 /// Bits of the base sources in `Controller::updated`.
@@ -288,6 +304,8 @@ impl<'a> Controller<'a> {
             window: GroundWindow::new(),
             estimated: None,
             any_ground,
+            last_ground: None,
+            blend: None,
         }
     }
 
@@ -319,10 +337,37 @@ impl<'a> Controller<'a> {
         self.updated = 0;
         self.held = 0;
         self.last_effort = [0.0; MAX_ACTIONS];
+        self.last_ground = None;
+        self.blend = None;
         self.next_tick = first_tick(&self.config, self.period, now);
         self.state = NodeState::Ready;
         self.fault = (FaultCode::None, 0);
         self.push_status();
+    }
+
+    /// The ground row of this policy tick, `ground` eased in over
+    /// [`ControllerConfig::ground_blend_cycles`] cycles when it changed.
+    fn ground_row(&mut self, ground: u16) -> GroundRow {
+        let cycles = self.config.ground_blend_cycles;
+        if let Some(prev) = self.last_ground.replace(ground) {
+            if prev != ground && cycles > 0 {
+                self.blend = Some((prev, cycles));
+            }
+        }
+        match self.blend {
+            Some((from, left)) if left > 0 => {
+                self.blend = Some((from, left - 1));
+                GroundRow::Blend {
+                    from,
+                    to: ground,
+                    weight: left as f32 / (cycles as f32 + 1.0),
+                }
+            }
+            _ => {
+                self.blend = None;
+                GroundRow::One(ground)
+            }
+        }
     }
 
     /// [`TickMode::SensorSet`]: how long after a tick a tick runs if no sensor arrives —
@@ -673,12 +718,13 @@ impl<'a> Controller<'a> {
                     });
                 }
             }
-            forward(
+            let row = self.ground_row(ground);
+            forward_blended(
                 &self.policy,
                 &mut self.ws,
                 obs.get(..n).unwrap_or(&[]),
                 robot,
-                ground,
+                row,
                 &mut effort,
             )
             .map_err(|_| (FaultCode::SensorNonFinite, 0))?;

@@ -355,10 +355,7 @@ pub fn macs_of_graph(policy: &Policy<'_>, g: usize) -> usize {
 
 /// Runs the policy: `obs` is the raw flat observation (`[z, pitch, q…, vx, vz, ω, q̇…]`),
 /// `robot`/`ground` the embedding rows; writes `action_dim` clamped actions into `action`.
-///
-/// One function of ~140 lines on purpose: it is the control step, and with its input checks
-/// and tensor lookup as helpers the Cortex-M4F firmware ran ~160 more instructions per
-/// step (`strider bench firmware`, all three policies).
+#[inline]
 pub fn forward(
     policy: &Policy<'_>,
     ws: &mut Workspace,
@@ -367,6 +364,49 @@ pub fn forward(
     ground: u16,
     action: &mut [f32],
 ) -> Result<usize, ForwardError> {
+    forward_blended(policy, ws, obs, robot, GroundRow::One(ground), action)
+}
+
+/// Which ground embedding the policy reads.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum GroundRow {
+    /// One row.
+    One(u16),
+    /// `weight × e_from + (1 − weight) × e_to`, in that order of operations: a switch of
+    /// ground eased over several control cycles (`weight` falls from 1 toward 0).
+    Blend {
+        /// The row being left.
+        from: u16,
+        /// The row being entered.
+        to: u16,
+        /// `from`'s share, in `[0, 1]` (clamped; NaN reads as 0).
+        weight: f32,
+    },
+}
+
+impl GroundRow {
+    /// The row the blend ends on (the only one of [`GroundRow::One`]).
+    pub fn target(self) -> u16 {
+        match self {
+            GroundRow::One(g) | GroundRow::Blend { to: g, .. } => g,
+        }
+    }
+}
+
+/// [`forward`] with the ground embedding given as a [`GroundRow`].
+///
+/// One function of ~140 lines on purpose: it is the control step, and with its input checks
+/// and tensor lookup as helpers the Cortex-M4F firmware ran ~160 more instructions per
+/// step (`strider bench firmware`, all three policies).
+pub fn forward_blended(
+    policy: &Policy<'_>,
+    ws: &mut Workspace,
+    obs: &[f32],
+    robot: u16,
+    ground_row: GroundRow,
+    action: &mut [f32],
+) -> Result<usize, ForwardError> {
+    let ground = ground_row.target();
     let m = &policy.manifest;
     let a = &m.arch;
     // The robot's graph: the blob's only one, or (version 3) the one its row names.
@@ -394,6 +434,11 @@ pub fn forward(
     }
     if a.model.uses_env() && ground as usize >= m.grounds.len() {
         return Err(ForwardError::UnknownGround(ground));
+    }
+    if let GroundRow::Blend { from, .. } = ground_row {
+        if a.model.uses_env() && from as usize >= m.grounds.len() {
+            return Err(ForwardError::UnknownGround(from));
+        }
     }
     // Every tensor, in one pass over the table.
     let mut p = Params::default();
@@ -451,10 +496,23 @@ pub fn forward(
     } else {
         &[]
     };
-    let e_env: &[f32] = if a.model.uses_env() {
-        embedding(p.env, ground, a.env_embed, env_buf)
-    } else {
-        &[]
+    let e_env: &[f32] = match ground_row {
+        _ if !a.model.uses_env() => &[],
+        GroundRow::One(g) => embedding(p.env, g, a.env_embed, env_buf),
+        GroundRow::Blend { from, to, weight } => {
+            // NaN: the row entered.
+            let w = if weight.is_nan() {
+                0.0
+            } else {
+                weight.clamp(0.0, 1.0)
+            };
+            let dim = a.env_embed as usize;
+            let (from, to) = (from as usize * dim, to as usize * dim);
+            for (k, o) in env_buf[..dim].iter_mut().enumerate() {
+                *o = w * p.env.get(from + k) + (1.0 - w) * p.env.get(to + k);
+            }
+            &env_buf[..dim]
+        }
     };
     let (layer_a, layer_b) = (&mut ws.layer_a, &mut ws.layer_b);
     match a.model {

@@ -506,3 +506,32 @@ fn a_bad_feature_update_depth_is_refused() {
     a.update_layers = 2;
     assert!(strider_runtime::blob::check_architecture(&a, &mp.manifest.graph).is_err());
 }
+
+/// A blend of ground rows is the row it names at weight 1 and 0 (NaN reads as 0), and a
+/// blend from a ground the blob lacks is refused as an unknown ground.
+#[test]
+fn a_blended_ground_row_ends_on_its_rows() {
+    use strider_runtime::model::{forward_blended, ForwardError, GroundRow};
+    let r = random_policy(ModelKind::GnnEmbedding, 3, 8, 1, &[8], 4, false, 7);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    let obs = vec![0.3f32; p.manifest.arch.obs_dim as usize];
+    let run = |row: GroundRow| {
+        let mut a = [0.0f32; 3];
+        forward_blended(&p, &mut Workspace::new(), &obs, 1, row, &mut a).map(|_| a)
+    };
+    let blend = |from, weight| GroundRow::Blend {
+        from,
+        to: 2,
+        weight,
+    };
+    assert_eq!(run(blend(0, 1.0)), run(GroundRow::One(0)));
+    assert_eq!(run(blend(0, 7.0)), run(GroundRow::One(0)), "clamped");
+    assert_eq!(run(blend(0, 0.0)), run(GroundRow::One(2)));
+    assert_eq!(run(blend(0, f32::NAN)), run(GroundRow::One(2)));
+    assert_ne!(run(blend(0, 0.5)), run(GroundRow::One(0)));
+    let grounds = p.manifest.grounds.len() as u16;
+    assert_eq!(
+        run(blend(grounds, 0.5)),
+        Err(ForwardError::UnknownGround(grounds))
+    );
+}

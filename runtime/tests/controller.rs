@@ -637,3 +637,72 @@ fn a_task_without_ground_runs_on_the_estimate() {
         t += PERIOD;
     }
 }
+
+/// With `ground_blend_cycles` K, a TaskSelect naming another ground eases the policy's
+/// ground row in: the next K ticks act as the policy on `w × e_old + (1 − w) × e_new`
+/// with w = K/(K+1), …, 1/(K+1), the tick after on the new row alone; K = 0 switches at once.
+#[test]
+fn a_change_of_ground_is_eased_in_over_the_configured_cycles() {
+    use strider_runtime::model::{forward, forward_blended, GroundRow, Workspace};
+    let r = common::random_policy(ModelKind::GnnEmbedding, 3, 16, 2, &[16], 4, false, 33);
+    let p = Policy::from_bytes(&r.blob).expect("valid");
+    // What the controller sees from `sensors`: [z, pitch, q…, vx, vz, ω, q̇…].
+    let obs = [1.24, 0.01, 0.0, -0.1, -0.2, 0.2, -0.1, 0.05, 0.3, 0.3, 0.3];
+    let reference = |row: GroundRow| {
+        let mut a = [0.0f32; 3];
+        forward_blended(&p, &mut Workspace::new(), &obs, 1, row, &mut a).expect("runs");
+        a.to_vec()
+    };
+    for cycles in [0u16, 1, 3] {
+        let mut cfg = ControllerConfig::for_period(PERIOD as u32);
+        cfg.heartbeat_us = 0;
+        cfg.ground_blend_cycles = cycles;
+        let mut c = Controller::new(p.clone(), cfg, 0);
+        let mut t = PERIOD;
+        let mut tick = |c: &mut Controller, ground: u16| {
+            c.on_message(Message::TaskSelect { robot: 1, ground }, t - 1000);
+            sensors(c, t - 500, None);
+            let out = commands(&drain(c, t));
+            t += PERIOD;
+            out
+        };
+        // The first task's ground is not eased in: there was none before it.
+        assert_eq!(
+            tick(&mut c, 0),
+            reference(GroundRow::One(0)),
+            "K = {cycles}"
+        );
+        assert_eq!(tick(&mut c, 0), reference(GroundRow::One(0)));
+        for k in 0..cycles {
+            let weight = (cycles - k) as f32 / (cycles as f32 + 1.0);
+            let want = reference(GroundRow::Blend {
+                from: 0,
+                to: 2,
+                weight,
+            });
+            assert_eq!(
+                tick(&mut c, 2),
+                want,
+                "K = {cycles}, cycle {k} of the blend"
+            );
+        }
+        assert_eq!(
+            tick(&mut c, 2),
+            reference(GroundRow::One(2)),
+            "K = {cycles}"
+        );
+        assert_eq!(tick(&mut c, 2), reference(GroundRow::One(2)));
+    }
+    // The blend is a real mix: between the rows, equal to neither.
+    let mut ws = Workspace::new();
+    let (mut a0, mut a2) = ([0.0f32; 3], [0.0f32; 3]);
+    forward(&p, &mut ws, &obs, 1, 0, &mut a0).expect("runs");
+    forward(&p, &mut ws, &obs, 1, 2, &mut a2).expect("runs");
+    let half = reference(GroundRow::Blend {
+        from: 0,
+        to: 2,
+        weight: 0.5,
+    });
+    assert_ne!(half, a0.to_vec());
+    assert_ne!(half, a2.to_vec());
+}

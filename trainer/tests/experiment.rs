@@ -725,13 +725,26 @@ fn terrain_scores_switching_against_the_best_fixed_embedding_and_the_baseline() 
         "{b}"
     );
     assert!(e["estimator_macs"].as_u64().is_some_and(|m| m > 0), "{b}");
+    // Easing the ground row in at each boundary changes the switched run only.
+    let eased = out.join("eased");
+    terrain_on_hopper_03_with(&plain, 2, &eased, &["--ground-blend-cycles", "10"]);
+    let v = json(&eased.join("terrain.json"));
+    assert_eq!(v["ground_blend_cycles"], 10);
+    let c = &v["courses"][0];
+    assert_eq!(c["fixed"], a["fixed"]);
+    assert_ne!(c["switched"], a["switched"]);
     let _ = std::fs::remove_dir_all(out);
 }
 
 /// `experiment terrain` of `blob` on hopper-03 over ice → grass → concrete into `out`.
 fn terrain_on_hopper_03(blob: &Path, episodes: u32, out: &Path) {
+    terrain_on_hopper_03_with(blob, episodes, out, &[]);
+}
+
+/// [`terrain_on_hopper_03`] with `extra` flags.
+fn terrain_on_hopper_03_with(blob: &Path, episodes: u32, out: &Path, extra: &[&str]) {
     let episodes = episodes.to_string();
-    ok(&strider(&[
+    let mut args = vec![
         "experiment",
         "terrain",
         "--policy",
@@ -744,7 +757,9 @@ fn terrain_on_hopper_03(blob: &Path, episodes: u32, out: &Path) {
         &episodes,
         "--out",
         out.to_str().expect("utf8"),
-    ]));
+    ];
+    args.extend_from_slice(extra);
+    ok(&strider(&args));
 }
 
 /// `experiment terrain-paired`: a real terrain output against a copy whose switched return

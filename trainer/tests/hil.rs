@@ -559,6 +559,20 @@ fn terrain_course_switches_the_embedding_on_request_or_refuses_clearly() {
     ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no terrain segments"));
+    // Easing each switch in: for the controller this command runs, in process or the
+    // `strider controller` it starts for tcp; a firmware's or another process's controller
+    // is not this command's to set.
+    let mut args = base.to_vec();
+    args.extend(["--switch-env", "--ground-blend-cycles", "5"]);
+    assert!(json(&strider(&args))["task_switches"].is_u64());
+    args.extend(["--transport", "tcp"]);
+    let v = json(&strider(&args));
+    assert!(v["error"].is_null(), "{v}");
+    let mut args = base.to_vec();
+    args.extend(["--ground-blend-cycles", "5", "--transport", "qemu"]);
+    let o = strider(&args);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("give it to that controller"));
 }
 
 /// Peak resident memory of process `pid`, kB (`VmHWM` of /proc; Linux).

@@ -42,6 +42,9 @@ pub struct ControllerArgs {
     sensor_timeout_ms: Option<f64>,
     #[command(flatten)]
     tolerance: strider::hil::LossTolerance,
+    /// Ease a change of ground embedding over this many control cycles (0: switch at once).
+    #[arg(long, default_value_t = strider_runtime::controller::DEFAULT_GROUND_BLEND_CYCLES)]
+    ground_blend_cycles: u16,
     /// Safe-state damping (effort = −damping × joint velocity).
     #[arg(long, value_parser = crate::cmd::non_negative, default_value_t = 0.0)]
     safe_damping: f64,
@@ -62,6 +65,7 @@ pub fn run(a: ControllerArgs) -> Result<()> {
     let mut cfg = ControllerConfig::for_period(policy.manifest.control_period_us);
     cfg.tick = a.tick.into();
     cfg.safe_damping = a.safe_damping as f32;
+    cfg.ground_blend_cycles = a.ground_blend_cycles;
     a.tolerance.apply(&mut cfg);
     let us = |ms: f64| (ms * 1000.0).round() as u64;
     if let Some(ms) = a.set_wait_ms {

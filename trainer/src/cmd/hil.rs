@@ -5,7 +5,7 @@ use clap::{Args, ValueEnum};
 use serde_json::json;
 use std::io::Read;
 use std::net::TcpStream;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use strider::hil::can::{CanLink, CanSpec};
@@ -150,6 +150,10 @@ pub struct HilArgs {
     /// foot trails the torso onto the new ground).
     #[arg(long, default_value_t = 0.0, requires = "switch_env", value_parser = crate::cmd::non_negative)]
     switch_lag_m: f64,
+    /// Ease a change of ground embedding over this many control cycles (0: switch at once);
+    /// for the in-process controller and the one `--transport tcp` starts.
+    #[arg(long, default_value_t = strider_runtime::controller::DEFAULT_GROUND_BLEND_CYCLES)]
+    ground_blend_cycles: u16,
     /// Select this ground's embedding throughout, whatever the ground is.
     #[arg(long)]
     env_ground: Option<String>,
@@ -394,13 +398,9 @@ impl Drop for ChildGuard {
 }
 
 /// Spawns `strider controller` on a free port; returns it and its address.
-fn spawn_controller(
-    policy: &Path,
-    tick: Tick,
-    tolerance: &strider::hil::LossTolerance,
-) -> Result<(Child, String)> {
+fn spawn_controller(a: &HilArgs) -> Result<(Child, String)> {
     let exe = std::env::current_exe().context("cannot find the strider executable")?;
-    let tick = match tick {
+    let tick = match a.tick {
         Tick::SensorSet => "sensor-set",
         Tick::Timer => "timer",
     };
@@ -413,9 +413,10 @@ fn spawn_controller(
             "--tick",
             tick,
         ])
-        .args(tolerance.flags())
+        .args(a.tolerance.flags())
+        .args(["--ground-blend-cycles", &a.ground_blend_cycles.to_string()])
         .arg("--policy")
-        .arg(policy)
+        .arg(&a.policy)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -530,11 +531,19 @@ fn run_transport(
     capture: Option<&mut Capture>,
     progress: impl FnMut(usize, &strider_sim::hil::EpisodeReport),
 ) -> Result<(Result<HilReport, HilError>, serde_json::Value)> {
+    let own_controller = a.transport == TransportKind::Inproc
+        || (a.transport == TransportKind::Tcp && a.connect.is_none());
+    if a.ground_blend_cycles != 0 && !own_controller {
+        bail!(
+            "--ground-blend-cycles sets the controller this command starts (`--transport inproc`, or `tcp` without `--connect`); give it to that controller instead"
+        );
+    }
     Ok(match &a.transport {
         TransportKind::Inproc => {
             let setup = ControllerSetup {
                 tick: a.tick.into(),
                 tolerance: a.tolerance,
+                ground_blend_cycles: a.ground_blend_cycles,
             };
             run_inproc(policy, setup, env, config, capture, progress)
         }
@@ -543,7 +552,7 @@ fn run_transport(
             let addr = match &a.connect {
                 Some(addr) => addr.clone(),
                 None => {
-                    let (c, addr) = spawn_controller(&a.policy, a.tick, &a.tolerance)?;
+                    let (c, addr) = spawn_controller(a)?;
                     child = Some(ChildGuard(c));
                     addr
                 }

@@ -88,6 +88,8 @@ pub struct ControllerSetup {
     pub tick: TickMode,
     /// How it rides out lost frames.
     pub tolerance: LossTolerance,
+    /// [`ControllerConfig::ground_blend_cycles`].
+    pub ground_blend_cycles: u16,
 }
 
 impl From<TickMode> for ControllerSetup {
@@ -95,6 +97,7 @@ impl From<TickMode> for ControllerSetup {
         ControllerSetup {
             tick,
             tolerance: LossTolerance::default(),
+            ground_blend_cycles: controller::DEFAULT_GROUND_BLEND_CYCLES,
         }
     }
 }
@@ -111,6 +114,7 @@ pub fn run_inproc(
 ) -> (Result<HilReport, HilError>, serde_json::Value) {
     let mut cc = ControllerConfig::for_period(config.period_us as u32);
     cc.tick = setup.tick;
+    cc.ground_blend_cycles = setup.ground_blend_cycles;
     setup.tolerance.apply(&mut cc);
     let mut t = Inproc::new(Controller::new(policy, cc, 0));
     let r = strider_sim::hil::run(env, &mut t, config, capture, progress);

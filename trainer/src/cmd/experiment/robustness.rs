@@ -240,8 +240,8 @@ fn run_condition(
                 EVAL_SEED,
             );
             let setup = ControllerSetup {
-                tick: TickMode::SensorSet,
                 tolerance: a.tolerance,
+                ..TickMode::SensorSet.into()
             };
             let (r, _) = run_inproc(policy, setup, &mut env, &config, None, |_, _| {});
             let r = r.map_err(|e| anyhow::anyhow!("{}: {e}", task.name))?;

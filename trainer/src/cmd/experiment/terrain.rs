@@ -47,6 +47,10 @@ pub struct TerrainArgs {
     /// trails the torso onto the new ground).
     #[arg(long, default_value_t = 0.0, value_parser = crate::cmd::non_negative)]
     switch_lag_m: f64,
+    /// Ease each change of ground embedding over this many control cycles (0: switch at
+    /// once; `strider controller --ground-blend-cycles`).
+    #[arg(long, default_value_t = strider_runtime::controller::DEFAULT_GROUND_BLEND_CYCLES)]
+    ground_blend_cycles: u16,
     /// Episodes per condition.
     #[arg(long, value_parser = crate::cmd::positive::<usize>, default_value_t = 5)]
     episodes: usize,
@@ -110,7 +114,10 @@ fn run(
     );
     let (report, _) = strider::hil::run_inproc(
         policy.clone(),
-        strider_runtime::controller::TickMode::SensorSet.into(),
+        strider::hil::ControllerSetup {
+            ground_blend_cycles: a.ground_blend_cycles,
+            ..strider_runtime::controller::TickMode::SensorSet.into()
+        },
         &mut env,
         &config,
         None,
@@ -171,13 +178,20 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
         .robot;
     let mut md = format!(
         "Terrain transitions — `{}`, {} episode(s) per condition, in-process HIL (episode k seeded {} + k); \
-         the embedding switches {} m past each boundary. switched: the ground embedding switched at each \
+         the embedding switches {} m past each boundary{}. switched: the ground embedding switched at each \
          boundary; best fixed: the best single pool ground's embedding held throughout; ppo: the \
          ground-blind baseline of the same seed; estimated (a blob with a ground estimator): the controller \
          picks the embedding itself — return (share of cycles naming the ground under the torso, mean \
          cycles to name a new ground after a boundary).\n\n\
          | course | seed | switched | best fixed (ground) | ppo | switched − best fixed | estimated |\n|---|---|---|---|---|---|---|\n",
-        a.robot, a.episodes, EVAL_SEED, a.switch_lag_m
+        a.robot,
+        a.episodes,
+        EVAL_SEED,
+        a.switch_lag_m,
+        match a.ground_blend_cycles {
+            0 => String::new(),
+            k => format!(", eased in over {k} control cycles"),
+        }
     );
     let mut rows = Vec::new();
     for name in &a.course {
@@ -276,7 +290,7 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let v = json!({
         "robot": a.robot, "episodes": a.episodes, "segment_m": a.segment_m,
-        "switch_lag_m": a.switch_lag_m, "courses": rows,
+        "switch_lag_m": a.switch_lag_m, "ground_blend_cycles": a.ground_blend_cycles, "courses": rows,
     });
     write_atomic(&a.out.join("terrain.json"), &serde_json::to_vec_pretty(&v)?)?;
     write_atomic(&a.out.join("terrain.md"), md.as_bytes())?;
