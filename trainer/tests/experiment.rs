@@ -704,6 +704,25 @@ fn terrain_scores_switching_against_the_best_fixed_embedding_and_the_baseline() 
         assert!(r["ppo"].as_f64().is_some_and(f64::is_finite), "{r}");
         assert!(r["estimated"].is_null(), "no estimator in the blob: {r}");
     }
+    // Several robots: each runs every course, its rows named; a robot's rows are those it
+    // gets alone.
+    let alone = rows[0].clone();
+    let mut two = args("ice-grass-concrete");
+    let at = two.len() - 1;
+    two[at] = out.join("two").display().to_string();
+    two.extend(["--robot".into(), "hopper-00,hopper-03".into()]);
+    ok(&strider(&refs(&two)));
+    let v = json(&out.join("two/terrain.json"));
+    let names: Vec<&str> = v["courses"]
+        .as_array()
+        .expect("courses")
+        .iter()
+        .filter_map(|r| r["robot"].as_str())
+        .collect();
+    assert_eq!(names, ["hopper-00", "hopper-03"]);
+    assert_eq!(v["courses"][0]["switched"], alone["switched"]);
+    assert_eq!(v["courses"][0]["fixed"], alone["fixed"]);
+    assert_eq!(alone["robot"], "hopper-00", "the default robot");
     // A blob with a ground estimator adds the controller's own pick; the policy's switched
     // and fixed returns are those of the blob without it.
     let root = common::root();

@@ -33,9 +33,9 @@ pub struct TerrainArgs {
     /// Ground-blind baseline blobs (e.g. plain PPO), one per `--policy`, in the same order.
     #[arg(long, num_args = 1..)]
     ppo: Vec<PathBuf>,
-    /// The robot.
-    #[arg(long, default_value = "hopper-00")]
-    robot: String,
+    /// The robots (comma-separated): each runs every course; rows name their robot.
+    #[arg(long, value_delimiter = ',', default_value = "hopper-00")]
+    robot: Vec<String>,
     /// Courses (comma-separated): a pool ground with segments, or pool grounds joined by
     /// `-` (`concrete-grass-ice`: concrete, grass from one segment length on, then ice).
     #[arg(long, value_delimiter = ',', default_value = "ice-grass-concrete")]
@@ -147,6 +147,79 @@ fn seed_of(policy: &Policy<'_>, index: usize) -> u64 {
         .unwrap_or(index as u64 + 1)
 }
 
+/// One seed's blobs: the policy, its position among `--policy` and its baseline.
+struct Compared<'p, 'b> {
+    policy: &'p Policy<'b>,
+    index: usize,
+    ppo: Option<&'p Policy<'b>>,
+}
+
+/// One (robot, course, seed) row: every condition of `c` on `task` (the course `name`),
+/// as a `terrain.md` line and a `terrain.json` row.
+fn course_row(
+    c: &Compared<'_, '_>,
+    task: &Task,
+    name: &str,
+    fixed_grounds: &[&GroundDesc],
+    pool: &Pool,
+    a: &TerrainArgs,
+) -> Result<(String, serde_json::Value)> {
+    let policy = c.policy;
+    let seed = seed_of(policy, c.index);
+    let schedule = strider::hil::env_schedule(policy, pool, &task.ground)?;
+    let (switched, switches, _) = run(policy, task, Choice::Switched, &schedule, a)?;
+    let mut fixed = serde_json::Map::new();
+    let mut best = (f64::NEG_INFINITY, String::new());
+    for g in fixed_grounds {
+        let id = policy
+            .ground_id(&g.name)
+            .with_context(|| format!("the blob has no ground `{}`", g.name))?;
+        let (r, ..) = run(policy, task, Choice::Fixed(id), &schedule, a)?;
+        fixed.insert(g.name.clone(), json!(r));
+        if r > best.0 {
+            best = (r, g.name.clone());
+        }
+    }
+    let ppo = match c.ppo {
+        Some(p) => Some(run(p, task, Choice::Fixed(0), &[], a)?.0),
+        None => None,
+    };
+    let estimated = match policy.manifest.estimator {
+        Some(_) => {
+            let (r, _, score) = run(policy, task, Choice::Estimated, &schedule, a)?;
+            Some((r, score))
+        }
+        None => None,
+    };
+    let robot = &task.robot.name;
+    let line = format!(
+        "| {robot} | {name} | {seed} | {switched:.1} | {:.1} ({}) | {} | {:+.1} | {} |\n",
+        best.0,
+        best.1,
+        ppo.map_or("—".into(), |r| format!("{r:.1}")),
+        switched - best.0,
+        estimated.as_ref().map_or("—".into(), |(r, s)| format!(
+            "{r:.1} ({:.2}, {:.1})",
+            s.accuracy(),
+            s.mean_delay()
+        )),
+    );
+    let estimated = estimated.map(|(r, s)| {
+        json!({
+            "return": r, "accuracy": finite(s.accuracy()),
+            "delay_steps": finite(s.mean_delay()), "score": s,
+            "estimator_macs": strider_runtime::estimator::estimator_macs(policy),
+        })
+    });
+    let row = json!({
+        "robot": robot, "course": name, "seed": seed, "policy": a.policy[c.index],
+        "switched": switched, "task_switches": switches,
+        "best_fixed": best.0, "best_fixed_ground": best.1, "fixed": fixed,
+        "ppo": ppo, "estimated": estimated,
+    });
+    Ok((line, row))
+}
+
 /// Runs `experiment terrain`.
 pub fn run_terrain(a: TerrainArgs) -> Result<()> {
     if !a.ppo.is_empty() && a.ppo.len() != a.policy.len() {
@@ -172,10 +245,6 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
         .iter()
         .filter(|g| g.segments.is_empty())
         .collect();
-    let robot = pool
-        .task(&format!("{}:{}", a.robot, fixed_grounds[0].name))
-        .map_err(anyhow::Error::msg)?
-        .robot;
     let mut md = format!(
         "Terrain transitions — `{}`, {} episode(s) per condition, in-process HIL (episode k seeded {} + k); \
          the embedding switches {} m past each boundary{}. switched: the ground embedding switched at each \
@@ -183,8 +252,8 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
          ground-blind baseline of the same seed; estimated (a blob with a ground estimator): the controller \
          picks the embedding itself — return (share of cycles naming the ground under the torso, mean \
          cycles to name a new ground after a boundary).\n\n\
-         | course | seed | switched | best fixed (ground) | ppo | switched − best fixed | estimated |\n|---|---|---|---|---|---|---|\n",
-        a.robot,
+         | robot | course | seed | switched | best fixed (ground) | ppo | switched − best fixed | estimated |\n|---|---|---|---|---|---|---|---|\n",
+        a.robot.join("`, `"),
         a.episodes,
         EVAL_SEED,
         a.switch_lag_m,
@@ -194,72 +263,36 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
         }
     );
     let mut rows = Vec::new();
-    for name in &a.course {
-        let ground = course(&pool, name, a.segment_m)?;
-        let task = Task {
-            name: format!("{}:{name}", a.robot),
-            robot_id: 0,
-            ground_id: ground.id,
-            robot: robot.clone(),
-            course: pool.course_of(&ground),
-            ground,
-        };
-        for (k, bytes) in blobs.iter().enumerate() {
-            let policy = strider::files::policy_of(&a.policy[k], bytes)?;
-            let seed = seed_of(&policy, k);
-            let schedule = strider::hil::env_schedule(&policy, &pool, &task.ground)?;
-            let (switched, switches, _) = run(&policy, &task, Choice::Switched, &schedule, &a)?;
-            let mut fixed = serde_json::Map::new();
-            let mut best = (f64::NEG_INFINITY, String::new());
-            for g in &fixed_grounds {
-                let id = policy
-                    .ground_id(&g.name)
-                    .with_context(|| format!("the blob has no ground `{}`", g.name))?;
-                let (r, ..) = run(&policy, &task, Choice::Fixed(id), &schedule, &a)?;
-                fixed.insert(g.name.clone(), json!(r));
-                if r > best.0 {
-                    best = (r, g.name.clone());
-                }
+    for robot_name in &a.robot {
+        let robot = pool
+            .task(&format!("{robot_name}:{}", fixed_grounds[0].name))
+            .map_err(anyhow::Error::msg)?
+            .robot;
+        for name in &a.course {
+            let ground = course(&pool, name, a.segment_m)?;
+            let task = Task {
+                name: format!("{robot_name}:{name}"),
+                robot_id: 0,
+                ground_id: ground.id,
+                robot: robot.clone(),
+                course: pool.course_of(&ground),
+                ground,
+            };
+            for (k, bytes) in blobs.iter().enumerate() {
+                let policy = strider::files::policy_of(&a.policy[k], bytes)?;
+                let ppo = match baselines.get(k) {
+                    Some(b) => Some(strider::files::policy_of(&a.ppo[k], b)?),
+                    None => None,
+                };
+                let run = Compared {
+                    policy: &policy,
+                    index: k,
+                    ppo: ppo.as_ref(),
+                };
+                let (line, row) = course_row(&run, &task, name, &fixed_grounds, &pool, &a)?;
+                md.push_str(&line);
+                rows.push(row);
             }
-            let ppo = match baselines.get(k) {
-                Some(b) => {
-                    let p = strider::files::policy_of(&a.ppo[k], b)?;
-                    Some(run(&p, &task, Choice::Fixed(0), &[], &a)?.0)
-                }
-                None => None,
-            };
-            let estimated = match policy.manifest.estimator {
-                Some(_) => {
-                    let (r, _, score) = run(&policy, &task, Choice::Estimated, &schedule, &a)?;
-                    Some((r, score))
-                }
-                None => None,
-            };
-            md.push_str(&format!(
-                "| {name} | {seed} | {switched:.1} | {:.1} ({}) | {} | {:+.1} | {} |\n",
-                best.0,
-                best.1,
-                ppo.map_or("—".into(), |r| format!("{r:.1}")),
-                switched - best.0,
-                estimated.as_ref().map_or("—".into(), |(r, s)| format!(
-                    "{r:.1} ({:.2}, {:.1})",
-                    s.accuracy(),
-                    s.mean_delay()
-                )),
-            ));
-            let estimated = estimated.map(|(r, s)| {
-                json!({
-                    "return": r, "accuracy": finite(s.accuracy()),
-                    "delay_steps": finite(s.mean_delay()), "score": s,
-                    "estimator_macs": strider_runtime::estimator::estimator_macs(&policy),
-                })
-            });
-            rows.push(json!({
-                "course": name, "seed": seed, "policy": a.policy[k],
-                "switched": switched, "task_switches": switches,
-                "best_fixed": best.0, "best_fixed_ground": best.1, "fixed": fixed,
-                "ppo": ppo, "estimated": estimated,
-            }));
         }
     }
     let held = rows
@@ -267,7 +300,7 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
         .filter(|r| r["switched"].as_f64() >= r["best_fixed"].as_f64())
         .count();
     md.push_str(&format!(
-        "\nswitched ≥ best fixed on {held} of {} (course, seed).\n",
+        "\nswitched ≥ best fixed on {held} of {} (robot, course, seed).\n",
         rows.len()
     ));
     let estimated: Vec<(f64, f64, f64)> = rows
@@ -289,7 +322,7 @@ pub fn run_terrain(a: TerrainArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let v = json!({
-        "robot": a.robot, "episodes": a.episodes, "segment_m": a.segment_m,
+        "robot": a.robot.join(","), "robots": a.robot, "episodes": a.episodes, "segment_m": a.segment_m,
         "switch_lag_m": a.switch_lag_m, "ground_blend_cycles": a.ground_blend_cycles, "courses": rows,
     });
     write_atomic(&a.out.join("terrain.json"), &serde_json::to_vec_pretty(&v)?)?;
@@ -333,13 +366,15 @@ pub enum Condition {
 /// The part of a `terrain.json` the pairing reads.
 #[derive(serde::Deserialize)]
 struct TerrainFile {
+    /// The robot of rows that do not name theirs.
     robot: String,
     courses: Vec<CourseRow>,
 }
 
-/// One (course, seed) row of it.
+/// One (robot, course, seed) row of it.
 #[derive(serde::Deserialize)]
 struct CourseRow {
+    robot: Option<String>,
     course: String,
     seed: u64,
     switched: f64,
@@ -386,7 +421,8 @@ fn pooled(dirs: &[PathBuf]) -> Result<Rows> {
         let f: TerrainFile = serde_json::from_str(&text)
             .with_context(|| format!("{} is not a terrain.json", path.display()))?;
         for r in f.courses {
-            let unit = rows.entry((f.robot.clone(), r.course.clone())).or_default();
+            let robot = r.robot.clone().unwrap_or_else(|| f.robot.clone());
+            let unit = rows.entry((robot, r.course.clone())).or_default();
             if unit.insert(r.seed, r).is_some() {
                 bail!("{}: a (robot, course, seed) row twice", path.display());
             }
