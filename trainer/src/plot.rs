@@ -12,6 +12,8 @@ pub struct Curves {
     pub steps: Vec<f64>,
     /// Mean return per row.
     pub mean: Vec<f64>,
+    /// Seconds of training up to each row (NaN where the file has no `wall_s`).
+    pub wall_s: Vec<f64>,
     /// Per task: its name and return per row.
     pub tasks: Vec<(String, Vec<f64>)>,
 }
@@ -79,6 +81,7 @@ fn parse_metrics(text: &str, path: &Path) -> Result<Curves> {
             .ok_or_else(|| anyhow!("{}: no column `{name}`", path.display()))
     };
     let (si, mi) = (col("env_steps")?, col("mean_return")?);
+    let wi = col("wall_s").ok();
     let task_cols: Vec<(usize, String)> = header
         .iter()
         .enumerate()
@@ -87,6 +90,7 @@ fn parse_metrics(text: &str, path: &Path) -> Result<Curves> {
     let mut c = Curves {
         steps: vec![],
         mean: vec![],
+        wall_s: vec![],
         tasks: task_cols.iter().map(|(_, n)| (n.clone(), vec![])).collect(),
     };
     for l in lines {
@@ -98,6 +102,7 @@ fn parse_metrics(text: &str, path: &Path) -> Result<Curves> {
         };
         c.steps.push(num(si));
         c.mean.push(num(mi));
+        c.wall_s.push(wi.map_or(f64::NAN, num));
         for (k, (i, _)) in task_cols.iter().enumerate() {
             c.tasks[k].1.push(num(*i));
         }
@@ -422,6 +427,24 @@ mod tests {
         assert_eq!(
             [t(0.0), t(500.0), t(2_500.0), t(1e6), t(2e6), t(1.5e6)],
             ["0", "500", "2.5k", "1M", "2M", "1.5M"]
+        );
+    }
+
+    #[test]
+    fn metrics_read_their_columns_by_name() {
+        let p = Path::new("metrics.csv");
+        let text = "iteration,env_steps,wall_s,mean_return,return:a\n1,10,0.5,3,4\n2,20,1.5,x,6\n";
+        let c = parse_metrics(text, p).expect("parses");
+        assert_eq!(c.steps, [10.0, 20.0]);
+        assert_eq!(c.wall_s, [0.5, 1.5]);
+        assert!(c.mean[1].is_nan(), "an unreadable cell is NaN");
+        assert_eq!(c.tasks, [("a".to_string(), vec![4.0, 6.0])]);
+        // A file without `wall_s` still reads; its times are NaN.
+        let c = parse_metrics("env_steps,mean_return\n10,3\n", p).expect("parses");
+        assert!(c.wall_s[0].is_nan());
+        assert!(
+            parse_metrics("env_steps\n10\n", p).is_err(),
+            "no mean_return"
         );
     }
 

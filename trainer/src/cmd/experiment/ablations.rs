@@ -417,7 +417,9 @@ fn zero_shot(
 }
 
 /// A run's training seconds: from this experiment's progress, or for a reused run from the
-/// progress of the experiment it belongs to (`DIR/runs/NAME` → `DIR/progress.json`).
+/// progress of the experiment it belongs to (`DIR/runs/NAME` → `DIR/progress.json`), or
+/// for a run trained by `strider train` itself from its metrics (`wall_s` counts every
+/// invocation of a resumed run).
 fn run_wall_s(progress: &Progress, name: &str, dir: &std::path::Path) -> f64 {
     if let Some(&s) = progress.wall_s.get(name) {
         return s;
@@ -427,6 +429,10 @@ fn run_wall_s(progress: &Progress, name: &str, dir: &std::path::Path) -> f64 {
         .and_then(|runs| runs.parent())
         .map(Progress::load)
         .and_then(|p| p.wall_s.get(own).copied())
+        .or_else(|| {
+            let c = strider::plot::read_run_metrics(dir).ok()?;
+            c.wall_s.iter().rev().copied().find(|w| w.is_finite())
+        })
         .unwrap_or(0.0)
 }
 
