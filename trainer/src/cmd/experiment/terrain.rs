@@ -199,9 +199,12 @@ fn course_row(
         ppo.map_or("—".into(), |r| format!("{r:.1}")),
         switched - best.0,
         estimated.as_ref().map_or("—".into(), |(r, s)| format!(
-            "{r:.1} ({:.2}, {:.1})",
+            "{r:.1} ({:.2}, {})",
             s.accuracy(),
-            s.mean_delay()
+            // No crossing named in any episode: no delay to average.
+            Some(s.mean_delay())
+                .filter(|d| d.is_finite())
+                .map_or("—".into(), |d| format!("{d:.1}"))
         )),
     );
     let estimated = estimated.map(|(r, s)| {
