@@ -41,6 +41,32 @@ fn valid_blob(v2: bool) -> Vec<u8> {
     .blob
 }
 
+/// `b` with its CRC recomputed, so that edits reach the decoders behind the checksum.
+fn with_fixed_crc(mut b: Vec<u8>) -> Vec<u8> {
+    let n = b.len();
+    let crc = strider_runtime::blob::crc32(&b[..n - 4]);
+    b[n - 4..].copy_from_slice(&crc.to_le_bytes());
+    b
+}
+
+/// Every single-byte edit of the manifest section, to every value, with the CRC fixed up:
+/// rejected with an error or runnable, never a panic. Exhaustive, so an edit that once slipped
+/// past the checks (a role byte naming a second set of action limits) stays covered.
+#[test]
+fn every_single_byte_manifest_edit_is_rejected_or_runs() {
+    for v2 in [false, true] {
+        let valid = valid_blob(v2);
+        let mlen = u32::from_le_bytes([valid[8], valid[9], valid[10], valid[11]]) as usize;
+        for i in 24..24 + mlen {
+            for v in 0..=255u8 {
+                let mut b = valid.clone();
+                b[i] = v;
+                load_and_run(&with_fixed_crc(b));
+            }
+        }
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: cases(), failure_persistence: None, ..ProptestConfig::default() })]
 
@@ -79,16 +105,7 @@ proptest! {
         for (i, v) in edits {
             b[24 + i % mlen] = v;
         }
-        let n = b.len();
-        let crc = strider_runtime::blob::crc32(&b[..n - 4]);
-        b[n - 4..].copy_from_slice(&crc.to_le_bytes());
-        let decoded = Policy::from_bytes(&b);
-        if let Ok(p) = &decoded {
-            let mut ws = Workspace::new();
-            let mut a = [0.0f32; 16];
-            let obs = vec![0.5f32; p.manifest.arch.obs_dim as usize];
-            let _ = forward(p, &mut ws, &obs, 0, 0, &mut a);
-        }
+        load_and_run(&with_fixed_crc(b));
     }
 
     /// Mutated valid blobs: rejected, or (if the mutation kept the CRC valid, which a random
