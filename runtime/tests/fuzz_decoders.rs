@@ -50,8 +50,9 @@ fn with_fixed_crc(mut b: Vec<u8>) -> Vec<u8> {
 }
 
 /// Every single-byte edit of the manifest section, to every value, with the CRC fixed up:
-/// rejected with an error or runnable, never a panic. Exhaustive, so an edit that once slipped
-/// past the checks (a role byte naming a second set of action limits) stays covered.
+/// rejected with an error or runnable, never a panic. Exhaustive, so every single-byte class
+/// (e.g. one that leaves an action's lower limit above its upper one) is covered on every
+/// run, not by chance.
 #[test]
 fn every_single_byte_manifest_edit_is_rejected_or_runs() {
     for v2 in [false, true] {
