@@ -11,6 +11,10 @@ use strider_runtime::blob::{
 };
 use strider_sim::robot::RobotDesc;
 
+/// The action limits every exported blob carries, per joint: ±1, the actuators' control
+/// range (`ctrl_range`), which the simulator's motors scale by their gear.
+pub const ACTION_LIMIT: f32 = 1.0;
+
 /// The control period a blob for `robot` carries, µs: its rules' frame skip × its physics
 /// step (Hopper-v5's and Walker2d-v5's 4 × 2 ms, HalfCheetah-v5's 5 × 10 ms).
 pub fn control_period_us(robot: &RobotDesc) -> u32 {
@@ -315,8 +319,8 @@ fn random_values(tensors: &[(Role, u16, u16)], seed: u64) -> Vec<Vec<f32>> {
             match role {
                 Role::ObsMean | Role::GraphObsMean(_) => vec![0.0; n],
                 Role::ObsVar | Role::GraphObsVar(_) => vec![1.0; n],
-                Role::ActionLow | Role::GraphActionLow(_) => vec![-1.0; n],
-                Role::ActionHigh | Role::GraphActionHigh(_) => vec![1.0; n],
+                Role::ActionLow | Role::GraphActionLow(_) => vec![-ACTION_LIMIT; n],
+                Role::ActionHigh | Role::GraphActionHigh(_) => vec![ACTION_LIMIT; n],
                 _ => {
                     let s = 1.0 / (cols.max(1) as f32).sqrt();
                     (0..n).map(|_| rng.random_range(-s..s)).collect()

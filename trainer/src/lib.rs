@@ -13,7 +13,7 @@
 //!    parameter layout, initialisation, and export into the runtime's blob
 //!    ([`blob_writer`] builds the manifest).
 //! 4. [`ppo`] — the hyper-parameters, rollout, GAE, the minibatch update and Adam, and the
-//!    update's two-thread lockstep.
+//!    update's two-thread lockstep; [`td3`] — off-policy fine-tuning of the same network.
 //! 5. [`train`], [`checkpoint`], [`distill`], [`eval`], [`hil`], [`estimator`] — a training
 //!    run in a directory, its checkpoints, its teachers, deterministic evaluation with the
 //!    runtime's forward pass, hardware-in-the-loop runs, and fitting a ground estimator to a
@@ -44,4 +44,5 @@ pub mod render;
 pub mod score;
 pub mod select;
 pub mod tasks;
+pub mod td3;
 pub mod train;

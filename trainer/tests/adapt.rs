@@ -452,3 +452,74 @@ fn experiment_adapt_quick_scores_each_robot_and_costs_the_pool_nothing_with_rows
     assert!(String::from_utf8_lossy(&o.stderr).contains("compare: cannot read"));
     let _ = std::fs::remove_dir_all(run);
 }
+
+/// `--algorithm td3`: with only the row learning every tensor of the blob comes out bit for
+/// bit and the row moves; with every weight learning the shared weights move too; held for
+/// the whole budget (`--critic-warmup`) nothing moves; PPO's settings are refused with it,
+/// and its own without it.
+#[test]
+fn adapt_td3_trains_what_learn_names_and_refuses_ppo_settings() {
+    let run = common::dir("adapt-td3");
+    let base = compact_gnn_blob();
+    let adapted = |name: &str, extra: &[&str]| {
+        let out = run.join(format!("{name}.blob"));
+        let mut flags = vec![
+            "--algorithm",
+            "td3",
+            "--critic",
+            "32,32",
+            "--steps",
+            "4096",
+            "--eval-at",
+            "4096",
+            "--eval-episodes",
+            "1",
+            "--json",
+        ];
+        flags.extend_from_slice(extra);
+        let v: serde_json::Value =
+            serde_json::from_str(&ok(&adapt_new_robot(base, &flags, &out))).expect("json");
+        assert_eq!(v["algorithm"], "td3", "{v}");
+        std::fs::read(out).expect("out")
+    };
+    let a = std::fs::read(base).expect("base");
+    let pa = Policy::from_bytes(&a).expect("valid");
+    let row = |p: &Policy| {
+        let t = p.tensor(Role::RobotEmbedding).expect("robot table").bytes();
+        let old = pa
+            .tensor(Role::RobotEmbedding)
+            .expect("table")
+            .bytes()
+            .len();
+        t[old..].to_vec()
+    };
+    let rows = adapted("rows", &[]);
+    let pr = Policy::from_bytes(&rows).expect("valid");
+    assert_eq!(changed_tensors(&pa, &pr), vec![]);
+    let held = adapted("held", &["--critic-warmup", "4096"]);
+    let ph = Policy::from_bytes(&held).expect("valid");
+    assert_eq!(changed_tensors(&pa, &ph), vec![]);
+    assert_ne!(row(&pr), row(&ph), "the actor's updates move the row");
+    let all = adapted("all", &["--learn", "all"]);
+    let pl = Policy::from_bytes(&all).expect("valid");
+    assert!(
+        changed_tensors(&pa, &pl).len() > 1,
+        "{:?}",
+        changed_tensors(&pa, &pl)
+    );
+    for flag in [["--anchor", "0.5"], ["--target-kl", "0.02"]] {
+        let mut flags = vec!["--algorithm", "td3"];
+        flags.extend_from_slice(&flag);
+        let o = adapt_new_robot(base, &flags, &run.join("refused.blob"));
+        assert_eq!(o.status.code(), Some(1));
+        assert!(
+            String::from_utf8_lossy(&o.stderr).contains("is a PPO setting"),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    let o = adapt_new_robot(base, &["--bc-alpha", "2.5"], &run.join("refused.blob"));
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("is a TD3 setting"));
+    let _ = std::fs::remove_dir_all(run);
+}

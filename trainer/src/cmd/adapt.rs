@@ -22,6 +22,7 @@ use strider::model::{Model, Spec};
 use strider::ppo::{Ppo, PpoConfig};
 use strider::select::SELECT_SEED;
 use strider::tasks::load_pool;
+use strider::td3::{Td3, Td3Config};
 use strider::train::TrainConfig;
 use strider_runtime::blob::{ModelKind, Policy, ANY_ROW};
 use strider_sim::env::{Env, EnvConfig};
@@ -85,6 +86,14 @@ pub struct AdaptArgs {
     /// blob — a decoupled penalty toward the shared weights. 0: off.
     #[arg(long, value_parser = crate::cmd::unit_fraction, default_value_t = 0.0)]
     pub(crate) anchor: f64,
+    /// How the adapted (and the from-scratch) network learns.
+    #[arg(long, value_enum, default_value_t = Algorithm::Ppo)]
+    pub(crate) algorithm: Algorithm,
+    /// With `--algorithm td3`: TD3+BC's α when positive — the actor's loss adds the mean
+    /// squared distance of its actions from the blob's, the critic's term scaled by
+    /// α / mean |Q|. 0: plain TD3.
+    #[arg(long, value_parser = crate::cmd::non_negative, default_value_t = 0.0)]
+    pub(crate) bc_alpha: f64,
     /// What learns besides the new robot's embedding row (the critic and σ always do).
     #[arg(long, value_enum, default_value_t = Learn::Row)]
     pub(crate) learn: Learn,
@@ -121,6 +130,37 @@ pub struct AdaptArgs {
     /// Print JSON.
     #[arg(long)]
     pub(crate) json: bool,
+}
+
+/// The learning algorithm of `adapt`.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    /// PPO, on-policy: each iteration's samples serve one update and are dropped.
+    #[default]
+    Ppo,
+    /// TD3, off-policy: every transition stays in a replay buffer and serves many updates
+    /// of two fresh MLP critics (`--critic`, default 256, 256) and of the policy mean (the
+    /// actor, at `--learning-rate`, after `--critic-warmup` env steps), explored with
+    /// Gaussian noise of σ `--init-std`.
+    Td3,
+}
+
+impl Algorithm {
+    /// Whether this is the default.
+    pub fn is_ppo(&self) -> bool {
+        *self == Algorithm::Ppo
+    }
 }
 
 /// What adaptation trains of the blob's network.
@@ -272,24 +312,21 @@ fn eval_now(
     Ok((mark, blob))
 }
 
-/// Trains `ppo` to its budget, evaluating at `marks`; returns (env steps, mean return) and
-/// the final blob. With `warmup = (steps, mask)`, `ppo.frozen` becomes `mask` and the held
-/// parameters are released once that many env steps have run.
-/// `offset` env steps ran before `ppo`'s first (a start-row search): they count on the
-/// curve and toward the marks. `anchor` pulls the weights back toward the blob's after
-/// every iteration.
+/// Trains `ppo` to its budget, evaluating at `marks`; returns the curve and the final
+/// blob. `advance` runs one unit of training (a PPO iteration, a TD3 env step) and says
+/// whether the budget is spent. `offset` env steps ran before `ppo`'s first (a start-row
+/// search): they count on the curve and toward the marks.
 #[allow(clippy::too_many_arguments)]
 fn run_marks(
     ppo: &mut Ppo,
     offset: u64,
-    mut warmup: Option<(u64, Option<Vec<bool>>)>,
-    anchor: Option<&Anchor>,
     marks: &[u64],
     robots: &[String],
     grounds: &[String],
     tasks: &[Task],
     episodes: usize,
     label: &str,
+    mut advance: impl FnMut(&mut Ppo) -> Result<bool>,
 ) -> Result<(Vec<Mark>, Vec<u8>)> {
     let mut out = Vec::new();
     let mut next = 0;
@@ -301,22 +338,9 @@ fn run_marks(
     );
     out.push(start);
     let mut blob = Vec::new();
-    while ppo.learner.iteration < ppo.total_iterations() {
-        if let Some((until, _)) = &warmup {
-            if ppo.learner.env_steps >= *until {
-                ppo.thaw(warmup.take().and_then(|(_, mask)| mask));
-                ppo.hold(None);
-            }
-        }
-        let m = ppo.iterate();
-        if !m.policy_loss.is_finite() {
-            bail!("{label}: non-finite loss at iteration {}", m.iteration);
-        }
-        if let Some(anchor) = anchor {
-            anchor.pull(&mut ppo.learner.params);
-        }
-        let last = ppo.learner.iteration == ppo.total_iterations();
-        let steps = m.env_steps + offset;
+    loop {
+        let last = advance(ppo)?;
+        let steps = ppo.learner.env_steps + offset;
         if next < marks.len() && steps >= marks[next] || last {
             while next < marks.len() && steps >= marks[next] {
                 next += 1;
@@ -330,8 +354,61 @@ fn run_marks(
             out.push(mark);
             blob = b;
         }
+        if last {
+            return Ok((out, blob));
+        }
     }
-    Ok((out, blob))
+}
+
+/// One PPO iteration as [`run_marks`] advances: with `warmup = (steps, mask)`,
+/// `ppo.frozen` becomes `mask` and the held parameters are released once that many env
+/// steps have run; `anchor` pulls the weights back toward the blob's after the iteration.
+fn ppo_iteration(
+    ppo: &mut Ppo,
+    warmup: &mut Option<(u64, Option<Vec<bool>>)>,
+    anchor: Option<&Anchor>,
+    label: &str,
+) -> Result<bool> {
+    if let Some((until, _)) = warmup {
+        if ppo.learner.env_steps >= *until {
+            ppo.thaw(warmup.take().and_then(|(_, mask)| mask));
+            ppo.hold(None);
+        }
+    }
+    let m = ppo.iterate();
+    if !m.policy_loss.is_finite() {
+        bail!("{label}: non-finite loss at iteration {}", m.iteration);
+    }
+    if let Some(anchor) = anchor {
+        anchor.pull(&mut ppo.learner.params);
+    }
+    Ok(ppo.learner.iteration >= ppo.total_iterations())
+}
+
+/// TD3's settings from the command line: the actor's rate is `--learning-rate`, its
+/// exploration σ `--init-std`, the critics' widths `--critic` (256, 256 unless given) and
+/// the actor starts after `--critic-warmup` env steps.
+fn td3_config(a: &AdaptArgs) -> Result<Td3Config> {
+    let ppo_only = [
+        (a.warm_moments, "--warm-moments"),
+        (a.kl_target > 0.0, "--kl-target"),
+        (a.target_kl > 0.0, "--target-kl"),
+        (a.anchor > 0.0, "--anchor"),
+    ];
+    if let Some((_, flag)) = ppo_only.iter().find(|(set, _)| *set) {
+        bail!("{flag} is a PPO setting: drop it or use --algorithm ppo");
+    }
+    let mut cfg = Td3Config {
+        actor_lr: a.learning_rate,
+        explore_std: a.init_std as f32,
+        actor_starts: a.critic_warmup,
+        bc_alpha: a.bc_alpha,
+        ..Td3Config::default()
+    };
+    if !a.critic.is_empty() {
+        cfg.critic_widths = a.critic.clone();
+    }
+    Ok(cfg)
 }
 
 /// Runs `adapt`.
@@ -343,6 +420,13 @@ pub fn run(a: AdaptArgs) -> Result<()> {
 /// Adapts `a.policy` to `a.robot` (and trains from scratch with `a.compare_scratch`),
 /// writes the adapted blob to `a.out` and returns the curves.
 pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
+    match a.algorithm {
+        Algorithm::Td3 => drop(td3_config(a)?),
+        Algorithm::Ppo if a.bc_alpha > 0.0 => {
+            bail!("--bc-alpha is a TD3 setting: drop it or use --algorithm td3")
+        }
+        Algorithm::Ppo => {}
+    }
     if a.warm_moments && a.critic_warmup == 0 {
         bail!("--warm-moments holds the policy during the critic warm-up: give --critic-warmup N");
     }
@@ -420,27 +504,49 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
         }
     };
     let offset = search.as_ref().map_or(0, |f| f.env_steps);
-    let anchor = (a.anchor > 0.0).then(|| Anchor::of(&ppo, new_row, a.anchor));
-    let warmup = (a.critic_warmup > 0).then(|| {
-        if a.warm_moments {
-            ppo.hold(Some(ppo.model.actor_mask()));
-            return (a.critic_warmup, ppo.frozen.clone());
+    let (adapted, blob) = match a.algorithm {
+        Algorithm::Ppo => {
+            let anchor = (a.anchor > 0.0).then(|| Anchor::of(&ppo, new_row, a.anchor));
+            let anchor = anchor.as_ref();
+            let mut warmup = (a.critic_warmup > 0).then(|| {
+                if a.warm_moments {
+                    ppo.hold(Some(ppo.model.actor_mask()));
+                    return (a.critic_warmup, ppo.frozen.clone());
+                }
+                let after = ppo.frozen.replace(ppo.model.actor_mask());
+                (a.critic_warmup, after)
+            });
+            run_marks(
+                &mut ppo,
+                offset,
+                &marks,
+                &robots,
+                &grounds,
+                &tasks,
+                a.eval_episodes,
+                "adapt",
+                |ppo| ppo_iteration(ppo, &mut warmup, anchor, "adapt"),
+            )?
         }
-        let after = ppo.frozen.replace(ppo.model.actor_mask());
-        (a.critic_warmup, after)
-    });
-    let (adapted, blob) = run_marks(
-        &mut ppo,
-        offset,
-        warmup,
-        anchor.as_ref(),
-        &marks,
-        &robots,
-        &grounds,
-        &tasks,
-        a.eval_episodes,
-        "adapt",
-    )?;
+        Algorithm::Td3 => {
+            let mut td3 = Td3::new(&ppo, new_row, td3_config(a)?, a.seed)?;
+            let budget = a.steps - offset;
+            run_marks(
+                &mut ppo,
+                offset,
+                &marks,
+                &robots,
+                &grounds,
+                &tasks,
+                a.eval_episodes,
+                "adapt",
+                |ppo| {
+                    td3.step(ppo)?;
+                    Ok(ppo.learner.env_steps >= budget)
+                },
+            )?
+        }
+    };
     write_atomic(&a.out, &blob)?;
 
     let scratch = if a.compare_scratch {
@@ -455,18 +561,38 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
             a.seed,
             a.steps,
         );
-        let (curve, _) = run_marks(
-            &mut ppo,
-            0,
-            None,
-            None,
-            &marks,
-            &robots,
-            &grounds,
-            &tasks,
-            a.eval_episodes,
-            "scratch",
-        )?;
+        let (curve, _) = match a.algorithm {
+            Algorithm::Ppo => run_marks(
+                &mut ppo,
+                0,
+                &marks,
+                &robots,
+                &grounds,
+                &tasks,
+                a.eval_episodes,
+                "scratch",
+                |ppo| ppo_iteration(ppo, &mut None, None, "scratch"),
+            )?,
+            Algorithm::Td3 => {
+                // TD3 keeps its normaliser fixed: from scratch it takes the blob's too.
+                strider::init::import_normaliser(&mut ppo, &policy)?;
+                let mut td3 = Td3::new(&ppo, new_row, td3_config(a)?, a.seed)?;
+                run_marks(
+                    &mut ppo,
+                    0,
+                    &marks,
+                    &robots,
+                    &grounds,
+                    &tasks,
+                    a.eval_episodes,
+                    "scratch",
+                    |ppo| {
+                        td3.step(ppo)?;
+                        Ok(ppo.learner.env_steps >= a.steps)
+                    },
+                )?
+            }
+        };
         Some(curve)
     } else {
         None
@@ -704,7 +830,7 @@ fn print_report(a: &AdaptArgs, o: &Outcome) -> Result<()> {
     let kind = strider::train::Method::of_kind(o.model).name();
     let report = json!({
         "policy": a.policy, "robot": o.robot, "method": kind, "grounds": o.grounds,
-        "learn": a.learn, "critic": a.critic, "critic_warmup": a.critic_warmup, "warm_moments": a.warm_moments,
+        "algorithm": a.algorithm, "learn": a.learn, "critic": a.critic, "critic_warmup": a.critic_warmup, "warm_moments": a.warm_moments,
         "learning_rate": a.learning_rate, "kl_target": a.kl_target, "target_kl": a.target_kl, "anchor": a.anchor, "start_row": a.start_row,
         "search": o.search,
         "steps": a.steps, "seed": a.seed, "eval_episodes": a.eval_episodes,

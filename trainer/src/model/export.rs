@@ -4,6 +4,7 @@
 //! (few-shot adaptation starts from it).
 
 use super::{Model, Spec};
+use crate::blob_writer::ACTION_LIMIT;
 use strider_runtime::blob::{ModelKind, Policy};
 
 impl Spec {
@@ -201,16 +202,16 @@ impl Model {
             values.push(d.weight(p).to_vec());
             values.push(d.bias(p).to_vec());
         }
-        values.push(vec![-1.0; s.joints]);
-        values.push(vec![1.0; s.joints]);
+        values.push(vec![-ACTION_LIMIT; s.joints]);
+        values.push(vec![ACTION_LIMIT; s.joints]);
         // Each further graph's normaliser and action limits (`manifest_tensors`' order).
         for &(m, norm, _) in &skeletons[1..] {
             let joints = m.spec.joints;
             values.extend([
                 norm.mean.clone(),
                 norm.var.clone(),
-                vec![-1.0; joints],
-                vec![1.0; joints],
+                vec![-ACTION_LIMIT; joints],
+                vec![ACTION_LIMIT; joints],
             ]);
         }
         // Each graph's node embedding rows (version 4).

@@ -11,7 +11,7 @@
 //! continues where it stopped.
 
 use super::mean_std;
-use crate::cmd::adapt::{adapt, AdaptArgs, Learn, Mark, StartRow, SEARCH_HORIZON};
+use crate::cmd::adapt::{adapt, AdaptArgs, Algorithm, Learn, Mark, StartRow, SEARCH_HORIZON};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde_json::json;
@@ -21,6 +21,7 @@ use strider::files::{policy_of, read_blob, write_atomic};
 use strider::plot::{write_panels, Line};
 use strider::score::Specialists;
 use strider::tasks::{load_pool, resolve_tasks};
+use strider::td3::Td3Config;
 
 /// Options of `experiment adapt`.
 #[derive(Args)]
@@ -71,9 +72,27 @@ fn rate_rules(cfg: &AdaptConfig) -> String {
             cfg.anchor
         );
     }
-    if !cfg.critic.is_empty() {
+    if !cfg.critic.is_empty() && cfg.algorithm == Algorithm::Ppo {
         let widths: Vec<String> = cfg.critic.iter().map(usize::to_string).collect();
         s += &format!(", a separate {} MLP critic", widths.join(" × "));
+    }
+    if cfg.algorithm == Algorithm::Td3 {
+        let widths: Vec<String> = if cfg.critic.is_empty() {
+            Td3Config::default().critic_widths
+        } else {
+            cfg.critic.clone()
+        }
+        .iter()
+        .map(usize::to_string)
+        .collect();
+        s += &format!(
+            "; TD3 off-policy, from scratch too: twin {} MLP critics, exploration σ {}",
+            widths.join(" × "),
+            cfg.init_std
+        );
+        if cfg.bc_alpha > 0.0 {
+            s += &format!(", TD3+BC α {}", cfg.bc_alpha);
+        }
     }
     s
 }
@@ -98,6 +117,12 @@ pub struct AdaptConfig {
     pub eval_at: Vec<u64>,
     /// Evaluation episodes per ground.
     pub eval_episodes: usize,
+    /// `strider adapt --algorithm` (left out of the cache key when `ppo`).
+    #[serde(default, skip_serializing_if = "Algorithm::is_ppo")]
+    pub algorithm: Algorithm,
+    /// `strider adapt --bc-alpha` (left out of the cache key when 0).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub bc_alpha: f64,
     /// What learns (`strider adapt --learn`).
     pub learn: Learn,
     /// `strider adapt --critic` (left out of the cache key when empty).
@@ -357,6 +382,8 @@ fn run_one(
         kl_target: cfg.kl_target,
         target_kl: cfg.target_kl,
         anchor: cfg.anchor,
+        algorithm: cfg.algorithm,
+        bc_alpha: cfg.bc_alpha,
         learn: cfg.learn,
         critic: cfg.critic.clone(),
         critic_warmup: cfg.critic_warmup,
