@@ -5,8 +5,9 @@
 //! exploration noise, neither of which a blob holds. What else PPO may change is
 //! [`Learn`]: nothing (every other robot's policy stays bit for bit), the policy head, or
 //! every network weight, optionally pulled back toward the blob's values after each
-//! iteration (`--anchor`). The result is the network with one more robot row, written as a
-//! new blob.
+//! iteration (`--anchor`); with `--algorithm td3` the same parts learn off-policy instead
+//! ([`strider::td3`]). The result is the network with one more robot row, written as a new
+//! blob.
 //!
 //! With `--compare-scratch` the same network is also trained from scratch on the same tasks
 //! with the same budget, and both are evaluated (deterministic, the runtime's forward pass)
