@@ -11,8 +11,9 @@
 //! env-step count; its PPO machinery does not run.
 
 use crate::kernels::simd;
-use crate::model::{BufferPool, ObsNorm};
+use crate::model::{BufferPool, Cache, Model, ObsNorm};
 use crate::nn::Dense;
+use crate::ppo::rollout::standard_normal;
 use crate::ppo::Ppo;
 use anyhow::{bail, Result};
 use rand::{Rng, SeedableRng};
@@ -206,7 +207,7 @@ impl Adam {
     }
 }
 
-/// The transitions seen, flat.
+/// Transitions, flat: the buffer of every one seen, and each minibatch sampled from it.
 #[derive(Default)]
 struct Replay {
     obs: Vec<f32>,
@@ -223,24 +224,33 @@ impl Replay {
     fn len(&self) -> usize {
         self.reward.len()
     }
+
+    /// Appends `from`'s transition `i` (`od` observation and `a_dim` action values each).
+    fn push_from(&mut self, from: &Replay, i: usize, od: usize, a_dim: usize) {
+        self.obs.extend_from_slice(&from.obs[i * od..(i + 1) * od]);
+        self.next
+            .extend_from_slice(&from.next[i * od..(i + 1) * od]);
+        self.action
+            .extend_from_slice(&from.action[i * a_dim..(i + 1) * a_dim]);
+        self.reward.push(from.reward[i]);
+        self.terminal.push(from.terminal[i]);
+        self.ground.push(from.ground[i]);
+        self.next_ground.push(from.next_ground[i]);
+    }
 }
 
-/// A sampled minibatch.
-struct Minibatch {
-    obs: Vec<f32>,
-    next: Vec<f32>,
-    action: Vec<f32>,
-    reward: Vec<f32>,
-    terminal: Vec<bool>,
-    ground: Vec<usize>,
-    next_ground: Vec<usize>,
-}
-
-/// A standard normal draw (Box–Muller).
-fn normal(rng: &mut rand::rngs::SmallRng) -> f32 {
-    let u1: f64 = rng.random_range(f64::MIN_POSITIVE..1.0);
-    let u2: f64 = rng.random_range(0.0..1.0);
-    ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+/// Policy means of `model` with parameters `p` for the normalised observations `obs`
+/// (`[rows × obs]`) on grounds `ground`, all read as robot row `robot`, and the forward
+/// pass's cache.
+fn actor(
+    model: &Model,
+    robot: usize,
+    pool: &mut BufferPool<f32>,
+    p: &[f32],
+    obs: &[f32],
+    ground: &[usize],
+) -> Cache<f32> {
+    model.forward_with(p, None, obs, &vec![robot; ground.len()], ground, pool)
 }
 
 /// TD3's state beside the [`Ppo`] whose network it trains.
@@ -296,20 +306,6 @@ impl Td3 {
         })
     }
 
-    /// Policy means of the normalised observations `obs` (`[rows × obs]`) on grounds
-    /// `ground`, with parameters `p`, and the forward pass's cache.
-    fn actor(
-        &mut self,
-        ppo: &Ppo,
-        p: &[f32],
-        obs: &[f32],
-        ground: &[usize],
-    ) -> crate::model::Cache<f32> {
-        let robot = vec![self.robot; ground.len()];
-        ppo.model
-            .forward_with(p, None, obs, &robot, ground, &mut self.pool)
-    }
-
     /// One step of every world with the current policy plus exploration noise (the held
     /// policy, unless the actor has started), then the updates those env steps owe.
     pub fn step(&mut self, ppo: &mut Ppo) -> Result<()> {
@@ -323,12 +319,17 @@ impl Td3 {
             self.norm.apply(&raw, &mut obs[k * od..(k + 1) * od]);
             ground.push(ppo.tasks[slot.index].ground_at(slot.env.state().qpos[0]));
         }
-        let params = std::mem::take(&mut ppo.learner.params);
-        let c = self.actor(ppo, &params, &obs, &ground);
-        ppo.learner.params = params;
+        let c = actor(
+            &ppo.model,
+            self.robot,
+            &mut self.pool,
+            &ppo.learner.params,
+            &obs,
+            &ground,
+        );
         let mut actions = vec![0.0f32; worlds * a_dim];
         for (a, &m) in actions.iter_mut().zip(&c.mean) {
-            *a = (m.clamp(-LIMIT, LIMIT) + self.cfg.explore_std * normal(&mut self.rng))
+            *a = (m.clamp(-LIMIT, LIMIT) + self.cfg.explore_std * standard_normal(&mut self.rng))
                 .clamp(-LIMIT, LIMIT);
         }
         c.recycle(&mut self.pool);
@@ -373,28 +374,11 @@ impl Td3 {
     }
 
     /// A uniform minibatch from the buffer.
-    fn sample(&mut self, od: usize, a_dim: usize) -> Minibatch {
-        let n = self.cfg.batch;
-        let r = &self.replay;
-        let mut mb = Minibatch {
-            obs: Vec::with_capacity(n * od),
-            next: Vec::with_capacity(n * od),
-            action: Vec::with_capacity(n * a_dim),
-            reward: Vec::with_capacity(n),
-            terminal: Vec::with_capacity(n),
-            ground: Vec::with_capacity(n),
-            next_ground: Vec::with_capacity(n),
-        };
-        for _ in 0..n {
-            let i = self.rng.random_range(0..r.len());
-            mb.obs.extend_from_slice(&r.obs[i * od..(i + 1) * od]);
-            mb.next.extend_from_slice(&r.next[i * od..(i + 1) * od]);
-            mb.action
-                .extend_from_slice(&r.action[i * a_dim..(i + 1) * a_dim]);
-            mb.reward.push(r.reward[i]);
-            mb.terminal.push(r.terminal[i]);
-            mb.ground.push(r.ground[i]);
-            mb.next_ground.push(r.next_ground[i]);
+    fn sample(&mut self, od: usize, a_dim: usize) -> Replay {
+        let mut mb = Replay::default();
+        for _ in 0..self.cfg.batch {
+            let i = self.rng.random_range(0..self.replay.len());
+            mb.push_from(&self.replay, i, od, a_dim);
         }
         mb
     }
@@ -421,14 +405,19 @@ impl Td3 {
         let mb = self.sample(od, a_dim);
         let n = self.cfg.batch;
         // The target: r + γ (1 − terminal) min_i Q_i'(s', clamp(π'(s') + clipped noise)).
-        let target_actor = std::mem::take(&mut self.actor_target);
-        let c = self.actor(ppo, &target_actor, &mb.next, &mb.next_ground);
-        self.actor_target = target_actor;
+        let c = actor(
+            &ppo.model,
+            self.robot,
+            &mut self.pool,
+            &self.actor_target,
+            &mb.next,
+            &mb.next_ground,
+        );
         let mut next_action = c.mean.clone();
         c.recycle(&mut self.pool);
         let clip = self.cfg.noise_clip;
         for a in &mut next_action {
-            let eps = (self.cfg.policy_noise * normal(&mut self.rng)).clamp(-clip, clip);
+            let eps = (self.cfg.policy_noise * standard_normal(&mut self.rng)).clamp(-clip, clip);
             *a = (a.clamp(-LIMIT, LIMIT) + eps).clamp(-LIMIT, LIMIT);
         }
         let xn = Self::critic_input(&mb.next, &mb.next_ground, &next_action, s.grounds);
@@ -482,11 +471,18 @@ impl Td3 {
 
     /// The actor's step up Q₁'s gradient in the action at its own clamped mean: the
     /// gradient passes where the mean lies inside the limits or points back into them.
-    fn actor_update(&mut self, ppo: &mut Ppo, mb: &Minibatch) -> Result<()> {
+    fn actor_update(&mut self, ppo: &mut Ppo, mb: &Replay) -> Result<()> {
         let s = ppo.model.spec.clone();
         let (od, a_dim, n) = (s.obs_dim(), s.joints, self.cfg.batch);
-        let params = std::mem::take(&mut ppo.learner.params);
-        let c = self.actor(ppo, &params, &mb.obs, &mb.ground);
+        let params = &ppo.learner.params;
+        let c = actor(
+            &ppo.model,
+            self.robot,
+            &mut self.pool,
+            params,
+            &mb.obs,
+            &mb.ground,
+        );
         let action: Vec<f32> = c.mean.iter().map(|m| m.clamp(-LIMIT, LIMIT)).collect();
         let x = Self::critic_input(&mb.obs, &mb.ground, &action, s.grounds);
         let acts = self.critic.forward(&self.q[0], &x, n);
@@ -499,9 +495,14 @@ impl Td3 {
         let (lambda, start) = if self.cfg.bc_alpha > 0.0 {
             let q = &acts[acts.len() - 1];
             let scale = q.iter().map(|v| v.abs() as f64).sum::<f64>() / n as f64;
-            let start = std::mem::take(&mut self.actor_start);
-            let cs = self.actor(ppo, &start, &mb.obs, &mb.ground);
-            self.actor_start = start;
+            let cs = actor(
+                &ppo.model,
+                self.robot,
+                &mut self.pool,
+                &self.actor_start,
+                &mb.obs,
+                &mb.ground,
+            );
             let m = cs.mean.clone();
             cs.recycle(&mut self.pool);
             ((self.cfg.bc_alpha / scale.max(1e-6)) as f32, Some(m))
@@ -529,9 +530,8 @@ impl Td3 {
         let mut g = vec![0.0f32; params.len()];
         let dvalue = vec![0.0f32; n];
         ppo.model
-            .backward_in(&params, &c, &dmean, &dvalue, &mut g, &mut self.pool);
+            .backward_in(params, &c, &dmean, &dvalue, &mut g, &mut self.pool);
         c.recycle(&mut self.pool);
-        ppo.learner.params = params;
         if let Some(frozen) = &ppo.frozen {
             for (g, &f) in g.iter_mut().zip(frozen) {
                 if f {

@@ -421,13 +421,13 @@ pub fn run(a: AdaptArgs) -> Result<()> {
 /// Adapts `a.policy` to `a.robot` (and trains from scratch with `a.compare_scratch`),
 /// writes the adapted blob to `a.out` and returns the curves.
 pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
-    match a.algorithm {
-        Algorithm::Td3 => drop(td3_config(a)?),
+    let td3_cfg = match a.algorithm {
+        Algorithm::Td3 => Some(td3_config(a)?),
         Algorithm::Ppo if a.bc_alpha > 0.0 => {
             bail!("--bc-alpha is a TD3 setting: drop it or use --algorithm td3")
         }
-        Algorithm::Ppo => {}
-    }
+        Algorithm::Ppo => None,
+    };
     if a.warm_moments && a.critic_warmup == 0 {
         bail!("--warm-moments holds the policy during the critic warm-up: give --critic-warmup N");
     }
@@ -505,8 +505,8 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
         }
     };
     let offset = search.as_ref().map_or(0, |f| f.env_steps);
-    let (adapted, blob) = match a.algorithm {
-        Algorithm::Ppo => {
+    let (adapted, blob) = match &td3_cfg {
+        None => {
             let anchor = (a.anchor > 0.0).then(|| Anchor::of(&ppo, new_row, a.anchor));
             let anchor = anchor.as_ref();
             let mut warmup = (a.critic_warmup > 0).then(|| {
@@ -529,8 +529,8 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
                 |ppo| ppo_iteration(ppo, &mut warmup, anchor, "adapt"),
             )?
         }
-        Algorithm::Td3 => {
-            let mut td3 = Td3::new(&ppo, new_row, td3_config(a)?, a.seed)?;
+        Some(cfg) => {
+            let mut td3 = Td3::new(&ppo, new_row, cfg.clone(), a.seed)?;
             let budget = a.steps - offset;
             run_marks(
                 &mut ppo,
@@ -562,8 +562,8 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
             a.seed,
             a.steps,
         );
-        let (curve, _) = match a.algorithm {
-            Algorithm::Ppo => run_marks(
+        let (curve, _) = match &td3_cfg {
+            None => run_marks(
                 &mut ppo,
                 0,
                 &marks,
@@ -574,10 +574,10 @@ pub(crate) fn adapt(a: &AdaptArgs) -> Result<Outcome> {
                 "scratch",
                 |ppo| ppo_iteration(ppo, &mut None, None, "scratch"),
             )?,
-            Algorithm::Td3 => {
+            Some(cfg) => {
                 // TD3 keeps its normaliser fixed: from scratch it takes the blob's too.
                 strider::init::import_normaliser(&mut ppo, &policy)?;
-                let mut td3 = Td3::new(&ppo, new_row, td3_config(a)?, a.seed)?;
+                let mut td3 = Td3::new(&ppo, new_row, cfg.clone(), a.seed)?;
                 run_marks(
                     &mut ppo,
                     0,

@@ -60,7 +60,7 @@ fn apply_norm(norm: &ObsNorm, raw: &[f64], out: &mut [f32]) {
 }
 
 /// A standard normal draw (Box–Muller), deterministic per RNG.
-fn standard_normal(rng: &mut rand::rngs::SmallRng) -> f32 {
+pub(crate) fn standard_normal(rng: &mut rand::rngs::SmallRng) -> f32 {
     let u1: f64 = rng.random_range(f64::MIN_POSITIVE..1.0);
     let u2: f64 = rng.random_range(0.0..1.0);
     ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
