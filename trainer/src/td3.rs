@@ -50,8 +50,6 @@ pub struct Td3Config {
     /// Env steps before the actor first learns (the critics learn from the held policy's
     /// data first).
     pub actor_starts: u64,
-    /// Updates per env step.
-    pub updates_per_step: f64,
     /// TD3+BC's α (Fujimoto & Gu 2021) when positive: the actor's loss becomes
     /// `−α Q / mean|Q| + mean (π − π_start)²`, a pull toward the policy it started from.
     pub bc_alpha: f64,
@@ -74,7 +72,6 @@ impl Default for Td3Config {
             critic_widths: vec![256, 256],
             learning_starts: 2048,
             actor_starts: 0,
-            updates_per_step: 1.0,
             bc_alpha: 0.0,
         }
     }
@@ -271,8 +268,6 @@ pub struct Td3 {
     robot: usize,
     norm: ObsNorm,
     updates: u64,
-    /// Updates owed to the env steps taken (fractional with `updates_per_step` < 1).
-    owed: f64,
     pool: BufferPool<f32>,
 }
 
@@ -300,7 +295,6 @@ impl Td3 {
             robot,
             norm: ppo.obs_norm(),
             updates: 0,
-            owed: 0.0,
             pool: BufferPool::default(),
             cfg,
         })
@@ -364,9 +358,8 @@ impl Td3 {
         }
         ppo.learner.env_steps += worlds as u64;
         if self.replay.len() >= self.cfg.learning_starts.max(self.cfg.batch) {
-            self.owed += worlds as f64 * self.cfg.updates_per_step;
-            while self.owed >= 1.0 {
-                self.owed -= 1.0;
+            // One update per env step, as CleanRL's.
+            for _ in 0..worlds {
                 self.update(ppo)?;
             }
         }
